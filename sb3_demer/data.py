@@ -1,0 +1,468 @@
+"""Logged interaction data: :class:`TrajectoryDataset` and the statistics a reconstruction keeps.
+
+A logged episode is ``{o_A^0, a_A^0, a_B^0, o_A^1, ..., o_A^{T-1}, a_A^{T-1}, a_B^{T-1}}``: the platform
+(policy agent ``A``) observes ``o_A``, acts ``a_A``, and the user/driver (agent ``B``) responds ``a_B``.
+Whatever else influenced the response (the hidden confounder) was never logged.
+
+All arrays are stored padded as ``(n_episodes, T, dim)`` float32 with integer ``lengths``; steps at or after
+an episode's length are padding and never read.  Every constructor copies its input, so the caller's arrays
+and files are never modified.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+FIELDS = ("obs", "act_a", "act_b")
+
+
+def _as_float_array(name: str, value: Any) -> np.ndarray:
+    """Copy ``value`` into a float32 array, refusing non-numeric input with a message naming ``name``."""
+    arr = np.asarray(value)
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
+        raise TypeError(f"{name}: expected a numeric array, found dtype {arr.dtype}")
+    if arr.dtype == np.bool_:
+        raise TypeError(f"{name}: expected a numeric (float) array, found dtype bool")
+    return np.array(arr, dtype=np.float32, copy=True)
+
+
+def _check_column_list(name: str, columns: Any) -> list[str]:
+    if isinstance(columns, str):
+        columns = [columns]
+    if not isinstance(columns, Sequence) or len(columns) == 0:
+        raise ValueError(f"{name}: expected a non-empty list of column names, found {columns!r}")
+    return [str(c) for c in columns]
+
+
+@dataclass(frozen=True)
+class Normalizer:
+    """Affine map ``x -> (x - mean) / std`` per feature, fitted on the valid steps of a dataset.
+
+    :param mean: per-feature mean, shape ``(dim,)``
+    :param std: per-feature standard deviation, shape ``(dim,)``; constant features get ``std = 1``
+    """
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def fit(cls, x: np.ndarray) -> Normalizer:
+        """:param x: samples ``(n, dim)``"""
+        mean = x.mean(axis=0).astype(np.float32)
+        std = x.std(axis=0).astype(np.float32)
+        std = np.where(std < 1e-6, 1.0, std).astype(np.float32)
+        return cls(mean, std)
+
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        return ((x - self.mean) / self.std).astype(np.float32)
+
+    def denormalize(self, x: np.ndarray) -> np.ndarray:
+        return (x * self.std + self.mean).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """What a reconstruction keeps of its training data to simulate and to be saved without the data.
+
+    :param obs_dim: dimension of ``o_A``
+    :param act_a_dim: dimension of ``a_A``
+    :param act_b_dim: dimension of ``a_B``
+    :param horizon: the longest episode length ``T``
+    :param init_obs: first observation of every episode ``(n_episodes, obs_dim)``, the start states of
+        simulated trajectories (Algorithm 1, line 7)
+    :param lengths: episode lengths ``(n_episodes,)``; a simulated trajectory lasts as long as the real
+        episode whose first state it starts from
+    :param obs_norm: normaliser of ``o_A``
+    :param act_a_norm: normaliser of ``a_A``
+    :param act_b_norm: normaliser of ``a_B``
+    :param act_a_low: smallest logged ``a_A`` per dimension (raw units)
+    :param act_a_high: largest logged ``a_A`` per dimension
+    :param act_b_low: smallest logged ``a_B`` per dimension
+    :param act_b_high: largest logged ``a_B`` per dimension
+    """
+
+    obs_dim: int
+    act_a_dim: int
+    act_b_dim: int
+    horizon: int
+    init_obs: np.ndarray
+    lengths: np.ndarray
+    obs_norm: Normalizer
+    act_a_norm: Normalizer
+    act_b_norm: Normalizer
+    act_a_low: np.ndarray
+    act_a_high: np.ndarray
+    act_b_low: np.ndarray
+    act_b_high: np.ndarray
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Flat dict of arrays, for ``np.savez`` (no pickle)."""
+        out = {
+            "dims": np.array([self.obs_dim, self.act_a_dim, self.act_b_dim, self.horizon], dtype=np.int64),
+            "init_obs": self.init_obs,
+            "lengths": self.lengths,
+        }
+        for name in ("act_a_low", "act_a_high", "act_b_low", "act_b_high"):
+            out[name] = getattr(self, name)
+        for name in ("obs_norm", "act_a_norm", "act_b_norm"):
+            norm = getattr(self, name)
+            out[f"{name}_mean"] = norm.mean
+            out[f"{name}_std"] = norm.std
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> DataSpec:
+        obs_dim, act_a_dim, act_b_dim, horizon = (int(v) for v in arrays["dims"])
+        norms = {n: Normalizer(arrays[f"{n}_mean"], arrays[f"{n}_std"]) for n in ("obs_norm", "act_a_norm", "act_b_norm")}
+        return cls(
+            obs_dim=obs_dim,
+            act_a_dim=act_a_dim,
+            act_b_dim=act_b_dim,
+            horizon=horizon,
+            init_obs=arrays["init_obs"],
+            lengths=arrays["lengths"],
+            act_a_low=arrays["act_a_low"],
+            act_a_high=arrays["act_a_high"],
+            act_b_low=arrays["act_b_low"],
+            act_b_high=arrays["act_b_high"],
+            **norms,
+        )
+
+
+class TrajectoryDataset:
+    """Logged episodes of platform observations ``o_A``, platform actions ``a_A`` and responses ``a_B``.
+
+    Build one with :meth:`from_arrays`, :meth:`from_npz`, :meth:`from_dataframe` or :meth:`from_parquet`;
+    each validates its input and raises a ``ValueError``/``TypeError`` naming the field, the expected and the
+    found value before any training starts.
+
+    .. code-block:: python
+
+        data = TrajectoryDataset.from_arrays(obs=O, act_a=A, act_b=B)       # (n_episodes, T, dim) each
+        train, test = data.split(test_fraction=0.2, seed=0)
+
+    :param obs: ``(n_episodes, T, obs_dim)``
+    :param act_a: ``(n_episodes, T, act_a_dim)``
+    :param act_b: ``(n_episodes, T, act_b_dim)``
+    :param lengths: ``(n_episodes,)`` number of valid steps per episode (default: all ``T``)
+    :param episode_ids: optional ``(n_episodes,)`` identifiers kept for the user (e.g. driver ids)
+    """
+
+    def __init__(
+        self,
+        obs: np.ndarray,
+        act_a: np.ndarray,
+        act_b: np.ndarray,
+        lengths: np.ndarray | None = None,
+        episode_ids: np.ndarray | None = None,
+    ) -> None:
+        arrays = {name: _as_float_array(name, value) for name, value in zip(FIELDS, (obs, act_a, act_b), strict=True)}
+        for name, arr in arrays.items():
+            if arr.ndim != 3:
+                raise ValueError(
+                    f"{name}: expected a 3-d array (n_episodes, T, dim), found shape {arr.shape}"
+                    + (" (add a trailing axis with x[..., None] for 1-dim features)" if arr.ndim == 2 else "")
+                )
+        n_episodes, horizon = arrays["obs"].shape[:2]
+        for name in ("act_a", "act_b"):
+            if arrays[name].shape[:2] != (n_episodes, horizon):
+                raise ValueError(
+                    f"{name}: expected leading shape (n_episodes, T) = {(n_episodes, horizon)} as in obs, "
+                    f"found {arrays[name].shape[:2]}"
+                )
+        if n_episodes == 0:
+            raise ValueError("obs: expected at least one episode, found n_episodes = 0")
+        if horizon == 0:
+            raise ValueError("obs: expected at least one step per episode, found T = 0")
+        for name, arr in arrays.items():
+            if arr.shape[2] == 0:
+                raise ValueError(f"{name}: expected at least one feature, found dim = 0")
+
+        if lengths is None:
+            lengths_arr = np.full(n_episodes, horizon, dtype=np.int64)
+        else:
+            raw = np.asarray(lengths)
+            if raw.shape != (n_episodes,):
+                raise ValueError(f"lengths: expected shape ({n_episodes},), found {raw.shape}")
+            if not np.issubdtype(raw.dtype, np.number) or raw.dtype == np.bool_:
+                raise TypeError(f"lengths: expected integers, found dtype {raw.dtype}")
+            if not np.all(np.isfinite(raw)) or np.any(raw != np.round(raw)):
+                raise ValueError("lengths: expected whole numbers, found non-integer values")
+            lengths_arr = raw.astype(np.int64)
+            bad = np.flatnonzero((lengths_arr < 1) | (lengths_arr > horizon))
+            if bad.size:
+                raise ValueError(
+                    f"lengths: expected values in [1, T={horizon}], found {lengths_arr[bad[0]]} at episode {bad[0]}"
+                )
+
+        mask = np.arange(horizon)[None, :] < lengths_arr[:, None]
+        for name, arr in arrays.items():
+            finite = np.isfinite(arr).all(axis=2) | ~mask
+            if not finite.all():
+                ep, t = np.argwhere(~finite)[0]
+                raise ValueError(f"{name}: expected finite values, found NaN/inf at episode {ep}, step {t}")
+
+        self.obs = arrays["obs"]
+        self.act_a = arrays["act_a"]
+        self.act_b = arrays["act_b"]
+        self.lengths = lengths_arr
+        self.mask = mask
+        if episode_ids is not None:
+            episode_ids = np.array(episode_ids, copy=True)
+            if episode_ids.shape != (n_episodes,):
+                raise ValueError(f"episode_ids: expected shape ({n_episodes},), found {episode_ids.shape}")
+        self.episode_ids = episode_ids
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_arrays(
+        cls,
+        obs: np.ndarray,
+        act_a: np.ndarray,
+        act_b: np.ndarray,
+        lengths: np.ndarray | None = None,
+        episode_ids: np.ndarray | None = None,
+    ) -> TrajectoryDataset:
+        """From padded arrays ``(n_episodes, T, dim)``; see the class docstring."""
+        return cls(obs, act_a, act_b, lengths=lengths, episode_ids=episode_ids)
+
+    @classmethod
+    def from_npz(
+        cls,
+        path: str | os.PathLike,
+        obs: str = "obs",
+        act_a: str = "act_a",
+        act_b: str = "act_b",
+        lengths: str | None = "lengths",
+    ) -> TrajectoryDataset:
+        """From an ``.npz`` file holding padded arrays (loaded with ``allow_pickle=False``).
+
+        :param path: file written by :meth:`to_npz` or ``np.savez``
+        :param obs: key of the observation array, and likewise ``act_a``, ``act_b``
+        :param lengths: key of the lengths array; ignored when the file has no such key
+        """
+        path = os.fspath(path)
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"path: no such file {path!r}")
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                keys = set(f.files)
+                for field, key in (("obs", obs), ("act_a", act_a), ("act_b", act_b)):
+                    if key not in keys:
+                        raise ValueError(f"{field}: expected key {key!r} in {path}, found keys {sorted(keys)}")
+                arrays = {k: f[k] for k in (obs, act_a, act_b)}
+                lens = f[lengths] if lengths is not None and lengths in keys else None
+        except ValueError as err:
+            if "allow_pickle" in str(err) or "Object arrays" in str(err):
+                raise TypeError(f"{path}: holds object arrays, which are refused (no pickle)") from err
+            raise
+        except (OSError, EOFError) as err:
+            raise ValueError(f"path: {path!r} is not a readable .npz file ({err})") from err
+        return cls(arrays[obs], arrays[act_a], arrays[act_b], lengths=lens)
+
+    @classmethod
+    def from_dataframe(
+        cls,
+        df: Any,
+        episode: str,
+        step: str,
+        obs: Sequence[str],
+        act_a: Sequence[str],
+        act_b: Sequence[str],
+    ) -> TrajectoryDataset:
+        """From a long-format table: one row per (episode, step), one column per feature.
+
+        Rows are sorted by ``(episode, step)``; within an episode the steps must be consecutive integers
+        (a gap would break the transition), and each ``(episode, step)`` key must appear once.
+
+        :param df: a ``pandas.DataFrame``
+        :param episode: column with the episode id (e.g. ``"driver_id"``)
+        :param step: column with the integer time step (e.g. ``"day"``)
+        :param obs: columns of ``o_A``, and likewise ``act_a``, ``act_b``
+        """
+        import pandas as pd
+
+        if not isinstance(df, pd.DataFrame):
+            raise TypeError(f"df: expected a pandas.DataFrame, found {type(df).__name__}")
+        groups = {"obs": _check_column_list("obs", obs), "act_a": _check_column_list("act_a", act_a),
+                  "act_b": _check_column_list("act_b", act_b)}
+        for field, col in (("episode", episode), ("step", step)):
+            if col not in df.columns:
+                raise ValueError(f"{field}: expected column {col!r}, found columns {list(df.columns)}")
+        for field, cols in groups.items():
+            missing = [c for c in cols if c not in df.columns]
+            if missing:
+                raise ValueError(f"{field}: expected columns {missing} in the table, found columns {list(df.columns)}")
+            for c in cols:
+                if not (pd.api.types.is_numeric_dtype(df[c]) and not pd.api.types.is_bool_dtype(df[c])):
+                    raise TypeError(f"{field}: column {c!r} expected numeric, found dtype {df[c].dtype}")
+        if len(df) == 0:
+            raise ValueError("df: expected at least one row, found an empty table")
+        if df[episode].isna().any():
+            raise ValueError(f"episode: column {episode!r} expected no missing ids, found {int(df[episode].isna().sum())}")
+        steps = df[step].to_numpy()
+        if not np.issubdtype(steps.dtype, np.number) or not np.all(np.isfinite(steps)) or np.any(steps != np.round(steps)):
+            raise TypeError(f"step: column {step!r} expected integer steps, found dtype {df[step].dtype} or non-integers")
+        steps = steps.astype(np.int64)
+
+        codes, uniques = pd.factorize(df[episode], sort=True)
+        order = np.lexsort((steps, codes))
+        codes_sorted, steps_sorted = codes[order], steps[order]
+        same_ep = codes_sorted[1:] == codes_sorted[:-1]
+        dup = same_ep & (steps_sorted[1:] == steps_sorted[:-1])
+        if dup.any():
+            i = int(np.flatnonzero(dup)[0])
+            raise ValueError(
+                f"step: expected one row per (episode, step), found duplicate key "
+                f"({uniques[codes_sorted[i]]!r}, {steps_sorted[i]})"
+            )
+        gap = same_ep & (steps_sorted[1:] != steps_sorted[:-1] + 1)
+        if gap.any():
+            i = int(np.flatnonzero(gap)[0])
+            raise ValueError(
+                f"step: expected consecutive steps within an episode, found {steps_sorted[i]} followed by "
+                f"{steps_sorted[i + 1]} in episode {uniques[codes_sorted[i]]!r}"
+            )
+        n_episodes = len(uniques)
+        lengths = np.bincount(codes_sorted, minlength=n_episodes)
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        position = np.arange(len(order)) - starts[codes_sorted]
+        horizon = int(lengths.max())
+        out = {}
+        for field, cols in groups.items():
+            values = df[cols].to_numpy(dtype=np.float64)[order]
+            arr = np.zeros((n_episodes, horizon, len(cols)), dtype=np.float32)
+            arr[codes_sorted, position] = values
+            out[field] = arr
+        return cls(out["obs"], out["act_a"], out["act_b"], lengths=lengths, episode_ids=np.asarray(uniques))
+
+    @classmethod
+    def from_parquet(
+        cls,
+        path: str | os.PathLike,
+        episode: str,
+        step: str,
+        obs: Sequence[str],
+        act_a: Sequence[str],
+        act_b: Sequence[str],
+    ) -> TrajectoryDataset:
+        """From a long-format parquet file; reads only the named columns. See :meth:`from_dataframe`."""
+        import pandas as pd
+
+        path = os.fspath(path)
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"path: no such file {path!r}")
+        columns = [episode, step, *_check_column_list("obs", obs), *_check_column_list("act_a", act_a),
+                   *_check_column_list("act_b", act_b)]
+        try:
+            import pyarrow.parquet as pq
+
+            available = pq.read_schema(path).names
+        except Exception as err:  # noqa: BLE001 - any reader failure means the file is not usable parquet
+            raise ValueError(f"path: {path!r} is not a readable parquet file ({err})") from err
+        missing = [c for c in columns if c not in available]
+        if missing:
+            raise ValueError(f"columns: expected {missing} in {path}, found columns {available}")
+        df = pd.read_parquet(path, columns=list(dict.fromkeys(columns)))
+        return cls.from_dataframe(df, episode=episode, step=step, obs=obs, act_a=act_a, act_b=act_b)
+
+    # ------------------------------------------------------------------ export
+    def to_npz(self, path: str | os.PathLike) -> None:
+        """Write padded arrays and lengths to ``path`` (readable by :meth:`from_npz`)."""
+        np.savez(path, obs=self.obs, act_a=self.act_a, act_b=self.act_b, lengths=self.lengths)
+
+    def to_dataframe(
+        self,
+        episode: str = "episode",
+        step: str = "step",
+        obs: Sequence[str] | None = None,
+        act_a: Sequence[str] | None = None,
+        act_b: Sequence[str] | None = None,
+    ) -> Any:
+        """Long-format ``pandas.DataFrame`` (one row per valid step), the inverse of :meth:`from_dataframe`."""
+        import pandas as pd
+
+        ep_idx, t_idx = np.nonzero(self.mask)
+        ids = self.episode_ids if self.episode_ids is not None else np.arange(self.n_episodes)
+        table: dict[str, Any] = {episode: ids[ep_idx], step: t_idx}
+        for field, names in (("obs", obs), ("act_a", act_a), ("act_b", act_b)):
+            arr = getattr(self, field)
+            names = list(names) if names is not None else [f"{field}_{i}" for i in range(arr.shape[2])]
+            if len(names) != arr.shape[2]:
+                raise ValueError(f"{field}: expected {arr.shape[2]} column names, found {len(names)}")
+            for i, name in enumerate(names):
+                table[name] = arr[ep_idx, t_idx, i]
+        return pd.DataFrame(table)
+
+    # ------------------------------------------------------------------ views
+    @property
+    def n_episodes(self) -> int:
+        return self.obs.shape[0]
+
+    @property
+    def horizon(self) -> int:
+        return self.obs.shape[1]
+
+    @property
+    def n_steps(self) -> int:
+        """Number of valid (logged) steps over all episodes."""
+        return int(self.lengths.sum())
+
+    @property
+    def dims(self) -> tuple[int, int, int]:
+        """``(obs_dim, act_a_dim, act_b_dim)``"""
+        return self.obs.shape[2], self.act_a.shape[2], self.act_b.shape[2]
+
+    def flat(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Valid steps stacked: ``obs (n_steps, obs_dim), act_a (n_steps, act_a_dim), act_b (n_steps, act_b_dim)``."""
+        return self.obs[self.mask], self.act_a[self.mask], self.act_b[self.mask]
+
+    def subset(self, index: np.ndarray) -> TrajectoryDataset:
+        """Episodes ``index`` as a new dataset."""
+        index = np.asarray(index)
+        ids = self.episode_ids[index] if self.episode_ids is not None else None
+        return TrajectoryDataset(self.obs[index], self.act_a[index], self.act_b[index], self.lengths[index], ids)
+
+    def split(self, test_fraction: float = 0.2, seed: int | None = 0) -> tuple[TrajectoryDataset, TrajectoryDataset]:
+        """Episode-level random split into ``(train, test)``; both keep at least one episode."""
+        if not 0.0 < test_fraction < 1.0:
+            raise ValueError(f"test_fraction: expected a value in (0, 1), found {test_fraction}")
+        if self.n_episodes < 2:
+            raise ValueError(f"n_episodes: expected at least 2 episodes to split, found {self.n_episodes}")
+        perm = np.random.default_rng(seed).permutation(self.n_episodes)
+        n_test = min(max(1, int(round(test_fraction * self.n_episodes))), self.n_episodes - 1)
+        return self.subset(np.sort(perm[n_test:])), self.subset(np.sort(perm[:n_test]))
+
+    def spec(self) -> DataSpec:
+        """Normalisers, action ranges, start states and lengths: what a reconstruction keeps of the data."""
+        obs, act_a, act_b = self.flat()
+        return DataSpec(
+            obs_dim=obs.shape[1],
+            act_a_dim=act_a.shape[1],
+            act_b_dim=act_b.shape[1],
+            horizon=self.horizon,
+            init_obs=self.obs[:, 0].copy(),
+            lengths=self.lengths.copy(),
+            obs_norm=Normalizer.fit(obs),
+            act_a_norm=Normalizer.fit(act_a),
+            act_b_norm=Normalizer.fit(act_b),
+            act_a_low=act_a.min(axis=0),
+            act_a_high=act_a.max(axis=0),
+            act_b_low=act_b.min(axis=0),
+            act_b_high=act_b.max(axis=0),
+        )
+
+    def __len__(self) -> int:
+        return self.n_episodes
+
+    def __repr__(self) -> str:
+        d_o, d_a, d_b = self.dims
+        return (
+            f"TrajectoryDataset(n_episodes={self.n_episodes}, horizon={self.horizon}, n_steps={self.n_steps}, "
+            f"obs_dim={d_o}, act_a_dim={d_a}, act_b_dim={d_b})"
+        )

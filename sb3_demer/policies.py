@@ -1,0 +1,171 @@
+"""The confounder embedded policy ``pi_hb = pi_b o pi_h`` (paper §3.1) as an SB3 ``ActorCriticPolicy``.
+
+The joint agent observes ``x = <o_A, a_A>`` and acts ``a_B``.  Inside its actor the hidden confounder
+``pi_h`` produces ``a_H`` and the response policy ``pi_b`` consumes ``<o_A, a_A, a_H>``:
+
+.. math::
+
+    a_H = \\mu_h(x) + \\sigma_h \\odot \\varepsilon, \\qquad \\varepsilon \\sim N(0, I), \\qquad
+    a_B \\sim N(\\mu_b(x, a_H), \\operatorname{diag}\\sigma_b^2).
+
+Why exogenous noise: with a stochastic ``a_H`` the marginal ``pi_hb(a_B | x)`` is a continuous mixture of
+Gaussians whose log-probability, entropy and KL have no closed form, and TRPO's trust region needs them
+exactly.  The simulator therefore draws ``eps`` itself and hands it to the agent as part of its
+observation ``<o_A, a_A, eps>`` (``eps`` is drawn from a fixed distribution independent of every policy, so
+it is an exogenous part of the state).  Given that observation the policy is an ordinary diagonal Gaussian:
+SB3's ``log_prob``, ``entropy`` and TRPO's KL are exact, and the gradient still reaches ``pi_h`` through
+``mu_b(x, a_H(x, eps))``.  ``tests/test_policies.py`` checks this against a hand computation and Monte Carlo.
+
+With ``hidden_dim = 0`` there is no confounder and no noise input: the joint policy is ``pi_b(o_A, a_A)``,
+which is MAIL's response agent.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.torch_layers import create_mlp
+from torch import nn
+
+
+class HiddenConfounder(nn.Module):
+    """``pi_h``: a Gaussian hidden policy ``a_H = mu_h(o_A, a_A) + exp(log_std) * eps``.
+
+    :param input_dim: ``obs_dim + act_a_dim``
+    :param hidden_dim: dimension of ``a_H``
+    :param net_arch: hidden layer sizes of ``mu_h``
+    :param activation_fn: activation of the hidden layers
+    :param log_std_init: initial ``log sigma_h``
+    """
+
+    def __init__(self, input_dim: int, hidden_dim: int, net_arch: list[int], activation_fn: type[nn.Module],
+                 log_std_init: float = 0.0) -> None:
+        super().__init__()
+        self.mean_net = nn.Sequential(*create_mlp(input_dim, hidden_dim, list(net_arch), activation_fn))
+        self.log_std = nn.Parameter(th.full((hidden_dim,), float(log_std_init)))
+
+    def forward(self, obs_act: th.Tensor, eps: th.Tensor) -> th.Tensor:
+        """:param obs_act: ``(n, input_dim)``; :param eps: ``(n, hidden_dim)`` -> ``a_H`` ``(n, hidden_dim)``"""
+        return self.mean_net(obs_act) + self.log_std.exp() * eps
+
+
+class ConfounderExtractor(nn.Module):
+    """SB3 ``mlp_extractor`` of :class:`ConfounderPolicy`: ``forward_actor`` runs ``pi_h`` then ``pi_b``'s body.
+
+    Critic modules are named ``value_*``: sb3-contrib's TRPO treats every parameter whose name lacks "value"
+    as an actor parameter.
+
+    :param feature_dim: ``obs_dim + act_a_dim + hidden_dim`` (the flattened observation)
+    """
+
+    def __init__(self, feature_dim: int, obs_act_dim: int, hidden_dim: int, hidden_net_arch: list[int],
+                 pi_net_arch: list[int], vf_net_arch: list[int], activation_fn: type[nn.Module],
+                 hidden_log_std_init: float) -> None:
+        super().__init__()
+        if feature_dim != obs_act_dim + hidden_dim:
+            raise ValueError(f"observation: expected dim obs_dim + act_a_dim + hidden_dim = "
+                             f"{obs_act_dim + hidden_dim}, found {feature_dim}")
+        self.obs_act_dim = obs_act_dim
+        self.hidden_dim = hidden_dim
+        self.confounder = (
+            HiddenConfounder(obs_act_dim, hidden_dim, hidden_net_arch, activation_fn, hidden_log_std_init)
+            if hidden_dim > 0 else None
+        )
+        self.policy_net = nn.Sequential(*create_mlp(obs_act_dim + hidden_dim, -1, list(pi_net_arch), activation_fn))
+        self.value_net = nn.Sequential(*create_mlp(feature_dim, -1, list(vf_net_arch), activation_fn))
+        self.latent_dim_pi = pi_net_arch[-1] if pi_net_arch else obs_act_dim + hidden_dim
+        self.latent_dim_vf = vf_net_arch[-1] if vf_net_arch else feature_dim
+
+    def hidden_action(self, features: th.Tensor) -> th.Tensor:
+        """``a_H`` ``(n, hidden_dim)`` for features ``<o_A, a_A, eps>`` ``(n, feature_dim)``."""
+        if self.confounder is None:
+            raise ValueError("hidden_dim: this policy has no hidden confounder (hidden_dim = 0)")
+        return self.confounder(features[:, : self.obs_act_dim], features[:, self.obs_act_dim :])
+
+    def forward_actor(self, features: th.Tensor) -> th.Tensor:
+        x = features[:, : self.obs_act_dim]
+        if self.confounder is not None:
+            x = th.cat([x, self.hidden_action(features)], dim=1)
+        return self.policy_net(x)
+
+    def forward_critic(self, features: th.Tensor) -> th.Tensor:
+        return self.value_net(features)
+
+    def forward(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        return self.forward_actor(features), self.forward_critic(features)
+
+
+class ConfounderPolicy(ActorCriticPolicy):
+    """Actor-critic policy whose actor is ``pi_b(o_A, a_A, pi_h(o_A, a_A))`` (DEMER's joint policy ``pi_hb``).
+
+    Observation: ``<o_A, a_A, eps>`` of size ``obs_dim + act_a_dim + hidden_dim``; action: ``a_B``.
+
+    :param observation_space: see above
+    :param action_space: ``a_B``'s box
+    :param lr_schedule: learning-rate schedule (SB3)
+    :param obs_act_dim: ``obs_dim + act_a_dim``
+    :param hidden_dim: dimension of ``a_H`` (0 turns the confounder off: MAIL)
+    :param hidden_net_arch: hidden layers of ``pi_h``'s mean network (paper: 2 x 64)
+    :param net_arch: SB3 ``net_arch`` of ``pi_b`` (``pi``) and of the critic (``vf``)
+    :param activation_fn: activation of every hidden layer (paper: tanh)
+    :param hidden_log_std_init: initial ``log sigma_h``
+    :param kwargs: passed to ``ActorCriticPolicy``
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Any,
+        obs_act_dim: int,
+        hidden_dim: int,
+        hidden_net_arch: list[int] | None = None,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.Tanh,
+        hidden_log_std_init: float = 0.0,
+        **kwargs: Any,
+    ) -> None:
+        self.obs_act_dim = obs_act_dim
+        self.hidden_dim = hidden_dim
+        self.hidden_net_arch = list(hidden_net_arch) if hidden_net_arch is not None else [64, 64]
+        self.hidden_log_std_init = hidden_log_std_init
+        super().__init__(observation_space, action_space, lr_schedule, net_arch=net_arch, activation_fn=activation_fn,
+                         **kwargs)
+
+    def _build_mlp_extractor(self) -> None:
+        arch = self.net_arch
+        pi_arch, vf_arch = (arch.get("pi", []), arch.get("vf", [])) if isinstance(arch, dict) else (arch, arch)
+        self.mlp_extractor = ConfounderExtractor(
+            self.features_dim, self.obs_act_dim, self.hidden_dim, self.hidden_net_arch, list(pi_arch), list(vf_arch),
+            self.activation_fn, self.hidden_log_std_init,
+        )
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(obs_act_dim=self.obs_act_dim, hidden_dim=self.hidden_dim, hidden_net_arch=self.hidden_net_arch,
+                    hidden_log_std_init=self.hidden_log_std_init)
+        return data
+
+    @property
+    def pi_h(self) -> HiddenConfounder | None:
+        """The hidden confounder submodule (``None`` when ``hidden_dim == 0``)."""
+        return self.mlp_extractor.confounder
+
+    @th.no_grad()
+    def hidden_action(self, obs_act: np.ndarray | th.Tensor, deterministic: bool = True,
+                      generator: th.Generator | None = None) -> np.ndarray:
+        """Hidden actions ``a_H`` ``(n, hidden_dim)`` for normalised ``<o_A, a_A>`` ``(n, obs_act_dim)``.
+
+        :param deterministic: ``eps = 0`` (the hidden action at its mean); otherwise ``eps ~ N(0, I)``
+        """
+        x = th.as_tensor(np.asarray(obs_act, dtype=np.float32), device=self.device)
+        if x.ndim != 2 or x.shape[1] != self.obs_act_dim:
+            raise ValueError(f"obs_act: expected shape (n, {self.obs_act_dim}), found {tuple(x.shape)}")
+        eps = th.zeros(x.shape[0], self.hidden_dim)
+        if not deterministic:
+            eps = th.randn(eps.shape, generator=generator)
+        return self.mlp_extractor.hidden_action(th.cat([x, eps.to(self.device)], dim=1)).cpu().numpy()

@@ -1,0 +1,86 @@
+"""The rebuilt world as a ``gymnasium.Env``: a new platform policy acts, the learned response model answers."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+
+from wrappers.simulated import Transition, box, check_transition_output
+
+PlatformReward = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+class ReconstructedEnv(gym.Env):
+    """A reconstruction hosting a new platform policy (raw units in and out).
+
+    Each episode starts from the first observation of a randomly drawn logged episode and lasts as long as that
+    episode (the end is a time limit: ``truncated=True``).  A step: the platform acts ``a_A`` (clipped to the
+    logged range), the learned joint policy responds ``a_B``, ``reward_fn(obs, a_A, a_B)`` scores it and the
+    transition gives the next observation.  ``info`` holds ``act_b``.
+
+    .. code-block:: python
+
+        env = model.make_env(reward_fn=my_platform_reward)
+        PPO("MlpPolicy", env).learn(100_000)
+
+    :param model: a trained reconstruction (anything with ``spec`` and ``predict_action_b``)
+    :param transition: ``transition(obs, act_a, act_b) -> next_obs``, batched
+    :param reward_fn: ``reward_fn(obs, act_a, act_b) -> (n,)``, batched
+    :param deterministic_response: use the mean response instead of a sample
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self, model: Any, transition: Transition, reward_fn: PlatformReward,
+                 deterministic_response: bool = False) -> None:
+        if not callable(reward_fn):
+            raise TypeError(f"reward_fn: expected a callable (obs, act_a, act_b) -> reward, found {reward_fn!r}")
+        self.model = model
+        self.spec_data = model.spec
+        self.transition = transition
+        self.reward_fn = reward_fn
+        self.deterministic_response = deterministic_response
+        s = self.spec_data
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(s.obs_dim,), dtype=np.float32)
+        self.action_space: spaces.Box = box(s.act_a_low, s.act_a_high)
+        self._generator = th.Generator()
+        self._obs = np.zeros(s.obs_dim, np.float32)
+        self._t = 0
+        self._length = 1
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self._generator.manual_seed(int(self.np_random.integers(2**62)))
+        i = int(self.np_random.integers(self.spec_data.init_obs.shape[0]))
+        self._obs = self.spec_data.init_obs[i].astype(np.float32)
+        self._length = int(self.spec_data.lengths[i])
+        self._t = 0
+        return self._obs.copy(), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        act_a = np.clip(np.asarray(action, np.float32).reshape(1, -1), self.action_space.low, self.action_space.high)
+        obs = self._obs[None]
+        act_b = self.model.predict_action_b(obs, act_a, deterministic=self.deterministic_response,
+                                            generator=self._generator)
+        reward = np.asarray(self.reward_fn(obs.copy(), act_a.copy(), act_b.copy()), dtype=np.float64).reshape(-1)
+        if reward.shape != (1,) or not np.isfinite(reward).all():
+            raise ValueError(f"reward_fn: expected one finite reward per row, shape (1,), found {reward!r}")
+        self._obs = check_transition_output(self.transition(obs.copy(), act_a, act_b), 1, obs.shape[1])[0]
+        self._t += 1
+        truncated = self._t >= self._length
+        return self._obs.copy(), float(reward[0]), False, truncated, {"act_b": act_b[0]}
+
+
+def make_reconstructed_env(path: str | os.PathLike, transition: Transition, reward_fn: PlatformReward,
+                           deterministic_response: bool = False) -> ReconstructedEnv:
+    """Entry point of ``gymnasium.make("sb3_demer/Reconstructed-v0", path=..., transition=..., reward_fn=...)``."""
+    from sb3_demer.serialization import load_any
+
+    model = load_any(path, transition=transition)
+    return model.make_env(reward_fn=reward_fn, deterministic_response=deterministic_response)

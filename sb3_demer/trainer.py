@@ -1,0 +1,608 @@
+"""The adversarial trainer behind DEMER and MAIL: two SB3 agents and one discriminator, trained in turn.
+
+Algorithm 1 of the paper, with SB3 parts:
+
+.. code-block:: text
+
+    for each iteration:
+        for k in 1..K:                       # generator steps
+            pi_hb: collect N simulated trajectories in JointAgentVecEnv  -> TRPO/PPO update
+            pi_a : collect N simulated trajectories in PolicyAgentVecEnv -> TRPO/PPO update
+        D: n_updates gradient steps per task (DiscriminatorCallback, after the K-th rollout of each agent)
+
+Each agent is a plain SB3 ``OnPolicyAlgorithm``.  ``learn()`` is called **once** per training: it runs SB3's
+own ``_setup_learn`` for both agents and then drives their ``collect_rollouts`` / ``train`` alternately.  So
+each agent keeps one continuous ``num_timesteps``, learning-rate/clip schedule and TensorBoard curve instead
+of restarting them at every alternation (the trap of calling ``learn()`` in a loop, see imitation #262).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import time
+import zipfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.logger import HParam, Logger
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.utils import configure_logger, get_device
+from stable_baselines3.common.vec_env import VecMonitor
+from torch import nn
+from tqdm.auto import tqdm
+
+from sb3_demer.data import DataSpec, TrajectoryDataset
+from sb3_demer.discriminator import CompatibleDiscriminator, DiscriminatorCallback
+from sb3_demer.policies import ConfounderPolicy
+from sb3_demer.run_logger import PrefixedLogger
+from wrappers import JointAgentVecEnv, PolicyAgentVecEnv
+from wrappers.simulated import Transition, check_transition_output
+
+FORMAT_VERSION = 1
+
+#: Algorithm defaults on top of SB3's, per algorithm name; ``agent_kwargs`` overrides them.
+ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
+    "TRPO": {"gamma": 0.99, "gae_lambda": 0.95, "target_kl": 0.01, "n_critic_updates": 10},
+    "PPO": {"gamma": 0.99, "gae_lambda": 0.95, "n_epochs": 10, "learning_rate": 3e-4},
+}
+
+
+def resolve_algo(algo: str | type[OnPolicyAlgorithm]) -> tuple[str, type[OnPolicyAlgorithm]]:
+    """``"TRPO"``, ``"PPO"``, ``"A2C"`` or any ``OnPolicyAlgorithm`` subclass -> ``(name, class)``."""
+    if isinstance(algo, type):
+        if not issubclass(algo, OnPolicyAlgorithm):
+            raise TypeError(f"algo: expected an SB3 OnPolicyAlgorithm subclass, found {algo.__name__}")
+        return algo.__name__, algo
+    name = str(algo).upper()
+    if name == "TRPO":
+        from sb3_contrib import TRPO
+
+        return name, TRPO
+    if name in ("PPO", "A2C"):
+        import stable_baselines3
+
+        return name, getattr(stable_baselines3, name)
+    raise ValueError(f"algo: expected 'TRPO', 'PPO', 'A2C' or an OnPolicyAlgorithm class, found {algo!r}")
+
+
+@dataclass
+class AgentSlot:
+    """One learning agent: its name (TensorBoard prefix), discriminator task, env and SB3 algorithm."""
+
+    name: str
+    role: str
+    env: VecMonitor
+    model: OnPolicyAlgorithm
+    callback: BaseCallback | None = None
+    iteration: int = 0
+
+
+class _ForwardCallback(BaseCallback):
+    """Hands each agent's callback events to a user callback that was initialised once with the trainer.
+
+    SB3 re-initialises a callback with whichever algorithm ``_setup_learn`` belongs to; a user callback given to
+    :meth:`AdversarialReconstruction.learn` should instead see the whole reconstruction as ``self.model``.
+    """
+
+    def __init__(self, target: BaseCallback) -> None:
+        super().__init__()
+        self.target = target
+
+    def _init_callback(self) -> None:
+        pass
+
+    def _on_rollout_start(self) -> None:
+        self.target.on_rollout_start()
+
+    def _on_step(self) -> bool:
+        self.target.update_locals(self.locals)
+        return self.target.on_step()
+
+    def _on_rollout_end(self) -> None:
+        self.target.update_locals(self.locals)
+        self.target.on_rollout_end()
+
+
+class AdversarialReconstruction:
+    """Base of :class:`~sb3_demer.DEMER` and :class:`~sb3_demer.MAIL` (and of GAIL: ``learn_platform=False``).
+
+    :param data: logged episodes (``o_A``, ``a_A``, ``a_B``)
+    :param transition: the predefined transition ``transition(obs, act_a, act_b) -> next_obs``, batched numpy
+        arrays in raw units (``(n, obs_dim)``, ``(n, act_a_dim)``, ``(n, act_b_dim)`` -> ``(n, obs_dim)``)
+    :param algo: ``"TRPO"`` (paper), ``"PPO"``, ``"A2C"`` or any SB3 ``OnPolicyAlgorithm`` class; trains both agents
+    :param hidden_dim: dimension of the hidden action ``a_H`` (``None``: the dimension of ``a_A``, paper §3;
+        ``0``: no confounder)
+    :param n_envs: ``N``, trajectories simulated per generator step and agent
+    :param n_generator_steps: ``K``, generator steps per discriminator step
+    :param net_arch: hidden layers of ``pi_a``, ``pi_h``, ``pi_b`` and of the critics (paper: ``[64, 64]``)
+    :param joint_net_arch: hidden layers of ``pi_b``; ``None`` uses ``net_arch`` (MAIL doubles it)
+    :param disc_net_arch: hidden layers of the discriminator (paper: as the policies)
+    :param activation_fn: activation of all networks (paper: tanh)
+    :param disc_kwargs: passed to :class:`~sb3_demer.discriminator.DiscriminatorCallback`
+        (``n_updates``, ``batch_size``, ``learning_rate``, ``max_logit``)
+    :param agent_kwargs: passed to the SB3 algorithm of both agents (over :data:`ALGO_DEFAULTS`)
+    :param policy_kwargs: extra ``policy_kwargs`` of both agents' policies (e.g. ``log_std_init``)
+    :param bc_warmstart_epochs: epochs of behaviour cloning of both agents before adversarial training (0: off)
+    :param learn_platform: learn ``pi_a`` (``False``: replay the logged ``a_A``, as GAIL does)
+    :param tensorboard_log: folder of TensorBoard runs (``None``: no TensorBoard)
+    :param seed: seed of everything (agents, envs, discriminator)
+    :param device: torch device (``"auto"``: cuda if available)
+    :param verbose: 0 silent, 1 SB3's stdout tables
+    """
+
+    #: TensorBoard run name prefix and file ``kind`` tag
+    method_name: ClassVar[str] = "Reconstruction"
+
+    def __init__(
+        self,
+        data: TrajectoryDataset,
+        transition: Transition,
+        algo: str | type[OnPolicyAlgorithm] = "TRPO",
+        hidden_dim: int | None = None,
+        n_envs: int = 200,
+        n_generator_steps: int = 3,
+        net_arch: list[int] | None = None,
+        joint_net_arch: list[int] | None = None,
+        disc_net_arch: list[int] | None = None,
+        activation_fn: str = "tanh",
+        disc_kwargs: dict[str, Any] | None = None,
+        agent_kwargs: dict[str, Any] | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        bc_warmstart_epochs: int = 0,
+        learn_platform: bool = True,
+        tensorboard_log: str | None = None,
+        seed: int | None = None,
+        device: str = "auto",
+        verbose: int = 0,
+    ) -> None:
+        if not isinstance(data, TrajectoryDataset):
+            raise TypeError(f"data: expected a TrajectoryDataset, found {type(data).__name__}")
+        if not callable(transition):
+            raise TypeError(f"transition: expected a callable (obs, act_a, act_b) -> next_obs, found {transition!r}")
+        spec = data.spec()
+        if hidden_dim is None:
+            hidden_dim = spec.act_a_dim
+        self.config = {
+            "algo": resolve_algo(algo)[0] if not isinstance(algo, type) else algo.__name__,
+            "hidden_dim": int(hidden_dim),
+            "n_envs": int(n_envs),
+            "n_generator_steps": int(n_generator_steps),
+            "net_arch": list(net_arch) if net_arch is not None else [64, 64],
+            "joint_net_arch": list(joint_net_arch) if joint_net_arch is not None else None,
+            "disc_net_arch": list(disc_net_arch) if disc_net_arch is not None else None,
+            "activation_fn": activation_fn,
+            "disc_kwargs": dict(disc_kwargs or {}),
+            "agent_kwargs": dict(agent_kwargs or {}),
+            "policy_kwargs": dict(policy_kwargs or {}),
+            "bc_warmstart_epochs": int(bc_warmstart_epochs),
+            "learn_platform": bool(learn_platform),
+            "seed": seed,
+        }
+        self._validate_config()
+        self._check_transition(data, transition)
+        self.data = data
+        self._build(spec, transition, algo, tensorboard_log, device, verbose)
+
+    # ------------------------------------------------------------------ construction
+    def _validate_config(self) -> None:
+        c = self.config
+        for name in ("n_envs", "n_generator_steps"):
+            if c[name] < 1:
+                raise ValueError(f"{name}: expected an integer >= 1, found {c[name]}")
+        if c["hidden_dim"] < 0:
+            raise ValueError(f"hidden_dim: expected an integer >= 0, found {c['hidden_dim']}")
+        if c["bc_warmstart_epochs"] < 0:
+            raise ValueError(f"bc_warmstart_epochs: expected >= 0, found {c['bc_warmstart_epochs']}")
+        if c["activation_fn"] not in ACTIVATIONS:
+            raise ValueError(f"activation_fn: expected one of {sorted(ACTIVATIONS)}, found {c['activation_fn']!r}")
+        for name in ("net_arch", "joint_net_arch", "disc_net_arch"):
+            arch = c[name]
+            if arch is not None and (not arch or any(int(h) < 1 for h in arch)):
+                raise ValueError(f"{name}: expected a non-empty list of positive layer sizes, found {arch}")
+
+    @staticmethod
+    def _check_transition(data: TrajectoryDataset, transition: Transition) -> None:
+        """Call the transition once on logged steps, so a wrong output shape fails before training."""
+        obs, act_a, act_b = (x[: min(8, len(x))] for x in data.flat())
+        inputs = (obs.copy(), act_a.copy(), act_b.copy())
+        try:
+            out = transition(*inputs)
+        except Exception as err:
+            raise ValueError(f"transition: calling it on {obs.shape[0]} logged steps raised {err!r}") from err
+        check_transition_output(out, obs.shape[0], obs.shape[1])
+
+    def _build(self, spec: DataSpec, transition: Transition | None, algo: str | type[OnPolicyAlgorithm],
+               tensorboard_log: str | None, device: str, verbose: int) -> None:
+        c = self.config
+        self.spec = spec
+        self.transition = transition
+        self.tensorboard_log = tensorboard_log
+        self.verbose = verbose
+        self.device = get_device(device)
+        self.algo_name, algo_class = resolve_algo(algo)
+        seed = c["seed"]
+        act = ACTIVATIONS[c["activation_fn"]]
+        horizon = int(spec.lengths.max())
+        kwargs = {**ALGO_DEFAULTS.get(self.algo_name, {}), **c["agent_kwargs"]}
+        if "batch_size" in _init_args(algo_class):
+            kwargs.setdefault("batch_size", max(2, c["n_envs"] * horizon // 4))
+        sub_seed = lambda k: None if seed is None else seed + k  # noqa: E731
+
+        # The joint agent pi_hb (observes <o_A, a_A, eps>, acts a_B).
+        joint_env = JointAgentVecEnv(spec, transition, c["n_envs"], c["hidden_dim"], seed=sub_seed(100))
+        joint_arch = c["joint_net_arch"] or c["net_arch"]
+        joint_policy_kwargs = {
+            "obs_act_dim": spec.obs_dim + spec.act_a_dim,
+            "hidden_dim": c["hidden_dim"],
+            "hidden_net_arch": c["net_arch"],
+            "net_arch": {"pi": joint_arch, "vf": c["net_arch"]},
+            "activation_fn": act,
+            **c["policy_kwargs"],
+        }
+        joint = algo_class(ConfounderPolicy, VecMonitor(joint_env), n_steps=horizon, policy_kwargs=joint_policy_kwargs,
+                           seed=sub_seed(0), device=self.device, verbose=verbose, **kwargs)
+        self.slots = [AgentSlot("pi_hb", "hb", joint.env, joint)]  # type: ignore[arg-type]
+
+        # The policy agent pi_a (observes o_A, acts a_A); a static replay of the logs when not learned (GAIL).
+        policy_env = PolicyAgentVecEnv(spec, transition, c["n_envs"], c["hidden_dim"], seed=sub_seed(200))
+        policy_a = algo_class("MlpPolicy", VecMonitor(policy_env), n_steps=horizon,
+                              policy_kwargs={"net_arch": {"pi": c["net_arch"], "vf": c["net_arch"]},
+                                             "activation_fn": act, **c["policy_kwargs"]},
+                              seed=sub_seed(1), device=self.device, verbose=verbose, **kwargs)
+        self.policy_a_model = policy_a
+        self.joint_model = joint
+        if c["learn_platform"]:
+            self.slots.append(AgentSlot("pi_a", "a", policy_a.env, policy_a))  # type: ignore[arg-type]
+        joint_env.set_policy_a(policy_a.policy, policy_a.action_space)
+        policy_env.set_joint_policy(joint.policy, joint.action_space)
+
+        disc = CompatibleDiscriminator(spec.obs_dim, spec.act_a_dim, spec.act_b_dim,
+                                       net_arch=c["disc_net_arch"] or c["net_arch"], activation_fn=act)
+        real = self._real_samples()
+        self.disc_callback = DiscriminatorCallback(
+            disc, real, tasks=tuple(s.role for s in self.slots), n_generator_steps=c["n_generator_steps"],
+            seed=sub_seed(300), device=self.device, **c["disc_kwargs"],
+        )
+        self.disc_callback.step_fn = lambda: self.num_timesteps
+        for env in (joint_env, policy_env):
+            env.reward_fn = self.disc_callback.reward
+        self._logger: Logger | None = None
+        self._custom_logger = False
+        self.num_timesteps_by_agent = {s.name: 0 for s in self.slots}
+
+    def _real_samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self.data is None:
+            return (np.zeros((0, self.spec.obs_dim), np.float32), np.zeros((0, self.spec.act_a_dim), np.float32),
+                    np.zeros((0, self.spec.act_b_dim), np.float32))
+        obs, act_a, act_b = self.data.flat()
+        s = self.spec
+        return s.obs_norm.normalize(obs), s.act_a_norm.normalize(act_a), s.act_b_norm.normalize(act_b)
+
+    # ------------------------------------------------------------------ SB3-like API
+    @property
+    def num_timesteps(self) -> int:
+        """Simulated steps collected so far by all learning agents together."""
+        return int(sum(s.model.num_timesteps for s in self.slots))
+
+    @property
+    def logger(self) -> Logger:
+        if self._logger is None:
+            self._logger = configure_logger(self.verbose, None, "", True)
+        return self._logger
+
+    def set_logger(self, logger: Logger) -> None:
+        """Use ``logger`` (from ``stable_baselines3.common.logger.configure``) for all agents and ``D``."""
+        self._logger = logger
+        self._custom_logger = True
+
+    def get_env(self) -> VecMonitor:
+        """The first learning agent's training env (what ``BaseCallback.training_env`` points to)."""
+        return self.slots[0].env
+
+    @property
+    def steps_per_iteration(self) -> int:
+        """Simulated steps of one iteration: ``K`` generator steps x agents x ``N`` x horizon."""
+        return self.config["n_generator_steps"] * len(self.slots) * self.config["n_envs"] * int(self.spec.lengths.max())
+
+    def learn(
+        self,
+        total_timesteps: int,
+        callback: BaseCallback | Callable | list | None = None,
+        log_interval: int = 1,
+        tb_log_name: str | None = None,
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> AdversarialReconstruction:
+        """Train all agents and the discriminator.
+
+        :param total_timesteps: simulated environment steps, summed over the learning agents (DEMER/MAIL: both
+            ``pi_hb`` and ``pi_a``).  One iteration (``K`` generator steps and one discriminator step) costs
+            :attr:`steps_per_iteration` ``= K * 2 * N * T`` steps, e.g. 9,600 with the paper's
+            ``K=3, N=200, T=8``; training stops after the first iteration that reaches the total.
+        :param callback: SB3 callback(s), called at every step of every agent, with this reconstruction as
+            ``self.model``
+        :param log_interval: dump each agent's SB3 logs every ``log_interval`` of its updates
+        :param tb_log_name: TensorBoard run name (default: the method name)
+        :param reset_num_timesteps: start the step counters (and a new TensorBoard run) from zero
+        :param progress_bar: show a tqdm progress bar over ``total_timesteps``
+        """
+        if self.data is None:
+            raise ValueError("data: this world was loaded without its training data; pass data= to load() to train")
+        if int(total_timesteps) < 1:
+            raise ValueError(f"total_timesteps: expected >= 1, found {total_timesteps}")
+        tb_log_name = tb_log_name or self.method_name
+        if not self._custom_logger:
+            self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
+        self.disc_callback.disc_logger = self.logger
+        user_cb = self._init_user_callback(callback)
+        per_agent = -(-int(total_timesteps) // len(self.slots))
+        for slot in self.slots:
+            slot.model.set_logger(PrefixedLogger(self.logger, f"{slot.name}/"))
+            callbacks: list[BaseCallback] = [self.disc_callback]
+            if user_cb is not None:
+                callbacks.append(_ForwardCallback(user_cb))
+            _, slot.callback = slot.model._setup_learn(per_agent, CallbackList(callbacks), reset_num_timesteps,
+                                                       tb_log_name, progress_bar=False)
+            slot.callback.on_training_start(locals(), globals())
+            if reset_num_timesteps:
+                slot.iteration = 0
+        if reset_num_timesteps:
+            self._log_hparams()
+            if self.config["bc_warmstart_epochs"] > 0:
+                self.pretrain_bc(self.config["bc_warmstart_epochs"])
+        if user_cb is not None:
+            user_cb.on_training_start(locals(), globals())
+
+        start = self.num_timesteps
+        bar = tqdm(total=int(total_timesteps), disable=not progress_bar, unit="step", desc=self.method_name)
+        stop = False
+        try:
+            while not stop and self.num_timesteps - start < int(total_timesteps):
+                for _ in range(self.config["n_generator_steps"]):
+                    for slot in self.slots:  # pi_hb first, then pi_a (paper §3.1)
+                        before = self.num_timesteps
+                        stop = not self._generator_step(slot, log_interval)
+                        bar.update(self.num_timesteps - before)
+                        if stop:
+                            break
+                    if stop:
+                        break
+        finally:
+            bar.close()
+        for slot in self.slots:
+            assert slot.callback is not None
+            slot.callback.on_training_end()
+        if user_cb is not None:
+            user_cb.on_training_end()
+        self.logger.dump(self.num_timesteps)
+        return self
+
+    def _generator_step(self, slot: AgentSlot, log_interval: int) -> bool:
+        """One rollout and one update of one agent, exactly as one iteration of SB3's ``learn`` loop."""
+        model = slot.model
+        assert slot.callback is not None
+        if not model.collect_rollouts(slot.env, slot.callback, model.rollout_buffer, n_rollout_steps=model.n_steps):
+            return False
+        slot.iteration += 1
+        model._update_current_progress_remaining(model.num_timesteps, model._total_timesteps)
+        if log_interval and slot.iteration % log_interval == 0:
+            model.dump_logs(slot.iteration)
+        model.train()
+        return True
+
+    def _init_user_callback(self, callback: Any) -> BaseCallback | None:
+        if callback is None:
+            return None
+        if isinstance(callback, list):
+            callback = CallbackList(callback)
+        elif not isinstance(callback, BaseCallback):
+            callback = ConvertCallback(callback)
+        callback.init_callback(self)  # type: ignore[arg-type]
+        return callback
+
+    def _log_hparams(self) -> None:
+        flat = {k: (v if isinstance(v, int | float | str | bool) else json.dumps(v)) for k, v in self.config.items()}
+        flat["method"] = self.method_name
+        flat["algo_name"] = self.algo_name
+        self.logger.record("hparams", HParam(flat, {"disc/loss_hb": 0.0}), exclude=("stdout", "log", "json", "csv"))
+        self.logger.dump(0)
+
+    # ------------------------------------------------------------------ behaviour-cloning warm start
+    def pretrain_bc(self, n_epochs: int, batch_size: int = 256, learning_rate: float = 1e-3) -> dict[str, float]:
+        """Maximum-likelihood warm start of the learning agents' actors on the logged data.
+
+        ``pi_a`` maximises ``log pi_a(a_A | o_A)``; ``pi_hb`` maximises ``log pi_hb(a_B | o_A, a_A, eps)`` with fresh
+        ``eps ~ N(0, I)`` per sample.  Critics are left alone.  Returns the final negative log-likelihoods.
+        """
+        if self.data is None:
+            raise ValueError("data: this world was loaded without its training data; pass data= to load()")
+        obs, act_a, act_b = (th.as_tensor(x, device=self.device) for x in self._real_samples())
+        gen = th.Generator().manual_seed(0 if self.config["seed"] is None else self.config["seed"])
+        out = {}
+        for slot in self.slots:
+            policy = slot.model.policy
+            params = [p for n, p in policy.named_parameters() if "value" not in n]
+            opt = th.optim.Adam(params, lr=learning_rate)
+            n = obs.shape[0]
+            last = float("nan")
+            for _ in range(n_epochs):
+                perm = th.randperm(n, generator=gen).to(self.device)
+                for i in range(0, n, batch_size):
+                    idx = perm[i : i + batch_size]
+                    if slot.role == "a":
+                        x, y = obs[idx], act_a[idx]
+                    else:
+                        eps = th.randn(idx.shape[0], self.config["hidden_dim"], generator=gen).to(self.device)
+                        x, y = th.cat([obs[idx], act_a[idx], eps], dim=1), act_b[idx]
+                    _, log_prob, _ = policy.evaluate_actions(x, y)
+                    loss = -log_prob.mean()
+                    opt.zero_grad()
+                    loss.backward()
+                    opt.step()
+                    last = loss.item()
+            out[slot.name] = last
+            self.logger.record(f"bc/{slot.name}_nll", last)
+        self.logger.dump(self.num_timesteps)
+        return out
+
+    # ------------------------------------------------------------------ predictions (raw units in and out)
+    def _obs_batch(self, name: str, x: Any, dim: int) -> np.ndarray:
+        arr = np.asarray(x, dtype=np.float32)
+        if arr.ndim == 1:
+            arr = arr[None]
+        if arr.ndim != 2 or arr.shape[1] != dim:
+            raise ValueError(f"{name}: expected shape (n, {dim}), found {np.shape(x)}")
+        return arr
+
+    @th.no_grad()
+    def _sample(self, model: BaseAlgorithm, obs_n: np.ndarray, deterministic: bool,
+                generator: th.Generator | None) -> np.ndarray:
+        dist = model.policy.get_distribution(th.as_tensor(obs_n, device=self.device)).distribution
+        action = dist.mean.cpu()
+        if not deterministic:
+            action = action + dist.stddev.cpu() * th.randn(action.shape, generator=generator)
+        space = model.action_space
+        return np.clip(action.numpy(), space.low, space.high)
+
+    def predict_action_a(self, obs: np.ndarray, deterministic: bool = True,
+                         generator: th.Generator | None = None) -> np.ndarray:
+        """Platform actions of the learned ``pi_a``: ``obs`` ``(n, obs_dim)`` -> ``a_A`` ``(n, act_a_dim)``."""
+        obs = self._obs_batch("obs", obs, self.spec.obs_dim)
+        act = self._sample(self.policy_a_model, self.spec.obs_norm.normalize(obs), deterministic, generator)
+        return self.spec.act_a_norm.denormalize(act)
+
+    def _joint_input(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
+        obs = self._obs_batch("obs", obs, self.spec.obs_dim)
+        act_a = self._obs_batch("act_a", act_a, self.spec.act_a_dim)
+        if act_a.shape[0] != obs.shape[0]:
+            raise ValueError(f"act_a: expected {obs.shape[0]} rows as obs, found {act_a.shape[0]}")
+        return np.concatenate([self.spec.obs_norm.normalize(obs), self.spec.act_a_norm.normalize(act_a)], axis=1)
+
+    def predict_action_b(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = True,
+                         generator: th.Generator | None = None) -> np.ndarray:
+        """Responses of the learned joint policy ``pi_hb``: ``(n, obs_dim), (n, act_a_dim)`` -> ``(n, act_b_dim)``.
+
+        :param deterministic: the hidden action at its mean (``eps = 0``) and ``a_B`` at its mean; otherwise
+            both are sampled
+        """
+        x = self._joint_input(obs, act_a)
+        eps = np.zeros((x.shape[0], self.config["hidden_dim"]), np.float32)
+        if not deterministic:
+            eps = th.randn(eps.shape, generator=generator).numpy()
+        act = self._sample(self.joint_model, np.concatenate([x, eps], axis=1), deterministic, generator)
+        return self.spec.act_b_norm.denormalize(act)
+
+    # ------------------------------------------------------------------ the rebuilt world
+    def make_env(self, reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+                 transition: Transition | None = None, deterministic_response: bool = False) -> Any:
+        """The reconstructed world as a ``gymnasium.Env`` for training a new platform policy.
+
+        The platform acts ``a_A`` (raw units, within the logged range), the learned ``pi_hb`` responds, the
+        transition moves the state, ``reward_fn(obs, act_a, act_b) -> (n,)`` scores the step.
+
+        :param reward_fn: the platform's batched reward
+        :param transition: overrides the transition given at construction/load
+        :param deterministic_response: respond with the mean response instead of sampling
+        """
+        from sb3_demer.reconstructed_env import ReconstructedEnv
+
+        transition = transition or self.transition
+        if transition is None:
+            raise ValueError("transition: this world was loaded without a transition; pass transition=")
+        return ReconstructedEnv(self, transition, reward_fn, deterministic_response=deterministic_response)
+
+    # ------------------------------------------------------------------ save / load
+    def save(self, path: str | os.PathLike) -> None:
+        """Write both agents (``pi_h`` included), their optimisers, ``D``, normalisers, spaces and config to one zip.
+
+        Tensors are stored as state dicts (``torch.load(weights_only=True)``), everything else as JSON or ``.npz``;
+        nothing in the file is executable.
+        """
+        path = os.fspath(path)
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "method": self.method_name,
+            "algo": self.algo_name,
+            "config": self.config,
+            "num_timesteps": {s.name: int(s.model.num_timesteps) for s in self.slots},
+            "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        }
+        tensors = {
+            "policy_a": self.policy_a_model.policy.state_dict(),
+            "policy_a_optimizer": self.policy_a_model.policy.optimizer.state_dict(),
+            "joint": self.joint_model.policy.state_dict(),
+            "joint_optimizer": self.joint_model.policy.optimizer.state_dict(),
+            **{f"disc_{k}": v for k, v in self.disc_callback.state().items()},
+        }
+        tmp = f"{path}.tmp"
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            zf.writestr("meta.json", json.dumps(meta, indent=2))
+            buf = io.BytesIO()
+            np.savez(buf, **self.spec.to_arrays())
+            zf.writestr("spec.npz", buf.getvalue())
+            for name, state in tensors.items():
+                buf = io.BytesIO()
+                th.save(state, buf)
+                zf.writestr(f"{name}.pt", buf.getvalue())
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, data: TrajectoryDataset | None = None,
+             transition: Transition | None = None, device: str = "auto",
+             tensorboard_log: str | None = None, verbose: int = 0) -> AdversarialReconstruction:
+        """Rebuild a saved reconstruction; never executes code from the file.
+
+        :param path: file written by :meth:`save`
+        :param data: the training data, needed only to continue training
+        :param transition: the transition, needed to simulate (``make_env``, further training)
+        """
+        path = os.fspath(path)
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"path: no such file {path!r}")
+        try:
+            with zipfile.ZipFile(path) as zf:
+                meta = json.loads(zf.read("meta.json"))
+                if meta.get("format_version") != FORMAT_VERSION:
+                    raise ValueError(f"{path}: expected format_version {FORMAT_VERSION}, found "
+                                     f"{meta.get('format_version')!r}; re-save it with the matching sb3_demer")
+                if meta.get("method") != cls.method_name:
+                    raise ValueError(f"{path}: holds a {meta.get('method')} model, not {cls.method_name}; "
+                                     f"use {meta.get('method')}.load")
+                with np.load(io.BytesIO(zf.read("spec.npz")), allow_pickle=False) as f:
+                    spec = DataSpec.from_arrays({k: f[k] for k in f.files})
+                states = {n[:-3]: th.load(io.BytesIO(zf.read(n)), map_location="cpu", weights_only=True)
+                          for n in zf.namelist() if n.endswith(".pt")}
+        except (zipfile.BadZipFile, KeyError, EOFError, json.JSONDecodeError, RuntimeError) as err:
+            raise ValueError(f"{path}: not a complete sb3_demer file ({err})") from err
+        obj = cls.__new__(cls)
+        obj.config = meta["config"]
+        obj.data = data
+        if data is not None and data.dims != (spec.obs_dim, spec.act_a_dim, spec.act_b_dim):
+            raise ValueError(f"data: expected dims {(spec.obs_dim, spec.act_a_dim, spec.act_b_dim)} as the saved "
+                             f"world, found {data.dims}")
+        obj._build(spec, transition, meta["algo"], tensorboard_log, device, verbose)
+        obj.policy_a_model.policy.load_state_dict(states["policy_a"])
+        obj.policy_a_model.policy.optimizer.load_state_dict(states["policy_a_optimizer"])
+        obj.joint_model.policy.load_state_dict(states["joint"])
+        obj.joint_model.policy.optimizer.load_state_dict(states["joint_optimizer"])
+        obj.disc_callback.discriminator.load_state_dict(states["disc_discriminator"])
+        obj.disc_callback.optimizer.load_state_dict(states["disc_optimizer"])
+        for slot in obj.slots:
+            slot.model.num_timesteps = int(meta["num_timesteps"].get(slot.name, 0))
+        return obj
+
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
+
+
+def _init_args(cls: type) -> set[str]:
+    import inspect
+
+    return set(inspect.signature(cls.__init__).parameters)

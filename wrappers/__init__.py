@@ -1,0 +1,6 @@
+"""Gymnasium/SB3 wrappers that turn each DEMER agent's view of the simulated world into a single-agent env."""
+
+from wrappers.simulated import JointAgentVecEnv, PolicyAgentVecEnv, PolicySampler, SimulatedVecEnv
+from wrappers.single import SingleEnvView
+
+__all__ = ["JointAgentVecEnv", "PolicyAgentVecEnv", "PolicySampler", "SimulatedVecEnv", "SingleEnvView"]
