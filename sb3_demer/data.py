@@ -31,6 +31,11 @@ def _as_float_array(name: str, value: Any) -> np.ndarray:
     return np.array(arr, dtype=np.float32, copy=True)
 
 
+def _plain(value: Any) -> Any:
+    """A numpy scalar as the Python value it holds (for readable messages)."""
+    return value.item() if isinstance(value, np.generic) else value
+
+
 def _check_column_list(name: str, columns: Any) -> list[str]:
     if isinstance(columns, str):
         columns = [columns]
@@ -319,14 +324,14 @@ class TrajectoryDataset:
             i = int(np.flatnonzero(dup)[0])
             raise ValueError(
                 f"step: expected one row per (episode, step), found duplicate key "
-                f"({uniques[codes_sorted[i]]!r}, {steps_sorted[i]})"
+                f"({_plain(uniques[codes_sorted[i]])!r}, {steps_sorted[i]})"
             )
         gap = same_ep & (steps_sorted[1:] != steps_sorted[:-1] + 1)
         if gap.any():
             i = int(np.flatnonzero(gap)[0])
             raise ValueError(
                 f"step: expected consecutive steps within an episode, found {steps_sorted[i]} followed by "
-                f"{steps_sorted[i + 1]} in episode {uniques[codes_sorted[i]]!r}"
+                f"{steps_sorted[i + 1]} in episode {_plain(uniques[codes_sorted[i]])!r}"
             )
         n_episodes = len(uniques)
         lengths = np.bincount(codes_sorted, minlength=n_episodes)

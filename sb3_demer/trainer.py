@@ -408,7 +408,8 @@ class AdversarialReconstruction:
         return callback
 
     def _log_hparams(self) -> None:
-        flat = {k: (v if isinstance(v, int | float | str | bool) else json.dumps(v)) for k, v in self.config.items()}
+        flat = {k: (v if isinstance(v, int | float | str | bool) else json.dumps(v, default=repr))
+                for k, v in self.config.items()}
         flat["method"] = self.method_name
         flat["algo_name"] = self.algo_name
         self.logger.record("hparams", HParam(flat, {"disc/loss_hb": 0.0}), exclude=("stdout", "log", "json", "csv"))
@@ -543,7 +544,8 @@ class AdversarialReconstruction:
         }
         tmp = f"{path}.tmp"
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-            zf.writestr("meta.json", json.dumps(meta, indent=2))
+            # Values JSON cannot hold (a schedule function, say) are kept as their repr, for information only.
+            zf.writestr("meta.json", json.dumps(meta, indent=2, default=repr))
             buf = io.BytesIO()
             np.savez(buf, **self.spec.to_arrays())
             zf.writestr("spec.npz", buf.getvalue())

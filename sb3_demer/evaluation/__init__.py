@@ -1,0 +1,1 @@
+"""How far to trust a reconstruction: fidelity metrics and figures."""

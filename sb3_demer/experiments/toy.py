@@ -1,0 +1,230 @@
+"""The paper's artificial-environment experiment (§5.1): reconstruct the toy world with DEMER and MAIL and measure.
+
+``python train.py`` runs :data:`PRESETS` ``["default"]``; ``python train.py toy --preset paper`` the multi-seed
+comparison.  Writes ``logs/<run>/``: ``metrics.json`` (per seed and aggregated), figures, TensorBoard runs under
+``tb/`` and models under ``models/<method>_seed<k>.zip``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_demer.demer import DEMER, MAIL
+from sb3_demer.evaluation.toy import toy_metrics
+from sb3_demer.evaluation.toy_plots import policy_maps, save_learning_curves, save_policy_maps
+from sb3_demer.worlds import toy
+
+METHOD_CLASSES = {"DEMER": DEMER, "MAIL": MAIL}
+#: Targets of the default run, averaged over seeds (``hidden_corr`` in absolute value).
+TARGETS = {"pi_p_error": ("<=", 0.01), "pi_d_error": ("<=", 0.01), "hidden_corr": (">=", 0.95)}
+
+
+@dataclass
+class ToyConfig:
+    """Settings of the toy experiment (paper §5.1 implementation details as defaults)."""
+
+    preset: str = "default"
+    """named preset the other fields started from (see ``PRESETS``)"""
+    methods: tuple[str, ...] = ("DEMER", "MAIL")
+    """reconstruction methods to compare"""
+    seeds: tuple[int, ...] = (0,)
+    """training seeds"""
+    iterations: int = 100
+    """DEMER iterations per run (each: K generator steps of both agents, then one discriminator step)"""
+    algo: str = "TRPO"
+    """SB3 on-policy algorithm of both agents"""
+    n_envs: int = 200
+    """N, simulated trajectories per generator step"""
+    n_generator_steps: int = 3
+    """K, generator steps per discriminator step"""
+    n_train_episodes: int = 1000
+    """logged training episodes"""
+    n_test_episodes: int = 200
+    """held-out logged episodes for the metrics"""
+    data_seed: int = 1234
+    """seed of the logged data (train and test drawn independently)"""
+    eval_every: int = 10
+    """iterations between learning-curve evaluations"""
+    out_dir: str = "logs"
+    """folder that receives the run folder"""
+    run_name: str | None = None
+    """run folder name (default ``toy__<preset>__<time>``)"""
+    progress_bar: bool = True
+    """show a progress bar per run"""
+    model_kwargs: dict[str, Any] = field(default_factory=dict)
+    """extra keyword arguments of the DEMER/MAIL constructors"""
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "paper": {"seeds": (0, 1, 2), "iterations": 200},
+    "tiny": {"iterations": 4, "n_envs": 50, "n_train_episodes": 200, "n_test_episodes": 50, "eval_every": 2,
+             "progress_bar": False},
+}
+
+
+def make_config(preset: str = "default", **overrides: Any) -> ToyConfig:
+    """A :class:`ToyConfig` from a preset name and field overrides (``None`` overrides are ignored)."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset: expected one of {sorted(PRESETS)}, found {preset!r}")
+    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+    unknown = set(values) - {f.name for f in dataclasses.fields(ToyConfig)}
+    if unknown:
+        raise ValueError(f"unknown toy setting(s) {sorted(unknown)}")
+    cfg = ToyConfig(preset=preset, **values)
+    bad = [m for m in cfg.methods if m not in METHOD_CLASSES]
+    if bad:
+        raise ValueError(f"methods: expected a subset of {sorted(METHOD_CLASSES)}, found {bad}")
+    return cfg
+
+
+class MetricsCurveCallback(BaseCallback):
+    """Evaluates the toy metrics every ``every_timesteps`` simulated steps; logs them to ``eval/`` and keeps them."""
+
+    def __init__(self, every_timesteps: int, test: Any, test_hidden: np.ndarray) -> None:
+        super().__init__()
+        self.every = every_timesteps
+        self.test, self.test_hidden = test, test_hidden
+        self.points: list[dict[str, float]] = []
+        self.next_at = every_timesteps
+        self.seconds = 0.0
+        self._t0 = 0.0
+
+    def _on_training_start(self) -> None:
+        self._t0 = time.perf_counter()
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self.model.num_timesteps >= self.next_at:
+            self.next_at += self.every
+            self.record(self.model)
+
+    def record(self, model: Any) -> None:
+        """Evaluate now; evaluation time is excluded from ``seconds``."""
+        self.seconds += time.perf_counter() - self._t0
+        m = toy_metrics(model, self.test, self.test_hidden, rollouts=False)
+        point = {"timesteps": int(model.num_timesteps), "seconds": round(self.seconds, 3), **m}
+        self.points.append(point)
+        for k, v in m.items():
+            model.logger.record(f"eval/{k}", v)
+        model.logger.dump(model.num_timesteps)
+        self._t0 = time.perf_counter()
+
+
+def _aggregate(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Mean and std over seeds of every scalar metric (and of each rollout error)."""
+    flat: dict[str, list[float]] = {}
+    for res in runs.values():
+        for k, v in res["final"].items():
+            if isinstance(v, dict):
+                for kk, vv in v.items():
+                    flat.setdefault(f"{k}.{kk}", []).append(vv)
+            else:
+                flat.setdefault(k, []).append(v)
+        flat.setdefault("train_seconds", []).append(res["train_seconds"])
+    return {k: {"mean": float(np.mean(v)), "std": float(np.std(v)), "n": len(v)} for k, v in flat.items()}
+
+
+def _compare(aggregate: dict[str, dict[str, Any]]) -> dict[str, str]:
+    """Which of DEMER and MAIL is better on each shared error metric (lower is better), as measured."""
+    if "DEMER" not in aggregate or "MAIL" not in aggregate:
+        return {}
+    out = {}
+    for key, d in aggregate["DEMER"].items():
+        if key == "train_seconds" or key not in aggregate["MAIL"] or "error" not in key:
+            continue
+        m = aggregate["MAIL"][key]
+        out[key] = ("DEMER" if d["mean"] < m["mean"] else "MAIL") + f" ({d['mean']:.4f} vs {m['mean']:.4f})"
+    return out
+
+
+def _targets(aggregate: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    demer = aggregate.get("DEMER", {})
+    out = {}
+    for key, (op, bound) in TARGETS.items():
+        if key in demer:
+            value = abs(demer[key]["mean"]) if key == "hidden_corr" else demer[key]["mean"]
+            out[key] = {"target": f"{op} {bound}", "value": value,
+                        "met": bool(value <= bound if op == "<=" else value >= bound)}
+    return out
+
+
+def run_toy(cfg: ToyConfig) -> str:
+    """Run the experiment; returns the run folder."""
+    run_name = cfg.run_name or f"toy__{cfg.preset}__{time.strftime('%Y%m%d-%H%M%S')}"
+    run_dir = os.path.join(cfg.out_dir, run_name)
+    os.makedirs(os.path.join(run_dir, "models"), exist_ok=True)
+    train, _ = toy.generate_toy_data(cfg.n_train_episodes, seed=cfg.data_seed)
+    test, test_hidden = toy.generate_toy_data(cfg.n_test_episodes, seed=cfg.data_seed + 1)
+
+    results: dict[str, dict[str, Any]] = {}
+    curves: dict[str, list[list[dict[str, float]]]] = {}
+    last_models: dict[str, Any] = {}
+    t_start = time.perf_counter()
+    for method in cfg.methods:
+        results[method] = {}
+        curves[method] = []
+        for seed in cfg.seeds:
+            model = METHOD_CLASSES[method](
+                train, toy.toy_transition, algo=cfg.algo, n_envs=cfg.n_envs, n_generator_steps=cfg.n_generator_steps,
+                seed=seed, tensorboard_log=os.path.join(run_dir, "tb"), **cfg.model_kwargs,
+            )
+            curve_cb = MetricsCurveCallback(cfg.eval_every * model.steps_per_iteration, test, test_hidden)
+            curve_cb.init_callback(model)  # type: ignore[arg-type]
+            curve_cb.record(model)  # the untrained state
+            t0 = time.perf_counter()
+            model.learn(cfg.iterations * model.steps_per_iteration, callback=curve_cb,
+                        tb_log_name=f"{method}_seed{seed}", progress_bar=cfg.progress_bar)
+            train_seconds = time.perf_counter() - t0
+            if curve_cb.points[-1]["timesteps"] != model.num_timesteps:
+                curve_cb.record(model)
+            final = toy_metrics(model, test, test_hidden, seed=seed)
+            model.save(os.path.join(run_dir, "models", f"{method.lower()}_seed{seed}.zip"))
+            results[method][str(seed)] = {"final": final, "untrained": curve_cb.points[0],
+                                          "curve": curve_cb.points, "train_seconds": train_seconds,
+                                          "num_timesteps": model.num_timesteps}
+            curves[method].append(curve_cb.points)
+            last_models[method] = model
+
+    aggregate = {m: _aggregate(r) for m, r in results.items()}
+    obs, act_a, _ = test.flat()
+    ref = {m: (obs, act_a, test_hidden[test.mask]) for m in last_models}
+    figures = save_policy_maps(policy_maps(last_models, ref), run_dir)
+    figures.append(save_learning_curves(curves, run_dir))
+    metrics = {
+        "config": dataclasses.asdict(cfg),
+        "runs": results,
+        "aggregate": aggregate,
+        "demer_vs_mail": _compare(aggregate),
+        "targets": _targets(aggregate),
+        "figures": [os.path.basename(p) for p in figures],
+        "wall_seconds": time.perf_counter() - t_start,
+    }
+    with open(os.path.join(run_dir, "metrics.json"), "w") as f:
+        json.dump(metrics, f, indent=2, default=float)
+    return run_dir
+
+
+def summary_table(metrics: dict[str, Any]) -> str:
+    """Markdown table of the aggregated metrics (mean +- std over seeds)."""
+    keys = ["pi_p_error", "pi_d_error", "hidden_corr", "hidden_affine_mae", *(
+        f"rollout_v_error.{p}" for p in ("learned", "const_0", "const_0.5", "const_1", "uniform"))]
+    methods = list(metrics["aggregate"])
+    lines = ["| metric | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    for key in keys:
+        cells = []
+        for m in methods:
+            a = metrics["aggregate"][m].get(key)
+            cells.append(f"{a['mean']:.4f} ± {a['std']:.4f}" if a else "—")
+        lines.append(f"| {key} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -1,0 +1,94 @@
+import json
+import os
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+from sb3_demer import DEMER, MAIL
+from sb3_demer.evaluation.toy import affine_fit
+from sb3_demer.experiments import toy as toy_exp
+from sb3_demer.worlds import toy
+
+
+def test_rules_on_known_states():
+    # tw=7, r=1, v=9: a_p = (10 - 9) * 1 = 1; a_h = clip((8 - 9 - 0.5) * 1, -1, 0) = -1; a_d = -1 + 1 - 1 = -1
+    obs = np.array([[7.0, 1.0, 9.0], [5.0, 1.2, 11.0], [3.0, 0.8, 9.5]], np.float32)
+    a_p = toy.pi_p(obs[:, 0], obs[:, 1], obs[:, 2])
+    np.testing.assert_allclose(a_p, [1.0, 0.0, 0.8 * 0.5 * 3 / 7], rtol=1e-6)
+    a_h, a_d = toy.true_response(obs, a_p[:, None].astype(np.float32))
+    np.testing.assert_allclose(a_h[:, 0], [-1.0, -1.0, 0.8 * (8 - 9.5 - a_p[2] / 2) * 3 / 7], rtol=1e-6)
+    np.testing.assert_allclose(a_d[:, 0], [-1.0, 1.0 + 0.0 - 1.0, a_p[2] + a_h[2, 0]], rtol=1e-6)
+    nxt = toy.toy_transition(obs, a_p[:, None], a_d)
+    np.testing.assert_allclose(nxt[:, 0], [1, 6, 4])
+    np.testing.assert_allclose(nxt[:, 2], obs[:, 2] + a_d[:, 0])
+
+
+def test_logged_data_hides_the_confounder():
+    data, hidden = toy.generate_toy_data(50, seed=0)
+    assert data.dims == (3, 1, 1) and data.horizon == 8 and hidden.shape == (50, 8, 1)
+    obs = data.obs
+    r_expected = 1 - 0.5 * (obs[:, 0, 2] - 9) / 1.2
+    np.testing.assert_allclose(obs[:, 0, 1], r_expected, rtol=1e-5)
+    np.testing.assert_allclose(obs[:, :, 0], np.tile([1, 2, 3, 4, 5, 6, 7, 1], (50, 1)))
+    # the response is the rule with the hidden action: a_d = dV + a_p + a_h
+    np.testing.assert_allclose(data.act_b[..., 0], toy.delta_v(obs[..., 0]) + data.act_a[..., 0] + hidden[..., 0],
+                               atol=1e-5)
+    assert (hidden < -1e-3).mean() > 0.2  # the confounder matters in the data
+
+
+def test_true_world_env_passes_checkers():
+    env = toy.ToyWorldEnv()
+    gym_check_env(env, skip_render_check=True)
+    sb3_check_env(env, warn=False)
+
+
+def test_affine_fit_recovers_an_affine_map():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(100, 1))
+    y = -3.0 * x[:, 0] + 2.0
+    fitted, r, mae = affine_fit(x, y)
+    np.testing.assert_allclose(fitted, y, atol=1e-9)
+    assert r == pytest.approx(1.0) and mae == pytest.approx(0.0, abs=1e-9)
+
+
+def test_tiny_experiment_end_to_end(tmp_path):
+    cfg = toy_exp.make_config("tiny", out_dir=str(tmp_path), run_name="run")
+    run_dir = toy_exp.run_toy(cfg)
+    with open(os.path.join(run_dir, "metrics.json")) as f:
+        m = json.load(f)
+    assert set(m) >= {"config", "runs", "aggregate", "demer_vs_mail", "targets", "figures"}
+    for method in ("DEMER", "MAIL"):
+        run = m["runs"][method]["0"]
+        final, untrained = run["final"], run["untrained"]
+        assert set(final["rollout_v_error"]) == {"learned", "const_0", "const_0.5", "const_1", "uniform"}
+        assert final["pi_p_error"] < untrained["pi_p_error"]
+        assert final["pi_d_error"] < untrained["pi_d_error"]
+        assert len(run["curve"]) >= 2 and run["curve"][0]["timesteps"] == 0
+        agg = m["aggregate"][method]
+        assert {"mean", "std", "n"} <= set(agg["pi_p_error"])
+    assert "hidden_corr" in m["runs"]["DEMER"]["0"]["final"] and "hidden_corr" not in m["runs"]["MAIL"]["0"]["final"]
+    assert set(m["targets"]) == {"pi_p_error", "pi_d_error", "hidden_corr"}
+    for name in ("pi_p.png", "pi_h.png", "pi_d.png", "policy_maps.png", "learning_curves.png"):
+        assert os.path.getsize(os.path.join(run_dir, name)) > 1000
+    assert os.listdir(os.path.join(run_dir, "tb"))
+    demer = DEMER.load(os.path.join(run_dir, "models", "demer_seed0.zip"))
+    mail = MAIL.load(os.path.join(run_dir, "models", "mail_seed0.zip"))
+    raw = np.array([[3.0, 1.0, 9.0]], np.float32)  # public API in the raw (tw, r, v) layout
+    assert demer.predict_action_a(raw).shape == (1, 1) and mail.predict_action_b(raw, np.ones((1, 1))).shape == (1, 1)
+    assert "pi_p_error" in toy_exp.summary_table(m)
+
+
+def test_train_cli_smoke(tmp_path, capsys):
+    import train
+
+    assert train.main(["toy", "--preset", "tiny", "--method", "demer", "--iterations", "1", "--out", str(tmp_path),
+                       "--run-name", "cli", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "run folder" in out and "tensorboard --logdir" in out
+    assert os.path.exists(tmp_path / "cli" / "models" / "demer_seed0.zip")
+    with pytest.raises(SystemExit):
+        train.main(["--help"])
+    with pytest.raises(ValueError, match="preset: expected one of"):
+        train.main(["--preset", "huge"])

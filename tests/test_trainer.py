@@ -1,0 +1,221 @@
+import glob
+import zipfile
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from sb3_demer import DEMER, MAIL, TrajectoryDataset, load_any
+from sb3_demer.worlds import toy
+from tests.conftest import small_model_kwargs
+
+
+def _params(model):
+    return th.cat([p.detach().flatten() for m in (model.policy_a_model, model.joint_model)
+                   for p in m.policy.parameters()] + [p.detach().flatten() for p in
+                                                       model.disc_callback.discriminator.parameters()])
+
+
+@pytest.mark.parametrize("algo", ["TRPO", "PPO"])
+def test_both_algorithms_train_with_continuous_counters(toy_data, algo):
+    model = DEMER(toy_data[0], toy.toy_transition, algo=algo, **small_model_kwargs())
+    before = _params(model).clone()
+    per_iter = model.steps_per_iteration
+    assert per_iter == 2 * 2 * 16 * 8
+    model.learn(2 * per_iter)
+    assert model.num_timesteps == 2 * per_iter
+    for slot in model.slots:
+        assert slot.model.num_timesteps == per_iter  # each agent: half of the total
+        assert slot.iteration == 4  # K = 2 rollouts per iteration, never restarted
+        assert slot.model._current_progress_remaining == pytest.approx(0.0)
+    assert model.disc_callback.n_disc_updates == 2
+    assert not th.allclose(before, _params(model))
+
+
+def test_schedules_run_once_over_the_whole_training(toy_data, tmp_path):
+    model = DEMER(toy_data[0], toy.toy_transition, tensorboard_log=str(tmp_path),
+                  **small_model_kwargs(agent_kwargs={"learning_rate": lambda p: 1e-3 * p}))
+    model.learn(3 * model.steps_per_iteration)
+    ea = EventAccumulator(glob.glob(str(tmp_path / "DEMER_1"))[0])
+    ea.Reload()
+    lrs = [e.value for e in ea.Scalars("pi_a/train/learning_rate")]
+    assert len(lrs) >= 4
+    assert all(a > b for a, b in zip(lrs, lrs[1:], strict=False))  # one decreasing schedule, never restarted
+
+
+def test_tensorboard_has_both_agents_disc_and_hparams(toy_data, tmp_path):
+    model = MAIL(toy_data[0], toy.toy_transition, tensorboard_log=str(tmp_path), **small_model_kwargs())
+    model.learn(2 * model.steps_per_iteration, tb_log_name="run")
+    ea = EventAccumulator(str(tmp_path / "run_1"))
+    ea.Reload()
+    tags = set(ea.Tags()["scalars"])
+    for tag in ("disc/loss_hb", "disc/loss_a", "disc/acc_real_hb", "disc/acc_gen_a", "pi_a/train/value_loss",
+                "pi_hb/train/value_loss", "pi_a/rollout/ep_rew_mean", "pi_hb/time/fps"):
+        assert tag in tags, tag
+    assert len(ea.Scalars("disc/loss_hb")) == 2
+    plugins = ea.PluginTagToContent("hparams") if hasattr(ea, "PluginTagToContent") else {}
+    assert plugins, "hyper-parameters are logged"
+
+
+def test_same_seed_same_result(toy_data):
+    runs = []
+    for _ in range(2):
+        model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
+        model.learn(model.steps_per_iteration)
+        runs.append(_params(model))
+    th.testing.assert_close(runs[0], runs[1], rtol=0, atol=0)
+
+
+def test_save_load_round_trip_is_exact(toy_data, tmp_path):
+    train, test, _ = toy_data
+    model = DEMER(train, toy.toy_transition, **small_model_kwargs())
+    model.learn(model.steps_per_iteration)
+    path = tmp_path / "world.zip"
+    model.save(path)
+    loaded = DEMER.load(path, transition=toy.toy_transition)
+    obs, act_a, _ = test.flat()
+    np.testing.assert_array_equal(model.predict_action_a(obs), loaded.predict_action_a(obs))
+    np.testing.assert_array_equal(model.predict_action_b(obs, act_a), loaded.predict_action_b(obs, act_a))
+    np.testing.assert_array_equal(model.predict_hidden(obs, act_a), loaded.predict_hidden(obs, act_a))
+    assert loaded.num_timesteps == model.num_timesteps
+    assert isinstance(load_any(path), DEMER)
+    with pytest.raises(ValueError, match="pass data= to load"):
+        loaded.learn(10)
+    again = DEMER.load(path, data=train, transition=toy.toy_transition)
+    again.learn(again.steps_per_iteration, reset_num_timesteps=False)
+    assert again.num_timesteps == 2 * model.steps_per_iteration
+    with zipfile.ZipFile(path) as zf:
+        names = set(zf.namelist())
+        assert {"meta.json", "spec.npz", "policy_a.pt", "joint.pt", "disc_discriminator.pt"} <= names
+
+
+def test_load_refuses_bad_files(toy_data, tmp_path):
+    model = MAIL(toy_data[0], toy.toy_transition, **small_model_kwargs())
+    path = tmp_path / "mail.zip"
+    model.save(path)
+    with pytest.raises(ValueError, match="holds a MAIL model, not DEMER"):
+        DEMER.load(path)
+    truncated = tmp_path / "cut.zip"
+    truncated.write_bytes(path.read_bytes()[: 2000])
+    with pytest.raises(ValueError, match="not a complete sb3_demer file"):
+        MAIL.load(truncated)
+    with pytest.raises(FileNotFoundError):
+        MAIL.load(tmp_path / "nothing.zip")
+
+
+def test_predictions_check_their_input(toy_data):
+    model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
+    assert model.predict_action_a(np.array([1.0, 1.0, 9.0])).shape == (1, 1)
+    with pytest.raises(ValueError, match=r"obs: expected shape \(n, 3\), found \(2, 2\)"):
+        model.predict_action_a(np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="act_a: expected 2 rows as obs, found 3"):
+        model.predict_action_b(np.zeros((2, 3)), np.zeros((3, 1)))
+
+
+def test_reconstructed_env_hosts_an_sb3_policy(toy_data, tmp_path):
+    model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
+    reward = lambda o, a, b: b[:, 0] - 0.5 * a[:, 0]  # noqa: E731
+    env = model.make_env(reward_fn=reward)
+    sb3_check_env(env, warn=False)
+    obs, _ = env.reset(seed=0)
+    total, steps, truncated = 0.0, 0, False
+    while not truncated:
+        obs, r, terminated, truncated, info = env.step(env.action_space.sample())
+        total, steps = total + r, steps + 1
+        assert not terminated and "act_b" in info
+    assert steps == toy.HORIZON
+    path = tmp_path / "w.zip"
+    model.save(path)
+    env2 = gym.make("sb3_demer/Reconstructed-v0", path=str(path), transition=toy.toy_transition, reward_fn=reward)
+    agent = PPO("MlpPolicy", env2, n_steps=64, batch_size=32, n_epochs=1, seed=0)
+    agent.learn(128)
+    assert agent.num_timesteps >= 128
+
+
+def test_user_callback_sees_the_reconstruction(toy_data):
+    class Counter(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.steps, self.rollouts, self.started = 0, 0, 0
+
+        def _on_training_start(self):
+            self.started += 1
+
+        def _on_step(self):
+            self.steps += 1
+            return True
+
+        def _on_rollout_end(self):
+            self.rollouts += 1
+
+    model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
+    cb = Counter()
+    model.learn(model.steps_per_iteration, callback=cb)
+    assert cb.model is model and cb.started == 1
+    assert cb.rollouts == 4 and cb.steps == 4 * toy.HORIZON
+
+
+def test_callback_can_stop_training(toy_data):
+    class Stop(BaseCallback):
+        def _on_step(self):
+            return False
+
+    model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
+    model.learn(10 * model.steps_per_iteration, callback=Stop())
+    assert model.num_timesteps == 16  # one step of the first agent
+
+
+def test_behaviour_cloning_warm_start_fits_the_logs(toy_data):
+    model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
+    first = model.pretrain_bc(1)
+    later = model.pretrain_bc(10)
+    assert later["pi_a"] < first["pi_a"] and later["pi_hb"] < first["pi_hb"]
+
+
+def _bad_transition_shape(o, a, b):
+    return o[:, :2]
+
+
+@pytest.mark.parametrize("kwargs,error,message", [
+    ({"transition": _bad_transition_shape}, ValueError, r"transition: expected next_obs of shape \(8, 3\)"),
+    ({"transition": lambda o, a, b: 1 / 0}, ValueError, "transition: calling it on 8 logged steps raised"),
+    ({"transition": "not callable"}, TypeError, "transition: expected a callable"),
+    ({"n_envs": 0}, ValueError, "n_envs: expected an integer >= 1, found 0"),
+    ({"n_generator_steps": 0}, ValueError, "n_generator_steps: expected an integer >= 1"),
+    ({"algo": "SAC"}, ValueError, "algo: expected 'TRPO', 'PPO'"),
+    ({"hidden_dim": -1}, ValueError, "hidden_dim: expected an integer >= 0"),
+    ({"activation_fn": "sigmoid"}, ValueError, "activation_fn: expected one of"),
+    ({"net_arch": []}, ValueError, "net_arch: expected a non-empty list"),
+])
+def test_bad_constructor_input(toy_data, kwargs, error, message):
+    transition = kwargs.pop("transition", toy.toy_transition)
+    with pytest.raises(error, match=message):
+        DEMER(toy_data[0], transition, **small_model_kwargs(**kwargs))
+
+
+def test_bad_data_argument_and_mail_hidden_dim(toy_data):
+    with pytest.raises(TypeError, match="data: expected a TrajectoryDataset, found dict"):
+        DEMER({"obs": 1}, toy.toy_transition)
+    with pytest.raises(ValueError, match="MAIL has no hidden confounder"):
+        MAIL(toy_data[0], toy.toy_transition, hidden_dim=2)
+    with pytest.raises(ValueError, match="total_timesteps: expected >= 1"):
+        DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs()).learn(0)
+
+
+def test_transition_never_modifies_logged_data(toy_data):
+    train = toy_data[0]
+    before = train.obs.copy()
+
+    def mutating(o, a, b):
+        o += 1.0
+        return o
+
+    model = DEMER(train, mutating, **small_model_kwargs())
+    model.learn(model.steps_per_iteration)
+    np.testing.assert_array_equal(train.obs, before)
+    assert isinstance(train, TrajectoryDataset)

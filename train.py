@@ -1,0 +1,77 @@
+"""Command line of sb3-demer: reconstruct a world from logs and measure the reconstruction.
+
+    python train.py                          # the paper's toy reconstruction (DEMER + MAIL, 1 seed)
+    python train.py toy --preset paper       # 3 seeds x 200 iterations
+    python train.py toy --method demer --algo ppo --iterations 50 --seed 3
+
+Every run writes ``<out>/<run>/`` with ``metrics.json``, figures, TensorBoard runs (``tb/``) and models
+(``models/<method>_seed<k>.zip``).  ``python train.py --help`` lists every flag.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+TASKS = ("toy",)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("task", nargs="?", default="toy", choices=TASKS, help="which world to reconstruct (default: toy)")
+    p.add_argument("--preset", default="default", help="named settings: default, paper, tiny (default: default)")
+    p.add_argument("--method", default="all", choices=("all", "demer", "mail"),
+                   help="reconstruction method(s); all = DEMER and MAIL (default: all)")
+    p.add_argument("--algo", default=None, choices=("trpo", "ppo", "a2c"), help="SB3 algorithm of both agents (TRPO)")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="DEMER iterations per run (K generator steps of both agents + 1 discriminator step)")
+    p.add_argument("--timesteps", type=int, default=None,
+                   help="simulated steps per run, both agents together (overrides --iterations)")
+    p.add_argument("--seed", type=int, nargs="+", default=None, dest="seeds", help="training seed(s)")
+    p.add_argument("--K", type=int, default=None, dest="n_generator_steps", help="generator steps per D step (3)")
+    p.add_argument("--N", type=int, default=None, dest="n_envs", help="trajectories per generator step (200)")
+    p.add_argument("--eval-every", type=int, default=None, dest="eval_every", help="iterations between evaluations")
+    p.add_argument("--out", default=None, dest="out_dir", help="output folder (default: logs)")
+    p.add_argument("--run-name", default=None, dest="run_name", help="run folder name")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from sb3_demer.experiments import toy as toy_exp
+
+    methods = ("DEMER", "MAIL") if args.method == "all" else (args.method.upper(),)
+    overrides = {k: getattr(args, k) for k in ("iterations", "seeds", "n_generator_steps", "n_envs", "eval_every",
+                                               "out_dir", "run_name")}
+    overrides["methods"] = methods
+    overrides["algo"] = args.algo.upper() if args.algo else None
+    if args.no_progress:
+        overrides["progress_bar"] = False
+    if args.seeds is not None:
+        overrides["seeds"] = tuple(args.seeds)
+    cfg = toy_exp.make_config(args.preset, **overrides)
+    if args.timesteps is not None:
+        per_iter = cfg.n_generator_steps * 2 * cfg.n_envs * 8
+        cfg.iterations = max(1, -(-args.timesteps // per_iter))
+    t0 = time.perf_counter()
+    run_dir = toy_exp.run_toy(cfg)
+    with open(os.path.join(run_dir, "metrics.json")) as f:
+        metrics = json.load(f)
+    print(toy_exp.summary_table(metrics))
+    for key, verdict in metrics["demer_vs_mail"].items():
+        print(f"better on {key}: {verdict}")
+    for key, t in metrics["targets"].items():
+        print(f"target {key} {t['target']}: {t['value']:.4f} {'met' if t['met'] else 'NOT met'}")
+    print(f"\nrun folder : {run_dir}  ({time.perf_counter() - t0:.0f} s)")
+    print(f"metrics    : {os.path.join(run_dir, 'metrics.json')}")
+    print(f"models     : {os.path.join(run_dir, 'models')}")
+    print(f"tensorboard: tensorboard --logdir {os.path.join(run_dir, 'tb')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
