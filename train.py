@@ -1,6 +1,6 @@
 """Command line of sb3-demer: reconstruct a world from logs and measure the reconstruction.
 
-    python train.py                          # the paper's toy reconstruction (DEMER + MAIL, 1 seed)
+    python train.py                          # the paper's toy reconstruction (DEMER, MAIL, GAIL, SUP; 1 seed)
     python train.py toy --preset paper       # 3 seeds x 200 iterations
     python train.py toy --method demer --algo ppo --iterations 50 --seed 3
 
@@ -23,8 +23,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("task", nargs="?", default="toy", choices=TASKS, help="which world to reconstruct (default: toy)")
     p.add_argument("--preset", default="default", help="named settings: default, paper, tiny (default: default)")
-    p.add_argument("--method", default="all", choices=("all", "demer", "mail"),
-                   help="reconstruction method(s); all = DEMER and MAIL (default: all)")
+    p.add_argument("--method", default=["all"], nargs="+", choices=("all", "demer", "mail", "gail", "sup"),
+                   help="reconstruction method(s); all = DEMER, MAIL, GAIL and SUP (default: all)")
     p.add_argument("--algo", default=None, choices=("trpo", "ppo", "a2c"), help="SB3 algorithm of both agents (TRPO)")
     p.add_argument("--iterations", type=int, default=None,
                    help="DEMER iterations per run (K generator steps of both agents + 1 discriminator step)")
@@ -36,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-every", type=int, default=None, dest="eval_every", help="iterations between evaluations")
     p.add_argument("--out", default=None, dest="out_dir", help="output folder (default: logs)")
     p.add_argument("--run-name", default=None, dest="run_name", help="run folder name")
+    p.add_argument("--workers", type=int, default=None, help="runs trained at once in separate processes (2)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     return p
 
@@ -44,9 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from sb3_demer.experiments import toy as toy_exp
 
-    methods = ("DEMER", "MAIL") if args.method == "all" else (args.method.upper(),)
+    methods = ("DEMER", "MAIL", "GAIL", "SUP") if "all" in args.method else tuple(m.upper() for m in args.method)
     overrides = {k: getattr(args, k) for k in ("iterations", "seeds", "n_generator_steps", "n_envs", "eval_every",
-                                               "out_dir", "run_name")}
+                                               "out_dir", "run_name", "workers")}
     overrides["methods"] = methods
     overrides["algo"] = args.algo.upper() if args.algo else None
     if args.no_progress:

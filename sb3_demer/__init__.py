@@ -1,10 +1,11 @@
 """sb3-demer: rebuild an RL environment with hidden confounders from logged data, on Stable-Baselines3.
 
-Implements DEMER (Shang et al., KDD 2019) and the MAIL baseline.
+Implements DEMER (Shang et al., KDD 2019) and the baselines MAIL, GAIL and SUP.
 """
 
 import gymnasium as gym
 
+from sb3_demer.baselines import GAIL, SUP
 from sb3_demer.data import DataSpec, Normalizer, TrajectoryDataset
 from sb3_demer.demer import DEMER, MAIL
 from sb3_demer.discriminator import CompatibleDiscriminator, DiscriminatorCallback
@@ -14,14 +15,16 @@ from sb3_demer.serialization import load_any
 
 __version__ = "0.1.0"
 
-METHODS = {"DEMER": DEMER, "MAIL": MAIL}
+METHODS = {"DEMER": DEMER, "MAIL": MAIL, "GAIL": GAIL, "SUP": SUP}
 
 if "sb3_demer/Reconstructed-v0" not in gym.registry:
     gym.register(id="sb3_demer/Reconstructed-v0", entry_point="sb3_demer.reconstructed_env:make_reconstructed_env")
 
 __all__ = [
     "DEMER",
+    "GAIL",
     "MAIL",
+    "SUP",
     "CompatibleDiscriminator",
     "ConfounderPolicy",
     "DataSpec",

@@ -250,18 +250,24 @@ class AdversarialReconstruction:
                            seed=sub_seed(0), device=self.device, verbose=verbose, **kwargs)
         self.slots = [AgentSlot("pi_hb", "hb", joint.env, joint)]  # type: ignore[arg-type]
 
-        # The policy agent pi_a (observes o_A, acts a_A); a static replay of the logs when not learned (GAIL).
-        policy_env = PolicyAgentVecEnv(spec, transition, c["n_envs"], c["hidden_dim"], seed=sub_seed(200))
-        policy_a = algo_class("MlpPolicy", VecMonitor(policy_env), n_steps=horizon,
-                              policy_kwargs={"net_arch": {"pi": c["net_arch"], "vf": c["net_arch"]},
-                                             "activation_fn": act, **c["policy_kwargs"]},
-                              seed=sub_seed(1), device=self.device, verbose=verbose, **kwargs)
-        self.policy_a_model = policy_a
         self.joint_model = joint
+        self.policy_a_model: OnPolicyAlgorithm | None = None
+        envs = [joint_env]
         if c["learn_platform"]:
+            # The policy agent pi_a (observes o_A, acts a_A).
+            policy_env = PolicyAgentVecEnv(spec, transition, c["n_envs"], c["hidden_dim"], seed=sub_seed(200))
+            policy_a = algo_class("MlpPolicy", VecMonitor(policy_env), n_steps=horizon,
+                                  policy_kwargs={"net_arch": {"pi": c["net_arch"], "vf": c["net_arch"]},
+                                                 "activation_fn": act, **c["policy_kwargs"]},
+                                  seed=sub_seed(1), device=self.device, verbose=verbose, **kwargs)
+            self.policy_a_model = policy_a
             self.slots.append(AgentSlot("pi_a", "a", policy_a.env, policy_a))  # type: ignore[arg-type]
-        joint_env.set_policy_a(policy_a.policy, policy_a.action_space)
-        policy_env.set_joint_policy(joint.policy, joint.action_space)
+            joint_env.set_policy_a(policy_a.policy, policy_a.action_space)
+            policy_env.set_joint_policy(joint.policy, joint.action_space)
+            envs.append(policy_env)
+        elif self.data is not None:
+            # No platform agent (GAIL): the logged platform actions are replayed as a static environment.
+            joint_env.set_replay(spec.act_a_norm.normalize(self.data.act_a))
 
         disc = CompatibleDiscriminator(spec.obs_dim, spec.act_a_dim, spec.act_b_dim,
                                        net_arch=c["disc_net_arch"] or c["net_arch"], activation_fn=act)
@@ -271,17 +277,22 @@ class AdversarialReconstruction:
             seed=sub_seed(300), device=self.device, **c["disc_kwargs"],
         )
         self.disc_callback.step_fn = lambda: self.num_timesteps
-        for env in (joint_env, policy_env):
+        for env in envs:
             env.reward_fn = self.disc_callback.reward
         self._logger: Logger | None = None
         self._custom_logger = False
         self.num_timesteps_by_agent = {s.name: 0 for s in self.slots}
 
     def _real_samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The training data's valid steps, normalised (empty when loaded without data)."""
         if self.data is None:
             return (np.zeros((0, self.spec.obs_dim), np.float32), np.zeros((0, self.spec.act_a_dim), np.float32),
                     np.zeros((0, self.spec.act_b_dim), np.float32))
-        obs, act_a, act_b = self.data.flat()
+        return self._normalise(self.data)
+
+    def _normalise(self, data: TrajectoryDataset) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Valid steps of ``data`` in the agents' normalised units."""
+        obs, act_a, act_b = data.flat()
         s = self.spec
         return s.obs_norm.normalize(obs), s.act_a_norm.normalize(act_a), s.act_b_norm.normalize(act_b)
 
@@ -424,26 +435,17 @@ class AdversarialReconstruction:
         """
         if self.data is None:
             raise ValueError("data: this world was loaded without its training data; pass data= to load()")
-        obs, act_a, act_b = (th.as_tensor(x, device=self.device) for x in self._real_samples())
+        samples = tuple(th.as_tensor(x, device=self.device) for x in self._real_samples())
         gen = th.Generator().manual_seed(0 if self.config["seed"] is None else self.config["seed"])
         out = {}
         for slot in self.slots:
-            policy = slot.model.policy
-            params = [p for n, p in policy.named_parameters() if "value" not in n]
-            opt = th.optim.Adam(params, lr=learning_rate)
-            n = obs.shape[0]
+            opt = th.optim.Adam(actor_parameters(slot.model.policy), lr=learning_rate)
+            n = samples[0].shape[0]
             last = float("nan")
             for _ in range(n_epochs):
                 perm = th.randperm(n, generator=gen).to(self.device)
                 for i in range(0, n, batch_size):
-                    idx = perm[i : i + batch_size]
-                    if slot.role == "a":
-                        x, y = obs[idx], act_a[idx]
-                    else:
-                        eps = th.randn(idx.shape[0], self.config["hidden_dim"], generator=gen).to(self.device)
-                        x, y = th.cat([obs[idx], act_a[idx], eps], dim=1), act_b[idx]
-                    _, log_prob, _ = policy.evaluate_actions(x, y)
-                    loss = -log_prob.mean()
+                    loss = self._nll(slot, *(x[perm[i : i + batch_size]] for x in samples), generator=gen)
                     opt.zero_grad()
                     loss.backward()
                     opt.step()
@@ -452,6 +454,21 @@ class AdversarialReconstruction:
             self.logger.record(f"bc/{slot.name}_nll", last)
         self.logger.dump(self.num_timesteps)
         return out
+
+    def _nll(self, slot: AgentSlot, obs: th.Tensor, act_a: th.Tensor, act_b: th.Tensor,
+             generator: th.Generator | None = None) -> th.Tensor:
+        """Mean negative log-likelihood of logged (normalised) actions under ``slot``'s policy.
+
+        For the joint policy each sample gets fresh exogenous noise ``eps``, so this is the likelihood given one
+        draw of the hidden action (a stochastic estimate whose gradient is unbiased for that objective).
+        """
+        if slot.role == "a":
+            x, y = obs, act_a
+        else:
+            eps = th.randn(obs.shape[0], self.config["hidden_dim"], generator=generator).to(self.device)
+            x, y = th.cat([obs, act_a, eps], dim=1), act_b
+        _, log_prob, _ = slot.model.policy.evaluate_actions(x, y)
+        return -log_prob.mean()
 
     # ------------------------------------------------------------------ predictions (raw units in and out)
     def _obs_batch(self, name: str, x: Any, dim: int) -> np.ndarray:
@@ -475,6 +492,8 @@ class AdversarialReconstruction:
     def predict_action_a(self, obs: np.ndarray, deterministic: bool = True,
                          generator: th.Generator | None = None) -> np.ndarray:
         """Platform actions of the learned ``pi_a``: ``obs`` ``(n, obs_dim)`` -> ``a_A`` ``(n, act_a_dim)``."""
+        if self.policy_a_model is None:
+            raise NotImplementedError(f"{self.method_name} learns no platform policy: its platform acts from the data")
         obs = self._obs_batch("obs", obs, self.spec.obs_dim)
         act = self._sample(self.policy_a_model, self.spec.obs_norm.normalize(obs), deterministic, generator)
         return self.spec.act_a_norm.denormalize(act)
@@ -499,6 +518,44 @@ class AdversarialReconstruction:
             eps = th.randn(eps.shape, generator=generator).numpy()
         act = self._sample(self.joint_model, np.concatenate([x, eps], axis=1), deterministic, generator)
         return self.spec.act_b_norm.denormalize(act)
+
+    @th.no_grad()
+    def log_prob_b(self, obs: np.ndarray, act_a: np.ndarray, act_b: np.ndarray, n_samples: int = 64,
+                   seed: int = 0, chunk: int = 8192) -> np.ndarray:
+        """``log p(a_B | o_A, a_A)`` per row ``(n,)``, in raw units (densities of the unclipped Gaussians).
+
+        With a hidden confounder the hidden action is marginalised by Monte Carlo:
+        ``log (1/S) sum_s p(a_B | o_A, a_A, eps_s)`` with ``S = n_samples`` draws of ``eps`` (log-mean-exp); without
+        one (MAIL, GAIL, SUP) the Gaussian is exact and ``n_samples`` is ignored.
+        """
+        x = self._joint_input(obs, act_a)
+        y = self.spec.act_b_norm.normalize(self._obs_batch("act_b", act_b, self.spec.act_b_dim))
+        if y.shape[0] != x.shape[0]:
+            raise ValueError(f"act_b: expected {x.shape[0]} rows as obs, found {y.shape[0]}")
+        hid = self.config["hidden_dim"]
+        s = n_samples if hid > 0 else 1
+        gen = th.Generator().manual_seed(seed)
+        policy = self.joint_model.policy
+        out = []
+        for i in range(0, x.shape[0], chunk):
+            xb, yb = th.as_tensor(x[i : i + chunk]), th.as_tensor(y[i : i + chunk])
+            m = xb.shape[0]
+            eps = th.randn(s, m, hid, generator=gen)
+            inp = th.cat([xb.expand(s, m, -1), eps], dim=2).reshape(s * m, -1).to(self.device)
+            lp = policy.get_distribution(inp).log_prob(yb.repeat(s, 1).to(self.device)).reshape(s, m)
+            out.append((th.logsumexp(lp, dim=0) - np.log(s)).cpu().numpy())
+        # normalised -> raw units: p_raw(y) = p_norm((y - mean) / std) / prod(std)
+        return np.concatenate(out) - float(np.log(self.spec.act_b_norm.std).sum())
+
+    @th.no_grad()
+    def log_prob_a(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
+        """``log pi_a(a_A | o_A)`` per row ``(n,)`` in raw units (learned platform policy only)."""
+        if self.policy_a_model is None:
+            raise NotImplementedError(f"{self.method_name} learns no platform policy: its platform acts from the data")
+        x = th.as_tensor(self.spec.obs_norm.normalize(self._obs_batch("obs", obs, self.spec.obs_dim)))
+        y = th.as_tensor(self.spec.act_a_norm.normalize(self._obs_batch("act_a", act_a, self.spec.act_a_dim)))
+        lp = self.policy_a_model.policy.get_distribution(x.to(self.device)).log_prob(y.to(self.device))
+        return lp.cpu().numpy() - float(np.log(self.spec.act_a_norm.std).sum())
 
     # ------------------------------------------------------------------ the rebuilt world
     def make_env(self, reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
@@ -536,12 +593,13 @@ class AdversarialReconstruction:
             "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
         }
         tensors = {
-            "policy_a": self.policy_a_model.policy.state_dict(),
-            "policy_a_optimizer": self.policy_a_model.policy.optimizer.state_dict(),
             "joint": self.joint_model.policy.state_dict(),
             "joint_optimizer": self.joint_model.policy.optimizer.state_dict(),
             **{f"disc_{k}": v for k, v in self.disc_callback.state().items()},
         }
+        if self.policy_a_model is not None:
+            tensors["policy_a"] = self.policy_a_model.policy.state_dict()
+            tensors["policy_a_optimizer"] = self.policy_a_model.policy.optimizer.state_dict()
         tmp = f"{path}.tmp"
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             # Values JSON cannot hold (a schedule function, say) are kept as their repr, for information only.
@@ -590,8 +648,9 @@ class AdversarialReconstruction:
             raise ValueError(f"data: expected dims {(spec.obs_dim, spec.act_a_dim, spec.act_b_dim)} as the saved "
                              f"world, found {data.dims}")
         obj._build(spec, transition, meta["algo"], tensorboard_log, device, verbose)
-        obj.policy_a_model.policy.load_state_dict(states["policy_a"])
-        obj.policy_a_model.policy.optimizer.load_state_dict(states["policy_a_optimizer"])
+        if obj.policy_a_model is not None:
+            obj.policy_a_model.policy.load_state_dict(states["policy_a"])
+            obj.policy_a_model.policy.optimizer.load_state_dict(states["policy_a_optimizer"])
         obj.joint_model.policy.load_state_dict(states["joint"])
         obj.joint_model.policy.optimizer.load_state_dict(states["joint_optimizer"])
         obj.disc_callback.discriminator.load_state_dict(states["disc_discriminator"])
@@ -602,6 +661,11 @@ class AdversarialReconstruction:
 
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
+
+
+def actor_parameters(policy: nn.Module) -> list[nn.Parameter]:
+    """The actor's parameters, by the rule sb3-contrib's TRPO uses: names without "value"."""
+    return [p for n, p in policy.named_parameters() if "value" not in n]
 
 
 def _init_args(cls: type) -> set[str]:

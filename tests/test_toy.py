@@ -59,18 +59,28 @@ def test_tiny_experiment_end_to_end(tmp_path):
     with open(os.path.join(run_dir, "metrics.json")) as f:
         m = json.load(f)
     assert set(m) >= {"config", "runs", "aggregate", "demer_vs_mail", "targets", "figures"}
-    for method in ("DEMER", "MAIL"):
+    assert set(m["runs"]) == {"DEMER", "MAIL", "GAIL", "SUP"}
+    for method in ("DEMER", "MAIL", "GAIL", "SUP"):
         run = m["runs"][method]["0"]
         final, untrained = run["final"], run["untrained"]
-        assert set(final["rollout_v_error"]) == {"learned", "const_0", "const_0.5", "const_1", "uniform"}
-        assert final["pi_p_error"] < untrained["pi_p_error"]
-        assert final["pi_d_error"] < untrained["pi_d_error"]
+        assert np.isfinite(final["pi_d_error"])
+        if method != "GAIL":  # 4 tiny GAIL iterations do not reliably improve the one-step error yet
+            assert final["pi_d_error"] < untrained["pi_d_error"], method
+        if method in ("DEMER", "MAIL"):
+            assert set(final["rollout_v_error"]) == {"learned", "const_0", "const_0.5", "const_1", "uniform"}
+            assert final["pi_p_error"] < untrained["pi_p_error"]
+        else:  # no platform policy is learned: only counterfactual programs are rolled out
+            assert set(final["rollout_v_error"]) == {"const_0", "const_0.5", "const_1", "uniform"}
+            assert "pi_p_error" not in final
         assert len(run["curve"]) >= 2 and run["curve"][0]["timesteps"] == 0
         agg = m["aggregate"][method]
-        assert {"mean", "std", "n"} <= set(agg["pi_p_error"])
+        assert {"mean", "std", "n"} <= set(agg["pi_d_error"])
     assert "hidden_corr" in m["runs"]["DEMER"]["0"]["final"] and "hidden_corr" not in m["runs"]["MAIL"]["0"]["final"]
     assert set(m["targets"]) == {"pi_p_error", "pi_d_error", "hidden_corr"}
-    for name in ("pi_p.png", "pi_h.png", "pi_d.png", "policy_maps.png", "learning_curves.png"):
+    assert set(m["fidelity"]) == {"DEMER", "MAIL", "GAIL", "SUP"}
+    assert "| GAIL |" in (tmp_path / "run" / "report.md").read_text()
+    for name in ("pi_p.png", "pi_h.png", "pi_d.png", "policy_maps.png", "learning_curves.png",
+                 "distribution_a_d.png", "distribution_error_a_d.png"):
         assert os.path.getsize(os.path.join(run_dir, name)) > 1000
     assert os.listdir(os.path.join(run_dir, "tb"))
     demer = DEMER.load(os.path.join(run_dir, "models", "demer_seed0.zip"))
@@ -83,11 +93,13 @@ def test_tiny_experiment_end_to_end(tmp_path):
 def test_train_cli_smoke(tmp_path, capsys):
     import train
 
-    assert train.main(["toy", "--preset", "tiny", "--method", "demer", "--iterations", "1", "--out", str(tmp_path),
-                       "--run-name", "cli", "--no-progress"]) == 0
+    # two methods in two worker processes: the parallel path
+    assert train.main(["toy", "--preset", "tiny", "--method", "demer", "sup", "--iterations", "1", "--workers", "2",
+                       "--out", str(tmp_path), "--run-name", "cli", "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "run folder" in out and "tensorboard --logdir" in out
     assert os.path.exists(tmp_path / "cli" / "models" / "demer_seed0.zip")
+    assert os.path.exists(tmp_path / "cli" / "models" / "sup_seed0.zip")
     with pytest.raises(SystemExit):
         train.main(["--help"])
     with pytest.raises(ValueError, match="preset: expected one of"):

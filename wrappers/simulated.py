@@ -118,13 +118,18 @@ class SimulatedVecEnv(VecEnv):
         self._obs_raw = np.zeros((n_envs, spec.obs_dim), np.float32)
         self._t = np.zeros(n_envs, np.int64)
         self._length = np.ones(n_envs, np.int64)
+        self._episode = np.zeros(n_envs, np.int64)
         self._samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self.record_samples = True
         self.seed(seed)
 
     # ------------------------------------------------------------------ subclass hooks
-    def _agent_obs(self, obs_raw: np.ndarray) -> np.ndarray:
-        """Normalised agent observations for raw states ``(m, obs_dim)``; may draw the other agent's action."""
+    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Normalised agent observations for raw states ``(m, obs_dim)``; may draw the other agent's action.
+
+        :param episode: index of the logged episode each row started from ``(m,)``
+        :param t: time step of each row ``(m,)``
+        """
         raise NotImplementedError
 
     def _joint_actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -142,17 +147,18 @@ class SimulatedVecEnv(VecEnv):
         self._torch_rng.manual_seed(int(self._rng.integers(2**62)))
         return [seed] * self.num_envs
 
-    def _sample_starts(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+    def _sample_starts(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``n`` random logged episodes: their first observations, lengths and indices."""
         idx = self._rng.integers(0, self.data_spec.init_obs.shape[0], size=n)
-        return self.data_spec.init_obs[idx].astype(np.float32), self.data_spec.lengths[idx]
+        return self.data_spec.init_obs[idx].astype(np.float32), self.data_spec.lengths[idx], idx
 
     def reset(self) -> np.ndarray:
         if self._seeds[0] is not None:
             self.seed(self._seeds[0])
             self._reset_seeds()
-        self._obs_raw, self._length = self._sample_starts(self.num_envs)
+        self._obs_raw, self._length, self._episode = self._sample_starts(self.num_envs)
         self._t[:] = 0
-        return self._agent_obs(self._obs_raw)
+        return self._agent_obs(self._obs_raw, self._episode, self._t)
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions, dtype=np.float32).reshape(self.num_envs, -1)
@@ -182,19 +188,22 @@ class SimulatedVecEnv(VecEnv):
             # One batched call of the other agent's policy for both the terminal observations (SB3 bootstraps the
             # value on them) and the new trajectories' first observations.
             done_idx = np.flatnonzero(dones)
-            start_raw, start_len = self._sample_starts(done_idx.size)
+            term_episode, term_t = self._episode[done_idx], self._t[done_idx]
+            start_raw, start_len, start_episode = self._sample_starts(done_idx.size)
             new_raw = next_raw.copy()
             new_raw[done_idx] = start_raw
-            both = self._agent_obs(np.concatenate([next_raw[done_idx], new_raw]))
+            self._length[done_idx] = start_len
+            self._episode[done_idx] = start_episode
+            self._t[done_idx] = 0
+            both = self._agent_obs(np.concatenate([next_raw[done_idx], new_raw]),
+                                   np.concatenate([term_episode, self._episode]), np.concatenate([term_t, self._t]))
             terminal, new_obs = both[: done_idx.size], both[done_idx.size :]
             for j, i in enumerate(done_idx):
                 infos[i]["terminal_observation"] = terminal[j]
                 infos[i]["TimeLimit.truncated"] = True
-            self._length[done_idx] = start_len
-            self._t[done_idx] = 0
         else:
             new_raw = next_raw
-            new_obs = self._agent_obs(new_raw)
+            new_obs = self._agent_obs(new_raw, self._episode, self._t)
         self._obs_raw = new_raw
         return new_obs, rewards, dones, infos
 
@@ -244,7 +253,7 @@ class PolicyAgentVecEnv(SimulatedVecEnv):
     def set_joint_policy(self, policy: BasePolicy, action_space: spaces.Box) -> None:
         self.joint_sampler = PolicySampler(policy, action_space)
 
-    def _agent_obs(self, obs_raw: np.ndarray) -> np.ndarray:
+    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, t: np.ndarray) -> np.ndarray:
         return self.data_spec.obs_norm.normalize(obs_raw)
 
     def _joint_actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -262,8 +271,9 @@ class PolicyAgentVecEnv(SimulatedVecEnv):
 class JointAgentVecEnv(SimulatedVecEnv):
     """The joint policy ``pi_hb``'s world: it observes ``<o_A, a_A, eps>`` and emits ``a_B``.
 
-    ``a_A`` comes from the current ``pi_a`` (call :meth:`set_policy_a`) or, with ``platform="data"``, is replayed
-    from the logged episode whose start state the trajectory uses (GAIL's static platform).
+    ``a_A`` comes from the current ``pi_a`` (call :meth:`set_policy_a`) or, with :meth:`set_replay`, is replayed
+    from the logged episode whose start state the trajectory uses (GAIL's static platform; the terminal
+    observation, used only for SB3's value bootstrap, repeats the episode's last logged action).
     Reward: ``r^HB = -log(1 - D(o_A, a_A, a_B))``.
     """
 
@@ -275,15 +285,30 @@ class JointAgentVecEnv(SimulatedVecEnv):
         act_space = box(spec.act_b_norm.normalize(spec.act_b_low), spec.act_b_norm.normalize(spec.act_b_high))
         super().__init__(spec, transition, n_envs, unbounded_box(obs_dim), act_space, hidden_dim, seed)
         self.policy_a_sampler: PolicySampler | None = None
+        self.replay_act_a: np.ndarray | None = None
         self._act_a_n = np.zeros((n_envs, spec.act_a_dim), np.float32)
 
     def set_policy_a(self, policy: BasePolicy, action_space: spaces.Box) -> None:
         self.policy_a_sampler = PolicySampler(policy, action_space)
 
-    def _agent_obs(self, obs_raw: np.ndarray) -> np.ndarray:
-        assert self.policy_a_sampler is not None, "call set_policy_a() first"
+    def set_replay(self, act_a: np.ndarray) -> None:
+        """Replay logged platform actions instead of querying ``pi_a``.
+
+        :param act_a: normalised logged ``a_A`` ``(n_episodes, T, act_a_dim)``, episodes as in the spec
+        """
+        expected = (self.data_spec.init_obs.shape[0], int(self.data_spec.lengths.max()), self.data_spec.act_a_dim)
+        if act_a.shape != expected:
+            raise ValueError(f"act_a: expected replay actions of shape {expected}, found {act_a.shape}")
+        self.replay_act_a = act_a.astype(np.float32)
+
+    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, t: np.ndarray) -> np.ndarray:
         obs_n = self.data_spec.obs_norm.normalize(obs_raw)
-        act_a = self.policy_a_sampler(obs_n, self._torch_rng)
+        if self.replay_act_a is not None:
+            step = np.minimum(t, self.data_spec.lengths[episode] - 1)
+            act_a = self.replay_act_a[episode, step]
+        else:
+            assert self.policy_a_sampler is not None, "call set_policy_a() or set_replay() first"
+            act_a = self.policy_a_sampler(obs_n, self._torch_rng)
         eps = self._rng.standard_normal((obs_raw.shape[0], self.hidden_dim)).astype(np.float32)
         # The last num_envs rows are the observations the trajectories continue from.
         self._act_a_n = act_a[-self.num_envs :]

@@ -58,22 +58,23 @@ def toy_metrics(model: Any, test: TrajectoryDataset, test_hidden: np.ndarray, se
                 rollouts: bool = True) -> dict[str, Any]:
     """All toy fidelity numbers of one reconstruction on held-out episodes.
 
-    * ``pi_p_error``: mean ``|pi_a(o) - pi_p(o)|`` (deterministic ``pi_a``) over held-out states;
+    * ``pi_p_error``: mean ``|pi_a(o) - pi_p(o)|`` (deterministic ``pi_a``) over held-out states (only for
+      reconstructions that learn a platform policy; SUP and GAIL replay the logged one);
     * ``pi_d_error``: mean ``|pi_hb(o, a_p) - a_d|`` (hidden action at its mean) given the true ``(o, a_p)``;
     * ``hidden_corr`` / ``hidden_r`` / ``hidden_affine_mae`` (models with ``predict_hidden``): Pearson correlation of
       the learned ``a_H`` with the true ``a_h`` (1-dim ``a_H``), the multiple correlation and the mean absolute error
       after the best affine map;
     * ``rollout_v_error``: per platform policy, mean ``|v_t - v_hat_t|`` over ``t = 1..T`` between the true world and
-      the reconstruction started from the same held-out states.
+      the reconstruction started from the same held-out states (``"learned"`` only where ``pi_a`` is learned).
 
     :param test_hidden: true ``a_h`` of the held-out episodes ``(n, T, 1)``
     """
     obs, act_a, act_b = test.flat()
-    true_p = toy.pi_p(obs[:, 0], obs[:, 1], obs[:, 2])
-    out: dict[str, Any] = {
-        "pi_p_error": float(np.mean(np.abs(model.predict_action_a(obs)[:, 0] - true_p))),
-        "pi_d_error": float(np.mean(np.abs(model.predict_action_b(obs, act_a)[:, 0] - act_b[:, 0]))),
-    }
+    learns_platform = getattr(model, "policy_a_model", None) is not None
+    out: dict[str, Any] = {"pi_d_error": float(np.mean(np.abs(model.predict_action_b(obs, act_a)[:, 0] - act_b[:, 0])))}
+    if learns_platform:
+        true_p = toy.pi_p(obs[:, 0], obs[:, 1], obs[:, 2])
+        out["pi_p_error"] = float(np.mean(np.abs(model.predict_action_a(obs)[:, 0] - true_p)))
     if hasattr(model, "predict_hidden"):
         a_h = test_hidden[test.mask][:, 0]
         hidden = model.predict_hidden(obs, act_a)
@@ -84,7 +85,7 @@ def toy_metrics(model: Any, test: TrajectoryDataset, test_hidden: np.ndarray, se
     if rollouts:
         init = test.obs[:, 0]
         errors = {}
-        for name in ROLLOUT_POLICIES:
+        for name in ROLLOUT_POLICIES if learns_platform else ROLLOUT_POLICIES[1:]:
             horizon = test.horizon
             true_run = toy.rollout_true_world(init, _platform(name, model, np.random.default_rng(seed), len(init),
                                                                 horizon), horizon=horizon)

@@ -41,7 +41,8 @@ def policy_maps(models: dict[str, Any], hidden_ref: dict[str, tuple[np.ndarray, 
         maps["pi_h"].setdefault("truth", []).append(true_h.reshape(aa.shape))
         maps["pi_d"].setdefault("truth", []).append(true_d.reshape(aa.shape))
         for name, model in models.items():
-            maps["pi_p"].setdefault(name, []).append(model.predict_action_a(obs_p)[:, 0].reshape(tt.shape))
+            if getattr(model, "policy_a_model", None) is not None:
+                maps["pi_p"].setdefault(name, []).append(model.predict_action_a(obs_p)[:, 0].reshape(tt.shape))
             maps["pi_d"].setdefault(name, []).append(model.predict_action_b(obs_h, act)[:, 0].reshape(aa.shape))
             if hasattr(model, "predict_hidden") and hidden_ref is not None and name in hidden_ref:
                 ref_obs, ref_act, ref_h = hidden_ref[name]
@@ -89,7 +90,7 @@ def save_policy_maps(maps: dict[str, dict[str, list[np.ndarray]]], out_dir: str,
         paths.append(path)
 
     # Main figure: the three functions at the largest r (paper: r = 1.3).
-    row_names = list(maps["pi_p"].keys())
+    row_names = list(maps["pi_d"].keys())
     fig, axes = plt.subplots(len(row_names), 3, figsize=(10, 2.6 * len(row_names)), squeeze=False)
     for i, row in enumerate(row_names):
         for j, fn in enumerate(("pi_p", "pi_h", "pi_d")):
@@ -99,7 +100,7 @@ def save_policy_maps(maps: dict[str, dict[str, list[np.ndarray]]], out_dir: str,
                 ax.imshow(maps[fn][row][-1], origin="lower", aspect="auto", extent=extents[fn],
                           vmin=float(truth.min()), vmax=float(truth.max()), cmap="viridis")
             else:
-                ax.text(0.5, 0.5, "no hidden policy", ha="center", va="center", transform=ax.transAxes)
+                ax.text(0.5, 0.5, "not learned", ha="center", va="center", transform=ax.transAxes)
             ax.set_title(f"{row}: {fn}", fontsize=9)
             ax.set_xlabel("v")
             ax.set_ylabel(ylabels[fn])

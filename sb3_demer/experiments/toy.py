@@ -17,12 +17,14 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_demer.baselines import GAIL, SUP
 from sb3_demer.demer import DEMER, MAIL
+from sb3_demer.evaluation.metrics import fidelity_report
 from sb3_demer.evaluation.toy import toy_metrics
 from sb3_demer.evaluation.toy_plots import policy_maps, save_learning_curves, save_policy_maps
 from sb3_demer.worlds import toy
 
-METHOD_CLASSES = {"DEMER": DEMER, "MAIL": MAIL}
+METHOD_CLASSES = {"DEMER": DEMER, "MAIL": MAIL, "GAIL": GAIL, "SUP": SUP}
 #: Targets of the default run, averaged over seeds (``hidden_corr`` in absolute value).
 TARGETS = {"pi_p_error": ("<=", 0.01), "pi_d_error": ("<=", 0.01), "hidden_corr": (">=", 0.95)}
 
@@ -33,7 +35,7 @@ class ToyConfig:
 
     preset: str = "default"
     """named preset the other fields started from (see ``PRESETS``)"""
-    methods: tuple[str, ...] = ("DEMER", "MAIL")
+    methods: tuple[str, ...] = ("DEMER", "MAIL", "GAIL", "SUP")
     """reconstruction methods to compare"""
     seeds: tuple[int, ...] = (0,)
     """training seeds"""
@@ -51,6 +53,8 @@ class ToyConfig:
     """held-out logged episodes for the metrics"""
     data_seed: int = 1234
     """seed of the logged data (train and test drawn independently)"""
+    sup_epochs: int = 300
+    """SUP's epoch budget (it stops earlier on its held-out likelihood)"""
     eval_every: int = 10
     """iterations between learning-curve evaluations"""
     out_dir: str = "logs"
@@ -58,7 +62,11 @@ class ToyConfig:
     run_name: str | None = None
     """run folder name (default ``toy__<preset>__<time>``)"""
     progress_bar: bool = True
-    """show a progress bar per run"""
+    """show a progress bar"""
+    workers: int = 2
+    """runs trained at once in separate processes (1: in this process)"""
+    torch_threads: int = 1
+    """torch threads per run (0: torch's default); one per process avoids thread oversubscription"""
     model_kwargs: dict[str, Any] = field(default_factory=dict)
     """extra keyword arguments of the DEMER/MAIL constructors"""
 
@@ -67,7 +75,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "paper": {"seeds": (0, 1, 2), "iterations": 200},
     "tiny": {"iterations": 4, "n_envs": 50, "n_train_episodes": 200, "n_test_episodes": 50, "eval_every": 2,
-             "progress_bar": False},
+             "sup_epochs": 20, "progress_bar": False, "workers": 1},
 }
 
 
@@ -102,12 +110,11 @@ class MetricsCurveCallback(BaseCallback):
         self._t0 = time.perf_counter()
 
     def _on_step(self) -> bool:
-        return True
-
-    def _on_rollout_end(self) -> None:
+        # Evaluation only reads deterministic predictions, so doing it mid-rollout changes nothing in training.
         if self.model.num_timesteps >= self.next_at:
             self.next_at += self.every
             self.record(self.model)
+        return True
 
     def record(self, model: Any) -> None:
         """Evaluate now; evaluation time is excluded from ``seconds``."""
@@ -159,53 +166,132 @@ def _targets(aggregate: dict[str, dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _toy_data(cfg: ToyConfig) -> tuple[Any, Any, np.ndarray]:
+    train, _ = toy.generate_toy_data(cfg.n_train_episodes, seed=cfg.data_seed)
+    test, test_hidden = toy.generate_toy_data(cfg.n_test_episodes, seed=cfg.data_seed + 1)
+    return train, test, test_hidden
+
+
+class _ProgressReporter(BaseCallback):
+    """Sends a job's simulated-step count to the parent process (one message per rollout or SUP epoch)."""
+
+    def __init__(self, queue: Any, job: int) -> None:
+        super().__init__()
+        self.queue, self.job, self.last = queue, job, -1
+
+    def _on_step(self) -> bool:
+        if self.model.__class__ is SUP:
+            self._send()
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self._send()
+
+    def _send(self) -> None:
+        if self.model.num_timesteps != self.last:
+            self.last = self.model.num_timesteps
+            self.queue.put((self.job, self.last))
+
+
+def _budget(cfg: ToyConfig, method: str, model: Any, n_steps: int) -> tuple[int, int]:
+    """``(total_timesteps, evaluation interval)`` of one run."""
+    if method == "SUP":
+        n_evals = max(1, cfg.iterations // cfg.eval_every)
+        return cfg.sup_epochs * n_steps, max(1, cfg.sup_epochs // n_evals) * n_steps
+    return cfg.iterations * model.steps_per_iteration, cfg.eval_every * model.steps_per_iteration
+
+
+def _train_one(cfg: ToyConfig, method: str, seed: int, run_dir: str, queue: Any = None,
+               job: int = 0) -> dict[str, Any]:
+    """Train and measure one (method, seed); saves the model. Runs in a worker process when ``workers > 1``."""
+    import torch as th
+
+    if cfg.torch_threads:
+        th.set_num_threads(cfg.torch_threads)
+    train, test, test_hidden = _toy_data(cfg)
+    model = METHOD_CLASSES[method](
+        train, toy.toy_transition, algo=cfg.algo, n_envs=cfg.n_envs, n_generator_steps=cfg.n_generator_steps,
+        seed=seed, tensorboard_log=os.path.join(run_dir, "tb"), **cfg.model_kwargs,
+    )
+    budget, every = _budget(cfg, method, model, train.n_steps)
+    curve_cb = MetricsCurveCallback(every, test, test_hidden)
+    curve_cb.init_callback(model)  # type: ignore[arg-type]
+    curve_cb.record(model)  # the untrained state
+    callbacks = [curve_cb] + ([_ProgressReporter(queue, job)] if queue is not None else [])
+    t0 = time.perf_counter()
+    model.learn(budget, callback=callbacks, tb_log_name=f"{method}_seed{seed}",
+                progress_bar=cfg.progress_bar and queue is None)
+    train_seconds = time.perf_counter() - t0
+    if curve_cb.points[-1]["timesteps"] != model.num_timesteps:
+        curve_cb.record(model)
+    final = toy_metrics(model, test, test_hidden, seed=seed)
+    model.save(os.path.join(run_dir, "models", f"{method.lower()}_seed{seed}.zip"))
+    return {"final": final, "untrained": curve_cb.points[0], "curve": curve_cb.points,
+            "train_seconds": train_seconds, "num_timesteps": model.num_timesteps, "budget": budget}
+
+
+def _run_jobs(cfg: ToyConfig, jobs: list[tuple[str, int]], run_dir: str) -> list[dict[str, Any]]:
+    """Run the jobs, ``cfg.workers`` at a time in separate processes, with one progress bar over all steps."""
+    from tqdm.auto import tqdm
+
+    if cfg.workers <= 1:
+        return [_train_one(cfg, m, s, run_dir) for m, s in jobs]
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    manager = ctx.Manager()
+    queue = manager.Queue()
+    train_steps = cfg.n_train_episodes * toy.HORIZON
+    per_iter = {m: cfg.n_generator_steps * (1 if m == "GAIL" else 2) * cfg.n_envs * toy.HORIZON for m in cfg.methods}
+    total = sum(cfg.sup_epochs * train_steps if m == "SUP" else cfg.iterations * per_iter[m] for m, _ in jobs)
+    done = [0] * len(jobs)
+    with ctx.Pool(min(cfg.workers, len(jobs))) as pool, \
+            tqdm(total=total, disable=not cfg.progress_bar, unit="step", desc="toy") as bar:
+        pending = [pool.apply_async(_train_one, (cfg, m, s, run_dir, queue, i)) for i, (m, s) in enumerate(jobs)]
+        while not all(p.ready() for p in pending):
+            time.sleep(0.5)
+            while not queue.empty():
+                job, steps = queue.get()
+                bar.update(steps - done[job])
+                done[job] = steps
+        results = [p.get() for p in pending]
+    manager.shutdown()
+    return results
+
+
 def run_toy(cfg: ToyConfig) -> str:
     """Run the experiment; returns the run folder."""
     run_name = cfg.run_name or f"toy__{cfg.preset}__{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = os.path.join(cfg.out_dir, run_name)
     os.makedirs(os.path.join(run_dir, "models"), exist_ok=True)
-    train, _ = toy.generate_toy_data(cfg.n_train_episodes, seed=cfg.data_seed)
-    test, test_hidden = toy.generate_toy_data(cfg.n_test_episodes, seed=cfg.data_seed + 1)
-
-    results: dict[str, dict[str, Any]] = {}
-    curves: dict[str, list[list[dict[str, float]]]] = {}
-    last_models: dict[str, Any] = {}
+    train, test, test_hidden = _toy_data(cfg)
     t_start = time.perf_counter()
-    for method in cfg.methods:
-        results[method] = {}
-        curves[method] = []
-        for seed in cfg.seeds:
-            model = METHOD_CLASSES[method](
-                train, toy.toy_transition, algo=cfg.algo, n_envs=cfg.n_envs, n_generator_steps=cfg.n_generator_steps,
-                seed=seed, tensorboard_log=os.path.join(run_dir, "tb"), **cfg.model_kwargs,
-            )
-            curve_cb = MetricsCurveCallback(cfg.eval_every * model.steps_per_iteration, test, test_hidden)
-            curve_cb.init_callback(model)  # type: ignore[arg-type]
-            curve_cb.record(model)  # the untrained state
-            t0 = time.perf_counter()
-            model.learn(cfg.iterations * model.steps_per_iteration, callback=curve_cb,
-                        tb_log_name=f"{method}_seed{seed}", progress_bar=cfg.progress_bar)
-            train_seconds = time.perf_counter() - t0
-            if curve_cb.points[-1]["timesteps"] != model.num_timesteps:
-                curve_cb.record(model)
-            final = toy_metrics(model, test, test_hidden, seed=seed)
-            model.save(os.path.join(run_dir, "models", f"{method.lower()}_seed{seed}.zip"))
-            results[method][str(seed)] = {"final": final, "untrained": curve_cb.points[0],
-                                          "curve": curve_cb.points, "train_seconds": train_seconds,
-                                          "num_timesteps": model.num_timesteps}
-            curves[method].append(curve_cb.points)
-            last_models[method] = model
+    jobs = [(m, s) for m in cfg.methods for s in cfg.seeds]
+    outputs = _run_jobs(cfg, jobs, run_dir)
 
+    results: dict[str, dict[str, Any]] = {m: {} for m in cfg.methods}
+    curves: dict[str, list[list[dict[str, float]]]] = {m: [] for m in cfg.methods}
+    for (method, seed), out in zip(jobs, outputs, strict=True):
+        results[method][str(seed)] = out
+        curves[method].append(out["curve"])
+    # Figures and the fidelity suite use each method's last seed, loaded back from its saved file.
+    last_models = {m: METHOD_CLASSES[m].load(os.path.join(run_dir, "models", f"{m.lower()}_seed{cfg.seeds[-1]}.zip"),
+                                             transition=toy.toy_transition) for m in cfg.methods}
     aggregate = {m: _aggregate(r) for m, r in results.items()}
     obs, act_a, _ = test.flat()
     ref = {m: (obs, act_a, test_hidden[test.mask]) for m in last_models}
     figures = save_policy_maps(policy_maps(last_models, ref), run_dir)
     figures.append(save_learning_curves(curves, run_dir))
+    # The method-agnostic fidelity suite (log-likelihood, trend and distribution of the response a_d): the columns
+    # the paper reports for its real-world data.
+    fidelity = fidelity_report(last_models, train, test, toy.toy_transition, {"a_d": 0}, run_dir, seed=0)
+    figures += [os.path.join(run_dir, f) for f in ("distribution_a_d.png", "distribution_error_a_d.png")]
     metrics = {
         "config": dataclasses.asdict(cfg),
         "runs": results,
         "aggregate": aggregate,
         "demer_vs_mail": _compare(aggregate),
+        "fidelity": fidelity,
         "targets": _targets(aggregate),
         "figures": [os.path.basename(p) for p in figures],
         "wall_seconds": time.perf_counter() - t_start,
@@ -220,6 +306,7 @@ def summary_table(metrics: dict[str, Any]) -> str:
     keys = ["pi_p_error", "pi_d_error", "hidden_corr", "hidden_affine_mae", *(
         f"rollout_v_error.{p}" for p in ("learned", "const_0", "const_0.5", "const_1", "uniform"))]
     methods = list(metrics["aggregate"])
+    keys = [k for k in keys if any(k in metrics["aggregate"][m] for m in methods)]
     lines = ["| metric | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
     for key in keys:
         cells = []
