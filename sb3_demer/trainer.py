@@ -18,9 +18,11 @@ of restarting them at every alternation (the trap of calling ``learn()`` in a lo
 
 from __future__ import annotations
 
+import copy
 import io
 import json
 import os
+import pickle
 import time
 import zipfile
 from collections.abc import Callable
@@ -31,13 +33,14 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
-from stable_baselines3.common.logger import HParam, Logger
+from stable_baselines3.common.logger import HParam, Logger, configure
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.utils import configure_logger, get_device
 from stable_baselines3.common.vec_env import VecMonitor
 from torch import nn
 from tqdm.auto import tqdm
 
+from sb3_demer import checkpoint
 from sb3_demer.data import DataSpec, TrajectoryDataset
 from sb3_demer.discriminator import CompatibleDiscriminator, DiscriminatorCallback
 from sb3_demer.policies import ConfounderPolicy
@@ -330,6 +333,9 @@ class AdversarialReconstruction:
         tb_log_name: str | None = None,
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
+        checkpoint_dir: str | None = None,
+        checkpoint_every: int = 10,
+        resume_from: str | None = None,
     ) -> AdversarialReconstruction:
         """Train all agents and the discriminator.
 
@@ -343,14 +349,37 @@ class AdversarialReconstruction:
         :param tb_log_name: TensorBoard run name (default: the method name)
         :param reset_num_timesteps: start the step counters (and a new TensorBoard run) from zero
         :param progress_bar: show a tqdm progress bar over ``total_timesteps``
+        :param checkpoint_dir: write a resumable checkpoint ``<checkpoint_dir>/latest.zip`` (atomically) every
+            ``checkpoint_every`` iterations and at the end; ``None``: no checkpoints
+        :param checkpoint_every: iterations between checkpoints
+        :param resume_from: a checkpoint written by an earlier, interrupted ``learn``: its weights, optimisers,
+            counters, simulator and RNG states are restored and training continues to that call's target (its
+            ``total_timesteps``) in the same TensorBoard run; this call's ``total_timesteps`` is then ignored
         """
         if self.data is None:
             raise ValueError("data: this world was loaded without its training data; pass data= to load() to train")
         if int(total_timesteps) < 1:
             raise ValueError(f"total_timesteps: expected >= 1, found {total_timesteps}")
+        if checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every: expected >= 1, found {checkpoint_every}")
         tb_log_name = tb_log_name or self.method_name
+        resumed = self._read(resume_from) if resume_from is not None else None
+        if resumed is not None:
+            if resumed["train_state"] is None:
+                raise ValueError(f"resume_from: {resume_from} is a saved world, not a checkpoint written by learn()")
+            differ = sorted(k for k in set(self.config) | set(resumed["meta"]["config"])
+                            if json.dumps(self.config.get(k), default=repr)
+                            != json.dumps(resumed["meta"]["config"].get(k), default=repr))
+            if differ:
+                raise ValueError(f"resume_from: the checkpoint was trained with other settings {differ}")
+            self._apply_states(resumed["states"], resumed["meta"])
+            extra = resumed["train_state"][0]["extra"]
+            reset_num_timesteps = False
         if not self._custom_logger:
-            self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
+            if resumed is not None and extra.get("log_dir"):
+                self._logger = configure(extra["log_dir"], ["tensorboard"] + (["stdout"] if self.verbose else []))
+            else:
+                self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
         self.disc_callback.disc_logger = self.logger
         user_cb = self._init_user_callback(callback)
         per_agent = -(-int(total_timesteps) // len(self.slots))
@@ -364,6 +393,11 @@ class AdversarialReconstruction:
             slot.callback.on_training_start(locals(), globals())
             if reset_num_timesteps:
                 slot.iteration = 0
+        if resumed is not None:
+            checkpoint.restore(self, *resumed["train_state"])
+            target = int(extra["target"])
+        else:
+            target = self.num_timesteps + int(total_timesteps)
         if reset_num_timesteps:
             self._log_hparams()
             if self.config["bc_warmstart_epochs"] > 0:
@@ -371,20 +405,29 @@ class AdversarialReconstruction:
         if user_cb is not None:
             user_cb.on_training_start(locals(), globals())
 
+        def save_checkpoint() -> None:
+            if checkpoint_dir is not None:
+                os.makedirs(checkpoint_dir, exist_ok=True)
+                state = checkpoint.capture(self, {"target": target, "log_dir": self.logger.get_dir()})
+                self.save(os.path.join(checkpoint_dir, "latest.zip"), training_state=state)
+
         start = self.num_timesteps
-        bar = tqdm(total=int(total_timesteps), disable=not progress_bar, unit="step", desc=self.method_name)
-        stop = False
+        bar = tqdm(total=target - start, disable=not progress_bar, unit="step", desc=self.method_name)
+        stop, iteration = False, 0
         try:
-            while not stop and self.num_timesteps - start < int(total_timesteps):
+            while not stop and self.num_timesteps < target:
                 for _ in range(self.config["n_generator_steps"]):
                     for slot in self.slots:  # pi_hb first, then pi_a (paper §3.1)
                         before = self.num_timesteps
-                        stop = not self._generator_step(slot, log_interval)
+                        stop = not self._generator_step(slot, log_interval, checkpoint_dir)
                         bar.update(self.num_timesteps - before)
                         if stop:
                             break
                     if stop:
                         break
+                iteration += 1
+                if not stop and (iteration % checkpoint_every == 0 or self.num_timesteps >= target):
+                    save_checkpoint()
         finally:
             bar.close()
         for slot in self.slots:
@@ -395,8 +438,13 @@ class AdversarialReconstruction:
         self.logger.dump(self.num_timesteps)
         return self
 
-    def _generator_step(self, slot: AgentSlot, log_interval: int) -> bool:
-        """One rollout and one update of one agent, exactly as one iteration of SB3's ``learn`` loop."""
+    def _generator_step(self, slot: AgentSlot, log_interval: int, checkpoint_dir: str | None = None) -> bool:
+        """One rollout and one update of one agent, exactly as one iteration of SB3's ``learn`` loop.
+
+        The update is guarded: if it leaves a non-finite parameter, the pre-update weights are put back, saved as
+        ``last_good.zip`` (in ``checkpoint_dir``, else the log folder or the working directory) and training stops
+        with a ``FloatingPointError`` naming the agent and the step.
+        """
         model = slot.model
         assert slot.callback is not None
         if not model.collect_rollouts(slot.env, slot.callback, model.rollout_buffer, n_rollout_steps=model.n_steps):
@@ -405,7 +453,19 @@ class AdversarialReconstruction:
         model._update_current_progress_remaining(model.num_timesteps, model._total_timesteps)
         if log_interval and slot.iteration % log_interval == 0:
             model.dump_logs(slot.iteration)
+        good = (copy.deepcopy(model.policy.state_dict()), copy.deepcopy(model.policy.optimizer.state_dict()))
         model.train()
+        if not all(th.isfinite(p).all() for p in model.policy.parameters()):
+            model.policy.load_state_dict(good[0])
+            model.policy.optimizer.load_state_dict(good[1])
+            folder = checkpoint_dir or self.logger.get_dir() or os.getcwd()
+            os.makedirs(folder, exist_ok=True)
+            path = os.path.join(folder, "last_good.zip")
+            self.save(path)
+            raise FloatingPointError(
+                f"{slot.name}: non-finite parameters after its update {slot.iteration} at num_timesteps "
+                f"{self.num_timesteps}; the weights before that update were saved to {path}"
+            )
         return True
 
     def _init_user_callback(self, callback: Any) -> BaseCallback | None:
@@ -477,6 +537,8 @@ class AdversarialReconstruction:
             arr = arr[None]
         if arr.ndim != 2 or arr.shape[1] != dim:
             raise ValueError(f"{name}: expected shape (n, {dim}), found {np.shape(x)}")
+        if not np.isfinite(arr).all():
+            raise ValueError(f"{name}: expected finite values, found NaN/inf")
         return arr
 
     @th.no_grad()
@@ -577,11 +639,14 @@ class AdversarialReconstruction:
         return ReconstructedEnv(self, transition, reward_fn, deterministic_response=deterministic_response)
 
     # ------------------------------------------------------------------ save / load
-    def save(self, path: str | os.PathLike) -> None:
+    def save(self, path: str | os.PathLike, training_state: tuple[dict, dict, dict] | None = None) -> None:
         """Write both agents (``pi_h`` included), their optimisers, ``D``, normalisers, spaces and config to one zip.
 
         Tensors are stored as state dicts (``torch.load(weights_only=True)``), everything else as JSON or ``.npz``;
-        nothing in the file is executable.
+        nothing in the file is executable.  The file is written to ``<path>.tmp`` and renamed, so an interrupted
+        write never leaves a corrupt file at ``path``.
+
+        :param training_state: what :func:`sb3_demer.checkpoint.capture` returns, for a resumable checkpoint
         """
         path = os.fspath(path)
         meta = {
@@ -600,13 +665,19 @@ class AdversarialReconstruction:
         if self.policy_a_model is not None:
             tensors["policy_a"] = self.policy_a_model.policy.state_dict()
             tensors["policy_a_optimizer"] = self.policy_a_model.policy.optimizer.state_dict()
+        arrays = {"spec": self.spec.to_arrays()}
+        if training_state is not None:
+            json_state, arrays["train_state"], tensors["train_state"] = training_state
         tmp = f"{path}.tmp"
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             # Values JSON cannot hold (a schedule function, say) are kept as their repr, for information only.
             zf.writestr("meta.json", json.dumps(meta, indent=2, default=repr))
-            buf = io.BytesIO()
-            np.savez(buf, **self.spec.to_arrays())
-            zf.writestr("spec.npz", buf.getvalue())
+            if training_state is not None:
+                zf.writestr("train_state.json", json.dumps(json_state))
+            for name, group in arrays.items():
+                buf = io.BytesIO()
+                np.savez(buf, **group)
+                zf.writestr(f"{name}.npz", buf.getvalue())
             for name, state in tensors.items():
                 buf = io.BytesIO()
                 th.save(state, buf)
@@ -614,15 +685,8 @@ class AdversarialReconstruction:
         os.replace(tmp, path)
 
     @classmethod
-    def load(cls, path: str | os.PathLike, data: TrajectoryDataset | None = None,
-             transition: Transition | None = None, device: str = "auto",
-             tensorboard_log: str | None = None, verbose: int = 0) -> AdversarialReconstruction:
-        """Rebuild a saved reconstruction; never executes code from the file.
-
-        :param path: file written by :meth:`save`
-        :param data: the training data, needed only to continue training
-        :param transition: the transition, needed to simulate (``make_env``, further training)
-        """
+    def _read(cls, path: str | os.PathLike) -> dict[str, Any]:
+        """Parse a saved file without building anything: ``meta``, ``spec``, ``states`` and ``train_state``."""
         path = os.fspath(path)
         if not os.path.exists(path):
             raise FileNotFoundError(f"path: no such file {path!r}")
@@ -635,12 +699,46 @@ class AdversarialReconstruction:
                 if meta.get("method") != cls.method_name:
                     raise ValueError(f"{path}: holds a {meta.get('method')} model, not {cls.method_name}; "
                                      f"use {meta.get('method')}.load")
-                with np.load(io.BytesIO(zf.read("spec.npz")), allow_pickle=False) as f:
-                    spec = DataSpec.from_arrays({k: f[k] for k in f.files})
+                npz = {}
+                for name in ("spec", "train_state"):
+                    if f"{name}.npz" in zf.namelist():
+                        with np.load(io.BytesIO(zf.read(f"{name}.npz")), allow_pickle=False) as f:
+                            npz[name] = {k: f[k] for k in f.files}
+                # weights_only: tensors and plain containers only, no code objects (see SB3's own loading)
                 states = {n[:-3]: th.load(io.BytesIO(zf.read(n)), map_location="cpu", weights_only=True)
                           for n in zf.namelist() if n.endswith(".pt")}
-        except (zipfile.BadZipFile, KeyError, EOFError, json.JSONDecodeError, RuntimeError) as err:
-            raise ValueError(f"{path}: not a complete sb3_demer file ({err})") from err
+                train_json = json.loads(zf.read("train_state.json")) if "train_state.json" in zf.namelist() else None
+        except (zipfile.BadZipFile, KeyError, EOFError, json.JSONDecodeError, RuntimeError, OSError,
+                pickle.UnpicklingError) as err:
+            raise ValueError(f"{path}: not a complete, safe sb3_demer file ({type(err).__name__}: {err})") from err
+        train_state = None
+        if train_json is not None:
+            train_state = (train_json, npz.get("train_state", {}), states.pop("train_state"))
+        return {"meta": meta, "spec": DataSpec.from_arrays(npz["spec"]), "states": states, "train_state": train_state}
+
+    def _apply_states(self, states: dict[str, Any], meta: dict[str, Any]) -> None:
+        if self.policy_a_model is not None:
+            self.policy_a_model.policy.load_state_dict(states["policy_a"])
+            self.policy_a_model.policy.optimizer.load_state_dict(states["policy_a_optimizer"])
+        self.joint_model.policy.load_state_dict(states["joint"])
+        self.joint_model.policy.optimizer.load_state_dict(states["joint_optimizer"])
+        self.disc_callback.discriminator.load_state_dict(states["disc_discriminator"])
+        self.disc_callback.optimizer.load_state_dict(states["disc_optimizer"])
+        for slot in self.slots:
+            slot.model.num_timesteps = int(meta["num_timesteps"].get(slot.name, 0))
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, data: TrajectoryDataset | None = None,
+             transition: Transition | None = None, device: str = "auto",
+             tensorboard_log: str | None = None, verbose: int = 0) -> AdversarialReconstruction:
+        """Rebuild a saved reconstruction; never executes code from the file.
+
+        :param path: file written by :meth:`save` (or a checkpoint)
+        :param data: the training data, needed only to continue training
+        :param transition: the transition, needed to simulate (``make_env``, further training)
+        """
+        content = cls._read(path)
+        spec, meta = content["spec"], content["meta"]
         obj = cls.__new__(cls)
         obj.config = meta["config"]
         obj.data = data
@@ -648,15 +746,7 @@ class AdversarialReconstruction:
             raise ValueError(f"data: expected dims {(spec.obs_dim, spec.act_a_dim, spec.act_b_dim)} as the saved "
                              f"world, found {data.dims}")
         obj._build(spec, transition, meta["algo"], tensorboard_log, device, verbose)
-        if obj.policy_a_model is not None:
-            obj.policy_a_model.policy.load_state_dict(states["policy_a"])
-            obj.policy_a_model.policy.optimizer.load_state_dict(states["policy_a_optimizer"])
-        obj.joint_model.policy.load_state_dict(states["joint"])
-        obj.joint_model.policy.optimizer.load_state_dict(states["joint_optimizer"])
-        obj.disc_callback.discriminator.load_state_dict(states["disc_discriminator"])
-        obj.disc_callback.optimizer.load_state_dict(states["disc_optimizer"])
-        for slot in obj.slots:
-            slot.model.num_timesteps = int(meta["num_timesteps"].get(slot.name, 0))
+        obj._apply_states(content["states"], meta)
         return obj
 
 

@@ -102,7 +102,7 @@ def test_load_refuses_bad_files(toy_data, tmp_path):
         DEMER.load(path)
     truncated = tmp_path / "cut.zip"
     truncated.write_bytes(path.read_bytes()[: 2000])
-    with pytest.raises(ValueError, match="not a complete sb3_demer file"):
+    with pytest.raises(ValueError, match="not a complete, safe sb3_demer file"):
         MAIL.load(truncated)
     with pytest.raises(FileNotFoundError):
         MAIL.load(tmp_path / "nothing.zip")
