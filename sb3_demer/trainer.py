@@ -41,6 +41,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from sb3_demer import checkpoint
+from sb3_demer.bootstrap import BatchedTimeoutBootstrap
 from sb3_demer.data import DataSpec, TrajectoryDataset
 from sb3_demer.discriminator import CompatibleDiscriminator, DiscriminatorCallback
 from sb3_demer.policies import ConfounderPolicy
@@ -284,6 +285,8 @@ class AdversarialReconstruction:
             env.reward_fn = self.disc_callback.reward
         self._logger: Logger | None = None
         self._custom_logger = False
+        #: bootstrap truncated trajectories with one batched value call (see :mod:`sb3_demer.bootstrap`)
+        self.batched_bootstrap = True
         self.num_timesteps_by_agent = {s.name: 0 for s in self.slots}
 
     def _real_samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -386,6 +389,8 @@ class AdversarialReconstruction:
         for slot in self.slots:
             slot.model.set_logger(PrefixedLogger(self.logger, f"{slot.name}/"))
             callbacks: list[BaseCallback] = [self.disc_callback]
+            if self.batched_bootstrap:
+                callbacks.append(BatchedTimeoutBootstrap())
             if user_cb is not None:
                 callbacks.append(_ForwardCallback(user_cb))
             _, slot.callback = slot.model._setup_learn(per_agent, CallbackList(callbacks), reset_num_timesteps,
