@@ -14,9 +14,9 @@ from typing import Any
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
-from tqdm.auto import tqdm
 
 from sb3_demer.data import TrajectoryDataset
+from sb3_demer.progress import progress_bar as progress_bar_for
 from sb3_demer.trainer import AdversarialReconstruction, actor_parameters
 from wrappers.simulated import Transition
 
@@ -24,7 +24,7 @@ from wrappers.simulated import Transition
 def _response_only(kwargs: dict[str, Any], method: str) -> dict[str, Any]:
     if kwargs.pop("hidden_dim", 0):
         raise ValueError(f"hidden_dim: {method} has no hidden confounder; use DEMER for hidden_dim > 0")
-    if not kwargs.pop("learn_platform", False) is False:
+    if kwargs.pop("learn_platform", False) is not False:
         raise ValueError(f"learn_platform: {method} learns no platform policy")
     net_arch = kwargs.get("net_arch") or [64, 64]
     kwargs.setdefault("joint_net_arch", list(net_arch) * 2)  # as deep as DEMER's pi_b o pi_h, like MAIL
@@ -119,7 +119,7 @@ class SUP(AdversarialReconstruction):
         best_val, best_state, stale, epoch = float("inf"), copy.deepcopy(model.policy.state_dict()), 0, 0
         processed = 0
         t0 = time.perf_counter()
-        bar = tqdm(total=int(total_timesteps), disable=not progress_bar, unit="sample", desc=self.method_name)
+        bar = progress_bar_for(int(total_timesteps), progress_bar, "sample", self.method_name)
         try:
             while processed < int(total_timesteps) and stale < cfg["patience"]:
                 perm = th.randperm(n, generator=gen).to(self.device)

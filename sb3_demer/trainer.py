@@ -38,13 +38,13 @@ from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.utils import configure_logger, get_device
 from stable_baselines3.common.vec_env import VecMonitor
 from torch import nn
-from tqdm.auto import tqdm
 
 from sb3_demer import checkpoint
 from sb3_demer.bootstrap import BatchedTimeoutBootstrap
 from sb3_demer.data import DataSpec, TrajectoryDataset
 from sb3_demer.discriminator import CompatibleDiscriminator, DiscriminatorCallback
 from sb3_demer.policies import ConfounderPolicy
+from sb3_demer.progress import progress_bar as progress_bar_for
 from sb3_demer.run_logger import PrefixedLogger
 from wrappers import JointAgentVecEnv, PolicyAgentVecEnv
 from wrappers.simulated import Transition, check_transition_output
@@ -417,7 +417,7 @@ class AdversarialReconstruction:
                 self.save(os.path.join(checkpoint_dir, "latest.zip"), training_state=state)
 
         start = self.num_timesteps
-        bar = tqdm(total=target - start, disable=not progress_bar, unit="step", desc=self.method_name)
+        bar = progress_bar_for(target - start, progress_bar, "step", self.method_name)
         stop, iteration = False, 0
         try:
             while not stop and self.num_timesteps < target:

@@ -66,7 +66,7 @@ def test_discriminator_waits_for_k_rollouts_of_every_agent():
     real = tuple(np.zeros((10, d), np.float32) for d in (2, 1, 1))
     cb = DiscriminatorCallback(CompatibleDiscriminator(2, 1, 1), real, n_generator_steps=3, n_updates=1)
     env_hb, env_a = _FakeEnv("hb", real), _FakeEnv("a", real)
-    for k in range(3):
+    for _k in range(3):
         cb.locals = {"env": env_hb}
         cb._on_rollout_end()
         assert cb.n_disc_updates == 0

@@ -72,7 +72,8 @@ def test_tiny_experiment_end_to_end(tmp_path):
         else:  # no platform policy is learned: only counterfactual programs are rolled out
             assert set(final["rollout_v_error"]) == {"const_0", "const_0.5", "const_1", "uniform"}
             assert "pi_p_error" not in final
-        assert len(run["curve"]) >= 2 and run["curve"][0]["timesteps"] == 0
+        assert len(run["curve"]) >= 2 and run["curve"][0]["timesteps"] == 0 and run["curve"][0]["seconds"] == 0
+        assert 0 < run["curve"][-1]["seconds"] <= run["train_seconds"]
         agg = m["aggregate"][method]
         assert {"mean", "std", "n"} <= set(agg["pi_d_error"])
     assert "hidden_corr" in m["runs"]["DEMER"]["0"]["final"] and "hidden_corr" not in m["runs"]["MAIL"]["0"]["final"]

@@ -22,6 +22,7 @@ from sb3_demer.demer import DEMER, MAIL
 from sb3_demer.evaluation.metrics import fidelity_report
 from sb3_demer.evaluation.toy import toy_metrics
 from sb3_demer.evaluation.toy_plots import policy_maps, save_learning_curves, save_policy_maps
+from sb3_demer.progress import progress_bar as progress_bar_for
 from sb3_demer.worlds import toy
 
 METHOD_CLASSES = {"DEMER": DEMER, "MAIL": MAIL, "GAIL": GAIL, "SUP": SUP}
@@ -39,7 +40,7 @@ class ToyConfig:
     """reconstruction methods to compare"""
     seeds: tuple[int, ...] = (0,)
     """training seeds"""
-    iterations: int = 100
+    iterations: int = 120
     """DEMER iterations per run (each: K generator steps of both agents, then one discriminator step)"""
     algo: str = "TRPO"
     """SB3 on-policy algorithm of both agents"""
@@ -104,7 +105,7 @@ class MetricsCurveCallback(BaseCallback):
         self.points: list[dict[str, float]] = []
         self.next_at = every_timesteps
         self.seconds = 0.0
-        self._t0 = 0.0
+        self._t0: float | None = None  # None until training starts: the untrained point is at 0 s
 
     def _on_training_start(self) -> None:
         self._t0 = time.perf_counter()
@@ -118,7 +119,8 @@ class MetricsCurveCallback(BaseCallback):
 
     def record(self, model: Any) -> None:
         """Evaluate now; evaluation time is excluded from ``seconds``."""
-        self.seconds += time.perf_counter() - self._t0
+        if self._t0 is not None:
+            self.seconds += time.perf_counter() - self._t0
         m = toy_metrics(model, self.test, self.test_hidden, rollouts=False)
         point = {"timesteps": int(model.num_timesteps), "seconds": round(self.seconds, 3), **m}
         self.points.append(point)
@@ -232,7 +234,6 @@ def _train_one(cfg: ToyConfig, method: str, seed: int, run_dir: str, queue: Any 
 
 def _run_jobs(cfg: ToyConfig, jobs: list[tuple[str, int]], run_dir: str) -> list[dict[str, Any]]:
     """Run the jobs, ``cfg.workers`` at a time in separate processes, with one progress bar over all steps."""
-    from tqdm.auto import tqdm
 
     if cfg.workers <= 1:
         return [_train_one(cfg, m, s, run_dir) for m, s in jobs]
@@ -246,7 +247,7 @@ def _run_jobs(cfg: ToyConfig, jobs: list[tuple[str, int]], run_dir: str) -> list
     total = sum(cfg.sup_epochs * train_steps if m == "SUP" else cfg.iterations * per_iter[m] for m, _ in jobs)
     done = [0] * len(jobs)
     with ctx.Pool(min(cfg.workers, len(jobs))) as pool, \
-            tqdm(total=total, disable=not cfg.progress_bar, unit="step", desc="toy") as bar:
+            progress_bar_for(total, cfg.progress_bar, "step", "toy") as bar:
         pending = [pool.apply_async(_train_one, (cfg, m, s, run_dir, queue, i)) for i, (m, s) in enumerate(jobs)]
         while not all(p.ready() for p in pending):
             time.sleep(0.5)
