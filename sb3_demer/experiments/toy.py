@@ -153,7 +153,7 @@ def _compare(aggregate: dict[str, dict[str, Any]]) -> dict[str, str]:
         if key == "train_seconds" or key not in aggregate["MAIL"] or "error" not in key:
             continue
         m = aggregate["MAIL"][key]
-        out[key] = ("DEMER" if d["mean"] < m["mean"] else "MAIL") + f" ({d['mean']:.4f} vs {m['mean']:.4f})"
+        out[key] = ("DEMER" if d["mean"] < m["mean"] else "MAIL") + f" (DEMER {d['mean']:.4f}, MAIL {m['mean']:.4f})"
     return out
 
 

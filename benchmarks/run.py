@@ -1,0 +1,194 @@
+"""How fast DEMER trains and how its cost grows: ``python -m benchmarks.run [--quick]``.
+
+Prints a table and writes ``benchmarks/results.json``.  Everything runs on the paper's toy world
+(``N = 200``, ``T = 8``, ``K = 3``) unless a section says otherwise:
+
+1. ``iteration``: a full DEMER iteration (both agents + discriminator), TRPO and PPO;
+2. ``naive``: the same algorithm as a typical SB3 user would write it (:mod:`benchmarks.naive`);
+3. ``floor``: the same rollout and update as bare batched PyTorch (:mod:`benchmarks.floor`);
+4. ``scaling``: seconds per iteration against ``N`` and against the dataset size; load time and peak RSS of a
+   10^6-episode parquet log (in a fresh process);
+5. ``time_to_quality``: wall-clock seconds until ``pi_p`` error <= 0.02, ``pi_d`` error <= 0.02 and
+   ``|corr(a_H, a_h)| >= 0.9`` (evaluation time excluded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+import torch as th
+
+from sb3_demer import DEMER
+from sb3_demer.evaluation.toy import toy_metrics
+from sb3_demer.worlds import toy
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _world(n_envs: int = 200, n_episodes: int = 1000, algo: str = "TRPO", seed: int = 0) -> DEMER:
+    data, _ = toy.generate_toy_data(n_episodes, seed=1234)
+    return DEMER(data, toy.toy_transition, algo=algo, n_envs=n_envs, seed=seed)
+
+
+def _time(fn, repeats: int) -> float:
+    """Seconds per call of ``fn`` after one warm-up call."""
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return (time.perf_counter() - t0) / repeats
+
+
+def bench_iteration(algo: str, repeats: int, n_envs: int = 200, n_episodes: int = 1000) -> dict[str, float]:
+    model = _world(n_envs, n_episodes, algo)
+    per = model.steps_per_iteration
+    first = [True]
+
+    def one() -> None:
+        model.learn(per, reset_num_timesteps=first[0])
+        first[0] = False
+
+    sec = _time(one, repeats)
+    return {"seconds_per_iteration": sec, "env_steps_per_second": per / sec, "steps_per_iteration": per}
+
+
+def bench_naive(repeats: int) -> dict[str, float]:
+    from benchmarks.naive import NaiveDEMER
+
+    world = _world()
+    naive = NaiveDEMER(world)
+    sec = _time(naive.iteration, repeats)
+    return {"seconds_per_iteration": sec, "env_steps_per_second": world.steps_per_iteration / sec}
+
+
+def bench_floor(repeats: int) -> dict[str, float]:
+    from benchmarks.floor import FloorDEMER
+
+    world = _world()
+    floor = FloorDEMER(world)
+    sec = _time(floor.iteration, repeats)
+    return {"seconds_per_iteration": sec, "env_steps_per_second": world.steps_per_iteration / sec}
+
+
+LOAD_SCRIPT = """
+import resource, sys, time
+from sb3_demer import TrajectoryDataset
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+t0 = time.perf_counter()
+data = TrajectoryDataset.from_parquet(sys.argv[1], episode="episode", step="step", obs=["tw", "r", "v"],
+                                      act_a=["a_p"], act_b=["a_d"])
+seconds = time.perf_counter() - t0
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print(seconds, peak / 1024, before / 1024, data.n_episodes, data.n_steps)
+"""
+
+
+def bench_parquet(n_episodes: int) -> dict[str, float]:
+    data, _ = toy.generate_toy_data(n_episodes, seed=0)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "logs.parquet")
+        data.to_dataframe(obs=["tw", "r", "v"], act_a=["a_p"], act_b=["a_d"]).to_parquet(path)
+        size = os.path.getsize(path)
+        out = subprocess.run([sys.executable, "-c", LOAD_SCRIPT, path], capture_output=True, text=True, check=True,
+                             cwd=os.path.dirname(HERE))
+    seconds, peak_mb, base_mb, n_ep, n_steps = out.stdout.split()
+    return {"n_episodes": int(n_ep), "n_steps": int(n_steps), "file_mb": size / 2**20, "load_seconds": float(seconds),
+            "peak_rss_mb": float(peak_mb), "rss_before_load_mb": float(base_mb)}
+
+
+def bench_time_to_quality(max_iterations: int, every: int = 5) -> dict[str, Any]:
+    train, _ = toy.generate_toy_data(1000, seed=1234)
+    test, hidden = toy.generate_toy_data(200, seed=1235)
+    model = DEMER(train, toy.toy_transition, seed=0)
+    seconds, it, reached = 0.0, 0, None
+    trace = []
+    while it < max_iterations:
+        t0 = time.perf_counter()
+        model.learn(every * model.steps_per_iteration, reset_num_timesteps=it == 0)
+        seconds += time.perf_counter() - t0
+        it += every
+        m = toy_metrics(model, test, hidden, rollouts=False)
+        trace.append({"iteration": it, "seconds": seconds, **{k: m[k] for k in ("pi_p_error", "pi_d_error",
+                                                                                  "hidden_corr")}})
+        if m["pi_p_error"] <= 0.02 and m["pi_d_error"] <= 0.02 and abs(m["hidden_corr"]) >= 0.9:
+            reached = {"seconds": seconds, "iteration": it}
+            break
+    return {"reached": reached, "trace": trace, "note": "learn() is called every 5 iterations to evaluate; "
+            "its schedules are constant, so this matches one long call"}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--out", default=os.path.join(HERE, "results.json"), help="where to write the JSON")
+    args = p.parse_args(argv)
+    if args.threads:
+        th.set_num_threads(args.threads)
+    q = args.quick
+    res: dict[str, Any] = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
+                                       "cpus": os.cpu_count(), "torch": th.__version__,
+                                       "torch_threads": th.get_num_threads()},
+                           "quick": q}
+    rep = 1 if q else 3
+    res["iteration"] = {algo: bench_iteration(algo, rep) for algo in ("TRPO", "PPO")}
+    res["naive"] = bench_naive(1)
+    res["floor"] = bench_floor(rep)
+    res["ratios"] = {
+        "batched_over_naive": res["naive"]["seconds_per_iteration"] / res["iteration"]["TRPO"]["seconds_per_iteration"],
+        "floor_over_batched": res["floor"]["seconds_per_iteration"] / res["iteration"]["TRPO"]["seconds_per_iteration"],
+    }
+    ns = (50, 200) if q else (50, 200, 800, 3200)
+    res["scaling_n_envs"] = {n: bench_iteration("TRPO", 1, n_envs=n)["seconds_per_iteration"] for n in ns}
+    sizes = (10**3, 10**4) if q else (10**3, 10**4, 10**5, 10**6)
+    res["scaling_dataset"] = {n: bench_iteration("TRPO", 1 if q else 2, n_episodes=n)["seconds_per_iteration"]
+                              for n in sizes}
+    flat = list(res["scaling_dataset"].values())
+    res["ratios"]["dataset_cost_spread"] = max(flat) / min(flat) - 1.0
+    res["parquet"] = bench_parquet(10**4 if q else 10**6)
+    res["time_to_quality"] = bench_time_to_quality(5 if q else 120)
+    with open(args.out, "w") as f:
+        json.dump(res, f, indent=2)
+    print(table(res))
+    return res
+
+
+def table(res: dict[str, Any]) -> str:
+    it, r = res["iteration"], res["ratios"]
+    ttq = res["time_to_quality"]["reached"]
+    pq = res["parquet"]
+    lines = [
+        f"machine: {res['machine']['platform']}, {res['machine']['cpus']} CPUs, torch {res['machine']['torch']} "
+        f"({res['machine']['torch_threads']} threads)",
+        "| measure | value |", "|---|---|",
+        f"| DEMER iteration, TRPO | {it['TRPO']['seconds_per_iteration']:.2f} s, "
+        f"{it['TRPO']['env_steps_per_second']:,.0f} env steps/s |",
+        f"| DEMER iteration, PPO | {it['PPO']['seconds_per_iteration']:.2f} s, "
+        f"{it['PPO']['env_steps_per_second']:,.0f} env steps/s |",
+        f"| naive SB3 (DummyVecEnv + predict in step + learn loop) | {res['naive']['seconds_per_iteration']:.2f} s "
+        f"-> batched is {r['batched_over_naive']:.1f}x faster |",
+        f"| bare batched PyTorch floor | {res['floor']['seconds_per_iteration']:.2f} s -> sb3-demer runs at "
+        f"{r['floor_over_batched']:.2f}x the floor's speed |",
+        "| s/iteration vs N | " + ", ".join(f"N={k}: {v:.2f}" for k, v in res["scaling_n_envs"].items()) + " |",
+        "| s/iteration vs episodes in the log | " + ", ".join(f"{int(k):.0e}: {v:.2f}"
+                                                            for k, v in res["scaling_dataset"].items())
+        + f" (spread {100 * r['dataset_cost_spread']:.0f}%) |",
+        f"| parquet log of {pq['n_episodes']:,} episodes ({pq['file_mb']:.0f} MB) | load {pq['load_seconds']:.1f} s, "
+        f"peak RSS {pq['peak_rss_mb']:.0f} MB |",
+        "| time to quality (pi_p, pi_d <= 0.02, corr >= 0.9) | "
+        + (f"{ttq['seconds']:.0f} s ({ttq['iteration']} iterations)" if ttq else "not reached") + " |",
+    ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
