@@ -24,7 +24,6 @@ import tempfile
 import time
 from typing import Any
 
-import numpy as np
 import torch as th
 
 from sb3_demer import DEMER
