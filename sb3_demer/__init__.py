@@ -10,7 +10,7 @@ from sb3_demer.data import DataSpec, Normalizer, TrajectoryDataset
 from sb3_demer.demer import DEMER, MAIL
 from sb3_demer.discriminator import CompatibleDiscriminator, DiscriminatorCallback
 from sb3_demer.policies import ConfounderPolicy
-from sb3_demer.reconstructed_env import ReconstructedEnv
+from sb3_demer.reconstructed_env import ReconstructedEnv, ReconstructedVecEnv
 from sb3_demer.serialization import load_any
 
 __version__ = "0.1.0"
@@ -31,6 +31,7 @@ __all__ = [
     "DiscriminatorCallback",
     "Normalizer",
     "ReconstructedEnv",
+    "ReconstructedVecEnv",
     "TrajectoryDataset",
     "load_any",
 ]

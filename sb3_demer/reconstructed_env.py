@@ -11,7 +11,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
-from wrappers.simulated import Transition, box, check_transition_output
+from wrappers.simulated import SimulatedVecEnv, Transition, box, check_transition_output
 
 PlatformReward = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
@@ -84,3 +84,55 @@ def make_reconstructed_env(path: str | os.PathLike, transition: Transition, rewa
 
     model = load_any(path, transition=transition)
     return model.make_env(reward_fn=reward_fn, deterministic_response=deterministic_response)
+
+
+class ReconstructedVecEnv(SimulatedVecEnv):
+    """The rebuilt world for ``n_envs`` platform trajectories at once, as an SB3 ``VecEnv`` (raw units).
+
+    The batched twin of :class:`ReconstructedEnv`: one call of the learned response model, of ``reward_fn`` and
+    of the transition per step for all trajectories, the same start states, lengths and truncation
+    (``terminal_observation``, ``TimeLimit.truncated``) as the training simulators.
+
+    .. code-block:: python
+
+        venv = model.make_vec_env(n_envs=256, reward_fn=my_platform_reward, seed=0)
+        PPO("MlpPolicy", venv).learn(1_000_000)
+
+    :param model: a trained reconstruction
+    :param transition: ``transition(obs, act_a, act_b) -> next_obs``, batched
+    :param reward_fn: ``reward_fn(obs, act_a, act_b) -> (n,)``, batched
+    :param n_envs: number of trajectories
+    :param deterministic_response: use the mean response instead of a sample
+    :param seed: seed of start states and response sampling
+    """
+
+    role = "platform"
+
+    def __init__(self, model: Any, transition: Transition, reward_fn: PlatformReward, n_envs: int,
+                 deterministic_response: bool = False, seed: int | None = None) -> None:
+        if not callable(reward_fn):
+            raise TypeError(f"reward_fn: expected a callable (obs, act_a, act_b) -> reward, found {reward_fn!r}")
+        s = model.spec
+        super().__init__(s, transition, n_envs, spaces.Box(-np.inf, np.inf, shape=(s.obs_dim,), dtype=np.float32),
+                         box(s.act_a_low, s.act_a_high), seed=seed)
+        self.model, self.platform_reward = model, reward_fn
+        self.deterministic_response = deterministic_response
+        self.record_samples = False
+
+    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return obs_raw.astype(np.float32)
+
+    def _joint_actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        act_b = self.model.predict_action_b(self._obs_raw, actions, deterministic=self.deterministic_response,
+                                            generator=self._torch_rng)
+        s = self.data_spec
+        return s.act_a_norm.normalize(actions), s.act_b_norm.normalize(act_b)
+
+    def _reward(self, obs_n: np.ndarray, act_a_n: np.ndarray, act_b_n: np.ndarray) -> np.ndarray:
+        s = self.data_spec
+        reward = np.asarray(self.platform_reward(self._obs_raw.copy(), s.act_a_norm.denormalize(act_a_n),
+                                                 s.act_b_norm.denormalize(act_b_n)), dtype=np.float64).reshape(-1)
+        if reward.shape != (self.num_envs,) or not np.isfinite(reward).all():
+            raise ValueError(f"reward_fn: expected {self.num_envs} finite rewards, found shape {reward.shape} "
+                             f"with {int((~np.isfinite(reward)).sum())} non-finite")
+        return reward

@@ -643,6 +643,20 @@ class AdversarialReconstruction:
             raise ValueError("transition: this world was loaded without a transition; pass transition=")
         return ReconstructedEnv(self, transition, reward_fn, deterministic_response=deterministic_response)
 
+    def make_vec_env(self, n_envs: int, reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+                     transition: Transition | None = None, deterministic_response: bool = False,
+                     seed: int | None = None) -> Any:
+        """The reconstructed world for ``n_envs`` trajectories at once, as a batched SB3 ``VecEnv``.
+
+        Same semantics as :meth:`make_env`, one call of the response model per step for all trajectories.
+        """
+        from sb3_demer.reconstructed_env import ReconstructedVecEnv
+
+        transition = transition or self.transition
+        if transition is None:
+            raise ValueError("transition: this world was loaded without a transition; pass transition=")
+        return ReconstructedVecEnv(self, transition, reward_fn, n_envs, deterministic_response, seed)
+
     # ------------------------------------------------------------------ save / load
     def save(self, path: str | os.PathLike, training_state: tuple[dict, dict, dict] | None = None) -> None:
         """Write both agents (``pi_h`` included), their optimisers, ``D``, normalisers, spaces and config to one zip.

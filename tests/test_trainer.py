@@ -219,3 +219,27 @@ def test_transition_never_modifies_logged_data(toy_data):
     model.learn(model.steps_per_iteration)
     np.testing.assert_array_equal(train.obs, before)
     assert isinstance(train, TrajectoryDataset)
+
+
+def test_batched_rebuilt_world_matches_its_single_env_semantics(toy_data):
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
+    reward = lambda o, a, b: b[:, 0] - 0.5 * a[:, 0]  # noqa: E731
+    venv = model.make_vec_env(32, reward_fn=reward, deterministic_response=True, seed=0)
+    obs = venv.reset()
+    assert obs.shape == (32, 3) and np.allclose(obs[:, 0], 1.0)  # raw (tw, r, v) start states
+    actions = np.full((32, 1), 0.3, np.float32)
+    for _ in range(toy.HORIZON):
+        expected_b = model.predict_action_b(venv._obs_raw, actions, deterministic=True)
+        expected_r = reward(venv._obs_raw, actions, expected_b)
+        obs, rewards, dones, infos = venv.step(actions)
+        np.testing.assert_allclose(rewards, expected_r, rtol=1e-5, atol=1e-6)
+    assert dones.all() and all(i["TimeLimit.truncated"] for i in infos)
+    agent = PPO("MlpPolicy", VecMonitor(venv), n_steps=8, batch_size=64, n_epochs=1, seed=0)
+    agent.learn(512)
+    assert agent.num_timesteps >= 512
+    bad = model.make_vec_env(4, reward_fn=lambda o, a, b: np.full(3, 1.0))
+    bad.reset()
+    with pytest.raises(ValueError, match="reward_fn: expected 4 finite rewards, found shape \\(3,\\)"):
+        bad.step(np.zeros((4, 1), np.float32))
