@@ -47,7 +47,7 @@ from sb3_demer.policies import ConfounderPolicy
 from sb3_demer.progress import progress_bar as progress_bar_for
 from sb3_demer.run_logger import PrefixedLogger
 from wrappers import JointAgentVecEnv, PolicyAgentVecEnv
-from wrappers.simulated import Transition, check_transition_output
+from wrappers.simulated import PolicySampler, Transition, check_transition_output
 
 FORMAT_VERSION = 1
 
@@ -546,15 +546,10 @@ class AdversarialReconstruction:
             raise ValueError(f"{name}: expected finite values, found NaN/inf")
         return arr
 
-    @th.no_grad()
     def _sample(self, model: BaseAlgorithm, obs_n: np.ndarray, deterministic: bool,
                 generator: th.Generator | None) -> np.ndarray:
-        dist = model.policy.get_distribution(th.as_tensor(obs_n, device=self.device)).distribution
-        action = dist.mean.cpu()
-        if not deterministic:
-            action = action + dist.stddev.cpu() * th.randn(action.shape, generator=generator)
-        space = model.action_space
-        return np.clip(action.numpy(), space.low, space.high)
+        """Normalised actions of an agent for normalised observations, clipped to its action space."""
+        return PolicySampler(model.policy, model.action_space)(obs_n, generator, deterministic)
 
     def predict_action_a(self, obs: np.ndarray, deterministic: bool = True,
                          generator: th.Generator | None = None) -> np.ndarray:
@@ -638,10 +633,8 @@ class AdversarialReconstruction:
         """
         from sb3_demer.reconstructed_env import ReconstructedEnv
 
-        transition = transition or self.transition
-        if transition is None:
-            raise ValueError("transition: this world was loaded without a transition; pass transition=")
-        return ReconstructedEnv(self, transition, reward_fn, deterministic_response=deterministic_response)
+        return ReconstructedEnv(self, self._require_transition(transition), reward_fn,
+                                deterministic_response=deterministic_response)
 
     def make_vec_env(self, n_envs: int, reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
                      transition: Transition | None = None, deterministic_response: bool = False,
@@ -652,10 +645,14 @@ class AdversarialReconstruction:
         """
         from sb3_demer.reconstructed_env import ReconstructedVecEnv
 
+        return ReconstructedVecEnv(self, self._require_transition(transition), reward_fn, n_envs,
+                                   deterministic_response, seed)
+
+    def _require_transition(self, transition: Transition | None) -> Transition:
         transition = transition or self.transition
         if transition is None:
             raise ValueError("transition: this world was loaded without a transition; pass transition=")
-        return ReconstructedVecEnv(self, transition, reward_fn, n_envs, deterministic_response, seed)
+        return transition
 
     # ------------------------------------------------------------------ save / load
     def save(self, path: str | os.PathLike, training_state: tuple[dict, dict, dict] | None = None) -> None:

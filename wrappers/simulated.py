@@ -62,7 +62,8 @@ def check_transition_output(next_obs: Any, n: int, obs_dim: int) -> np.ndarray:
 class PolicySampler:
     """Batched actions of an SB3 actor-critic policy, drawn with the caller's own torch generator.
 
-    Sampling with an explicit generator keeps a seeded env reproducible whatever else uses torch's global RNG.
+    Sampling with an explicit generator keeps a seeded env reproducible whatever else uses torch's global RNG
+    (``generator=None`` uses the global one).
 
     :param policy: an SB3 policy with a diagonal Gaussian action distribution
     :param action_space: actions are clipped to it, as SB3 does before ``env.step``
@@ -74,7 +75,7 @@ class PolicySampler:
         self.high = th.as_tensor(action_space.high)
 
     @th.no_grad()
-    def __call__(self, obs: np.ndarray, generator: th.Generator, deterministic: bool = False) -> np.ndarray:
+    def __call__(self, obs: np.ndarray, generator: th.Generator | None, deterministic: bool = False) -> np.ndarray:
         """:param obs: normalised observations ``(n, obs_dim)`` -> actions ``(n, act_dim)``"""
         dist = self.policy.get_distribution(th.as_tensor(obs, device=self.policy.device)).distribution
         action = dist.mean.cpu()
