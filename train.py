@@ -22,7 +22,8 @@ TASKS = ("toy",)
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("task", nargs="?", default="toy", choices=TASKS, help="which world to reconstruct (default: toy)")
-    p.add_argument("--preset", default="default", help="named settings: default, paper, tiny (default: default)")
+    p.add_argument("--preset", default="default", choices=("default", "paper", "tiny"),
+                   help="named settings: default (1 seed x 120 iterations), paper (3 seeds x 200), tiny (a smoke run)")
     p.add_argument("--method", default=["all"], nargs="+", choices=("all", "demer", "mail", "gail", "sup"),
                    help="reconstruction method(s); all = DEMER, MAIL, GAIL and SUP (default: all)")
     p.add_argument("--algo", default=None, choices=("trpo", "ppo", "a2c"), help="SB3 algorithm of both agents (TRPO)")
@@ -44,6 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from sb3_demer.experiments import toy as toy_exp
+    from sb3_demer.worlds import toy as toy_world
 
     methods = ("DEMER", "MAIL", "GAIL", "SUP") if "all" in args.method else tuple(m.upper() for m in args.method)
     overrides = {k: getattr(args, k) for k in ("iterations", "seeds", "n_generator_steps", "n_envs", "eval_every",
@@ -56,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         overrides["seeds"] = tuple(args.seeds)
     cfg = toy_exp.make_config(args.preset, **overrides)
     if args.timesteps is not None:
-        per_iter = cfg.n_generator_steps * 2 * cfg.n_envs * 8
+        per_iter = cfg.n_generator_steps * 2 * cfg.n_envs * toy_world.HORIZON
         cfg.iterations = max(1, -(-args.timesteps // per_iter))
     t0 = time.perf_counter()
     run_dir = toy_exp.run_toy(cfg)

@@ -103,5 +103,7 @@ def test_train_cli_smoke(tmp_path, capsys):
     assert os.path.exists(tmp_path / "cli" / "models" / "sup_seed0.zip")
     with pytest.raises(SystemExit):
         train.main(["--help"])
-    with pytest.raises(ValueError, match="preset: expected one of"):
+    with pytest.raises(SystemExit):
         train.main(["--preset", "huge"])
+    with pytest.raises(ValueError, match="preset: expected one of"):
+        toy_exp.make_config("huge")
