@@ -77,6 +77,7 @@ def test_tiny_experiment_end_to_end(tmp_path):
         agg = m["aggregate"][method]
         assert {"mean", "std", "n"} <= set(agg["pi_d_error"])
     assert "hidden_corr" in m["runs"]["DEMER"]["0"]["final"] and "hidden_corr" not in m["runs"]["MAIL"]["0"]["final"]
+    assert -1.0 <= m["runs"]["DEMER"]["0"]["final"]["hidden_spearman"] <= 1.0
     assert set(m["targets"]) == {"pi_p_error", "pi_d_error", "hidden_corr"}
     assert set(m["fidelity"]) == {"DEMER", "MAIL", "GAIL", "SUP"}
     assert "| GAIL |" in (tmp_path / "run" / "report.md").read_text()

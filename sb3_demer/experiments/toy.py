@@ -304,7 +304,7 @@ def run_toy(cfg: ToyConfig) -> str:
 
 def summary_table(metrics: dict[str, Any]) -> str:
     """Markdown table of the aggregated metrics (mean +- std over seeds)."""
-    keys = ["pi_p_error", "pi_d_error", "hidden_corr", "hidden_affine_mae", *(
+    keys = ["pi_p_error", "pi_d_error", "hidden_corr", "hidden_spearman", "hidden_affine_mae", *(
         f"rollout_v_error.{p}" for p in ("learned", "const_0", "const_0.5", "const_1", "uniform"))]
     methods = list(metrics["aggregate"])
     keys = [k for k in keys if any(k in metrics["aggregate"][m] for m in methods)]
