@@ -71,8 +71,8 @@ def save_policy_maps(maps: dict[str, dict[str, list[np.ndarray]]], out_dir: str,
     for fn, rows in maps.items():
         truth = np.stack(rows["truth"])
         vmin, vmax = float(truth.min()), float(truth.max())
-        fig, axes = plt.subplots(len(rows), len(r_values), figsize=(3.2 * len(r_values), 2.6 * len(rows)),
-                                 squeeze=False)
+        fig, axes = plt.subplots(len(rows), len(r_values), figsize=(3.4 * len(r_values), 2.7 * len(rows)),
+                                 squeeze=False, layout="constrained")
         for i, (row, images) in enumerate(rows.items()):
             for j, img in enumerate(images):
                 ax = axes[i, j]
@@ -81,7 +81,7 @@ def save_policy_maps(maps: dict[str, dict[str, list[np.ndarray]]], out_dir: str,
                 ax.set_title(f"{row}  r={r_values[j]}", fontsize=9)
                 ax.set_xlabel("v")
                 ax.set_ylabel(ylabels[fn])
-        fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.8)
+        fig.colorbar(im, ax=axes, shrink=0.8)
         suffix = f" (tw={TW_FIXED})" if fn != "pi_p" else ""
         fig.suptitle(f"{fn}{suffix}: ground truth and reconstructions")
         path = os.path.join(out_dir, f"{fn}.png")
