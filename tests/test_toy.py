@@ -78,7 +78,9 @@ def test_tiny_experiment_end_to_end(tmp_path):
         assert {"mean", "std", "n"} <= set(agg["pi_d_error"])
     assert "hidden_corr" in m["runs"]["DEMER"]["0"]["final"] and "hidden_corr" not in m["runs"]["MAIL"]["0"]["final"]
     assert -1.0 <= m["runs"]["DEMER"]["0"]["final"]["hidden_spearman"] <= 1.0
-    assert set(m["targets"]) == {"pi_p_error", "pi_d_error", "hidden_corr"}
+    assert set(m["targets"]) == {"pi_p_error", "pi_d_error", "hidden_abs_corr"}
+    demer_final = m["runs"]["DEMER"]["0"]["final"]
+    assert demer_final["hidden_abs_corr"] == pytest.approx(abs(demer_final["hidden_corr"]))
     assert set(m["fidelity"]) == {"DEMER", "MAIL", "GAIL", "SUP"}
     assert "| GAIL |" in (tmp_path / "run" / "report.md").read_text()
     for name in ("pi_p.png", "pi_h.png", "pi_d.png", "policy_maps.png", "learning_curves.png",

@@ -64,7 +64,8 @@ def toy_metrics(model: Any, test: TrajectoryDataset, test_hidden: np.ndarray, se
     * ``pi_d_error``: mean ``|pi_hb(o, a_p) - a_d|`` (hidden action at its mean) given the true ``(o, a_p)``;
     * ``hidden_corr`` / ``hidden_r`` / ``hidden_affine_mae`` (models with ``predict_hidden``): Pearson correlation of
       the learned ``a_H`` with the true ``a_h`` (1-dim ``a_H``), the multiple correlation and the mean absolute error
-      after the best affine map, and ``hidden_spearman``, the rank correlation (recovery up to a monotone map);
+      after the best affine map, ``hidden_abs_corr`` its absolute value (the sign of ``a_H`` is arbitrary), and
+      ``hidden_spearman``, the rank correlation (recovery up to a monotone map);
     * ``rollout_v_error``: per platform policy, mean ``|v_t - v_hat_t|`` over ``t = 1..T`` between the true world and
       the reconstruction started from the same held-out states (``"learned"`` only where ``pi_a`` is learned).
 
@@ -83,6 +84,8 @@ def toy_metrics(model: Any, test: TrajectoryDataset, test_hidden: np.ndarray, se
         out["hidden_r"] = r
         out["hidden_affine_mae"] = mae
         out["hidden_corr"] = float(np.corrcoef(hidden[:, 0], a_h)[0, 1]) if hidden.shape[1] == 1 else r
+        # a_H is identified only up to an invertible map, whose sign is arbitrary: average |corr| over seeds
+        out["hidden_abs_corr"] = abs(out["hidden_corr"])
         if hidden.shape[1] == 1:  # recovery up to any monotone map, not only an affine one
             out["hidden_spearman"] = spearman(hidden[:, 0], a_h)
     if rollouts:

@@ -26,8 +26,8 @@ from sb3_demer.progress import progress_bar as progress_bar_for
 from sb3_demer.worlds import toy
 
 METHOD_CLASSES = {"DEMER": DEMER, "MAIL": MAIL, "GAIL": GAIL, "SUP": SUP}
-#: Targets of the default run, averaged over seeds (``hidden_corr`` in absolute value).
-TARGETS = {"pi_p_error": ("<=", 0.01), "pi_d_error": ("<=", 0.01), "hidden_corr": (">=", 0.95)}
+#: Targets of the default run, averaged over seeds.
+TARGETS = {"pi_p_error": ("<=", 0.01), "pi_d_error": ("<=", 0.01), "hidden_abs_corr": (">=", 0.95)}
 
 
 @dataclass
@@ -162,7 +162,7 @@ def _targets(aggregate: dict[str, dict[str, Any]]) -> dict[str, Any]:
     out = {}
     for key, (op, bound) in TARGETS.items():
         if key in demer:
-            value = abs(demer[key]["mean"]) if key == "hidden_corr" else demer[key]["mean"]
+            value = demer[key]["mean"]
             out[key] = {"target": f"{op} {bound}", "value": value,
                         "met": bool(value <= bound if op == "<=" else value >= bound)}
     return out
@@ -304,7 +304,7 @@ def run_toy(cfg: ToyConfig) -> str:
 
 def summary_table(metrics: dict[str, Any]) -> str:
     """Markdown table of the aggregated metrics (mean +- std over seeds)."""
-    keys = ["pi_p_error", "pi_d_error", "hidden_corr", "hidden_spearman", "hidden_affine_mae", *(
+    keys = ["pi_p_error", "pi_d_error", "hidden_abs_corr", "hidden_spearman", "hidden_affine_mae", *(
         f"rollout_v_error.{p}" for p in ("learned", "const_0", "const_0.5", "const_1", "uniform"))]
     methods = list(metrics["aggregate"])
     keys = [k for k in keys if any(k in metrics["aggregate"][m] for m in methods)]
