@@ -195,12 +195,15 @@ class _ProgressReporter(BaseCallback):
             self.queue.put((self.job, self.last))
 
 
-def _budget(cfg: ToyConfig, method: str, model: Any, n_steps: int) -> tuple[int, int]:
-    """``(total_timesteps, evaluation interval)`` of one run."""
+def _budget(cfg: ToyConfig, method: str) -> tuple[int, int]:
+    """``(total_timesteps, evaluation interval)`` of one run: SUP counts logged samples, the others simulated steps."""
     if method == "SUP":
+        n_steps = cfg.n_train_episodes * toy.HORIZON
         n_evals = max(1, cfg.iterations // cfg.eval_every)
         return cfg.sup_epochs * n_steps, max(1, cfg.sup_epochs // n_evals) * n_steps
-    return cfg.iterations * model.steps_per_iteration, cfg.eval_every * model.steps_per_iteration
+    # steps_per_iteration of the trainer: K generator steps x learning agents x N x T (GAIL has one agent)
+    per_iter = cfg.n_generator_steps * (1 if method == "GAIL" else 2) * cfg.n_envs * toy.HORIZON
+    return cfg.iterations * per_iter, cfg.eval_every * per_iter
 
 
 def _train_one(cfg: ToyConfig, method: str, seed: int, run_dir: str, queue: Any = None,
@@ -215,7 +218,9 @@ def _train_one(cfg: ToyConfig, method: str, seed: int, run_dir: str, queue: Any 
         train, toy.toy_transition, algo=cfg.algo, n_envs=cfg.n_envs, n_generator_steps=cfg.n_generator_steps,
         seed=seed, tensorboard_log=os.path.join(run_dir, "tb"), **cfg.model_kwargs,
     )
-    budget, every = _budget(cfg, method, model, train.n_steps)
+    budget, every = _budget(cfg, method)
+    if method != "SUP":
+        assert budget == cfg.iterations * model.steps_per_iteration, "budget out of step with the trainer"
     curve_cb = MetricsCurveCallback(every, test, test_hidden)
     curve_cb.init_callback(model)  # type: ignore[arg-type]
     curve_cb.record(model)  # the untrained state
@@ -242,9 +247,7 @@ def _run_jobs(cfg: ToyConfig, jobs: list[tuple[str, int]], run_dir: str) -> list
     ctx = mp.get_context("spawn")
     manager = ctx.Manager()
     queue = manager.Queue()
-    train_steps = cfg.n_train_episodes * toy.HORIZON
-    per_iter = {m: cfg.n_generator_steps * (1 if m == "GAIL" else 2) * cfg.n_envs * toy.HORIZON for m in cfg.methods}
-    total = sum(cfg.sup_epochs * train_steps if m == "SUP" else cfg.iterations * per_iter[m] for m, _ in jobs)
+    total = sum(_budget(cfg, m)[0] for m, _ in jobs)
     done = [0] * len(jobs)
     with ctx.Pool(min(cfg.workers, len(jobs))) as pool, \
             progress_bar_for(total, cfg.progress_bar, "step", "toy") as bar:
