@@ -22,7 +22,7 @@ from sb3_demer.demer import DEMER, MAIL
 from sb3_demer.evaluation.metrics import fidelity_report
 from sb3_demer.evaluation.toy import toy_metrics
 from sb3_demer.evaluation.toy_plots import policy_maps, save_learning_curves, save_policy_maps
-from sb3_demer.progress import progress_bar as progress_bar_for
+from sb3_demer.experiments.jobs import ProgressReporter, run_jobs
 from sb3_demer.worlds import toy
 
 METHOD_CLASSES = {"DEMER": DEMER, "MAIL": MAIL, "GAIL": GAIL, "SUP": SUP}
@@ -174,27 +174,6 @@ def _toy_data(cfg: ToyConfig) -> tuple[Any, Any, np.ndarray]:
     return train, test, test_hidden
 
 
-class _ProgressReporter(BaseCallback):
-    """Sends a job's simulated-step count to the parent process (one message per rollout or SUP epoch)."""
-
-    def __init__(self, queue: Any, job: int) -> None:
-        super().__init__()
-        self.queue, self.job, self.last = queue, job, -1
-
-    def _on_step(self) -> bool:
-        if self.model.__class__ is SUP:
-            self._send()
-        return True
-
-    def _on_rollout_end(self) -> None:
-        self._send()
-
-    def _send(self) -> None:
-        if self.model.num_timesteps != self.last:
-            self.last = self.model.num_timesteps
-            self.queue.put((self.job, self.last))
-
-
 def _budget(cfg: ToyConfig, method: str) -> tuple[int, int]:
     """``(total_timesteps, evaluation interval)`` of one run: SUP counts logged samples, the others simulated steps."""
     if method == "SUP":
@@ -224,7 +203,7 @@ def _train_one(cfg: ToyConfig, method: str, seed: int, run_dir: str, queue: Any 
     curve_cb = MetricsCurveCallback(every, test, test_hidden)
     curve_cb.init_callback(model)  # type: ignore[arg-type]
     curve_cb.record(model)  # the untrained state
-    callbacks = [curve_cb] + ([_ProgressReporter(queue, job)] if queue is not None else [])
+    callbacks = [curve_cb] + ([ProgressReporter(queue, job)] if queue is not None else [])
     t0 = time.perf_counter()
     model.learn(budget, callback=callbacks, tb_log_name=f"{method}_seed{seed}",
                 progress_bar=cfg.progress_bar and queue is None)
@@ -237,32 +216,6 @@ def _train_one(cfg: ToyConfig, method: str, seed: int, run_dir: str, queue: Any 
             "train_seconds": train_seconds, "num_timesteps": model.num_timesteps, "budget": budget}
 
 
-def _run_jobs(cfg: ToyConfig, jobs: list[tuple[str, int]], run_dir: str) -> list[dict[str, Any]]:
-    """Run the jobs, ``cfg.workers`` at a time in separate processes, with one progress bar over all steps."""
-
-    if cfg.workers <= 1:
-        return [_train_one(cfg, m, s, run_dir) for m, s in jobs]
-    import multiprocessing as mp
-
-    ctx = mp.get_context("spawn")
-    manager = ctx.Manager()
-    queue = manager.Queue()
-    total = sum(_budget(cfg, m)[0] for m, _ in jobs)
-    done = [0] * len(jobs)
-    with ctx.Pool(min(cfg.workers, len(jobs))) as pool, \
-            progress_bar_for(total, cfg.progress_bar, "step", "toy") as bar:
-        pending = [pool.apply_async(_train_one, (cfg, m, s, run_dir, queue, i)) for i, (m, s) in enumerate(jobs)]
-        while not all(p.ready() for p in pending):
-            time.sleep(0.5)
-            while not queue.empty():
-                job, steps = queue.get()
-                bar.update(steps - done[job])
-                done[job] = steps
-        results = [p.get() for p in pending]
-    manager.shutdown()
-    return results
-
-
 def run_toy(cfg: ToyConfig) -> str:
     """Run the experiment; returns the run folder."""
     run_name = cfg.run_name or f"toy__{cfg.preset}__{time.strftime('%Y%m%d-%H%M%S')}"
@@ -271,7 +224,8 @@ def run_toy(cfg: ToyConfig) -> str:
     train, test, test_hidden = _toy_data(cfg)
     t_start = time.perf_counter()
     jobs = [(m, s) for m in cfg.methods for s in cfg.seeds]
-    outputs = _run_jobs(cfg, jobs, run_dir)
+    outputs = run_jobs(_train_one, [(cfg, m, s, run_dir) for m, s in jobs], [_budget(cfg, m)[0] for m, _ in jobs],
+                       cfg.workers, cfg.progress_bar, "toy")
 
     results: dict[str, dict[str, Any]] = {m: {} for m in cfg.methods}
     curves: dict[str, list[list[dict[str, float]]]] = {m: [] for m in cfg.methods}
