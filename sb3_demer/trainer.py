@@ -685,6 +685,7 @@ class AdversarialReconstruction:
         if training_state is not None:
             json_state, arrays["train_state"], tensors["train_state"] = training_state
         tmp = f"{path}.tmp"
+        os.makedirs(os.path.dirname(os.fspath(path)) or ".", exist_ok=True)  # as SB3's save does
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             # Values JSON cannot hold (a schedule function, say) are kept as their repr, for information only.
             zf.writestr("meta.json", json.dumps(meta, indent=2, default=repr))

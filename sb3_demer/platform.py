@@ -1,0 +1,128 @@
+"""Train a new platform policy in a rebuilt (or the true) world with any SB3 algorithm, and deploy it.
+
+The user's goal 2: once a world is reconstructed, ``train_platform_policy`` trains the platform on it and returns a
+:class:`PlatformPolicy`, a batched ``obs -> act_a`` callable in raw units that can be evaluated in another world
+(:func:`~sb3_demer.evaluation.metrics.policy_return`), A/B-tested, saved and loaded.
+
+.. code-block:: python
+
+    venv = demer.make_vec_env(n_envs=256, reward_fn=platform_reward, seed=0)
+    policy = train_platform_policy(venv, algo="PPO", total_timesteps=200_000, seed=0)
+    actions = policy(obs)                      # (n, act_a_dim), raw units
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize
+
+from wrappers.rescale import VecRescaleAction
+
+#: PPO settings for short-horizon platform problems, over SB3's defaults (``algo_kwargs`` overrides them).
+PLATFORM_DEFAULTS: dict[str, dict[str, Any]] = {
+    "PPO": {"n_steps": 32, "batch_size": 1024, "n_epochs": 10, "learning_rate": 3e-4, "gamma": 0.95},
+    "TRPO": {"n_steps": 32, "gamma": 0.95},
+    "A2C": {"n_steps": 16, "gamma": 0.95},
+}
+
+
+class PlatformPolicy:
+    """A trained platform policy: raw observations ``(n, obs_dim)`` -> raw platform actions ``(n, act_a_dim)``.
+
+    It applies the observation normalisation the agent was trained with, acts deterministically (the mean action)
+    and maps the agent's ``[-1, 1]`` actions onto the world's action box.
+
+    :param model: the SB3 agent
+    :param obs_mean: observation mean of the training ``VecNormalize``
+    :param obs_var: its variance
+    :param low: lower bounds of the action box (raw units)
+    :param high: upper bounds
+    :param clip_obs: ``VecNormalize.clip_obs``
+    :param epsilon: ``VecNormalize.epsilon``
+    """
+
+    def __init__(self, model: BaseAlgorithm, obs_mean: np.ndarray, obs_var: np.ndarray, low: np.ndarray,
+                 high: np.ndarray, clip_obs: float = 10.0, epsilon: float = 1e-8) -> None:
+        self.model = model
+        self.obs_mean, self.obs_var = np.asarray(obs_mean, np.float64), np.asarray(obs_var, np.float64)
+        self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+        self.clip_obs, self.epsilon = float(clip_obs), float(epsilon)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, np.float64)
+        if obs.ndim != 2 or obs.shape[1] != self.obs_mean.shape[0]:
+            raise ValueError(f"obs: expected shape (n, {self.obs_mean.shape[0]}), found {obs.shape}")
+        x = np.clip((obs - self.obs_mean) / np.sqrt(self.obs_var + self.epsilon), -self.clip_obs, self.clip_obs)
+        action, _ = self.model.predict(x.astype(np.float32), deterministic=True)
+        a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+        return (self.low + 0.5 * (a + 1.0) * (self.high - self.low)).astype(np.float32)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """One zip: the SB3 agent's own zip and the normalisation/bounds as JSON."""
+        path = os.fspath(path)
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        agent = path + ".agent.zip"
+        self.model.save(agent)
+        meta = {"algo": type(self.model).__name__, "obs_mean": self.obs_mean.tolist(), "obs_var": self.obs_var.tolist(),
+                "low": self.low.tolist(), "high": self.high.tolist(), "clip_obs": self.clip_obs, "epsilon": self.epsilon}
+        with zipfile.ZipFile(path, "w") as zf:
+            zf.writestr("platform_policy.json", json.dumps(meta))
+            zf.write(agent, "agent.zip")
+        os.remove(agent)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: str = "auto") -> PlatformPolicy:
+        """Read a policy written by :meth:`save`."""
+        import io
+
+        from sb3_demer.trainer import resolve_algo
+
+        path = os.fspath(path)
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"path: no such file {path!r}")
+        with zipfile.ZipFile(path) as zf:
+            if "platform_policy.json" not in zf.namelist():
+                raise ValueError(f"path: {path!r} is not a platform policy (no platform_policy.json)")
+            meta = json.loads(zf.read("platform_policy.json"))
+            agent = io.BytesIO(zf.read("agent.zip"))
+        model = resolve_algo(meta["algo"])[1].load(agent, device=device)
+        return cls(model, meta["obs_mean"], meta["obs_var"], meta["low"], meta["high"], meta["clip_obs"],
+                   meta["epsilon"])
+
+
+def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timesteps: int = 200_000,
+                          seed: int | None = None, tensorboard_log: str | None = None, tb_log_name: str = "platform",
+                          callback: Any = None, progress_bar: bool = False, policy_kwargs: dict[str, Any] | None = None,
+                          algo_kwargs: dict[str, Any] | None = None, verbose: int = 0) -> PlatformPolicy:
+    """Train a platform policy with an SB3 algorithm in a world with a bounded ``Box`` action space.
+
+    The agent acts in ``[-1, 1]`` (:class:`~wrappers.rescale.VecRescaleAction`), sees normalised observations and
+    rewards (``VecNormalize``); episode returns are logged in raw units (``VecMonitor``: ``rollout/ep_rew_mean``).
+
+    :param venv: the world, e.g. ``model.make_vec_env(...)`` or a ``ReconstructedVecEnv`` on a true response
+    :param algo: ``"PPO"``, ``"TRPO"``, ``"A2C"`` or an SB3 algorithm class
+    :param total_timesteps: environment steps
+    :param algo_kwargs: over :data:`PLATFORM_DEFAULTS`
+    :return: the deployable :class:`PlatformPolicy`
+    """
+    from sb3_demer.trainer import resolve_algo
+
+    if total_timesteps < 1:
+        raise ValueError(f"total_timesteps: expected >= 1, found {total_timesteps}")
+    name, algo_class = resolve_algo(algo)
+    kwargs = {**PLATFORM_DEFAULTS.get(name, {}), **(algo_kwargs or {})}
+    if "batch_size" in kwargs:
+        kwargs["batch_size"] = min(kwargs["batch_size"], kwargs.get("n_steps", 2048) * venv.num_envs)
+    rescaled = VecRescaleAction(venv)
+    env = VecNormalize(VecMonitor(rescaled), norm_obs=True, norm_reward=True, gamma=kwargs.get("gamma", 0.99))
+    model = algo_class("MlpPolicy", env, seed=seed, tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs,
+                       verbose=verbose, **kwargs)
+    model.learn(total_timesteps, callback=callback, tb_log_name=tb_log_name, progress_bar=progress_bar)
+    return PlatformPolicy(model, env.obs_rms.mean, env.obs_rms.var, rescaled.low, rescaled.high, env.clip_obs,
+                          env.epsilon)

@@ -1,0 +1,80 @@
+"""Training and deploying a platform policy in a rebuilt world."""
+
+import numpy as np
+import pytest
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_demer import TrajectoryDataset
+from sb3_demer.evaluation.metrics import policy_return
+from sb3_demer.platform import PlatformPolicy, train_platform_policy
+from sb3_demer.reconstructed_env import ReconstructedVecEnv
+from sb3_demer.worlds import driver as W
+from wrappers import VecRescaleAction
+
+
+@pytest.fixture(scope="module")
+def small_logs():
+    world = W.DriverWorld(scale=0.02, horizon=5, seed=0)
+    df = world.generate_logs("train")
+    data = TrajectoryDataset.from_dataframe(df, episode="driver_id", step="day", obs=list(W.OBS_NAMES),
+                                            act_a=list(W.ACT_A_NAMES), act_b=list(W.ACT_B_NAMES))
+    return world, data
+
+
+def test_rescale_maps_the_unit_box_onto_the_action_box(small_logs):
+    world, data = small_logs
+    venv = ReconstructedVecEnv(W.TrueResponse(world, data.spec()), W.driver_transition, W.platform_reward, 3, seed=0)
+    wrapped = VecRescaleAction(venv)
+    low, high = venv.action_space.low, venv.action_space.high
+    out = wrapped.to_env(np.array([[-1.0, -1.0], [1.0, 1.0], [0.0, 5.0]]))
+    np.testing.assert_allclose(out[0], low, rtol=1e-6)
+    np.testing.assert_allclose(out[1], high, rtol=1e-6)
+    np.testing.assert_allclose(out[2], [(low[0] + high[0]) / 2, high[1]], rtol=1e-6)  # clipped to 1
+    assert wrapped.action_space.low.tolist() == [-1.0, -1.0]
+
+
+def test_rescale_refuses_an_unbounded_action_space():
+    import gymnasium as gym
+
+    env = DummyVecEnv([lambda: gym.make("Pendulum-v1")])
+    env.action_space = gym.spaces.Box(-np.inf, np.inf, (1,))
+    with pytest.raises(ValueError, match="venv: expected a bounded Box"):
+        VecRescaleAction(env)
+
+
+def test_true_response_replays_the_world_exactly(small_logs):
+    world, data = small_logs
+    # in-range programs: the rollout clips programs to the action box, policy_return scores what the policy says
+    policy = lambda obs: np.stack([np.clip(obs[:, W.I_LAST_FOS], 5, 40), np.full(len(obs), 20.0)], axis=1)  # noqa: E731
+    run = world.rollout(policy, "train", seed=4)
+    from sb3_demer.evaluation.ab_test import driver_totals
+
+    truth = driver_totals(run)["reward"].mean()
+    response = W.TrueResponse(world, data.spec(), "train")
+    response.rng = np.random.default_rng((world.seed, 4, 0))  # the rollout's own generator
+    ret = policy_return(response, policy, W.platform_reward, world.initial_obs("train"),
+                        np.full(world.n_drivers, world.horizon), W.driver_transition)
+    assert ret == pytest.approx(truth, rel=1e-5)
+
+
+def test_platform_policy_learns_to_pay_a_bonus_that_pays_off(small_logs, tmp_path):
+    world, data = small_logs
+    # a world where only the bonus matters: reward = bonus / 10 - (bonus / 10 - 3)^2, best at bonus 35
+    reward = lambda obs, a, b: a[:, 1] / 10 - (a[:, 1] / 10 - 3.0) ** 2  # noqa: E731
+    venv = ReconstructedVecEnv(W.TrueResponse(world, data.spec()), W.driver_transition, reward, 32, seed=0)
+    policy = train_platform_policy(venv, "PPO", 6000, seed=0, algo_kwargs={"n_steps": 10, "batch_size": 160})
+    obs = world.initial_obs("train")
+    bonus = policy(obs)[:, 1]
+    assert abs(bonus.mean() - 35.0) < abs(20.0 - 35.0)  # moved from the box middle towards the optimum
+    path = tmp_path / "p.zip"
+    policy.save(path)
+    again = PlatformPolicy.load(path)
+    np.testing.assert_allclose(again(obs), policy(obs))
+    with pytest.raises(ValueError, match="obs: expected shape"):
+        policy(obs[:, :3])
+    with pytest.raises(ValueError, match="not a platform policy"):
+        import zipfile
+
+        with zipfile.ZipFile(tmp_path / "other.zip", "w") as zf:
+            zf.writestr("x", "y")
+        PlatformPolicy.load(tmp_path / "other.zip")
