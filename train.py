@@ -3,6 +3,8 @@
     python train.py                          # the paper's toy reconstruction (DEMER, MAIL, GAIL, SUP; 1 seed)
     python train.py toy --preset paper       # 3 seeds x 200 iterations
     python train.py toy --method demer --algo ppo --iterations 50 --seed 3
+    python train.py driver                   # ride-hailing world: reconstructions, policies, true A/B test
+    python train.py driver --preset paper    # larger logs, longer training
 
 Every run writes ``<out>/<run>/`` with ``metrics.json``, figures, TensorBoard runs (``tb/``) and models
 (``models/<method>_seed<k>.zip``).  ``python train.py --help`` lists every flag.
@@ -16,14 +18,16 @@ import os
 import sys
 import time
 
-TASKS = ("toy",)
+TASKS = ("toy", "driver")
+PRESETS = {"toy": ("default", "paper", "tiny"), "driver": ("quick", "paper", "tiny")}
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("task", nargs="?", default="toy", choices=TASKS, help="which world to reconstruct (default: toy)")
-    p.add_argument("--preset", default="default", choices=("default", "paper", "tiny"),
-                   help="named settings: default (1 seed x 120 iterations), paper (3 seeds x 200), tiny (a smoke run)")
+    p.add_argument("--preset", default=None, choices=sorted({p for v in PRESETS.values() for p in v}),
+                   help="named settings. toy: default (1 seed x 120 iterations), paper (3 seeds x 200), tiny; "
+                        "driver: quick (default, under 20 min), paper, tiny")
     p.add_argument("--method", default=["all"], nargs="+", choices=("all", "demer", "mail", "gail", "sup"),
                    help="reconstruction method(s); all = DEMER, MAIL, GAIL and SUP (default: all)")
     p.add_argument("--algo", default=None, choices=("trpo", "ppo", "a2c"), help="SB3 algorithm of both agents (TRPO)")
@@ -31,7 +35,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="DEMER iterations per run (K generator steps of both agents + 1 discriminator step)")
     p.add_argument("--timesteps", type=int, default=None,
                    help="simulated steps per run, both agents together (overrides --iterations)")
-    p.add_argument("--seed", type=int, nargs="+", default=None, dest="seeds", help="training seed(s)")
+    p.add_argument("--seed", type=int, nargs="+", default=None, dest="seeds",
+                   help="training seed(s) (driver: one seed)")
+    p.add_argument("--policy-timesteps", type=int, default=None, dest="policy_timesteps",
+                   help="driver: steps of every platform policy")
+    p.add_argument("--policy-algo", default=None, dest="policy_algo", choices=("ppo", "trpo", "a2c"),
+                   help="driver: SB3 algorithm of every platform policy (PPO)")
     p.add_argument("--K", type=int, default=None, dest="n_generator_steps", help="generator steps per D step (3)")
     p.add_argument("--N", type=int, default=None, dest="n_envs", help="trajectories per generator step (200)")
     p.add_argument("--eval-every", type=int, default=None, dest="eval_every", help="iterations between evaluations")
@@ -43,7 +52,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    preset = args.preset or PRESETS[args.task][0]
+    if preset not in PRESETS[args.task]:
+        parser.error(f"--preset: expected one of {list(PRESETS[args.task])} for {args.task}, found {preset!r}")
+    if args.task == "driver":
+        return run_driver_task(args, preset)
     from sb3_demer.experiments import toy as toy_exp
     from sb3_demer.worlds import toy as toy_world
 
@@ -56,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         overrides["progress_bar"] = False
     if args.seeds is not None:
         overrides["seeds"] = tuple(args.seeds)
-    cfg = toy_exp.make_config(args.preset, **overrides)
+    cfg = toy_exp.make_config(preset, **overrides)
     if args.timesteps is not None:
         per_iter = cfg.n_generator_steps * 2 * cfg.n_envs * toy_world.HORIZON
         cfg.iterations = max(1, -(-args.timesteps // per_iter))
@@ -72,6 +87,35 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nrun folder : {run_dir}  ({time.perf_counter() - t0:.0f} s)")
     print(f"metrics    : {os.path.join(run_dir, 'metrics.json')}")
     print(f"models     : {os.path.join(run_dir, 'models')}")
+    print(f"tensorboard: tensorboard --logdir {os.path.join(run_dir, 'tb')}")
+    return 0
+
+
+def run_driver_task(args: argparse.Namespace, preset: str) -> int:
+    from sb3_demer.experiments import driver as driver_exp
+
+    if args.seeds is not None and len(args.seeds) != 1:
+        raise SystemExit(f"--seed: expected one seed for the driver task, found {args.seeds}")
+    methods = driver_exp.DriverConfig.methods if "all" in args.method else tuple(m.upper() for m in args.method)
+    if args.timesteps is not None or args.eval_every is not None:
+        raise SystemExit("--timesteps/--eval-every: not used by the driver task (use --iterations)")
+    overrides = {k: getattr(args, k) for k in ("iterations", "n_generator_steps", "n_envs", "out_dir", "run_name",
+                                               "workers", "policy_timesteps")}
+    overrides.update(methods=methods, algo=args.algo.upper() if args.algo else None,
+                     policy_algo=args.policy_algo.upper() if args.policy_algo else None,
+                     seed=args.seeds[0] if args.seeds else None)
+    if args.no_progress:
+        overrides["progress_bar"] = False
+    cfg = driver_exp.make_config(preset, **overrides)
+    t0 = time.perf_counter()
+    run_dir = driver_exp.run_driver(cfg)
+    with open(os.path.join(run_dir, "metrics.json")) as f:
+        metrics = json.load(f)
+    print(driver_exp.returns_markdown(metrics["evaluation"]))
+    for key, t in metrics["targets"].items():
+        print(f"target {key} ({t['target']}): {'met' if t['met'] else 'NOT met'} -> {t['value']}")
+    print(f"\nrun folder : {run_dir}  ({time.perf_counter() - t0:.0f} s)")
+    print(f"report     : {os.path.join(run_dir, 'report.md')}")
     print(f"tensorboard: tensorboard --logdir {os.path.join(run_dir, 'tb')}")
     return 0
 

@@ -278,3 +278,37 @@ class DriverWorldEnv(gym.Env):
         self._obs = driver_transition(obs, a, b)[0]
         self._t += 1
         return self._obs.copy(), reward, False, self._t >= self.world.horizon, info
+
+
+class TrueResponse:
+    """The true world as a response model: the same interface as a reconstruction, answered by :class:`DriverWorld`.
+
+    It lets the true world stand wherever a reconstruction does: ``ReconstructedVecEnv(TrueResponse(...), ...)``
+    trains an oracle platform policy on the same start states and episode lengths as a simulator, and
+    :func:`~sb3_demer.evaluation.metrics.policy_return` evaluates a policy in it (``TrueResponse`` is also a plain
+    batched ``(obs, act_a) -> act_b`` callable).  The hidden confounder and the noise are always sampled
+    (``deterministic`` is accepted for compatibility and ignored: the true world has no mean response to use).
+
+    :param world: the :class:`DriverWorld`
+    :param spec: start states, lengths and units of the episodes to simulate (e.g. ``logs.spec()``)
+    :param period: ``"train"`` or ``"test"`` dynamics
+    :param seed: seed of the world's randomness
+    """
+
+    def __init__(self, world: DriverWorld, spec: Any, period: str = "test", seed: int = 0) -> None:
+        world.city_params(np.zeros(1, int), period)  # validates period
+        self.world, self.spec, self.period = world, spec, period
+        self.reset(seed)
+
+    def reset(self, seed: int) -> None:
+        """Restart the world's randomness from ``seed`` (e.g. to evaluate policies on common random numbers)."""
+        self.rng = np.random.default_rng(seed)
+
+    def predict_action_b(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = False,
+                         generator: Any = None) -> np.ndarray:
+        """The drivers' responses ``(n, 2)`` to programs ``act_a`` ``(n, 2)`` in states ``obs`` ``(n, 11)``."""
+        return self.world.step(np.asarray(obs, np.float64), np.asarray(act_a, np.float64), self.rng,
+                               self.period)[1].astype(np.float32)
+
+    def __call__(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
+        return self.predict_action_b(obs, act_a)

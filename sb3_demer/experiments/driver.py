@@ -1,0 +1,384 @@
+"""Driver program recommendation (paper §4, §5.2) in the ground-truth ride-hailing world, end to end.
+
+``python train.py driver`` (``--preset quick``, the default, or ``--preset paper``):
+
+1. the true world (:mod:`sb3_demer.worlds.driver`) writes a training period and a later, drifted test period of
+   logs under the logged policy (``data/train.parquet``, ``data/test.parquet``), read back with
+   :meth:`TrajectoryDataset.from_parquet`;
+2. SUP, GAIL, MAIL and DEMER reconstruct the world from the training logs; MAIL and DEMER also from the test logs
+   (EvalEnv-MAIL and EvalEnv-DEMER, the paper's semi-online evaluators); fidelity of the training reconstructions
+   on the test logs: log-likelihood, trend Pearson of FOs and TDIs, distribution errors;
+3. a platform policy is trained in each training reconstruction with the same SB3 algorithm and budget, and an
+   **oracle** in the true world (test-period dynamics, the world the policies are deployed in);
+4. every policy (and the logged one) is evaluated in every reconstruction and in the true world; the true world
+   A/B-tests each against the logged policy per city (:mod:`sb3_demer.evaluation.ab_test`); each simulator-trained
+   policy's share of the oracle's gain, and how well each simulator ranks the policies (Spearman).
+
+Writes ``logs/<run>/``: ``metrics.json``, ``report.md``, figures, TensorBoard runs (``tb/``), models
+(``models/``) and platform policies (``policies/``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from sb3_demer.baselines import GAIL, SUP
+from sb3_demer.data import TrajectoryDataset
+from sb3_demer.demer import DEMER, MAIL
+from sb3_demer.evaluation.ab_test import ab_markdown, ab_test, driver_totals
+from sb3_demer.evaluation.metrics import fidelity_markdown, fidelity_report, policy_return, spearman
+from sb3_demer.experiments.jobs import ProgressReporter, run_jobs
+from sb3_demer.platform import PlatformPolicy, train_platform_policy
+from sb3_demer.worlds import driver as W
+
+METHOD_CLASSES = {"SUP": SUP, "GAIL": GAIL, "MAIL": MAIL, "DEMER": DEMER}
+#: reconstructions from the test-period logs that serve as evaluators (paper: EvalEnv-MAIL, EvalEnv-DEMER)
+EVAL_METHODS = ("MAIL", "DEMER")
+ORACLE, LOGGED = "oracle", "logged"
+
+
+@dataclass
+class DriverConfig:
+    """Settings of the driver experiment."""
+
+    preset: str = "quick"
+    """named preset the other fields started from (see ``PRESETS``)"""
+    methods: tuple[str, ...] = ("SUP", "GAIL", "MAIL", "DEMER")
+    """reconstruction methods compared"""
+    seed: int = 0
+    """seed of the reconstructions, the platform policies and the evaluations"""
+    data_seed: int = 2019
+    """seed of the true world's drivers and of the logs"""
+    scale: float = 0.2
+    """logged drivers per city x ``scale`` (cities of 3000/2000/1000 drivers at 1.0)"""
+    horizon: int = 14
+    """days per episode"""
+    iterations: int = 120
+    """reconstruction iterations (K generator steps of each agent + one discriminator step)"""
+    algo: str = "TRPO"
+    """SB3 algorithm of the reconstructions' agents"""
+    n_envs: int = 100
+    """N, simulated trajectories per generator step"""
+    n_generator_steps: int = 3
+    """K, generator steps per discriminator step"""
+    sup_epochs: int = 200
+    """SUP's epoch budget (it stops earlier on its held-out likelihood)"""
+    policy_algo: str = "PPO"
+    """SB3 algorithm of every platform policy (the same in every world)"""
+    policy_timesteps: int = 150_000
+    """environment steps of every platform policy (the same in every world)"""
+    policy_n_envs: int = 256
+    """parallel trajectories of the platform-policy training worlds"""
+    ab_scale: float = 5.0
+    """drivers of the A/B test and the true-world evaluation, as a multiple of the default city sizes (5: 30,000
+    drivers, so that per-city 95% intervals are about +-2%)"""
+    ll_samples: int = 256
+    """Monte-Carlo draws of the hidden noise for DEMER's log-likelihood"""
+    out_dir: str = "logs"
+    """folder that receives the run folder"""
+    run_name: str | None = None
+    """run folder name (default ``driver__<preset>__<time>``)"""
+    progress_bar: bool = True
+    """show a progress bar"""
+    workers: int = 2
+    """jobs trained at once in separate processes (1: in this process)"""
+    torch_threads: int = 1
+    """torch threads per job (0: torch's default)"""
+    model_kwargs: dict[str, Any] = field(default_factory=dict)
+    """extra keyword arguments of the reconstruction constructors"""
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "quick": {},
+    "paper": {"scale": 0.5, "iterations": 200, "n_envs": 200, "policy_timesteps": 400_000},
+    "tiny": {"scale": 0.02, "iterations": 2, "n_envs": 16, "sup_epochs": 3, "policy_timesteps": 1024,
+             "policy_n_envs": 16, "ab_scale": 0.05, "ll_samples": 4, "progress_bar": False, "workers": 1,
+             "model_kwargs": {"net_arch": [16, 16], "disc_kwargs": {"n_updates": 2, "batch_size": 64}}},
+}
+
+
+def make_config(preset: str = "quick", **overrides: Any) -> DriverConfig:
+    """A :class:`DriverConfig` from a preset name and field overrides (``None`` overrides are ignored)."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset: expected one of {sorted(PRESETS)}, found {preset!r}")
+    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+    unknown = set(values) - {f.name for f in dataclasses.fields(DriverConfig)}
+    if unknown:
+        raise ValueError(f"unknown driver setting(s) {sorted(unknown)}")
+    cfg = DriverConfig(preset=preset, **values)
+    bad = [m for m in cfg.methods if m not in METHOD_CLASSES]
+    if bad:
+        raise ValueError(f"methods: expected a subset of {sorted(METHOD_CLASSES)}, found {bad}")
+    for m in EVAL_METHODS:
+        if m not in cfg.methods:
+            raise ValueError(f"methods: expected {list(EVAL_METHODS)} among them (the evaluators), found "
+                             f"{list(cfg.methods)}")
+    for name in ("scale", "ab_scale"):
+        if getattr(cfg, name) <= 0:
+            raise ValueError(f"{name}: expected > 0, found {getattr(cfg, name)}")
+    for name in ("horizon", "iterations", "n_envs", "n_generator_steps", "sup_epochs", "policy_timesteps",
+                 "policy_n_envs", "ll_samples"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name}: expected an integer >= 1, found {getattr(cfg, name)}")
+    return cfg
+
+
+# ---------------------------------------------------------------------------------------------------- data
+def log_world(cfg: DriverConfig) -> W.DriverWorld:
+    """The true world whose drivers are logged."""
+    return W.DriverWorld(scale=cfg.scale, horizon=cfg.horizon, seed=cfg.data_seed)
+
+
+def ab_world(cfg: DriverConfig) -> W.DriverWorld:
+    """The true world of the A/B test: the same cities, a full-size population drawn afresh."""
+    return W.DriverWorld(scale=cfg.ab_scale, horizon=cfg.horizon, seed=cfg.data_seed + 1)
+
+
+def write_logs(cfg: DriverConfig, run_dir: str) -> dict[str, str]:
+    """Write the training- and test-period logs as long-format parquet; returns their paths."""
+    os.makedirs(os.path.join(run_dir, "data"), exist_ok=True)
+    world = log_world(cfg)
+    paths = {}
+    for period in ("train", "test"):
+        paths[period] = os.path.join(run_dir, "data", f"{period}.parquet")
+        world.generate_logs(period, seed=cfg.data_seed).to_parquet(paths[period], index=False)
+    return paths
+
+
+def read_logs(path: str) -> TrajectoryDataset:
+    """One period of logs, as the reconstructions see them (no hidden confounder column exists)."""
+    return TrajectoryDataset.from_parquet(path, episode="driver_id", step="day", obs=list(W.OBS_NAMES),
+                                          act_a=list(W.ACT_A_NAMES), act_b=list(W.ACT_B_NAMES))
+
+
+def tdi_indicator(obs: np.ndarray, act_a: np.ndarray, act_b: np.ndarray) -> np.ndarray:
+    """Drivers' income (TDIs) per step, from the program and the response."""
+    return W.income(obs, act_a, act_b)
+
+
+class LoggedPolicy:
+    """The existing recommendation heuristic (with its exploration noise) as a seeded batched callable."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return W.logged_policy(np.asarray(obs, np.float64), self.rng).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------------- jobs
+def _model_path(run_dir: str, method: str, period: str) -> str:
+    return os.path.join(run_dir, "models", f"{method.lower()}_{period}.zip")
+
+
+def _policy_path(run_dir: str, name: str) -> str:
+    return os.path.join(run_dir, "policies", f"{name.lower()}.zip")
+
+
+def _recon_budget(cfg: DriverConfig, method: str, n_steps: int) -> int:
+    """Steps of one reconstruction: SUP counts logged samples, the others simulated steps (both agents)."""
+    if method == "SUP":
+        return cfg.sup_epochs * n_steps
+    agents = 1 if method == "GAIL" else 2
+    return cfg.iterations * cfg.n_generator_steps * agents * cfg.n_envs * cfg.horizon
+
+
+def _job(cfg: DriverConfig, kind: str, name: str, period: str, run_dir: str, queue: Any = None,
+         job: int = 0) -> dict[str, Any]:
+    """One training job (a reconstruction or a platform policy); runs in a worker process when ``workers > 1``."""
+    import torch as th
+
+    from sb3_demer.reconstructed_env import ReconstructedVecEnv
+
+    if cfg.torch_threads:
+        th.set_num_threads(cfg.torch_threads)
+    callback = ProgressReporter(queue, job) if queue is not None else None
+    show_bar = cfg.progress_bar and queue is None
+    tb = os.path.join(run_dir, "tb")
+    t0 = time.perf_counter()
+    if kind == "recon":
+        data = read_logs(os.path.join(run_dir, "data", f"{period}.parquet"))
+        model = METHOD_CLASSES[name](data, W.driver_transition, algo=cfg.algo, n_envs=cfg.n_envs,
+                                     n_generator_steps=cfg.n_generator_steps, seed=cfg.seed, tensorboard_log=tb,
+                                     **cfg.model_kwargs)
+        budget = _recon_budget(cfg, name, data.n_steps)
+        model.learn(budget, callback=callback, tb_log_name=f"{name}_{period}", progress_bar=show_bar)
+        model.save(_model_path(run_dir, name, period))
+        return {"train_seconds": time.perf_counter() - t0, "num_timesteps": int(model.num_timesteps),
+                "budget": budget}
+    if name == ORACLE:
+        test = read_logs(os.path.join(run_dir, "data", "test.parquet"))
+        response = W.TrueResponse(log_world(cfg), test.spec(), "test", seed=cfg.seed + 1)
+        venv = ReconstructedVecEnv(response, W.driver_transition, W.platform_reward, cfg.policy_n_envs,
+                                   seed=cfg.seed)
+    else:
+        model = METHOD_CLASSES[name].load(_model_path(run_dir, name, "train"), transition=W.driver_transition)
+        venv = model.make_vec_env(cfg.policy_n_envs, W.platform_reward, seed=cfg.seed)
+    policy = train_platform_policy(venv, cfg.policy_algo, cfg.policy_timesteps, seed=cfg.seed, tensorboard_log=tb,
+                                   tb_log_name=f"policy_{name}", callback=callback, progress_bar=show_bar)
+    policy.save(_policy_path(run_dir, name))
+    return {"train_seconds": time.perf_counter() - t0, "num_timesteps": int(policy.model.num_timesteps),
+            "budget": cfg.policy_timesteps}
+
+
+# ---------------------------------------------------------------------------------------------------- evaluation
+def evaluate_policies(cfg: DriverConfig, policies: dict[str, Any], evaluators: dict[str, Any],
+                      test: TrajectoryDataset) -> dict[str, Any]:
+    """Returns of every policy in every world, oracle shares, ranking agreement and A/B tests.
+
+    Simulators are evaluated from the test logs' start states (the paper's semi-online test); the true world on
+    the whole A/B population, with common random numbers across policies.
+    """
+    init_obs, lengths = test.obs[:, 0], test.lengths
+    sim_returns: dict[str, dict[str, float]] = {}
+    for ev, world in evaluators.items():
+        sim_returns[ev] = {}
+        for p, pol in policies.items():
+            if isinstance(world, W.TrueResponse):
+                world.reset(cfg.seed)  # common random numbers across policies
+            sim_returns[ev][p] = policy_return(world, pol if p != LOGGED else LoggedPolicy(cfg.seed), W.platform_reward,
+                                               init_obs, lengths, W.driver_transition, seed=cfg.seed)
+    true = ab_world(cfg)
+    true_totals = {p: driver_totals(true.rollout(pol if p != LOGGED else None, "test", seed=cfg.seed))
+                   for p, pol in policies.items()}
+    true_returns = {p: float(t["reward"].mean()) for p, t in true_totals.items()}
+    names = list(policies)
+    ranking = {ev: spearman(np.array([r[p] for p in names]), np.array([true_returns[p] for p in names]))
+               for ev, r in sim_returns.items()}
+    gain = true_returns[ORACLE] - true_returns[LOGGED]
+    # a share of a non-positive oracle gain means nothing: it is reported as None
+    share = {p: (true_returns[p] - true_returns[LOGGED]) / gain if gain > 0 else None
+             for p in names if p not in (ORACLE, LOGGED)}
+    ab = {p: ab_test(true, pol, None, "test", seed=cfg.seed) for p, pol in policies.items() if p != LOGGED}
+    means = {p: {k: float(v.mean()) for k, v in t.items()} for p, t in true_totals.items()}
+    return {"sim_returns": sim_returns, "true_returns": true_returns, "true_means": means,
+            "ranking_spearman": ranking, "oracle_share": share, "ab_test": ab, "n_true_drivers": true.n_drivers}
+
+
+def _targets(fidelity: dict[str, Any], evaluation: dict[str, Any]) -> dict[str, Any]:
+    """The issue's targets for DEMER, as measured."""
+    test_ll = {m: r["log_likelihood"]["test"]["response"] for m, r in fidelity.items()}
+    out: dict[str, Any] = {}
+    if "DEMER" in fidelity:
+        best = max(test_ll, key=test_ll.get)
+        out["best_test_log_likelihood"] = {"target": "DEMER highest of the methods", "value": best,
+                                           "met": best == "DEMER"}
+        for k in ("fos", "tdi"):
+            v = fidelity["DEMER"]["trend"][k]["pearson"]
+            out[f"trend_pearson_{k}"] = {"target": ">= 0.9", "value": v, "met": bool(v >= 0.9)}
+    if "DEMER" in evaluation["ab_test"]:
+        cities = evaluation["ab_test"]["DEMER"]["cities"]
+        lows = {c: r["fos"]["ci_low"] for c, r in cities.items()}
+        out["ab_fos_up_in_every_city"] = {"target": "95% CI of ΔFOs above 0 in every city", "value": lows,
+                                          "met": all(v > 0 for v in lows.values())}
+        share = evaluation["oracle_share"]["DEMER"]
+        out["oracle_share"] = {"target": ">= 0.8", "value": share, "met": share is not None and share >= 0.8}
+        if "MAIL" in evaluation["true_returns"]:
+            r = evaluation["true_returns"]
+            out["beats_mail_policy"] = {"target": "true return of the DEMER policy > MAIL policy",
+                                        "value": {"DEMER": r["DEMER"], "MAIL": r["MAIL"]},
+                                        "met": bool(r["DEMER"] > r["MAIL"])}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------- run
+def run_driver(cfg: DriverConfig) -> str:
+    """Run the experiment; returns the run folder."""
+    from sb3_demer.evaluation.driver_plots import save_ab_figure, save_original_distribution, save_trend_figure
+
+    run_name = cfg.run_name or f"driver__{cfg.preset}__{time.strftime('%Y%m%d-%H%M%S')}"
+    run_dir = os.path.join(cfg.out_dir, run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    t_start = time.perf_counter()
+    paths = write_logs(cfg, run_dir)
+    train, test = read_logs(paths["train"]), read_logs(paths["test"])
+
+    # Phase 1: every reconstruction and the oracle; phase 2: a platform policy in each training reconstruction.
+    phase1 = [("recon", m, "train") for m in cfg.methods] + [("recon", m, "test") for m in EVAL_METHODS]
+    phase1 = sorted(phase1, key=lambda j: -_recon_budget(cfg, j[1], train.n_steps)) + [("policy", ORACLE, "test")]
+    phase2 = [("policy", m, "train") for m in cfg.methods]
+    timings: dict[str, Any] = {}
+    for phase, desc in ((phase1, "driver: worlds"), (phase2, "driver: policies")):
+        totals = [cfg.policy_timesteps if k == "policy" else _recon_budget(cfg, n, train.n_steps) for k, n, _ in phase]
+        outs = run_jobs(_job, [(cfg, *j, run_dir) for j in phase], totals, cfg.workers, cfg.progress_bar, desc)
+        for (kind, name, period), out in zip(phase, outs, strict=True):
+            timings[f"{kind}:{name}:{period}"] = out
+
+    models = {m: METHOD_CLASSES[m].load(_model_path(run_dir, m, "train"), transition=W.driver_transition)
+              for m in cfg.methods}
+    eval_envs = {f"EvalEnv-{m}": METHOD_CLASSES[m].load(_model_path(run_dir, m, "test"),
+                                                        transition=W.driver_transition) for m in EVAL_METHODS}
+    indicators = {"fos": 0, "tdi": tdi_indicator}
+    fidelity = fidelity_report(models, train, test, W.driver_transition, indicators, os.path.join(run_dir, "fidelity"),
+                               n_samples=cfg.ll_samples, seed=cfg.seed)
+    policies: dict[str, Any] = {LOGGED: None, ORACLE: PlatformPolicy.load(_policy_path(run_dir, ORACLE))}
+    policies.update({m: PlatformPolicy.load(_policy_path(run_dir, m)) for m in cfg.methods})
+    evaluators = {**eval_envs, **{f"{m} (train logs)": models[m] for m in cfg.methods},
+                  "true world (log drivers)": W.TrueResponse(log_world(cfg), test.spec(), "test", seed=cfg.seed)}
+    evaluation = evaluate_policies(cfg, policies, evaluators, test)
+    figures = [save_original_distribution(train, test, tdi_indicator, run_dir), save_trend_figure(fidelity, run_dir),
+               save_ab_figure(evaluation["ab_test"], run_dir)]
+    figures += [f"fidelity/distribution{e}_{k}.png" for k in indicators for e in ("", "_error")]
+    metrics = {
+        "config": dataclasses.asdict(cfg),
+        "data": {"train": repr(train), "test": repr(test), "ab_drivers": evaluation["n_true_drivers"]},
+        "fidelity": fidelity,
+        "evaluation": evaluation,
+        "targets": _targets(fidelity, evaluation),
+        "timings": timings,
+        "figures": figures,
+        "wall_seconds": time.perf_counter() - t_start,
+    }
+    with open(os.path.join(run_dir, "metrics.json"), "w") as f:
+        json.dump(metrics, f, indent=2, default=float)
+    with open(os.path.join(run_dir, "report.md"), "w") as f:
+        f.write(report_markdown(metrics))
+    return run_dir
+
+
+def returns_markdown(evaluation: dict[str, Any]) -> str:
+    """Policies (columns) x worlds (rows): mean 14-day platform return, then oracle share and ranking agreement."""
+    pols = list(evaluation["true_returns"])
+    lines = ["| world \\ policy trained in | " + " | ".join(pols) + " | Spearman vs true |",
+             "|---|" + "---|" * (len(pols) + 1)]
+    for ev, r in evaluation["sim_returns"].items():
+        lines.append(f"| {ev} | " + " | ".join(f"{r[p]:.2f}" for p in pols) +
+                     f" | {evaluation['ranking_spearman'][ev]:.3f} |")
+    lines.append("| **true world (A/B population)** | " + " | ".join(f"**{evaluation['true_returns'][p]:.2f}**"
+                                                                     for p in pols) + " | 1 |")
+    lines += ["", "| policy trained in | share of the oracle's true gain over the logged policy |", "|---|---|"]
+    lines += [f"| {p} | {'undefined (the oracle does not beat the logged policy)' if s is None else f'{s:.1%}'} |"
+              for p, s in evaluation["oracle_share"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def report_markdown(metrics: dict[str, Any]) -> str:
+    """The run's ``report.md``: fidelity tables, policy returns, A/B tests, targets and figures."""
+    ev = metrics["evaluation"]
+    cfg = metrics["config"]
+    lines = [f"# Driver program recommendation: {cfg['preset']} preset", "",
+             f"Logs: train {metrics['data']['train']}; test {metrics['data']['test']}. Reconstructions: "
+             f"{cfg['iterations']} iterations of {cfg['algo']} (N={cfg['n_envs']}, K={cfg['n_generator_steps']}); "
+             f"platform policies: {cfg['policy_algo']}, {cfg['policy_timesteps']} steps in every world. "
+             f"Wall time {metrics['wall_seconds'] / 60:.1f} min.", "",
+             "## Fidelity of the reconstructions (training logs -> test logs)", "",
+             fidelity_markdown(metrics["fidelity"], ["fos", "tdi"]),
+             "## Platform policies: mean 14-day platform return (FOs - 0.1 x bonus paid) per driver", "",
+             returns_markdown(ev),
+             f"## A/B tests in the true world ({ev['n_true_drivers']} drivers, test period)", "",
+             ab_markdown(ev["ab_test"]),
+             "## Targets (DEMER)", "", "| target | goal | measured | met |", "|---|---|---|---|"]
+    for key, t in metrics["targets"].items():
+        value = t["value"]
+        shown = (f"{value:.3f}" if isinstance(value, float) else
+                 ", ".join(f"{k} {v:.2f}" for k, v in value.items()) if isinstance(value, dict) else str(value))
+        lines.append(f"| {key} | {t['target']} | {shown} | {'yes' if t['met'] else 'no'} |")
+    lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in metrics["figures"]]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,86 @@
+"""The driver experiment: its settings are checked up front and a tiny run writes every promised output."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from sb3_demer.experiments import driver as D
+from sb3_demer.worlds import driver as W
+
+
+def test_bad_settings_fail_before_anything_runs(tmp_path):
+    with pytest.raises(ValueError, match="preset: expected one of"):
+        D.make_config("huge")
+    with pytest.raises(ValueError, match="methods: expected a subset"):
+        D.make_config("tiny", methods=("DEMER", "MAIL", "BC"))
+    with pytest.raises(ValueError, match="evaluators"):
+        D.make_config("tiny", methods=("DEMER", "SUP"))
+    with pytest.raises(ValueError, match="scale: expected > 0"):
+        D.make_config("tiny", scale=0.0)
+    with pytest.raises(ValueError, match="policy_timesteps: expected an integer >= 1"):
+        D.make_config("tiny", policy_timesteps=0)
+    with pytest.raises(ValueError, match="unknown driver setting"):
+        D.make_config("tiny", n_seeds=3)
+
+
+def test_logs_written_as_parquet_read_back_as_the_world_logged_them(tmp_path):
+    cfg = D.make_config("tiny", out_dir=str(tmp_path))
+    paths = D.write_logs(cfg, str(tmp_path))
+    train, test = D.read_logs(paths["train"]), D.read_logs(paths["test"])
+    run = D.log_world(cfg).rollout(None, "train", seed=cfg.data_seed)
+    np.testing.assert_allclose(train.obs, run["obs"], rtol=1e-6)
+    np.testing.assert_allclose(train.act_b, run["act_b"], rtol=1e-6)
+    assert test.n_episodes == train.n_episodes and not np.allclose(test.act_b, train.act_b)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("driver")
+    cfg = D.make_config("tiny", out_dir=str(out), run_name="tiny")
+    run_dir = D.run_driver(cfg)
+    with open(os.path.join(run_dir, "metrics.json")) as f:
+        return run_dir, json.load(f)
+
+
+def test_tiny_run_writes_models_policies_figures_and_tensorboard(tiny_run):
+    run_dir, metrics = tiny_run
+    for m in ("sup", "gail", "mail", "demer"):
+        assert os.path.isfile(os.path.join(run_dir, "models", f"{m}_train.zip"))
+        assert os.path.isfile(os.path.join(run_dir, "policies", f"{m}.zip"))
+    for m in ("mail", "demer"):
+        assert os.path.isfile(os.path.join(run_dir, "models", f"{m}_test.zip"))
+    assert os.path.isfile(os.path.join(run_dir, "policies", "oracle.zip"))
+    for fig in metrics["figures"]:
+        assert os.path.getsize(os.path.join(run_dir, fig)) > 1000, fig
+    tb_runs = os.listdir(os.path.join(run_dir, "tb"))
+    assert any(r.startswith("DEMER_train") for r in tb_runs) and any(r.startswith("policy_oracle") for r in tb_runs)
+    report = open(os.path.join(run_dir, "report.md")).read()
+    assert "ΔFOs %" in report and "| Total |" in report and "Spearman vs true" in report
+
+
+def test_tiny_run_measures_every_policy_in_every_world(tiny_run):
+    _, metrics = tiny_run
+    ev = metrics["evaluation"]
+    policies = {"logged", "oracle", "SUP", "GAIL", "MAIL", "DEMER"}
+    assert set(ev["true_returns"]) == policies
+    assert {"EvalEnv-MAIL", "EvalEnv-DEMER"} <= set(ev["sim_returns"])
+    for returns in ev["sim_returns"].values():
+        assert set(returns) == policies and all(np.isfinite(v) for v in returns.values())
+    assert all(-1.0 <= v <= 1.0 for v in ev["ranking_spearman"].values())
+    assert set(ev["ab_test"]) == policies - {"logged"}
+    for res in ev["ab_test"].values():
+        assert set(res["cities"]) == {c.name for c in W.CITIES}
+        assert res["total"]["fos"]["ci_low"] <= res["total"]["fos"]["delta_pct"] <= res["total"]["fos"]["ci_high"]
+    # the oracle share is the simulator policy's true gain over the oracle's, when the oracle gains at all
+    gain = ev["true_returns"]["oracle"] - ev["true_returns"]["logged"]
+    for p, share in ev["oracle_share"].items():
+        if gain > 0:
+            assert share == pytest.approx((ev["true_returns"][p] - ev["true_returns"]["logged"]) / gain)
+        else:
+            assert share is None
+    fid = metrics["fidelity"]
+    assert set(fid) == {"SUP", "GAIL", "MAIL", "DEMER"}
+    assert all(np.isfinite(r["log_likelihood"]["test"]["response"]) for r in fid.values())
+    assert set(metrics["targets"]) >= {"best_test_log_likelihood", "trend_pearson_fos", "oracle_share"}
