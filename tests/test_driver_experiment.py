@@ -84,3 +84,14 @@ def test_tiny_run_measures_every_policy_in_every_world(tiny_run):
     assert set(fid) == {"SUP", "GAIL", "MAIL", "DEMER"}
     assert all(np.isfinite(r["log_likelihood"]["test"]["response"]) for r in fid.values())
     assert set(metrics["targets"]) >= {"best_test_log_likelihood", "trend_pearson_fos", "oracle_share"}
+
+
+def test_cli_refuses_driver_settings_it_cannot_honour():
+    import train
+
+    with pytest.raises(SystemExit):
+        train.main(["driver", "--preset", "default"])  # a toy preset
+    with pytest.raises(SystemExit):
+        train.main(["driver", "--preset", "tiny", "--seed", "1", "2"])
+    with pytest.raises(SystemExit):
+        train.main(["driver", "--preset", "tiny", "--timesteps", "100"])

@@ -24,7 +24,7 @@ import dataclasses
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -35,6 +35,7 @@ from sb3_demer.demer import DEMER, MAIL
 from sb3_demer.evaluation.ab_test import ab_markdown, ab_test, driver_totals
 from sb3_demer.evaluation.metrics import fidelity_markdown, fidelity_report, policy_return, spearman
 from sb3_demer.experiments.jobs import ProgressReporter, run_jobs
+from sb3_demer.experiments.settings import RunSettings, from_preset
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
 from sb3_demer.worlds import driver as W
 
@@ -45,7 +46,7 @@ ORACLE, LOGGED = "oracle", "logged"
 
 
 @dataclass
-class DriverConfig:
+class DriverConfig(RunSettings):
     """Settings of the driver experiment."""
 
     preset: str = "quick"
@@ -81,18 +82,6 @@ class DriverConfig:
     drivers, so that per-city 95% intervals are about +-2%)"""
     ll_samples: int = 256
     """Monte-Carlo draws of the hidden noise for DEMER's log-likelihood"""
-    out_dir: str = "logs"
-    """folder that receives the run folder"""
-    run_name: str | None = None
-    """run folder name (default ``driver__<preset>__<time>``)"""
-    progress_bar: bool = True
-    """show a progress bar"""
-    workers: int = 2
-    """jobs trained at once in separate processes (1: in this process)"""
-    torch_threads: int = 1
-    """torch threads per job (0: torch's default)"""
-    model_kwargs: dict[str, Any] = field(default_factory=dict)
-    """extra keyword arguments of the reconstruction constructors"""
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -106,16 +95,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 def make_config(preset: str = "quick", **overrides: Any) -> DriverConfig:
     """A :class:`DriverConfig` from a preset name and field overrides (``None`` overrides are ignored)."""
-    if preset not in PRESETS:
-        raise ValueError(f"preset: expected one of {sorted(PRESETS)}, found {preset!r}")
-    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
-    unknown = set(values) - {f.name for f in dataclasses.fields(DriverConfig)}
-    if unknown:
-        raise ValueError(f"unknown driver setting(s) {sorted(unknown)}")
-    cfg = DriverConfig(preset=preset, **values)
-    bad = [m for m in cfg.methods if m not in METHOD_CLASSES]
-    if bad:
-        raise ValueError(f"methods: expected a subset of {sorted(METHOD_CLASSES)}, found {bad}")
+    cfg = from_preset(DriverConfig, PRESETS, preset, overrides, "driver", METHOD_CLASSES)
     for m in EVAL_METHODS:
         if m not in cfg.methods:
             raise ValueError(f"methods: expected {list(EVAL_METHODS)} among them (the evaluators), found "

@@ -60,8 +60,12 @@ def run_jobs(fn: Callable[..., Any], jobs: Sequence[tuple], totals: Sequence[int
             time.sleep(0.5)
             while not queue.empty():
                 job, steps = queue.get()
-                bar.update(steps - done[job])
-                done[job] = steps
+                bar.update(max(0, steps - done[job]))
+                done[job] = max(done[job], steps)
+            for i, p in enumerate(pending):
+                if p.ready() and done[i] < totals[i]:  # a job that stopped early (SUP) counts as complete
+                    bar.update(totals[i] - done[i])
+                    done[i] = totals[i]
         results = [p.get() for p in pending]
     manager.shutdown()
     return results

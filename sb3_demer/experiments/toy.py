@@ -11,7 +11,7 @@ import dataclasses
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -23,6 +23,7 @@ from sb3_demer.evaluation.metrics import fidelity_report
 from sb3_demer.evaluation.toy import toy_metrics
 from sb3_demer.evaluation.toy_plots import policy_maps, save_learning_curves, save_policy_maps
 from sb3_demer.experiments.jobs import ProgressReporter, run_jobs
+from sb3_demer.experiments.settings import RunSettings, from_preset
 from sb3_demer.worlds import toy
 
 METHOD_CLASSES = {"DEMER": DEMER, "MAIL": MAIL, "GAIL": GAIL, "SUP": SUP}
@@ -31,7 +32,7 @@ TARGETS = {"pi_p_error": ("<=", 0.01), "pi_d_error": ("<=", 0.01), "hidden_abs_c
 
 
 @dataclass
-class ToyConfig:
+class ToyConfig(RunSettings):
     """Settings of the toy experiment (paper §5.1 implementation details as defaults)."""
 
     preset: str = "default"
@@ -58,18 +59,6 @@ class ToyConfig:
     """SUP's epoch budget (it stops earlier on its held-out likelihood)"""
     eval_every: int = 10
     """iterations between learning-curve evaluations"""
-    out_dir: str = "logs"
-    """folder that receives the run folder"""
-    run_name: str | None = None
-    """run folder name (default ``toy__<preset>__<time>``)"""
-    progress_bar: bool = True
-    """show a progress bar"""
-    workers: int = 2
-    """runs trained at once in separate processes (1: in this process)"""
-    torch_threads: int = 1
-    """torch threads per run (0: torch's default); one per process avoids thread oversubscription"""
-    model_kwargs: dict[str, Any] = field(default_factory=dict)
-    """extra keyword arguments of the DEMER/MAIL constructors"""
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -82,17 +71,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 def make_config(preset: str = "default", **overrides: Any) -> ToyConfig:
     """A :class:`ToyConfig` from a preset name and field overrides (``None`` overrides are ignored)."""
-    if preset not in PRESETS:
-        raise ValueError(f"preset: expected one of {sorted(PRESETS)}, found {preset!r}")
-    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
-    unknown = set(values) - {f.name for f in dataclasses.fields(ToyConfig)}
-    if unknown:
-        raise ValueError(f"unknown toy setting(s) {sorted(unknown)}")
-    cfg = ToyConfig(preset=preset, **values)
-    bad = [m for m in cfg.methods if m not in METHOD_CLASSES]
-    if bad:
-        raise ValueError(f"methods: expected a subset of {sorted(METHOD_CLASSES)}, found {bad}")
-    return cfg
+    return from_preset(ToyConfig, PRESETS, preset, overrides, "toy", METHOD_CLASSES)
 
 
 class MetricsCurveCallback(BaseCallback):

@@ -1,0 +1,48 @@
+"""What every experiment's settings share, and building them from a named preset plus overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+C = TypeVar("C", bound="RunSettings")
+
+
+@dataclass
+class RunSettings:
+    """Where an experiment writes, how it shows progress and how it uses the cores."""
+
+    out_dir: str = "logs"
+    """folder that receives the run folder"""
+    run_name: str | None = None
+    """run folder name (default ``<experiment>__<preset>__<time>``)"""
+    progress_bar: bool = True
+    """show a progress bar"""
+    workers: int = 2
+    """training jobs run at once in separate processes (1: in this process)"""
+    torch_threads: int = 1
+    """torch threads per job (0: torch's default); one per process avoids thread oversubscription"""
+    model_kwargs: dict[str, Any] = field(default_factory=dict)
+    """extra keyword arguments of the reconstruction constructors"""
+
+
+def from_preset(cls: type[C], presets: Mapping[str, Mapping[str, Any]], preset: str, overrides: Mapping[str, Any],
+                experiment: str, methods: Iterable[str]) -> C:
+    """``cls(preset=preset, **presets[preset], **overrides)``, refusing unknown presets, fields and methods.
+
+    ``None`` overrides are ignored (an unset command-line flag).
+    """
+    if preset not in presets:
+        raise ValueError(f"preset: expected one of {sorted(presets)}, found {preset!r}")
+    values = {**presets[preset], **{k: v for k, v in overrides.items() if v is not None}}
+    unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise ValueError(f"unknown {experiment} setting(s) {sorted(unknown)}")
+    cfg = cls(preset=preset, **values)  # type: ignore[call-arg]
+    allowed = sorted(methods)
+    bad = [m for m in cfg.methods if m not in allowed]  # type: ignore[attr-defined]
+    if bad:
+        raise ValueError(f"methods: expected a subset of {allowed}, found {bad}")
+    return cfg
