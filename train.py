@@ -39,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training seed(s) (driver: one seed)")
     p.add_argument("--policy-timesteps", type=int, default=None, dest="policy_timesteps",
                    help="driver: steps of every platform policy")
+    p.add_argument("--policy-space", default=None, dest="policy_space", choices=("free", "residual"),
+                   help="driver: platform policies act anywhere in the action box (free) or adjust the logged "
+                        "program by at most twice its exploration noise (residual)")
     p.add_argument("--policy-algo", default=None, dest="policy_algo", choices=("ppo", "trpo", "a2c"),
                    help="driver: SB3 algorithm of every platform policy (PPO)")
     p.add_argument("--K", type=int, default=None, dest="n_generator_steps", help="generator steps per D step (3)")
@@ -100,7 +103,7 @@ def run_driver_task(args: argparse.Namespace, preset: str) -> int:
     if args.timesteps is not None or args.eval_every is not None:
         raise SystemExit("--timesteps/--eval-every: not used by the driver task (use --iterations)")
     overrides = {k: getattr(args, k) for k in ("iterations", "n_generator_steps", "n_envs", "out_dir", "run_name",
-                                               "workers", "policy_timesteps")}
+                                               "workers", "policy_timesteps", "policy_space")}
     overrides.update(methods=methods, algo=args.algo.upper() if args.algo else None,
                      policy_algo=args.policy_algo.upper() if args.policy_algo else None,
                      seed=args.seeds[0] if args.seeds else None)

@@ -22,7 +22,7 @@ import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize
 
-from wrappers.rescale import VecRescaleAction
+from wrappers.rescale import VecRescaleAction, VecResidualAction
 
 #: PPO settings for short-horizon platform problems, over SB3's defaults (``algo_kwargs`` overrides them).
 PLATFORM_DEFAULTS: dict[str, dict[str, Any]] = {
@@ -45,11 +45,17 @@ class PlatformPolicy:
     :param high: upper bounds
     :param clip_obs: ``VecNormalize.clip_obs``
     :param epsilon: ``VecNormalize.epsilon``
+    :param base_policy: for a residual policy, the base ``obs -> actions`` it adjusts (``None``: the agent's
+        actions span the whole box)
+    :param residual_scale: the largest adjustment of the base action per dimension
     """
 
     def __init__(self, model: BaseAlgorithm, obs_mean: np.ndarray, obs_var: np.ndarray, low: np.ndarray,
-                 high: np.ndarray, clip_obs: float = 10.0, epsilon: float = 1e-8) -> None:
+                 high: np.ndarray, clip_obs: float = 10.0, epsilon: float = 1e-8, base_policy: Any = None,
+                 residual_scale: Any = None) -> None:
         self.model = model
+        self.base_policy = base_policy
+        self.residual_scale = None if residual_scale is None else np.asarray(residual_scale, np.float64)
         self.obs_mean, self.obs_var = np.asarray(obs_mean, np.float64), np.asarray(obs_var, np.float64)
         self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
         self.clip_obs, self.epsilon = float(clip_obs), float(epsilon)
@@ -61,6 +67,9 @@ class PlatformPolicy:
         x = np.clip((obs - self.obs_mean) / np.sqrt(self.obs_var + self.epsilon), -self.clip_obs, self.clip_obs)
         action, _ = self.model.predict(x.astype(np.float32), deterministic=True)
         a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+        if self.base_policy is not None:
+            base = np.asarray(self.base_policy(obs), np.float64)
+            return np.clip(base + self.residual_scale * a, self.low, self.high).astype(np.float32)
         return (self.low + 0.5 * (a + 1.0) * (self.high - self.low)).astype(np.float32)
 
     def save(self, path: str | os.PathLike) -> None:
@@ -70,15 +79,21 @@ class PlatformPolicy:
         agent = path + ".agent.zip"
         self.model.save(agent)
         meta = {"algo": type(self.model).__name__, "obs_mean": self.obs_mean.tolist(), "obs_var": self.obs_var.tolist(),
-                "low": self.low.tolist(), "high": self.high.tolist(), "clip_obs": self.clip_obs, "epsilon": self.epsilon}
+                "low": self.low.tolist(), "high": self.high.tolist(), "clip_obs": self.clip_obs, "epsilon": self.epsilon,
+                "base_policy": _qualname(self.base_policy),
+                "residual_scale": None if self.residual_scale is None else self.residual_scale.tolist()}
         with zipfile.ZipFile(path, "w") as zf:
             zf.writestr("platform_policy.json", json.dumps(meta))
             zf.write(agent, "agent.zip")
         os.remove(agent)
 
     @classmethod
-    def load(cls, path: str | os.PathLike, device: str = "auto") -> PlatformPolicy:
-        """Read a policy written by :meth:`save`."""
+    def load(cls, path: str | os.PathLike, device: str = "auto", base_policy: Any = None) -> PlatformPolicy:
+        """Read a policy written by :meth:`save`.
+
+        :param base_policy: a residual policy's base, which the file names but does not hold (nothing in the file
+            is imported or run); it must be the function of that name
+        """
         import io
 
         from sb3_demer.trainer import resolve_algo
@@ -91,15 +106,27 @@ class PlatformPolicy:
                 raise ValueError(f"path: {path!r} is not a platform policy (no platform_policy.json)")
             meta = json.loads(zf.read("platform_policy.json"))
             agent = io.BytesIO(zf.read("agent.zip"))
+        expected = meta.get("base_policy")
+        if expected != _qualname(base_policy):
+            raise ValueError(f"base_policy: expected {expected or 'None'} (the base this policy adjusts), found "
+                             f"{_qualname(base_policy) or 'None'}")
         model = resolve_algo(meta["algo"])[1].load(agent, device=device)
         return cls(model, meta["obs_mean"], meta["obs_var"], meta["low"], meta["high"], meta["clip_obs"],
-                   meta["epsilon"])
+                   meta["epsilon"], base_policy, meta.get("residual_scale"))
+
+
+def _qualname(fn: Any) -> str | None:
+    """``module:name`` of a function (``None`` for ``None``)."""
+    if fn is None:
+        return None
+    return f"{getattr(fn, '__module__', '?')}:{getattr(fn, '__qualname__', type(fn).__qualname__)}"
 
 
 def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timesteps: int = 200_000,
                           seed: int | None = None, tensorboard_log: str | None = None, tb_log_name: str = "platform",
                           callback: Any = None, progress_bar: bool = False, policy_kwargs: dict[str, Any] | None = None,
-                          algo_kwargs: dict[str, Any] | None = None, verbose: int = 0) -> PlatformPolicy:
+                          algo_kwargs: dict[str, Any] | None = None, base_policy: Any = None,
+                          residual_scale: Any = None, verbose: int = 0) -> PlatformPolicy:
     """Train a platform policy with an SB3 algorithm in a world with a bounded ``Box`` action space.
 
     The agent acts in ``[-1, 1]`` (:class:`~wrappers.rescale.VecRescaleAction`), sees normalised observations and
@@ -109,6 +136,10 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
     :param algo: ``"PPO"``, ``"TRPO"``, ``"A2C"`` or an SB3 algorithm class
     :param total_timesteps: environment steps
     :param algo_kwargs: over :data:`PLATFORM_DEFAULTS`
+    :param base_policy: make a *residual* policy: the agent's ``[-1, 1]`` actions adjust this batched
+        ``obs -> actions`` (e.g. the existing policy) by at most ``residual_scale``
+        (:class:`~wrappers.rescale.VecResidualAction`), keeping it near the programs the logs contain
+    :param residual_scale: largest adjustment per action dimension (required with ``base_policy``)
     :return: the deployable :class:`PlatformPolicy`
     """
     from sb3_demer.trainer import resolve_algo
@@ -119,10 +150,15 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
     kwargs = {**PLATFORM_DEFAULTS.get(name, {}), **(algo_kwargs or {})}
     if "batch_size" in kwargs:
         kwargs["batch_size"] = min(kwargs["batch_size"], kwargs.get("n_steps", 2048) * venv.num_envs)
-    rescaled = VecRescaleAction(venv)
+    if base_policy is not None:
+        if residual_scale is None:
+            raise ValueError("residual_scale: expected the largest adjustment per action dimension, found None")
+        rescaled: VecRescaleAction | VecResidualAction = VecResidualAction(venv, base_policy, residual_scale)
+    else:
+        rescaled = VecRescaleAction(venv)
     env = VecNormalize(VecMonitor(rescaled), norm_obs=True, norm_reward=True, gamma=kwargs.get("gamma", 0.99))
     model = algo_class("MlpPolicy", env, seed=seed, tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs,
                        verbose=verbose, **kwargs)
     model.learn(total_timesteps, callback=callback, tb_log_name=tb_log_name, progress_bar=progress_bar)
     return PlatformPolicy(model, env.obs_rms.mean, env.obs_rms.var, rescaled.low, rescaled.high, env.clip_obs,
-                          env.epsilon)
+                          env.epsilon, base_policy, None if base_policy is None else rescaled.scale)

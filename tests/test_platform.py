@@ -78,3 +78,38 @@ def test_platform_policy_learns_to_pay_a_bonus_that_pays_off(small_logs, tmp_pat
         with zipfile.ZipFile(tmp_path / "other.zip", "w") as zf:
             zf.writestr("x", "y")
         PlatformPolicy.load(tmp_path / "other.zip")
+
+
+def test_residual_actions_stay_within_the_bound_around_the_base(small_logs):
+    from wrappers import VecResidualAction
+
+    world, data = small_logs
+    venv = ReconstructedVecEnv(W.TrueResponse(world, data.spec()), W.driver_transition, W.platform_reward, 4, seed=0)
+    wrapped = VecResidualAction(venv, W.logged_program, (4.0, 8.0))
+    obs = wrapped.reset()
+    base = W.logged_program(obs)
+    for a, sign in ((np.zeros((4, 2)), 0.0), (np.ones((4, 2)), 1.0), (-3 * np.ones((4, 2)), -1.0)):
+        expected = np.clip(base + sign * np.array([4.0, 8.0]), venv.action_space.low, venv.action_space.high)
+        np.testing.assert_allclose(wrapped.to_env(a, obs), expected, rtol=1e-6)
+    wrapped.step(np.zeros((4, 2), np.float32))  # the base follows the new observations
+    with pytest.raises(ValueError, match="scale: expected positive"):
+        VecResidualAction(venv, W.logged_program, (0.0, 8.0))
+    with pytest.raises(TypeError, match="base: expected a callable"):
+        VecResidualAction(venv, "logged", (1.0, 1.0))
+
+
+def test_residual_policy_round_trip_needs_its_base(small_logs, tmp_path):
+    world, data = small_logs
+    venv = ReconstructedVecEnv(W.TrueResponse(world, data.spec()), W.driver_transition, W.platform_reward, 8, seed=0)
+    policy = train_platform_policy(venv, "PPO", 160, seed=0, base_policy=W.logged_program, residual_scale=(4.0, 8.0),
+                                   algo_kwargs={"n_steps": 10, "batch_size": 40, "n_epochs": 1})
+    obs = world.initial_obs("train")
+    acts = policy(obs)
+    assert np.all(np.abs(acts - np.clip(W.logged_program(obs), venv.action_space.low, venv.action_space.high))
+                  <= np.array([4.0, 8.0]) + 1e-4)
+    policy.save(tmp_path / "r.zip")
+    np.testing.assert_allclose(PlatformPolicy.load(tmp_path / "r.zip", base_policy=W.logged_program)(obs), acts)
+    with pytest.raises(ValueError, match="base_policy: expected sb3_demer.worlds.driver:logged_program"):
+        PlatformPolicy.load(tmp_path / "r.zip")
+    with pytest.raises(ValueError, match="residual_scale"):
+        train_platform_policy(venv, "PPO", 10, base_policy=W.logged_program)

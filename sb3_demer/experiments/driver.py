@@ -77,6 +77,11 @@ class DriverConfig(RunSettings):
     """environment steps of every platform policy (the same in every world)"""
     policy_n_envs: int = 256
     """parallel trajectories of the platform-policy training worlds"""
+    policy_space: str = "free"
+    """``"free"``: every platform policy acts anywhere in the logged action box; ``"residual"``: it adjusts the
+    logged heuristic's program by at most ``residual_scale`` (oracle included)"""
+    residual_scale: tuple[float, float] = (2 * W.LOGGED_NOISE[0], 2 * W.LOGGED_NOISE[1])
+    """largest adjustment of ``(target, bonus)`` of a residual policy: twice the logged exploration noise"""
     ab_scale: float = 5.0
     """drivers of the A/B test and the true-world evaluation, as a multiple of the default city sizes (5: 30,000
     drivers, so that per-city 95% intervals are about +-2%)"""
@@ -100,6 +105,8 @@ def make_config(preset: str = "quick", **overrides: Any) -> DriverConfig:
         if m not in cfg.methods:
             raise ValueError(f"methods: expected {list(EVAL_METHODS)} among them (the evaluators), found "
                              f"{list(cfg.methods)}")
+    if cfg.policy_space not in ("free", "residual"):
+        raise ValueError(f"policy_space: expected 'free' or 'residual', found {cfg.policy_space!r}")
     for name in ("scale", "ab_scale"):
         if getattr(cfg, name) <= 0:
             raise ValueError(f"{name}: expected > 0, found {getattr(cfg, name)}")
@@ -162,6 +169,11 @@ def _policy_path(run_dir: str, name: str) -> str:
     return os.path.join(run_dir, "policies", f"{name.lower()}.zip")
 
 
+def _base_policy(cfg: DriverConfig) -> Any:
+    """The program a residual platform policy adjusts (``None`` for free policies)."""
+    return W.logged_program if cfg.policy_space == "residual" else None
+
+
 def _recon_budget(cfg: DriverConfig, method: str, n_steps: int) -> int:
     """Steps of one reconstruction: SUP counts logged samples, the others simulated steps (both agents)."""
     if method == "SUP":
@@ -202,7 +214,8 @@ def _job(cfg: DriverConfig, kind: str, name: str, period: str, run_dir: str, que
         model = METHOD_CLASSES[name].load(_model_path(run_dir, name, "train"), transition=W.driver_transition)
         venv = model.make_vec_env(cfg.policy_n_envs, W.platform_reward, seed=cfg.seed)
     policy = train_platform_policy(venv, cfg.policy_algo, cfg.policy_timesteps, seed=cfg.seed, tensorboard_log=tb,
-                                   tb_log_name=f"policy_{name}", callback=callback, progress_bar=show_bar)
+                                   tb_log_name=f"policy_{name}", callback=callback, progress_bar=show_bar,
+                                   base_policy=_base_policy(cfg), residual_scale=cfg.residual_scale)
     policy.save(_policy_path(run_dir, name))
     return {"train_seconds": time.perf_counter() - t0, "num_timesteps": int(policy.model.num_timesteps),
             "budget": cfg.policy_timesteps}
@@ -298,8 +311,9 @@ def run_driver(cfg: DriverConfig) -> str:
     indicators = {"fos": 0, "tdi": tdi_indicator}
     fidelity = fidelity_report(models, train, test, W.driver_transition, indicators, os.path.join(run_dir, "fidelity"),
                                n_samples=cfg.ll_samples, seed=cfg.seed)
-    policies: dict[str, Any] = {LOGGED: None, ORACLE: PlatformPolicy.load(_policy_path(run_dir, ORACLE))}
-    policies.update({m: PlatformPolicy.load(_policy_path(run_dir, m)) for m in cfg.methods})
+    base = _base_policy(cfg)
+    policies: dict[str, Any] = {LOGGED: None, ORACLE: PlatformPolicy.load(_policy_path(run_dir, ORACLE), base_policy=base)}
+    policies.update({m: PlatformPolicy.load(_policy_path(run_dir, m), base_policy=base) for m in cfg.methods})
     evaluators = {**eval_envs, **{f"{m} (train logs)": models[m] for m in cfg.methods},
                   "true world (log drivers)": W.TrueResponse(log_world(cfg), test.spec(), "test", seed=cfg.seed)}
     evaluation = evaluate_policies(cfg, policies, evaluators, test)
@@ -346,7 +360,8 @@ def report_markdown(metrics: dict[str, Any]) -> str:
     lines = [f"# Driver program recommendation: {cfg['preset']} preset", "",
              f"Logs: train {metrics['data']['train']}; test {metrics['data']['test']}. Reconstructions: "
              f"{cfg['iterations']} iterations of {cfg['algo']} (N={cfg['n_envs']}, K={cfg['n_generator_steps']}); "
-             f"platform policies: {cfg['policy_algo']}, {cfg['policy_timesteps']} steps in every world. "
+             f"platform policies: {cfg['policy_algo']}, {cfg['policy_timesteps']} steps in every world, "
+             f"{cfg['policy_space']} actions. "
              f"Wall time {metrics['wall_seconds'] / 60:.1f} min.", "",
              "## Fidelity of the reconstructions (training logs -> test logs)", "",
              fidelity_markdown(metrics["fidelity"], ["fos", "tdi"]),

@@ -148,11 +148,23 @@ def driver_transition(obs: np.ndarray, act_a: np.ndarray, act_b: np.ndarray) -> 
     return out
 
 
+#: standard deviations of the logged policy's exploration noise on ``(target, bonus)``
+LOGGED_NOISE = (2.0, 4.0)
+
+
+def logged_program(obs: np.ndarray) -> np.ndarray:
+    """The logged heuristic without its exploration noise: ``(target, bonus)`` ``(n, 2)``, clipped."""
+    obs = np.asarray(obs, np.float64)
+    target = np.clip(1.1 * obs[:, I_LAST_FOS], *TARGET_RANGE)
+    bonus = np.clip(8 + 20 * obs[:, 4] + 10 * (1 - obs[:, 3]), *BONUS_RANGE)
+    return np.stack([target, bonus], axis=1)
+
+
 def logged_policy(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """The existing recommendation heuristic with exploration noise: ``(target, bonus)`` ``(n, 2)``."""
     n = obs.shape[0]
-    target = np.clip(1.1 * obs[:, I_LAST_FOS] + rng.normal(0.0, 2.0, n), *TARGET_RANGE)
-    bonus = np.clip(8 + 20 * obs[:, 4] + 10 * (1 - obs[:, 3]) + rng.normal(0.0, 4.0, n), *BONUS_RANGE)
+    target = np.clip(1.1 * obs[:, I_LAST_FOS] + rng.normal(0.0, LOGGED_NOISE[0], n), *TARGET_RANGE)
+    bonus = np.clip(8 + 20 * obs[:, 4] + 10 * (1 - obs[:, 3]) + rng.normal(0.0, LOGGED_NOISE[1], n), *BONUS_RANGE)
     return np.stack([target, bonus], axis=1)
 
 
