@@ -40,8 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy-timesteps", type=int, default=None, dest="policy_timesteps",
                    help="driver: steps of every platform policy")
     p.add_argument("--policy-space", default=None, dest="policy_space", choices=("free", "residual"),
-                   help="driver: platform policies act anywhere in the action box (free) or adjust the logged "
-                        "program by at most twice its exploration noise (residual)")
+                   help="driver: platform policies adjust the logged program by at most twice its exploration "
+                        "noise (residual, the default) or act anywhere in the action box (free)")
     p.add_argument("--policy-algo", default=None, dest="policy_algo", choices=("ppo", "trpo", "a2c"),
                    help="driver: SB3 algorithm of every platform policy (PPO)")
     p.add_argument("--K", type=int, default=None, dest="n_generator_steps", help="generator steps per D step (3)")

@@ -77,9 +77,9 @@ class DriverConfig(RunSettings):
     """environment steps of every platform policy (the same in every world)"""
     policy_n_envs: int = 256
     """parallel trajectories of the platform-policy training worlds"""
-    policy_space: str = "free"
-    """``"free"``: every platform policy acts anywhere in the logged action box; ``"residual"``: it adjusts the
-    logged heuristic's program by at most ``residual_scale`` (oracle included)"""
+    policy_space: str = "residual"
+    """``"residual"``: every platform policy (oracle included) adjusts the logged heuristic's program by at most
+    ``residual_scale``, staying where the logs were recorded; ``"free"``: it acts anywhere in the logged action box"""
     residual_scale: tuple[float, float] = (2 * W.LOGGED_NOISE[0], 2 * W.LOGGED_NOISE[1])
     """largest adjustment of ``(target, bonus)`` of a residual policy: twice the logged exploration noise"""
     ab_scale: float = 5.0
