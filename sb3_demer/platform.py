@@ -22,7 +22,7 @@ import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize
 
-from wrappers.rescale import VecRescaleAction, VecResidualAction
+from wrappers.rescale import VecRescaleAction, VecResidualAction, around_base, from_unit
 
 #: PPO settings for short-horizon platform problems, over SB3's defaults (``algo_kwargs`` overrides them).
 PLATFORM_DEFAULTS: dict[str, dict[str, Any]] = {
@@ -66,11 +66,9 @@ class PlatformPolicy:
             raise ValueError(f"obs: expected shape (n, {self.obs_mean.shape[0]}), found {obs.shape}")
         x = np.clip((obs - self.obs_mean) / np.sqrt(self.obs_var + self.epsilon), -self.clip_obs, self.clip_obs)
         action, _ = self.model.predict(x.astype(np.float32), deterministic=True)
-        a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
         if self.base_policy is not None:
-            base = np.asarray(self.base_policy(obs), np.float64)
-            return np.clip(base + self.residual_scale * a, self.low, self.high).astype(np.float32)
-        return (self.low + 0.5 * (a + 1.0) * (self.high - self.low)).astype(np.float32)
+            return around_base(action, self.base_policy(obs), self.residual_scale, self.low, self.high)
+        return from_unit(action, self.low, self.high)
 
     def save(self, path: str | os.PathLike) -> None:
         """One zip: the SB3 agent's own zip and the normalisation/bounds as JSON."""

@@ -15,6 +15,19 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 
+def from_unit(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """``[-1, 1]`` actions (clipped) -> the box ``[low, high]``, affinely."""
+    a = np.clip(np.asarray(actions, np.float64), -1.0, 1.0)
+    return (low + 0.5 * (a + 1.0) * (high - low)).astype(np.float32)
+
+
+def around_base(actions: np.ndarray, base: np.ndarray, scale: np.ndarray, low: np.ndarray,
+                high: np.ndarray) -> np.ndarray:
+    """``[-1, 1]`` actions (clipped) -> ``base + scale * a``, clipped to the box ``[low, high]``."""
+    a = np.clip(np.asarray(actions, np.float64), -1.0, 1.0)
+    return np.clip(np.asarray(base, np.float64) + scale * a, low, high).astype(np.float32)
+
+
 class VecRescaleAction(VecEnvWrapper):
     """Actions in ``[-1, 1]^d`` are mapped affinely onto the wrapped env's finite ``Box`` action space.
 
@@ -31,8 +44,7 @@ class VecRescaleAction(VecEnvWrapper):
 
     def to_env(self, actions: np.ndarray) -> np.ndarray:
         """``[-1, 1]`` actions (clipped) -> the wrapped env's units."""
-        a = np.clip(np.asarray(actions, np.float64), -1.0, 1.0)
-        return (self.low + 0.5 * (a + 1.0) * (self.high - self.low)).astype(np.float32)
+        return from_unit(actions, self.low, self.high)
 
     def step_async(self, actions: np.ndarray) -> None:
         self.venv.step_async(self.to_env(actions))
@@ -71,8 +83,7 @@ class VecResidualAction(VecEnvWrapper):
 
     def to_env(self, actions: np.ndarray, obs: np.ndarray) -> np.ndarray:
         """``[-1, 1]`` actions (clipped) at raw observations ``obs`` -> the wrapped env's units."""
-        a = np.clip(np.asarray(actions, np.float64), -1.0, 1.0)
-        return np.clip(np.asarray(self.base(obs), np.float64) + self.scale * a, self.low, self.high).astype(np.float32)
+        return around_base(actions, self.base(obs), self.scale, self.low, self.high)
 
     def step_async(self, actions: np.ndarray) -> None:
         assert self._obs is not None, "reset() must be called before step()"
