@@ -34,7 +34,7 @@ from sb3_demer.data import TrajectoryDataset
 from sb3_demer.demer import DEMER, MAIL
 from sb3_demer.evaluation.ab_test import ab_markdown, ab_test, driver_totals
 from sb3_demer.evaluation.metrics import fidelity_markdown, fidelity_report, policy_return, spearman
-from sb3_demer.experiments.jobs import ProgressReporter, run_jobs
+from sb3_demer.experiments.jobs import ProgressReporter, iteration_steps, run_jobs
 from sb3_demer.experiments.settings import RunSettings, from_preset
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
 from sb3_demer.worlds import driver as W
@@ -178,8 +178,7 @@ def _recon_budget(cfg: DriverConfig, method: str, n_steps: int) -> int:
     """Steps of one reconstruction: SUP counts logged samples, the others simulated steps (both agents)."""
     if method == "SUP":
         return cfg.sup_epochs * n_steps
-    agents = 1 if method == "GAIL" else 2
-    return cfg.iterations * cfg.n_generator_steps * agents * cfg.n_envs * cfg.horizon
+    return cfg.iterations * iteration_steps(method, cfg.n_generator_steps, cfg.n_envs, cfg.horizon)
 
 
 def _job(cfg: DriverConfig, kind: str, name: str, period: str, run_dir: str, queue: Any = None,

@@ -16,6 +16,15 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_demer.progress import progress_bar as progress_bar_for
 
 
+def iteration_steps(method: str, n_generator_steps: int, n_envs: int, horizon: int) -> int:
+    """Simulated steps of one reconstruction iteration, as the trainer's ``steps_per_iteration`` counts them.
+
+    ``K`` generator steps x learning agents x ``N`` trajectories x ``T`` steps; GAIL learns one agent, the others
+    two (SUP simulates nothing: its budget counts logged samples instead).
+    """
+    return n_generator_steps * (1 if method == "GAIL" else 2) * n_envs * horizon
+
+
 class ProgressReporter(BaseCallback):
     """Sends a job's step count to the parent process (after each rollout; after each epoch for SUP)."""
 

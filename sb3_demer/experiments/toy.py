@@ -22,7 +22,7 @@ from sb3_demer.demer import DEMER, MAIL
 from sb3_demer.evaluation.metrics import fidelity_report
 from sb3_demer.evaluation.toy import toy_metrics
 from sb3_demer.evaluation.toy_plots import policy_maps, save_learning_curves, save_policy_maps
-from sb3_demer.experiments.jobs import ProgressReporter, run_jobs
+from sb3_demer.experiments.jobs import ProgressReporter, iteration_steps, run_jobs
 from sb3_demer.experiments.settings import RunSettings, from_preset
 from sb3_demer.worlds import toy
 
@@ -159,8 +159,7 @@ def _budget(cfg: ToyConfig, method: str) -> tuple[int, int]:
         n_steps = cfg.n_train_episodes * toy.HORIZON
         n_evals = max(1, cfg.iterations // cfg.eval_every)
         return cfg.sup_epochs * n_steps, max(1, cfg.sup_epochs // n_evals) * n_steps
-    # steps_per_iteration of the trainer: K generator steps x learning agents x N x T (GAIL has one agent)
-    per_iter = cfg.n_generator_steps * (1 if method == "GAIL" else 2) * cfg.n_envs * toy.HORIZON
+    per_iter = iteration_steps(method, cfg.n_generator_steps, cfg.n_envs, toy.HORIZON)
     return cfg.iterations * per_iter, cfg.eval_every * per_iter
 
 
