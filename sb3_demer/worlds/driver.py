@@ -152,12 +152,16 @@ def driver_transition(obs: np.ndarray, act_a: np.ndarray, act_b: np.ndarray) -> 
 LOGGED_NOISE = (2.0, 4.0)
 
 
+def clip_program(act_a: np.ndarray) -> np.ndarray:
+    """Programs ``(n, 2)`` clipped to the target and bonus ranges (float64)."""
+    act_a = np.asarray(act_a, np.float64)
+    return np.stack([np.clip(act_a[:, 0], *TARGET_RANGE), np.clip(act_a[:, 1], *BONUS_RANGE)], axis=1)
+
+
 def logged_program(obs: np.ndarray) -> np.ndarray:
     """The logged heuristic without its exploration noise: ``(target, bonus)`` ``(n, 2)``, clipped."""
     obs = np.asarray(obs, np.float64)
-    target = np.clip(1.1 * obs[:, I_LAST_FOS], *TARGET_RANGE)
-    bonus = np.clip(8 + 20 * obs[:, 4] + 10 * (1 - obs[:, 3]), *BONUS_RANGE)
-    return np.stack([target, bonus], axis=1)
+    return clip_program(np.stack([1.1 * obs[:, I_LAST_FOS], 8 + 20 * obs[:, 4] + 10 * (1 - obs[:, 3])], axis=1))
 
 
 def logged_policy(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -210,7 +214,7 @@ class DriverWorld:
     def step(self, obs: np.ndarray, act_a: np.ndarray, rng: np.random.Generator,
              period: str = "train") -> tuple[np.ndarray, np.ndarray]:
         """One day for every row: ``(hidden h (n,), response (n, 2))`` under programs ``act_a`` ``(n, 2)``."""
-        act_a = np.stack([np.clip(act_a[:, 0], *TARGET_RANGE), np.clip(act_a[:, 1], *BONUS_RANGE)], axis=1)
+        act_a = clip_program(act_a)
         demand, events = self.city_params(_city_index(obs), period)
         h = hidden_confounder(obs, act_a, rng, events, demand)
         return h, response(obs, act_a, h, rng, demand)
@@ -224,7 +228,7 @@ class DriverWorld:
         out = {k: np.zeros((n, T, d), np.float32) for k, d in (("obs", 11), ("act_a", 2), ("act_b", 2), ("h", 1))}
         for t in range(T):
             a = logged_policy(obs, rng) if policy is None else np.asarray(policy(obs), np.float64)
-            a = np.stack([np.clip(a[:, 0], *TARGET_RANGE), np.clip(a[:, 1], *BONUS_RANGE)], axis=1)
+            a = clip_program(a)
             h, b = self.step(obs, a, rng, period)
             out["obs"][:, t], out["act_a"][:, t], out["act_b"][:, t], out["h"][:, t, 0] = obs, a, b, h
             obs = driver_transition(obs, a, b)
@@ -283,7 +287,7 @@ class DriverWorldEnv(gym.Env):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         obs = self._obs[None]
         a = np.asarray(action, np.float64).reshape(1, 2)
-        a = np.stack([np.clip(a[:, 0], *TARGET_RANGE), np.clip(a[:, 1], *BONUS_RANGE)], axis=1)
+        a = clip_program(a)
         h, b = self.world.step(obs, a, self.np_random, self.period)
         reward = float(platform_reward(obs, a, b)[0])
         info = {"h": float(h[0]), "fos": float(b[0, 0]), "hours": float(b[0, 1]), "tdi": float(income(obs, a, b)[0])}
