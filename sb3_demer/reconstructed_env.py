@@ -11,7 +11,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
-from wrappers.simulated import SimulatedVecEnv, Transition, box, check_transition_output
+from wrappers.simulated import SimulatedVecEnv, Transition, box, check_reward_output, check_transition_output
 
 PlatformReward = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
@@ -68,9 +68,7 @@ class ReconstructedEnv(gym.Env):
         obs = self._obs[None]
         act_b = self.model.predict_action_b(obs, act_a, deterministic=self.deterministic_response,
                                             generator=self._generator)
-        reward = np.asarray(self.reward_fn(obs.copy(), act_a.copy(), act_b.copy()), dtype=np.float64).reshape(-1)
-        if reward.shape != (1,) or not np.isfinite(reward).all():
-            raise ValueError(f"reward_fn: expected one finite reward per row, shape (1,), found {reward!r}")
+        reward = check_reward_output(self.reward_fn(obs.copy(), act_a.copy(), act_b.copy()), 1)
         self._obs = check_transition_output(self.transition(obs.copy(), act_a, act_b), 1, obs.shape[1])[0]
         self._t += 1
         truncated = self._t >= self._length
@@ -130,9 +128,5 @@ class ReconstructedVecEnv(SimulatedVecEnv):
 
     def _reward(self, obs_n: np.ndarray, act_a_n: np.ndarray, act_b_n: np.ndarray) -> np.ndarray:
         s = self.data_spec
-        reward = np.asarray(self.platform_reward(self._obs_raw.copy(), s.act_a_norm.denormalize(act_a_n),
-                                                 s.act_b_norm.denormalize(act_b_n)), dtype=np.float64).reshape(-1)
-        if reward.shape != (self.num_envs,) or not np.isfinite(reward).all():
-            raise ValueError(f"reward_fn: expected {self.num_envs} finite rewards, found shape {reward.shape} "
-                             f"with {int((~np.isfinite(reward)).sum())} non-finite")
-        return reward
+        return check_reward_output(self.platform_reward(self._obs_raw.copy(), s.act_a_norm.denormalize(act_a_n),
+                                                        s.act_b_norm.denormalize(act_b_n)), self.num_envs)

@@ -126,7 +126,7 @@ def test_policy_return_and_rank_agreement():
     # return = sum_t a_d; with a constant program it is the sum of dV + c + a_h
     assert returns[0] < returns[1] < returns[2]
     assert M.spearman(returns, [0, 1, 2]) == pytest.approx(1.0)
-    with pytest.raises(ValueError, match="reward_fn: expected finite rewards"):
+    with pytest.raises(ValueError, match="reward_fn: expected [0-9]+ finite rewards .* non-finite at step 0"):
         M.policy_return(truth, lambda o: np.zeros((o.shape[0], 1)), lambda o, a, b: b[:, 0] * np.nan, init,
                         lengths, toy.toy_transition)
 

@@ -188,7 +188,7 @@ def test_bad_inputs_at_prediction_and_in_the_rebuilt_world(toy_data):
         model.predict_action_a(np.array([[1.0, np.nan, 9.0]]))
     env = model.make_env(reward_fn=lambda o, a, b: b[:, 0] * np.nan)
     env.reset(seed=0)
-    with pytest.raises(ValueError, match="reward_fn: expected one finite reward per row"):
+    with pytest.raises(ValueError, match="reward_fn: expected 1 finite rewards \\(one per row\\), found shape \\(1,\\) with 1 non-finite"):
         env.step(env.action_space.sample())
     with pytest.raises(TypeError, match="reward_fn: expected a callable"):
         model.make_env(reward_fn=3)

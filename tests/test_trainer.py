@@ -241,5 +241,5 @@ def test_batched_rebuilt_world_matches_its_single_env_semantics(toy_data):
     assert agent.num_timesteps >= 512
     bad = model.make_vec_env(4, reward_fn=lambda o, a, b: np.full(3, 1.0))
     bad.reset()
-    with pytest.raises(ValueError, match="reward_fn: expected 4 finite rewards, found shape \\(3,\\)"):
+    with pytest.raises(ValueError, match="reward_fn: expected 4 finite rewards \\(one per row\\), found shape \\(3,\\)"):
         bad.step(np.zeros((4, 1), np.float32))

@@ -59,6 +59,19 @@ def check_transition_output(next_obs: Any, n: int, obs_dim: int) -> np.ndarray:
     return arr.astype(np.float32, copy=False)
 
 
+def check_reward_output(reward: Any, n: int, where: str = "") -> np.ndarray:
+    """Validate what a user reward function returned for a batch of ``n`` rows: one finite number per row.
+
+    :param where: appended to the error message (e.g. ``" at step 3"``)
+    :return: the rewards as float64 ``(n,)``
+    """
+    arr = np.asarray(reward, dtype=np.float64).reshape(-1)
+    if arr.shape != (n,) or not np.isfinite(arr).all():
+        raise ValueError(f"reward_fn: expected {n} finite rewards (one per row), found shape {arr.shape} with "
+                         f"{int((~np.isfinite(arr)).sum())} non-finite{where}")
+    return arr
+
+
 class PolicySampler:
     """Batched actions of an SB3 actor-critic policy, drawn with the caller's own torch generator.
 

@@ -21,6 +21,7 @@ import numpy as np
 import torch as th
 
 from sb3_demer.data import TrajectoryDataset
+from wrappers.simulated import check_reward_output
 
 #: an indicator of the response: a column index of ``a_B`` or ``f(obs, act_a, act_b) -> (n,)``
 Indicator = int | Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -171,9 +172,7 @@ def policy_return(response: Response | Any, policy: Callable[[np.ndarray], np.nd
         alive = t < lengths
         a = np.asarray(policy(o), np.float32).reshape(o.shape[0], -1)
         b = np.asarray(response(o, a), np.float32).reshape(o.shape[0], -1)
-        r = np.asarray(reward_fn(o, a, b), np.float64).reshape(-1)
-        if not np.isfinite(r).all():
-            raise ValueError(f"reward_fn: expected finite rewards, found NaN/inf at step {t}")
+        r = check_reward_output(reward_fn(o, a, b), o.shape[0], f" at step {t}")
         total += np.where(alive, r, 0.0)
         o = np.asarray(transition(o, a, b), np.float32)
     return float(total.mean())
