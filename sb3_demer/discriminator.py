@@ -12,6 +12,10 @@ the data mean; a task flag input (1 for ``hb``, 0 for ``a``) keeps the two tasks
 With ``D = sigmoid(l)`` for the logit ``l``, ``-log(1 - D) = -log(sigmoid(-l)) = softplus(l)``, which is
 computed in that stable form.  The logit is clamped to ``[-max_logit, max_logit]`` first, so a saturated
 discriminator gives a reward in ``[softplus(-max_logit), softplus(max_logit)] ~ [0, max_logit]``: never inf/NaN.
+
+``reward_form="logit"`` hands out ``log D - log(1 - D) = l`` instead (the AIRL-style reward).  Where ``D``
+confidently rejects a generated sample (``l << 0``) the paper's reward is flat, ``softplus'(l) = sigmoid(l) ~ 0``,
+so a policy stuck there gets almost no signal to move back towards the data; the logit's slope does not vanish.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ from stable_baselines3.common.torch_layers import create_mlp
 from torch import nn
 
 TASKS = ("hb", "a")
+#: reward forms of :func:`reward_from_logits`
+REWARD_FORMS = ("softplus", "logit")
 
 
 class CompatibleDiscriminator(nn.Module):
@@ -63,9 +69,18 @@ class CompatibleDiscriminator(nn.Module):
         return logits
 
 
-def reward_from_logits(logits: th.Tensor, max_logit: float = 20.0) -> th.Tensor:
-    """``-log(1 - D) = softplus(logit)``, with the logit clamped to ``[-max_logit, max_logit]`` (bounded reward)."""
-    return F.softplus(th.clamp(logits, -max_logit, max_logit))
+def reward_from_logits(logits: th.Tensor, max_logit: float = 20.0, form: str = "softplus") -> th.Tensor:
+    """The reward of discriminator logits, the logit clamped to ``[-max_logit, max_logit]`` first (bounded reward).
+
+    :param form: ``"softplus"``: ``-log(1 - D) = softplus(logit)`` (paper eqs. 16-17); ``"logit"``:
+        ``log D - log(1 - D) = logit``
+    """
+    clamped = th.clamp(logits, -max_logit, max_logit)
+    if form == "softplus":
+        return F.softplus(clamped)
+    if form == "logit":
+        return clamped
+    raise ValueError(f"reward_form: expected one of {REWARD_FORMS}, found {form!r}")
 
 
 class DiscriminatorCallback(BaseCallback):
@@ -87,6 +102,7 @@ class DiscriminatorCallback(BaseCallback):
     :param batch_size: generated (and real) samples per gradient step
     :param learning_rate: Adam learning rate
     :param max_logit: reward bound, see :func:`reward_from_logits`
+    :param reward_form: ``"softplus"`` (paper: ``-log(1 - D)``) or ``"logit"`` (``log D - log(1 - D)``)
     :param seed: seed of the minibatch sampling
     :param device: torch device of ``D``
     """
@@ -101,11 +117,14 @@ class DiscriminatorCallback(BaseCallback):
         batch_size: int = 512,
         learning_rate: float = 1e-3,
         max_logit: float = 20.0,
+        reward_form: str = "softplus",
         seed: int | None = None,
         device: th.device | str = "cpu",
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
+        if reward_form not in REWARD_FORMS:
+            raise ValueError(f"reward_form: expected one of {REWARD_FORMS}, found {reward_form!r}")
         unknown = set(tasks) - set(TASKS)
         if unknown:
             raise ValueError(f"tasks: expected a subset of {TASKS}, found {sorted(unknown)}")
@@ -122,6 +141,7 @@ class DiscriminatorCallback(BaseCallback):
         self.n_updates = int(n_updates)
         self.batch_size = int(batch_size)
         self.max_logit = float(max_logit)
+        self.reward_form = reward_form
         self.rng = np.random.default_rng(seed)
         self.latest: dict[str, tuple[th.Tensor, th.Tensor, th.Tensor]] = {}
         self.rollouts_since_update = dict.fromkeys(self.tasks, 0)
@@ -135,7 +155,7 @@ class DiscriminatorCallback(BaseCallback):
         """Reward ``(n,)`` for normalised samples; ``act_b=None`` gives ``r^A``, otherwise ``r^HB``."""
         to_t = lambda x: th.as_tensor(x, device=self.device)  # noqa: E731
         logits = self.discriminator(to_t(obs), to_t(act_a), None if act_b is None else to_t(act_b))
-        return reward_from_logits(logits, self.max_logit).cpu().numpy()
+        return reward_from_logits(logits, self.max_logit, self.reward_form).cpu().numpy()
 
     # ------------------------------------------------------------------ SB3 callback hooks
     def _init_callback(self) -> None:
@@ -171,7 +191,7 @@ class DiscriminatorCallback(BaseCallback):
             f"loss_{task}": loss.item(),
             f"acc_real_{task}": (real_logits > 0).float().mean().item(),
             f"acc_gen_{task}": (gen_logits < 0).float().mean().item(),
-            f"mean_reward_{task}": reward_from_logits(gen_logits.detach(), self.max_logit).mean().item(),
+            f"mean_reward_{task}": reward_from_logits(gen_logits.detach(), self.max_logit, self.reward_form).mean().item(),
         }
         return loss, stats
 

@@ -130,7 +130,7 @@ class AdversarialReconstruction:
     :param disc_net_arch: hidden layers of the discriminator (paper: as the policies)
     :param activation_fn: activation of all networks (paper: tanh)
     :param disc_kwargs: passed to :class:`~sb3_demer.discriminator.DiscriminatorCallback`
-        (``n_updates``, ``batch_size``, ``learning_rate``, ``max_logit``)
+        (``n_updates``, ``batch_size``, ``learning_rate``, ``max_logit``, ``reward_form``)
     :param agent_kwargs: passed to the SB3 algorithm of both agents (over :data:`ALGO_DEFAULTS`)
     :param policy_kwargs: extra ``policy_kwargs`` of both agents' policies (e.g. ``log_std_init``)
     :param bc_warmstart_epochs: epochs of behaviour cloning of both agents before adversarial training (0: off)

@@ -11,6 +11,20 @@ def test_reward_is_minus_log_one_minus_d():
     th.testing.assert_close(reward_from_logits(logits), -th.log(1 - d), rtol=1e-5, atol=1e-6)
 
 
+def test_logit_reward_form_is_log_d_minus_log_one_minus_d():
+    logits = th.linspace(-6, 6, 25)
+    d = th.sigmoid(logits)
+    th.testing.assert_close(reward_from_logits(logits, form="logit"), th.log(d) - th.log(1 - d), rtol=1e-4, atol=1e-5)
+    # where D confidently rejects, the paper's reward is flat and the logit's slope is not
+    x = th.tensor([-6.0], requires_grad=True)
+    (g_soft,) = th.autograd.grad(reward_from_logits(x).sum(), x)
+    (g_logit,) = th.autograd.grad(reward_from_logits(x, form="logit").sum(), x)
+    assert g_soft.item() < 0.01 and g_logit.item() == pytest.approx(1.0)
+    assert reward_from_logits(th.tensor([-1e9, 1e9]), max_logit=20.0, form="logit").tolist() == [-20.0, 20.0]
+    with pytest.raises(ValueError, match="reward_form: expected one of \\('softplus', 'logit'\\), found 'log'"):
+        reward_from_logits(logits, form="log")
+
+
 def test_reward_is_bounded_at_saturation():
     r = reward_from_logits(th.tensor([-1e9, -50.0, 50.0, 1e9, float("inf")]), max_logit=20.0)
     assert th.isfinite(r).all()
@@ -81,3 +95,17 @@ def test_bad_callback_settings():
         DiscriminatorCallback(CompatibleDiscriminator(1, 1, 1), real, n_generator_steps=0)
     with pytest.raises(ValueError, match="tasks: expected a subset"):
         DiscriminatorCallback(CompatibleDiscriminator(1, 1, 1), real, tasks=("x",))
+    with pytest.raises(ValueError, match="reward_form: expected one of"):
+        DiscriminatorCallback(CompatibleDiscriminator(1, 1, 1), real, reward_form="airl")
+
+
+def test_logit_form_reaches_the_agents_rewards():
+    real = tuple(np.zeros((4, 1), np.float32) for _ in range(3))
+    disc = CompatibleDiscriminator(1, 1, 1)
+    soft = DiscriminatorCallback(disc, real)
+    logit = DiscriminatorCallback(disc, real, reward_form="logit")
+    x = np.linspace(-2, 2, 6, dtype=np.float32)[:, None]
+    with th.no_grad():
+        expected = disc(th.as_tensor(x), th.as_tensor(x), th.as_tensor(x)).numpy().reshape(-1)
+    np.testing.assert_allclose(logit.reward(x, x, x), expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(soft.reward(x, x, x), np.log1p(np.exp(expected)), rtol=1e-5, atol=1e-6)
