@@ -95,3 +95,5 @@ def test_cli_refuses_driver_settings_it_cannot_honour():
         train.main(["driver", "--preset", "tiny", "--seed", "1", "2"])
     with pytest.raises(SystemExit):
         train.main(["driver", "--preset", "tiny", "--timesteps", "100"])
+    with pytest.raises(SystemExit, match="--reward-form: toy settings"):
+        train.main(["driver", "--preset", "tiny", "--reward-form", "logit"])

@@ -110,3 +110,55 @@ def test_train_cli_smoke(tmp_path, capsys):
         train.main(["--preset", "huge"])
     with pytest.raises(ValueError, match="preset: expected one of"):
         toy_exp.make_config("huge")
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("iterations", 0, "iterations: expected an integer >= 1, found 0"),
+    ("n_envs", -3, "n_envs: expected an integer >= 1, found -3"),
+    ("sub_sampling_factor", 0, "sub_sampling_factor: expected an integer >= 1, found 0"),
+    ("disc_learning_rate", 0.0, "disc_learning_rate: expected > 0, found 0.0"),
+    ("seeds", (), "seeds: expected at least one seed"),
+    ("reward_form", "log", "reward_form: expected one of \\('softplus', 'logit'\\), found 'log'"),
+])
+def test_bad_settings_are_refused_before_training(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        toy_exp.make_config("tiny", **{field: value})
+
+
+def test_training_settings_reach_the_constructors_and_user_kwargs_win():
+    cfg = toy_exp.make_config("tiny", sub_sampling_factor=4, disc_learning_rate=5e-4, reward_form="logit",
+                              model_kwargs={"agent_kwargs": {"target_kl": 0.02}})
+    kw = toy_exp.model_kwargs(cfg, "DEMER")
+    assert kw["agent_kwargs"] == {"sub_sampling_factor": 4, "target_kl": 0.02}
+    assert kw["disc_kwargs"] == {"learning_rate": 5e-4, "reward_form": "logit"}
+    assert cfg.model_kwargs == {"agent_kwargs": {"target_kl": 0.02}}  # the user's dict is not modified
+    mine = toy_exp.make_config("tiny", model_kwargs={"agent_kwargs": {"sub_sampling_factor": 2}})
+    assert toy_exp.model_kwargs(mine, "MAIL")["agent_kwargs"] == {"sub_sampling_factor": 2}
+    # PPO has no Fisher-vector products and SUP no agents: neither gets TRPO's setting
+    assert "agent_kwargs" not in toy_exp.model_kwargs(toy_exp.make_config("tiny", algo="PPO"), "DEMER")
+    assert toy_exp.model_kwargs(cfg, "SUP") == {"agent_kwargs": {"target_kl": 0.02}}
+    model = toy_exp.METHOD_CLASSES["DEMER"](*_tiny_data(), **toy_exp.model_kwargs(cfg, "DEMER"), n_envs=4)
+    assert model.joint_model.sub_sampling_factor == 4 and model.policy_a_model.sub_sampling_factor == 4
+    assert model.disc_callback.optimizer.param_groups[0]["lr"] == 5e-4
+    assert model.disc_callback.reward_form == "logit"
+    defaults = toy_exp.model_kwargs(toy_exp.make_config("tiny"), "DEMER")
+    assert defaults["agent_kwargs"] == {"sub_sampling_factor": 1}
+    assert defaults["disc_kwargs"] == {"learning_rate": 1e-3, "reward_form": "softplus"}  # the library's defaults
+
+
+def _tiny_data():
+    data, _ = toy.generate_toy_data(20, seed=0)
+    return data, toy.toy_transition
+
+
+def test_cli_passes_the_discriminator_and_trpo_settings(tmp_path):
+    import train
+
+    assert train.main(["toy", "--preset", "tiny", "--method", "demer", "--iterations", "1", "--reward-form", "logit",
+                       "--disc-lr", "5e-4", "--sub-sampling-factor", "2", "--out", str(tmp_path), "--run-name", "r",
+                       "--no-progress"]) == 0
+    with open(tmp_path / "r" / "metrics.json") as f:
+        config = json.load(f)["config"]
+    assert (config["reward_form"], config["disc_learning_rate"], config["sub_sampling_factor"]) == ("logit", 5e-4, 2)
+    model = DEMER.load(str(tmp_path / "r" / "models" / "demer_seed0.zip"))
+    assert model.config["disc_kwargs"]["reward_form"] == "logit"

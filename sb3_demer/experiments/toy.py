@@ -7,6 +7,7 @@ comparison.  Writes ``logs/<run>/``: ``metrics.json`` (per seed and aggregated),
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import os
@@ -19,6 +20,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_demer.baselines import GAIL, SUP
 from sb3_demer.demer import DEMER, MAIL
+from sb3_demer.discriminator import REWARD_FORMS
 from sb3_demer.evaluation.metrics import fidelity_report
 from sb3_demer.evaluation.toy import toy_metrics
 from sb3_demer.evaluation.toy_plots import policy_maps, save_learning_curves, save_policy_maps
@@ -59,6 +61,12 @@ class ToyConfig(RunSettings):
     """SUP's epoch budget (it stops earlier on its held-out likelihood)"""
     eval_every: int = 10
     """iterations between learning-curve evaluations"""
+    disc_learning_rate: float = 1e-3
+    """Adam learning rate of the discriminator"""
+    reward_form: str = "softplus"
+    """discriminator reward: ``"softplus"`` (paper, ``-log(1 - D)``) or ``"logit"`` (``log D - log(1 - D)``)"""
+    sub_sampling_factor: int = 1
+    """TRPO only: its Fisher-vector products use every k-th sample of a batch (sb3-contrib's ``sub_sampling_factor``)"""
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -70,8 +78,34 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def make_config(preset: str = "default", **overrides: Any) -> ToyConfig:
-    """A :class:`ToyConfig` from a preset name and field overrides (``None`` overrides are ignored)."""
-    return from_preset(ToyConfig, PRESETS, preset, overrides, "toy", METHOD_CLASSES)
+    """A :class:`ToyConfig` from a preset name and field overrides (``None`` overrides are ignored).
+
+    Bad values are refused here, before any training starts.
+    """
+    cfg = from_preset(ToyConfig, PRESETS, preset, overrides, "toy", METHOD_CLASSES)
+    for name in ("iterations", "n_envs", "n_generator_steps", "n_train_episodes", "n_test_episodes", "sup_epochs",
+                 "eval_every", "sub_sampling_factor"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name}: expected an integer >= 1, found {getattr(cfg, name)}")
+    if not cfg.disc_learning_rate > 0:
+        raise ValueError(f"disc_learning_rate: expected > 0, found {cfg.disc_learning_rate}")
+    if cfg.reward_form not in REWARD_FORMS:
+        raise ValueError(f"reward_form: expected one of {REWARD_FORMS}, found {cfg.reward_form!r}")
+    if not cfg.seeds:
+        raise ValueError("seeds: expected at least one seed, found none")
+    return cfg
+
+
+def model_kwargs(cfg: ToyConfig, method: str) -> dict[str, Any]:
+    """Constructor keyword arguments of ``method``: the config's training settings under ``cfg.model_kwargs``."""
+    kwargs = copy.deepcopy(cfg.model_kwargs)
+    if method == "SUP":
+        return kwargs
+    kwargs["disc_kwargs"] = {"learning_rate": cfg.disc_learning_rate, "reward_form": cfg.reward_form,
+                             **kwargs.get("disc_kwargs", {})}
+    if str(cfg.algo).upper() == "TRPO":
+        kwargs["agent_kwargs"] = {"sub_sampling_factor": cfg.sub_sampling_factor, **kwargs.get("agent_kwargs", {})}
+    return kwargs
 
 
 class MetricsCurveCallback(BaseCallback):
@@ -173,7 +207,7 @@ def _train_one(cfg: ToyConfig, method: str, seed: int, run_dir: str, queue: Any 
     train, test, test_hidden = _toy_data(cfg)
     model = METHOD_CLASSES[method](
         train, toy.toy_transition, algo=cfg.algo, n_envs=cfg.n_envs, n_generator_steps=cfg.n_generator_steps,
-        seed=seed, tensorboard_log=os.path.join(run_dir, "tb"), **cfg.model_kwargs,
+        seed=seed, tensorboard_log=os.path.join(run_dir, "tb"), **model_kwargs(cfg, method),
     )
     budget, every = _budget(cfg, method)
     if method != "SUP":
