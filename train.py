@@ -1,7 +1,7 @@
 """Command line of sb3-demer: reconstruct a world from logs and measure the reconstruction.
 
     python train.py                          # the paper's toy reconstruction (DEMER, MAIL, GAIL, SUP; 1 seed)
-    python train.py toy --preset paper       # 3 seeds x 200 iterations
+    python train.py toy --preset paper       # the same on 3 seeds
     python train.py toy --method demer --algo ppo --iterations 50 --seed 3
     python train.py driver                   # ride-hailing world: reconstructions, policies, true A/B test
     python train.py driver --preset paper    # larger logs, longer training
@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("task", nargs="?", default="toy", choices=TASKS, help="which world to reconstruct (default: toy)")
     p.add_argument("--preset", default=None, choices=sorted({p for v in PRESETS.values() for p in v}),
-                   help="named settings. toy: default (1 seed x 120 iterations), paper (3 seeds x 200), tiny; "
+                   help="named settings. toy: default (1 seed x 200 iterations), paper (3 seeds x 200), tiny; "
                         "driver: quick (default, under 20 min), paper, tiny")
     p.add_argument("--method", default=["all"], nargs="+", choices=("all", "demer", "mail", "gail", "sup"),
                    help="reconstruction method(s); all = DEMER, MAIL, GAIL and SUP (default: all)")

@@ -11,6 +11,7 @@ and files are never modified.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -104,6 +105,18 @@ class DataSpec:
     act_a_high: np.ndarray
     act_b_low: np.ndarray
     act_b_high: np.ndarray
+
+    def with_act_b_margin(self, margin: float) -> DataSpec:
+        """This spec with ``a_B``'s range widened by ``margin`` times its width on each side (``0``: itself).
+
+        The agents' action boxes are the logged ranges; a response that the logs often show exactly at the edge
+        of its range sits where a Gaussian policy's samples are clipped, and a margin moves the clipping away.
+        """
+        if margin == 0:
+            return self
+        width = self.act_b_high - self.act_b_low
+        return dataclasses.replace(self, act_b_low=(self.act_b_low - margin * width).astype(self.act_b_low.dtype),
+                                   act_b_high=(self.act_b_high + margin * width).astype(self.act_b_high.dtype))
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Flat dict of arrays, for ``np.savez`` (no pickle)."""

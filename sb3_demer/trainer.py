@@ -135,6 +135,10 @@ class AdversarialReconstruction:
     :param policy_kwargs: extra ``policy_kwargs`` of both agents' policies (e.g. ``log_std_init``)
     :param bc_warmstart_epochs: epochs of behaviour cloning of both agents before adversarial training (0: off)
     :param learn_platform: learn ``pi_a`` (``False``: replay the logged ``a_A``, as GAIL does)
+    :param act_b_margin: widen ``a_B``'s action box beyond the logged range by this fraction of the range on each
+        side (``0``: the logged range).  A response often logged exactly at the edge of its range (a saturated
+        rule) otherwise sits where the joint policy's samples are clipped; on the toy world ``0.1`` cut DEMER's
+        response error (README).  Keep ``0`` where the range is physical (counts, hours)
     :param tensorboard_log: folder of TensorBoard runs (``None``: no TensorBoard)
     :param seed: seed of everything (agents, envs, discriminator)
     :param device: torch device (``"auto"``: cuda if available)
@@ -161,6 +165,7 @@ class AdversarialReconstruction:
         policy_kwargs: dict[str, Any] | None = None,
         bc_warmstart_epochs: int = 0,
         learn_platform: bool = True,
+        act_b_margin: float = 0.0,
         tensorboard_log: str | None = None,
         seed: int | None = None,
         device: str = "auto",
@@ -187,9 +192,11 @@ class AdversarialReconstruction:
             "policy_kwargs": dict(policy_kwargs or {}),
             "bc_warmstart_epochs": int(bc_warmstart_epochs),
             "learn_platform": bool(learn_platform),
+            "act_b_margin": float(act_b_margin),
             "seed": seed,
         }
         self._validate_config()
+        spec = spec.with_act_b_margin(self.config["act_b_margin"])
         self._check_transition(data, transition)
         self.data = data
         self._build(spec, transition, algo, tensorboard_log, device, verbose)
@@ -202,6 +209,8 @@ class AdversarialReconstruction:
                 raise ValueError(f"{name}: expected an integer >= 1, found {c[name]}")
         if c["hidden_dim"] < 0:
             raise ValueError(f"hidden_dim: expected an integer >= 0, found {c['hidden_dim']}")
+        if not (np.isfinite(c["act_b_margin"]) and c["act_b_margin"] >= 0):
+            raise ValueError(f"act_b_margin: expected a finite value >= 0, found {c['act_b_margin']}")
         if c["bc_warmstart_epochs"] < 0:
             raise ValueError(f"bc_warmstart_epochs: expected >= 0, found {c['bc_warmstart_epochs']}")
         if c["activation_fn"] not in ACTIVATIONS:

@@ -118,6 +118,7 @@ def test_train_cli_smoke(tmp_path, capsys):
     ("sub_sampling_factor", 0, "sub_sampling_factor: expected an integer >= 1, found 0"),
     ("disc_learning_rate", 0.0, "disc_learning_rate: expected > 0, found 0.0"),
     ("seeds", (), "seeds: expected at least one seed"),
+    ("act_b_margin", -0.1, "act_b_margin: expected a finite value >= 0, found -0.1"),
     ("reward_form", "log", "reward_form: expected one of \\('softplus', 'logit'\\), found 'log'"),
 ])
 def test_bad_settings_are_refused_before_training(field, value, match):
@@ -136,13 +137,13 @@ def test_training_settings_reach_the_constructors_and_user_kwargs_win():
     assert toy_exp.model_kwargs(mine, "MAIL")["agent_kwargs"] == {"sub_sampling_factor": 2}
     # PPO has no Fisher-vector products and SUP no agents: neither gets TRPO's setting
     assert "agent_kwargs" not in toy_exp.model_kwargs(toy_exp.make_config("tiny", algo="PPO"), "DEMER")
-    assert toy_exp.model_kwargs(cfg, "SUP") == {"agent_kwargs": {"target_kl": 0.02}}
+    assert toy_exp.model_kwargs(cfg, "SUP") == {"act_b_margin": 0.1, "agent_kwargs": {"target_kl": 0.02}}
     model = toy_exp.METHOD_CLASSES["DEMER"](*_tiny_data(), **toy_exp.model_kwargs(cfg, "DEMER"), n_envs=4)
     assert model.joint_model.sub_sampling_factor == 4 and model.policy_a_model.sub_sampling_factor == 4
     assert model.disc_callback.optimizer.param_groups[0]["lr"] == 5e-4
     assert model.disc_callback.reward_form == "logit"
-    defaults = toy_exp.model_kwargs(toy_exp.make_config("tiny"), "DEMER")
-    assert defaults["agent_kwargs"] == {"sub_sampling_factor": 1}
+    defaults = toy_exp.model_kwargs(toy_exp.make_config("default"), "DEMER")
+    assert defaults["agent_kwargs"] == {"sub_sampling_factor": 4}
     assert defaults["disc_kwargs"] == {"learning_rate": 1e-3, "reward_form": "softplus"}  # the library's defaults
 
 

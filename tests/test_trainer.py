@@ -191,6 +191,8 @@ def _bad_transition_shape(o, a, b):
     ({"hidden_dim": -1}, ValueError, "hidden_dim: expected an integer >= 0"),
     ({"activation_fn": "sigmoid"}, ValueError, "activation_fn: expected one of"),
     ({"net_arch": []}, ValueError, "net_arch: expected a non-empty list"),
+    ({"act_b_margin": -0.5}, ValueError, "act_b_margin: expected a finite value >= 0, found -0.5"),
+    ({"act_b_margin": float("nan")}, ValueError, "act_b_margin: expected a finite value >= 0, found nan"),
 ])
 def test_bad_constructor_input(toy_data, kwargs, error, message):
     transition = kwargs.pop("transition", toy.toy_transition)
@@ -243,3 +245,27 @@ def test_batched_rebuilt_world_matches_its_single_env_semantics(toy_data):
     bad.reset()
     with pytest.raises(ValueError, match="reward_fn: expected 4 finite rewards \\(one per row\\), found shape \\(3,\\)"):
         bad.step(np.zeros((4, 1), np.float32))
+
+
+def test_act_b_margin_widens_the_response_box_only_and_survives_save_load(toy_data, tmp_path):
+    train = toy_data[0]
+    plain = DEMER(train, toy.toy_transition, **small_model_kwargs())
+    wide = DEMER(train, toy.toy_transition, **small_model_kwargs(act_b_margin=0.25))
+    lo, hi = train.spec().act_b_low, train.spec().act_b_high
+    np.testing.assert_allclose(plain.spec.act_b_low, lo)
+    np.testing.assert_allclose(wide.spec.act_b_low, lo - 0.25 * (hi - lo), rtol=1e-6)
+    np.testing.assert_allclose(wide.spec.act_b_high, hi + 0.25 * (hi - lo), rtol=1e-6)
+    np.testing.assert_allclose(wide.spec.act_a_high, plain.spec.act_a_high)  # the platform's box is untouched
+    norm = wide.spec.act_b_norm
+    np.testing.assert_allclose(wide.joint_model.action_space.high, norm.normalize(wide.spec.act_b_high), rtol=1e-6)
+    # the joint policy's mean pushed far above the logged maximum: predictions stop at the widened edge
+    with th.no_grad():
+        wide.joint_model.policy.action_net.bias.fill_(100.0)
+        plain.joint_model.policy.action_net.bias.fill_(100.0)
+    obs, act_a, _ = train.flat()
+    assert np.allclose(wide.predict_action_b(obs[:5], act_a[:5]), wide.spec.act_b_high, rtol=1e-5)
+    assert np.allclose(plain.predict_action_b(obs[:5], act_a[:5]), hi, rtol=1e-5)
+    wide.save(str(tmp_path / "wide.zip"))
+    back = DEMER.load(str(tmp_path / "wide.zip"), transition=toy.toy_transition)
+    np.testing.assert_allclose(back.spec.act_b_high, wide.spec.act_b_high)  # not widened a second time
+    assert back.config["act_b_margin"] == 0.25

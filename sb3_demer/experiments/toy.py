@@ -43,7 +43,7 @@ class ToyConfig(RunSettings):
     """reconstruction methods to compare"""
     seeds: tuple[int, ...] = (0,)
     """training seeds"""
-    iterations: int = 120
+    iterations: int = 200
     """DEMER iterations per run (each: K generator steps of both agents, then one discriminator step)"""
     algo: str = "TRPO"
     """SB3 on-policy algorithm of both agents"""
@@ -59,21 +59,26 @@ class ToyConfig(RunSettings):
     """seed of the logged data (train and test drawn independently)"""
     sup_epochs: int = 300
     """SUP's epoch budget (it stops earlier on its held-out likelihood)"""
-    eval_every: int = 10
+    eval_every: int = 20
     """iterations between learning-curve evaluations"""
+    act_b_margin: float = 0.1
+    """every method's ``a_B`` box: the logged range widened by this fraction of it on each side (the logged
+    ``a_d`` has a point mass exactly at its maximum, where clipping at the logged range biases the adversarial
+    methods; README)"""
     disc_learning_rate: float = 1e-3
     """Adam learning rate of the discriminator"""
     reward_form: str = "softplus"
     """discriminator reward: ``"softplus"`` (paper, ``-log(1 - D)``) or ``"logit"`` (``log D - log(1 - D)``)"""
-    sub_sampling_factor: int = 1
-    """TRPO only: its Fisher-vector products use every k-th sample of a batch (sb3-contrib's ``sub_sampling_factor``)"""
+    sub_sampling_factor: int = 4
+    """TRPO only: its Fisher-vector products use every k-th sample of a batch (sb3-contrib's ``sub_sampling_factor``;
+    4 makes an iteration about 1.8x faster, so 200 iterations fit the 10-minute budget of the default run)"""
 
 
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
-    "paper": {"seeds": (0, 1, 2), "iterations": 200},
+    "paper": {"seeds": (0, 1, 2)},
     "tiny": {"iterations": 4, "n_envs": 50, "n_train_episodes": 200, "n_test_episodes": 50, "eval_every": 2,
-             "sup_epochs": 20, "progress_bar": False, "workers": 1},
+             "sup_epochs": 20, "progress_bar": False, "workers": 1, "sub_sampling_factor": 1},
 }
 
 
@@ -87,6 +92,8 @@ def make_config(preset: str = "default", **overrides: Any) -> ToyConfig:
                  "eval_every", "sub_sampling_factor"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name}: expected an integer >= 1, found {getattr(cfg, name)}")
+    if not (np.isfinite(cfg.act_b_margin) and cfg.act_b_margin >= 0):
+        raise ValueError(f"act_b_margin: expected a finite value >= 0, found {cfg.act_b_margin}")
     if not cfg.disc_learning_rate > 0:
         raise ValueError(f"disc_learning_rate: expected > 0, found {cfg.disc_learning_rate}")
     if cfg.reward_form not in REWARD_FORMS:
@@ -98,7 +105,7 @@ def make_config(preset: str = "default", **overrides: Any) -> ToyConfig:
 
 def model_kwargs(cfg: ToyConfig, method: str) -> dict[str, Any]:
     """Constructor keyword arguments of ``method``: the config's training settings under ``cfg.model_kwargs``."""
-    kwargs = copy.deepcopy(cfg.model_kwargs)
+    kwargs = {"act_b_margin": cfg.act_b_margin, **copy.deepcopy(cfg.model_kwargs)}
     if method == "SUP":
         return kwargs
     kwargs["disc_kwargs"] = {"learning_rate": cfg.disc_learning_rate, "reward_form": cfg.reward_form,
