@@ -47,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--K", type=int, default=None, dest="n_generator_steps", help="generator steps per D step (3)")
     p.add_argument("--N", type=int, default=None, dest="n_envs", help="trajectories per generator step (200)")
     p.add_argument("--eval-every", type=int, default=None, dest="eval_every", help="iterations between evaluations")
+    p.add_argument("--act-b-margin", type=float, default=None, dest="act_b_margin",
+                   help="toy: widen every method's a_d box by this fraction of the logged range on each side (0.1)")
     p.add_argument("--reward-form", default=None, dest="reward_form", choices=("softplus", "logit"),
                    help="toy: discriminator reward, -log(1 - D) (softplus, the paper's) or log D - log(1 - D) (logit)")
     p.add_argument("--disc-lr", type=float, default=None, dest="disc_learning_rate",
@@ -75,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     methods = ("DEMER", "MAIL", "GAIL", "SUP") if "all" in args.method else tuple(m.upper() for m in args.method)
     overrides = {k: getattr(args, k) for k in ("iterations", "seeds", "n_generator_steps", "n_envs", "eval_every",
                                                "out_dir", "run_name", "workers", "reward_form",
-                                               "disc_learning_rate", "sub_sampling_factor")}
+                                               "disc_learning_rate", "sub_sampling_factor", "act_b_margin")}
     overrides["methods"] = methods
     overrides["algo"] = args.algo.upper() if args.algo else None
     if args.no_progress:
@@ -111,7 +113,8 @@ def run_driver_task(args: argparse.Namespace, preset: str) -> int:
     if args.timesteps is not None or args.eval_every is not None:
         raise SystemExit("--timesteps/--eval-every: not used by the driver task (use --iterations)")
     toy_only = [f for f, v in (("--reward-form", args.reward_form), ("--disc-lr", args.disc_learning_rate),
-                               ("--sub-sampling-factor", args.sub_sampling_factor)) if v is not None]
+                               ("--sub-sampling-factor", args.sub_sampling_factor),
+                               ("--act-b-margin", args.act_b_margin)) if v is not None]
     if toy_only:
         raise SystemExit(f"{'/'.join(toy_only)}: toy settings, not used by the driver task")
     overrides = {k: getattr(args, k) for k in ("iterations", "n_generator_steps", "n_envs", "out_dir", "run_name",

@@ -33,9 +33,10 @@ from sb3_demer.worlds import toy
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def _world(n_envs: int = 200, n_episodes: int = 1000, algo: str = "TRPO", seed: int = 0) -> DEMER:
+def _world(n_envs: int = 200, n_episodes: int = 1000, algo: str = "TRPO", seed: int = 0,
+           agent_kwargs: dict[str, Any] | None = None) -> DEMER:
     data, _ = toy.generate_toy_data(n_episodes, seed=1234)
-    return DEMER(data, toy.toy_transition, algo=algo, n_envs=n_envs, seed=seed)
+    return DEMER(data, toy.toy_transition, algo=algo, n_envs=n_envs, seed=seed, agent_kwargs=agent_kwargs)
 
 
 def _time(fn, repeats: int) -> float:
@@ -47,8 +48,9 @@ def _time(fn, repeats: int) -> float:
     return (time.perf_counter() - t0) / repeats
 
 
-def bench_iteration(algo: str, repeats: int, n_envs: int = 200, n_episodes: int = 1000) -> dict[str, float]:
-    model = _world(n_envs, n_episodes, algo)
+def bench_iteration(algo: str, repeats: int, n_envs: int = 200, n_episodes: int = 1000,
+                    agent_kwargs: dict[str, Any] | None = None) -> dict[str, float]:
+    model = _world(n_envs, n_episodes, algo, agent_kwargs=agent_kwargs)
     per = model.steps_per_iteration
     first = [True]
 
@@ -140,6 +142,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                            "quick": q}
     rep = 1 if q else 3
     res["iteration"] = {algo: bench_iteration(algo, rep) for algo in ("TRPO", "PPO")}
+    # the toy experiment's setting: TRPO's Fisher-vector products on every 4th sample
+    res["iteration"]["TRPO_subsample4"] = bench_iteration("TRPO", rep, agent_kwargs={"sub_sampling_factor": 4})
     res["naive"] = bench_naive(1)
     res["floor"] = bench_floor(rep)
     res["ratios"] = {
@@ -171,6 +175,8 @@ def table(res: dict[str, Any]) -> str:
         "| measure | value |", "|---|---|",
         f"| DEMER iteration, TRPO | {it['TRPO']['seconds_per_iteration']:.2f} s, "
         f"{it['TRPO']['env_steps_per_second']:,.0f} env steps/s |",
+        f"| DEMER iteration, TRPO, sub_sampling_factor=4 | {it['TRPO_subsample4']['seconds_per_iteration']:.2f} s, "
+        f"{it['TRPO_subsample4']['env_steps_per_second']:,.0f} env steps/s |",
         f"| DEMER iteration, PPO | {it['PPO']['seconds_per_iteration']:.2f} s, "
         f"{it['PPO']['env_steps_per_second']:,.0f} env steps/s |",
         f"| naive SB3 (DummyVecEnv + predict in step + learn loop) | {res['naive']['seconds_per_iteration']:.2f} s "

@@ -156,10 +156,12 @@ def test_cli_passes_the_discriminator_and_trpo_settings(tmp_path):
     import train
 
     assert train.main(["toy", "--preset", "tiny", "--method", "demer", "--iterations", "1", "--reward-form", "logit",
-                       "--disc-lr", "5e-4", "--sub-sampling-factor", "2", "--out", str(tmp_path), "--run-name", "r",
+                       "--disc-lr", "5e-4", "--sub-sampling-factor", "2", "--act-b-margin", "0", "--out", str(tmp_path),
+                       "--run-name", "r",
                        "--no-progress"]) == 0
     with open(tmp_path / "r" / "metrics.json") as f:
         config = json.load(f)["config"]
-    assert (config["reward_form"], config["disc_learning_rate"], config["sub_sampling_factor"]) == ("logit", 5e-4, 2)
+    assert (config["reward_form"], config["disc_learning_rate"], config["sub_sampling_factor"],
+            config["act_b_margin"]) == ("logit", 5e-4, 2, 0.0)
     model = DEMER.load(str(tmp_path / "r" / "models" / "demer_seed0.zip"))
-    assert model.config["disc_kwargs"]["reward_form"] == "logit"
+    assert model.config["disc_kwargs"]["reward_form"] == "logit" and model.config["act_b_margin"] == 0.0

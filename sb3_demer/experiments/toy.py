@@ -71,7 +71,7 @@ class ToyConfig(RunSettings):
     """discriminator reward: ``"softplus"`` (paper, ``-log(1 - D)``) or ``"logit"`` (``log D - log(1 - D)``)"""
     sub_sampling_factor: int = 4
     """TRPO only: its Fisher-vector products use every k-th sample of a batch (sb3-contrib's ``sub_sampling_factor``;
-    4 makes an iteration about 1.8x faster, so 200 iterations fit the 10-minute budget of the default run)"""
+    4 makes an iteration 1.8x faster with one torch thread, so 200 iterations fit the default run's 10 minutes)"""
 
 
 PRESETS: dict[str, dict[str, Any]] = {
