@@ -11,10 +11,9 @@ and files are never modified.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -115,8 +114,8 @@ class DataSpec:
         if margin == 0:
             return self
         width = self.act_b_high - self.act_b_low
-        return dataclasses.replace(self, act_b_low=(self.act_b_low - margin * width).astype(self.act_b_low.dtype),
-                                   act_b_high=(self.act_b_high + margin * width).astype(self.act_b_high.dtype))
+        return replace(self, act_b_low=(self.act_b_low - margin * width).astype(self.act_b_low.dtype),
+                       act_b_high=(self.act_b_high + margin * width).astype(self.act_b_high.dtype))
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Flat dict of arrays, for ``np.savez`` (no pickle)."""
