@@ -69,18 +69,21 @@ class CompatibleDiscriminator(nn.Module):
         return logits
 
 
+def check_reward_form(form: str) -> None:
+    """Refuse a reward form other than :data:`REWARD_FORMS`, naming the field."""
+    if form not in REWARD_FORMS:
+        raise ValueError(f"reward_form: expected one of {REWARD_FORMS}, found {form!r}")
+
+
 def reward_from_logits(logits: th.Tensor, max_logit: float = 20.0, form: str = "softplus") -> th.Tensor:
     """The reward of discriminator logits, the logit clamped to ``[-max_logit, max_logit]`` first (bounded reward).
 
     :param form: ``"softplus"``: ``-log(1 - D) = softplus(logit)`` (paper eqs. 16-17); ``"logit"``:
         ``log D - log(1 - D) = logit``
     """
+    check_reward_form(form)
     clamped = th.clamp(logits, -max_logit, max_logit)
-    if form == "softplus":
-        return F.softplus(clamped)
-    if form == "logit":
-        return clamped
-    raise ValueError(f"reward_form: expected one of {REWARD_FORMS}, found {form!r}")
+    return F.softplus(clamped) if form == "softplus" else clamped
 
 
 class DiscriminatorCallback(BaseCallback):
@@ -123,8 +126,7 @@ class DiscriminatorCallback(BaseCallback):
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
-        if reward_form not in REWARD_FORMS:
-            raise ValueError(f"reward_form: expected one of {REWARD_FORMS}, found {reward_form!r}")
+        check_reward_form(reward_form)
         unknown = set(tasks) - set(TASKS)
         if unknown:
             raise ValueError(f"tasks: expected a subset of {TASKS}, found {sorted(unknown)}")

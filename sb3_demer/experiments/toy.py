@@ -20,7 +20,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_demer.baselines import GAIL, SUP
 from sb3_demer.demer import DEMER, MAIL
-from sb3_demer.discriminator import REWARD_FORMS
+from sb3_demer.discriminator import check_reward_form
 from sb3_demer.evaluation.metrics import fidelity_report
 from sb3_demer.evaluation.toy import toy_metrics
 from sb3_demer.evaluation.toy_plots import policy_maps, save_learning_curves, save_policy_maps
@@ -96,8 +96,7 @@ def make_config(preset: str = "default", **overrides: Any) -> ToyConfig:
         raise ValueError(f"act_b_margin: expected a finite value >= 0, found {cfg.act_b_margin}")
     if not cfg.disc_learning_rate > 0:
         raise ValueError(f"disc_learning_rate: expected > 0, found {cfg.disc_learning_rate}")
-    if cfg.reward_form not in REWARD_FORMS:
-        raise ValueError(f"reward_form: expected one of {REWARD_FORMS}, found {cfg.reward_form!r}")
+    check_reward_form(cfg.reward_form)
     if not cfg.seeds:
         raise ValueError("seeds: expected at least one seed, found none")
     return cfg
