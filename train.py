@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.task == "driver":
         return run_driver_task(args, preset)
     from sb3_demer.experiments import toy as toy_exp
-    from sb3_demer.experiments.jobs import iteration_steps
+    from sb3_demer import DEMER
     from sb3_demer.worlds import toy as toy_world
 
     methods = ("DEMER", "MAIL", "GAIL", "SUP") if "all" in args.method else tuple(m.upper() for m in args.method)
@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         overrides["seeds"] = tuple(args.seeds)
     cfg = toy_exp.make_config(preset, **overrides)
     if args.timesteps is not None:
-        per_iter = iteration_steps("DEMER", cfg.n_generator_steps, cfg.n_envs, toy_world.HORIZON)
+        per_iter = DEMER.iteration_steps(cfg.n_generator_steps, cfg.n_envs, toy_world.HORIZON)
         cfg.iterations = max(1, -(-args.timesteps // per_iter))
     t0 = time.perf_counter()
     run_dir = toy_exp.run_toy(cfg)

@@ -95,7 +95,9 @@ class FloorDEMER:
     def __init__(self, world: DEMER) -> None:
         s = world.spec
         self.world, self.s = world, s
-        self.n, self.T, self.hid = world.config["n_envs"], int(s.lengths.max()), world.config["hidden_dim"]
+        self.n, self.T, self.hid = world.config.n_envs, int(s.lengths.max()), world.hidden_dim
+        self.disc = world.trainer.discriminator
+        self.samples: dict[str, tuple[np.ndarray, ...]] = {}
         self.pa = Gaussian(s.obs_dim, s.act_a_dim)
         self.pb = Gaussian(s.obs_dim + s.act_a_dim + self.hid, s.act_b_dim, s.obs_dim + s.act_a_dim, self.hid)
         self.opt = {k: th.optim.Adam(m.value.parameters(), lr=1e-3) for k, m in (("a", self.pa), ("hb", self.pb))}
@@ -103,7 +105,7 @@ class FloorDEMER:
     @th.no_grad()
     def rollout(self, role: str) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
         s, n, T = self.s, self.n, self.T
-        disc = self.world.disc_callback
+        disc = self.disc
         raw = s.init_obs[np.random.randint(0, len(s.init_obs), n)]
         xs, acts, rews, vals, samples = [], [], [], [], []
         for _ in range(T):
@@ -116,7 +118,7 @@ class FloorDEMER:
             xs.append(x), acts.append(act), rews.append(th.as_tensor(r)), vals.append(pi.value(x).squeeze(1))
             samples.append((o, a, b))
             raw = self.world.transition(raw, s.act_a_norm.denormalize(a.numpy()), s.act_b_norm.denormalize(b.numpy()))
-        disc.latest[role] = tuple(th.cat(z) for z in zip(*samples, strict=True))
+        self.samples[role] = tuple(th.cat(z).numpy() for z in zip(*samples, strict=True))
         rew, val = th.stack(rews), th.stack(vals)
         adv, last = th.zeros_like(rew), th.zeros(n)
         for t in reversed(range(T)):  # GAE(0.99, 0.95), bootstrapping the horizon with the last value
@@ -127,8 +129,8 @@ class FloorDEMER:
         return th.cat(xs), th.cat(acts), adv.reshape(-1), (adv + val).reshape(-1)
 
     def iteration(self) -> None:
-        for _ in range(self.world.config["n_generator_steps"]):
+        for _ in range(self.world.config.n_generator_steps):
             for role, pi in (("hb", self.pb), ("a", self.pa)):
                 obs, act, adv, ret = self.rollout(role)
                 trpo_update(pi, self.opt[role], obs, act, adv, ret)
-        self.world.disc_callback.train()
+        self.disc.train(self.samples)

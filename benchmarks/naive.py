@@ -16,6 +16,8 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_demer import DEMER
+from sb3_demer.policies import ConfounderPolicy
+from sb3_demer.world import joint_policy_kwargs, platform_policy_kwargs
 
 
 class NaiveAgentEnv(gym.Env):
@@ -24,11 +26,11 @@ class NaiveAgentEnv(gym.Env):
     def __init__(self, world: DEMER, role: str, samples: list) -> None:
         self.world, self.role, self.samples = world, role, samples
         s = world.spec
-        self.hid = world.config["hidden_dim"]
+        self.hid = world.hidden_dim
+        self.disc = world.trainer.discriminator
         dim = s.obs_dim if role == "a" else s.obs_dim + s.act_a_dim + self.hid
         self.observation_space = spaces.Box(-np.inf, np.inf, (dim,), np.float32)
-        model = world.policy_a_model if role == "a" else world.joint_model
-        self.action_space = model.action_space
+        self.action_space = world.trainer.agents[1 if role == "a" else 0].algo.action_space
         self.other: Any = None  # the other agent's SB3 model, set after both exist
         self.rng = np.random.default_rng(0)
 
@@ -53,10 +55,10 @@ class NaiveAgentEnv(gym.Env):
             a_n = action.astype(np.float32)
             eps = self.rng.standard_normal(self.hid).astype(np.float32)
             b_n, _ = self.other.predict(np.concatenate([o_n, a_n, eps]), deterministic=False)
-            reward = self.world.disc_callback.reward(o_n[None], a_n[None], None)[0]
+            reward = self.disc.reward(o_n[None], a_n[None], None)[0]
         else:
             a_n, b_n = self.act_a, action.astype(np.float32)
-            reward = self.world.disc_callback.reward(o_n[None], a_n[None], b_n[None])[0]
+            reward = self.disc.reward(o_n[None], a_n[None], b_n[None])[0]
         self.samples.append((o_n, a_n, b_n))
         self.raw = self.world.transition(self.raw[None], s.act_a_norm.denormalize(a_n[None]),
                                          s.act_b_norm.denormalize(b_n[None]))[0]
@@ -71,15 +73,15 @@ class NaiveDEMER:
         from sb3_contrib import TRPO
 
         self.world = world
-        n, horizon = world.config["n_envs"], int(world.spec.lengths.max())
+        n, horizon = world.config.n_envs, int(world.spec.lengths.max())
         self.samples: dict[str, list] = {"a": [], "hb": []}
         envs = {r: [NaiveAgentEnv(world, r, self.samples[r]) for _ in range(n)] for r in ("a", "hb")}
         kw = {"n_steps": horizon, "batch_size": n * horizon // 4, "seed": 0, "n_critic_updates": 10,
               "target_kl": 0.01, "gae_lambda": 0.95}
         self.policy_a = TRPO("MlpPolicy", DummyVecEnv([lambda e=e: e for e in envs["a"]]),
-                             policy_kwargs=world.policy_a_model.policy_kwargs, **kw)
-        self.joint = TRPO(type(world.joint_model.policy), DummyVecEnv([lambda e=e: e for e in envs["hb"]]),
-                          policy_kwargs=world.joint_model.policy_kwargs, **kw)
+                             policy_kwargs=platform_policy_kwargs(world.world_config), **kw)
+        self.joint = TRPO(ConfounderPolicy, DummyVecEnv([lambda e=e: e for e in envs["hb"]]),
+                          policy_kwargs=joint_policy_kwargs(world.spec, world.world_config), **kw)
         for e in envs["a"]:
             e.other = self.joint
         for e in envs["hb"]:
@@ -87,12 +89,10 @@ class NaiveDEMER:
         self.steps_per_learn = n * horizon
 
     def iteration(self) -> None:
-        disc = self.world.disc_callback
-        for _ in range(self.world.config["n_generator_steps"]):
+        last: dict[str, tuple[np.ndarray, ...]] = {}
+        for _ in range(self.world.config.n_generator_steps):
             for role, model in (("hb", self.joint), ("a", self.policy_a)):
                 self.samples[role].clear()
                 model.learn(self.steps_per_learn, reset_num_timesteps=False)
-                import torch as th
-
-                disc.latest[role] = tuple(th.as_tensor(np.stack(x)) for x in zip(*self.samples[role], strict=True))
-        disc.train()
+                last[role] = tuple(np.stack(x) for x in zip(*self.samples[role], strict=True))
+        self.world.trainer.discriminator.train(last)

@@ -1,21 +1,32 @@
 """sb3-demer: rebuild an RL environment with hidden confounders from logged data, on Stable-Baselines3.
 
-Implements DEMER (Shang et al., KDD 2019) and the baselines MAIL, GAIL and SUP.
+Implements DEMER (Shang et al., KDD 2019) and the baselines MAIL, GAIL and SUP.  Each produces a
+:class:`ReconstructedWorld`; see ``docs/design.md`` for a map of the modules.
 """
 
 import gymnasium as gym
 
 from sb3_demer.baselines import GAIL, SUP
+from sb3_demer.config import (
+    METHOD_NAMES,
+    AdversarialConfig,
+    BCConfig,
+    DiscriminatorConfig,
+    WorldConfig,
+)
 from sb3_demer.data import DataSpec, Normalizer, TrajectoryDataset
 from sb3_demer.demer import DEMER, MAIL
 from sb3_demer.discriminator import CompatibleDiscriminator, DiscriminatorCallback
 from sb3_demer.policies import ConfounderPolicy
 from sb3_demer.reconstructed_env import ReconstructedEnv, ReconstructedVecEnv
+from sb3_demer.reconstruction import Reconstruction
 from sb3_demer.serialization import load_any
+from sb3_demer.world import ReconstructedWorld
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
-METHODS = {"DEMER": DEMER, "MAIL": MAIL, "GAIL": GAIL, "SUP": SUP}
+#: the method registry: name -> class, in :data:`~sb3_demer.config.METHOD_NAMES` order
+METHODS: dict[str, type[Reconstruction]] = {name: globals()[name] for name in METHOD_NAMES}
 
 if "sb3_demer/Reconstructed-v0" not in gym.registry:
     gym.register(id="sb3_demer/Reconstructed-v0", entry_point="sb3_demer.reconstructed_env:make_reconstructed_env")
@@ -24,14 +35,21 @@ __all__ = [
     "DEMER",
     "GAIL",
     "MAIL",
+    "METHODS",
     "SUP",
+    "AdversarialConfig",
+    "BCConfig",
     "CompatibleDiscriminator",
     "ConfounderPolicy",
     "DataSpec",
     "DiscriminatorCallback",
+    "DiscriminatorConfig",
     "Normalizer",
     "ReconstructedEnv",
     "ReconstructedVecEnv",
+    "ReconstructedWorld",
+    "Reconstruction",
     "TrajectoryDataset",
+    "WorldConfig",
     "load_any",
 ]

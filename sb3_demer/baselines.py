@@ -1,24 +1,22 @@
 """The paper's simpler reconstructions (§5.2): SUP (behaviour cloning) and GAIL (single-agent adversarial).
 
 Both learn only the response policy ``pi_b(a_B | o_A, a_A)`` -- no platform agent, no hidden confounder -- and
-share DEMER's data handling, policies, envs, save/load, ``predict_action_b`` and ``make_env``.  When they are
-evaluated open-loop the platform acts from the data; ``make_env()`` hosts any new platform policy.
+produce the same :class:`~sb3_demer.world.ReconstructedWorld` as DEMER (``predict_action_b``, ``log_prob_b``,
+``make_env``, ``save``/``load``).  When they are evaluated open-loop the platform acts from the data;
+``make_env()`` hosts any new platform policy.
 """
 
 from __future__ import annotations
 
-import copy
-import time
 from typing import Any
 
-import numpy as np
-import torch as th
-from stable_baselines3.common.callbacks import BaseCallback
-
+from sb3_demer.config import BCConfig, WorldConfig
 from sb3_demer.data import TrajectoryDataset
-from sb3_demer.progress import progress_bar as progress_bar_for
-from sb3_demer.trainer import AdversarialReconstruction, actor_parameters
-from wrappers.simulated import Transition
+from sb3_demer.demer import AdversarialReconstruction
+from sb3_demer.reconstruction import Reconstruction
+from sb3_demer.serialization import SavedFile
+from sb3_demer.training import BehaviourCloningTrainer
+from wrappers.common import Transition
 
 
 def _response_only(kwargs: dict[str, Any], method: str) -> dict[str, Any]:
@@ -36,129 +34,84 @@ class GAIL(AdversarialReconstruction):
 
     Each simulated trajectory starts from a logged episode's first observation and replays that episode's
     logged ``a_A``; the response agent ``pi_b`` acts, the transition moves the state, and the discriminator's
-    ``hb`` task rewards it.  This is the same trainer as DEMER with one agent.
+    ``hb`` task rewards it.  This is DEMER's trainer with one agent.
 
-    Parameters: see :class:`~sb3_demer.trainer.AdversarialReconstruction`.
+    Parameters: see :class:`~sb3_demer.demer.AdversarialReconstruction`.
     """
 
     method_name = "GAIL"
+    learns_platform_policy = False
 
     def __init__(self, data: TrajectoryDataset, transition: Transition, **kwargs: Any) -> None:
         super().__init__(data, transition, hidden_dim=0, learn_platform=False, **_response_only(kwargs, "GAIL"))
 
 
-class SUP(AdversarialReconstruction):
+class SUP(Reconstruction):
     """Supervised learning of the response (behaviour cloning): maximum likelihood of ``a_B`` given ``(o_A, a_A)``.
 
     The Gaussian response policy is the one MAIL's joint agent uses.  Training holds out ``val_fraction`` of the
     training episodes and keeps the parameters with the best held-out log-likelihood, stopping after
-    ``patience`` epochs without improvement.
+    ``patience`` epochs without improvement (:class:`~sb3_demer.training.BehaviourCloningTrainer`).  ``learn``'s
+    ``total_timesteps`` counts logged samples (epochs x training samples), at most; callbacks' ``on_step`` is called
+    once per epoch.
 
     :param data: logged episodes
-    :param transition: the predefined transition (used when the model is simulated)
+    :param transition: the predefined transition (used when the world is simulated)
     :param val_fraction: share of training episodes held out for early stopping
     :param patience: epochs without held-out improvement before stopping
     :param batch_size: minibatch size
     :param learning_rate: Adam learning rate
-    :param kwargs: see :class:`~sb3_demer.trainer.AdversarialReconstruction` (networks, seed, tensorboard_log, ...)
+    :param net_arch: hidden layers of ``pi_b`` are twice this (as deep as DEMER's ``pi_b o pi_h``), and of the critic
+    :param joint_net_arch: hidden layers of ``pi_b`` (overrides the above)
+    :param activation_fn: ``"tanh"``, ``"relu"`` or ``"elu"``
+    :param policy_kwargs: extra ``policy_kwargs`` of the policy
+    :param act_b_margin: widen ``a_B``'s box beyond the logged range (see :class:`~sb3_demer.DEMER`)
+    :param seed: seed of the split, the minibatches and the network
+    :param tensorboard_log: folder of TensorBoard runs
+    :param device: torch device
+    :param verbose: 0 silent, 1 stdout tables
+    :param n_threads: torch threads while ``learn`` runs (``None``: torch's setting)
     """
 
     method_name = "SUP"
 
     def __init__(self, data: TrajectoryDataset, transition: Transition, val_fraction: float = 0.1,
-                 patience: int = 10, batch_size: int = 256, learning_rate: float = 1e-3, **kwargs: Any) -> None:
-        super().__init__(data, transition, hidden_dim=0, learn_platform=False, **_response_only(kwargs, "SUP"))
-        if not 0.0 < val_fraction < 1.0:
-            raise ValueError(f"val_fraction: expected a value in (0, 1), found {val_fraction}")
-        for name, value in (("patience", patience), ("batch_size", batch_size)):
-            if value < 1:
-                raise ValueError(f"{name}: expected >= 1, found {value}")
-        self.config["sup"] = {"val_fraction": val_fraction, "patience": patience, "batch_size": batch_size,
-                              "learning_rate": learning_rate}
+                 patience: int = 10, batch_size: int = 256, learning_rate: float = 1e-3,
+                 net_arch: list[int] | None = None, joint_net_arch: list[int] | None = None,
+                 activation_fn: str = "tanh", policy_kwargs: dict[str, Any] | None = None, act_b_margin: float = 0.0,
+                 seed: int | None = None, tensorboard_log: str | None = None, device: str = "auto", verbose: int = 0,
+                 n_threads: int | None = 1, **kwargs: Any) -> None:
+        if not isinstance(data, TrajectoryDataset):
+            raise TypeError(f"data: expected a TrajectoryDataset, found {type(data).__name__}")
+        if joint_net_arch is not None:
+            kwargs["joint_net_arch"] = joint_net_arch
+        kwargs = _response_only(dict(kwargs, net_arch=net_arch), "SUP")
+        arch = tuple(kwargs.pop("net_arch") or (64, 64))
+        joint = kwargs.pop("joint_net_arch")
+        if kwargs:
+            raise TypeError(f"SUP: unexpected argument(s) {sorted(kwargs)} (SUP trains by maximum likelihood: no "
+                            "agents, simulators or discriminator)")
+        self.world_config = WorldConfig(method="SUP", hidden_dim=0, net_arch=arch, joint_net_arch=joint,
+                                        activation_fn=activation_fn, policy_kwargs=dict(policy_kwargs or {}),
+                                        learn_platform=False, act_b_margin=act_b_margin)
+        self.config = BCConfig(val_fraction=val_fraction, patience=patience, batch_size=batch_size,
+                               learning_rate=learning_rate, seed=seed)
+        self._init(data, transition, None, tensorboard_log, device, verbose, n_threads)
+        self.world = self.trainer.world
 
-    def learn(self, total_timesteps: int, callback: BaseCallback | None = None, log_interval: int = 1,
-              tb_log_name: str | None = None, reset_num_timesteps: bool = True,
-              progress_bar: bool = False) -> SUP:
-        """Fit by maximum likelihood.
+    def _make_trainer(self, init: SavedFile | None) -> BehaviourCloningTrainer:
+        if init is not None:
+            self.world_config = WorldConfig.from_dict(init.meta["world"])
+            self.config = BCConfig.from_dict(init.meta["training"]["config"])
+        return BehaviourCloningTrainer(self.data, self.transition, self.world_config, self.config,  # type: ignore[arg-type]
+                                       init=init, **self._runtime)
 
-        :param total_timesteps: logged samples to process (epochs x training samples), at most; early stopping
-            may end sooner
-        :param callback: SB3 callback; ``on_step`` is called once per epoch (return ``False`` to stop)
-        :param log_interval: log every ``log_interval`` epochs
-        :param tb_log_name: TensorBoard run name (default ``"SUP"``)
-        :param reset_num_timesteps: start the counter (and a new TensorBoard run) from zero
-        :param progress_bar: show a progress bar over ``total_timesteps``
-        """
-        from stable_baselines3.common.utils import configure_logger
+    @property
+    def best_val_nll(self) -> float:
+        """The best held-out negative log-likelihood of the last ``learn`` (its parameters are the ones kept)."""
+        return self.trainer.best_val_nll
 
-        if self.data is None:
-            raise ValueError("data: this world was loaded without its training data; pass data= to load() to train")
-        if int(total_timesteps) < 1:
-            raise ValueError(f"total_timesteps: expected >= 1, found {total_timesteps}")
-        cfg = self.config["sup"]
-        if not self._custom_logger:
-            self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name or self.method_name,
-                                            reset_num_timesteps)
-        slot = self.slots[0]
-        model = slot.model
-        if reset_num_timesteps:
-            model.num_timesteps = 0
-            self._log_hparams()
-        seed = self.config["seed"]
-        fit, val = self.data.split(cfg["val_fraction"], seed=seed)
-        norm = lambda d: tuple(th.as_tensor(x, device=self.device) for x in self._normalise(d))  # noqa: E731
-        fit_t, val_t = norm(fit), norm(val)
-        gen = th.Generator().manual_seed(0 if seed is None else seed)
-        val_gen_seed = 0 if seed is None else seed + 1
-        opt = th.optim.Adam(actor_parameters(model.policy), lr=cfg["learning_rate"])
-        user_cb = self._init_user_callback(callback)
-        if user_cb is not None:
-            user_cb.on_training_start(locals(), globals())
-
-        n = fit_t[0].shape[0]
-        best_val, best_state, stale, epoch = float("inf"), copy.deepcopy(model.policy.state_dict()), 0, 0
-        processed = 0
-        t0 = time.perf_counter()
-        bar = progress_bar_for(int(total_timesteps), progress_bar, "sample", self.method_name)
-        try:
-            while processed < int(total_timesteps) and stale < cfg["patience"]:
-                perm = th.randperm(n, generator=gen).to(self.device)
-                losses = []
-                for i in range(0, n, cfg["batch_size"]):
-                    idx = perm[i : i + cfg["batch_size"]]
-                    loss = self._nll(slot, *(x[idx] for x in fit_t), generator=gen)
-                    opt.zero_grad()
-                    loss.backward()
-                    opt.step()
-                    losses.append(loss.item())
-                    processed += idx.shape[0]
-                    bar.update(idx.shape[0])
-                epoch += 1
-                model.num_timesteps += n
-                with th.no_grad():
-                    val_nll = self._nll(slot, *val_t, generator=th.Generator().manual_seed(val_gen_seed)).item()
-                if not np.isfinite(val_nll):
-                    raise FloatingPointError(f"SUP: non-finite held-out NLL at epoch {epoch}")
-                if val_nll < best_val - 1e-6:
-                    best_val, best_state, stale = val_nll, copy.deepcopy(model.policy.state_dict()), 0
-                else:
-                    stale += 1
-                if log_interval and epoch % log_interval == 0:
-                    self.logger.record("sup/train_nll", float(np.mean(losses)))
-                    self.logger.record("sup/val_nll", val_nll)
-                    self.logger.record("sup/epoch", epoch)
-                    self.logger.record("time/seconds", time.perf_counter() - t0)
-                    self.logger.dump(model.num_timesteps)
-                if user_cb is not None:
-                    user_cb.update_locals(locals())
-                    if not user_cb.on_step():
-                        break
-        finally:
-            bar.close()
-        model.policy.load_state_dict(best_state)
-        self.best_val_nll = best_val
-        self.n_epochs_trained = epoch
-        if user_cb is not None:
-            user_cb.on_training_end()
-        self.logger.dump(model.num_timesteps)
-        return self
+    @property
+    def n_epochs_trained(self) -> int:
+        """Epochs of the last ``learn``."""
+        return self.trainer.n_epochs_trained

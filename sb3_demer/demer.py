@@ -1,15 +1,124 @@
-"""DEMER and MAIL: the same adversarial trainer with and without the hidden confounder ``pi_h``."""
+"""DEMER and MAIL: the adversarial trainer with and without the hidden confounder ``pi_h``."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
 
+from sb3_demer.config import (
+    AdversarialConfig,
+    DiscriminatorConfig,
+    WorldConfig,
+    iteration_steps,
+    resolve_algo,
+)
 from sb3_demer.data import TrajectoryDataset
-from sb3_demer.trainer import AdversarialReconstruction
-from wrappers.simulated import Transition
+from sb3_demer.reconstruction import Reconstruction
+from sb3_demer.serialization import SavedFile
+from sb3_demer.training import AdversarialTrainer
+from wrappers.common import Transition
+
+
+class AdversarialReconstruction(Reconstruction):
+    """Base of :class:`DEMER`, :class:`MAIL` and :class:`~sb3_demer.GAIL`: a world trained by
+    :class:`~sb3_demer.training.AdversarialTrainer`.
+
+    :param data: logged episodes (``o_A``, ``a_A``, ``a_B``)
+    :param transition: the predefined transition ``transition(obs, act_a, act_b) -> next_obs``, batched numpy
+        arrays in raw units (``(n, obs_dim)``, ``(n, act_a_dim)``, ``(n, act_b_dim)`` -> ``(n, obs_dim)``)
+    :param algo: ``"TRPO"`` (paper), ``"PPO"``, ``"A2C"`` or any SB3 ``OnPolicyAlgorithm`` class; trains every agent
+    :param hidden_dim: dimension of the hidden action ``a_H`` (``None``: the dimension of ``a_A``, paper §3;
+        ``0``: no confounder)
+    :param n_envs: ``N``, trajectories simulated per generator step and agent
+    :param n_generator_steps: ``K``, generator steps per discriminator step
+    :param net_arch: hidden layers of ``pi_a``, ``pi_h``, ``pi_b`` and of the critics (paper: ``[64, 64]``)
+    :param joint_net_arch: hidden layers of ``pi_b``; ``None`` uses ``net_arch`` (MAIL doubles it)
+    :param disc_net_arch: hidden layers of the discriminator (paper: as the policies)
+    :param activation_fn: activation of all networks (paper: ``"tanh"``)
+    :param disc_kwargs: settings of :class:`~sb3_demer.config.DiscriminatorConfig` (``n_updates``, ``batch_size``,
+        ``learning_rate``, ``max_logit``, ``reward_form``)
+    :param agent_kwargs: passed to the SB3 algorithm of every agent (over :data:`~sb3_demer.config.ALGO_DEFAULTS`)
+    :param policy_kwargs: extra ``policy_kwargs`` of the policies (e.g. ``log_std_init``)
+    :param bc_warmstart_epochs: epochs of behaviour cloning of the agents before adversarial training (0: off)
+    :param learn_platform: learn ``pi_a`` (``False``: replay the logged ``a_A``, as GAIL does)
+    :param act_b_margin: widen ``a_B``'s action box beyond the logged range by this fraction of the range on each
+        side (``0``: the logged range).  A response often logged exactly at the edge of its range (a saturated
+        rule) otherwise sits where the joint policy's samples are clipped; on the toy world ``0.1`` cut DEMER's
+        response error (docs/toy.md).  Keep ``0`` where the range is physical (counts, hours)
+    :param tensorboard_log: folder of TensorBoard runs (``None``: no TensorBoard)
+    :param seed: seed of everything (agents, simulators, discriminator)
+    :param device: torch device (``"auto"``: cuda if available)
+    :param verbose: 0 silent, 1 SB3's stdout tables
+    :param n_threads: torch threads while ``learn`` runs (default 1, safe when other work shares the cores;
+        ``None`` leaves torch's setting; see docs/design.md)
+    """
+
+    #: whether the method learns a platform policy (two agents) or replays the logged one (one agent)
+    learns_platform_policy: ClassVar[bool] = True
+
+    def __init__(
+        self,
+        data: TrajectoryDataset,
+        transition: Transition,
+        algo: str | type = "TRPO",
+        hidden_dim: int | None = None,
+        n_envs: int = 200,
+        n_generator_steps: int = 3,
+        net_arch: list[int] | None = None,
+        joint_net_arch: list[int] | None = None,
+        disc_net_arch: list[int] | None = None,
+        activation_fn: str = "tanh",
+        disc_kwargs: dict[str, Any] | None = None,
+        agent_kwargs: dict[str, Any] | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        bc_warmstart_epochs: int = 0,
+        learn_platform: bool = True,
+        act_b_margin: float = 0.0,
+        tensorboard_log: str | None = None,
+        seed: int | None = None,
+        device: str = "auto",
+        verbose: int = 0,
+        n_threads: int | None = 1,
+    ) -> None:
+        if not isinstance(data, TrajectoryDataset):
+            raise TypeError(f"data: expected a TrajectoryDataset, found {type(data).__name__}")
+        self._algo = algo
+        self.world_config = WorldConfig(
+            method=self.method_name, hidden_dim=data.dims[1] if hidden_dim is None else hidden_dim,
+            net_arch=(64, 64) if net_arch is None else tuple(net_arch), joint_net_arch=joint_net_arch, activation_fn=activation_fn,
+            policy_kwargs=dict(policy_kwargs or {}), learn_platform=learn_platform, act_b_margin=act_b_margin)
+        self.config = AdversarialConfig(
+            algo=resolve_algo(algo)[0], n_envs=n_envs, n_generator_steps=n_generator_steps,
+            agent_kwargs=dict(agent_kwargs or {}), bc_warmstart_epochs=bc_warmstart_epochs, seed=seed)
+        self.disc_config = DiscriminatorConfig.from_dict({"net_arch": disc_net_arch, **(disc_kwargs or {})})
+        self._init(data, transition, None, tensorboard_log, device, verbose, n_threads)
+        self.world = self.trainer.world
+
+    def _make_trainer(self, init: SavedFile | None) -> AdversarialTrainer:
+        if init is not None:  # a loaded world: its own settings
+            training = init.meta["training"]
+            self.world_config = WorldConfig.from_dict(init.meta["world"])
+            self.config = AdversarialConfig.from_dict(training["config"])
+            self.disc_config = DiscriminatorConfig.from_dict(training["disc"])
+            self._algo = training.get("algo", self.config.algo)
+        return AdversarialTrainer(self.data, self.transition, self.world_config, self.config,  # type: ignore[arg-type]
+                                  self.disc_config, algo=self._algo, init=init, **self._runtime)
+
+    @classmethod
+    def iteration_steps(cls, n_generator_steps: int, n_envs: int, horizon: int) -> int:
+        """Simulated steps of one iteration of this method (``K`` x agents x ``N`` x ``T``)."""
+        return iteration_steps(2 if cls.learns_platform_policy else 1, n_generator_steps, n_envs, horizon)
+
+    @property
+    def steps_per_iteration(self) -> int:
+        """Simulated steps of one iteration: ``K * agents * N * T`` (9,600 with the paper's settings)."""
+        return self.trainer.steps_per_iteration
+
+    def pretrain_bc(self, n_epochs: int, batch_size: int = 256, learning_rate: float = 1e-3) -> dict[str, float]:
+        """Maximum-likelihood warm start of the agents' actors (see :meth:`AdversarialTrainer.pretrain_bc`)."""
+        return self.trainer.pretrain_bc(n_epochs, batch_size, learning_rate)
 
 
 class DEMER(AdversarialReconstruction):
@@ -30,27 +139,21 @@ class DEMER(AdversarialReconstruction):
         a_H = model.predict_hidden(obs, a_A)            # pi_h
         env = model.make_env(reward_fn=my_platform_reward)
 
-    Parameters: see :class:`~sb3_demer.trainer.AdversarialReconstruction`; ``hidden_dim`` defaults to the
-    dimension of ``a_A`` (paper §3).
+    Parameters: see :class:`AdversarialReconstruction`; ``hidden_dim`` defaults to the dimension of ``a_A``
+    (paper §3).
     """
 
     method_name = "DEMER"
 
     def predict_hidden(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = True,
                        generator: th.Generator | None = None) -> np.ndarray:
-        """Hidden actions of the learned ``pi_h``: ``(n, obs_dim), (n, act_a_dim)`` -> ``a_H`` ``(n, hidden_dim)``.
-
-        ``a_H`` has no logged units: it lives in the space the joint policy learned, identified only up to an
-        invertible map (compare it with a true confounder after e.g. the best affine fit).
-
-        :param deterministic: the mean hidden action (``eps = 0``); otherwise a sample
-        """
-        return self.joint_model.policy.hidden_action(self._joint_input(obs, act_a), deterministic, generator)
+        """Hidden actions of the learned ``pi_h`` (see :meth:`~sb3_demer.world.ReconstructedWorld.predict_hidden`)."""
+        return self.world.predict_hidden(obs, act_a, deterministic, generator)
 
     @property
     def pi_h(self) -> th.nn.Module:
         """The hidden confounder network (``mlp_extractor.confounder`` of the joint policy)."""
-        return self.joint_model.policy.pi_h
+        return self.world.joint_policy.pi_h
 
 
 class MAIL(AdversarialReconstruction):
@@ -59,7 +162,7 @@ class MAIL(AdversarialReconstruction):
     The joint policy is ``pi_b(o_A, a_A)``; to keep the complexity of DEMER's ``pi_b o pi_h`` (paper §5.1), its
     actor has twice the hidden layers of ``net_arch`` unless ``joint_net_arch`` says otherwise.
 
-    Parameters: see :class:`~sb3_demer.trainer.AdversarialReconstruction` (``hidden_dim`` is fixed to 0).
+    Parameters: see :class:`AdversarialReconstruction` (``hidden_dim`` is fixed to 0).
     """
 
     method_name = "MAIL"

@@ -25,14 +25,14 @@ from typing import Any
 import numpy as np
 import torch as th
 import torch.nn.functional as F
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.torch_layers import create_mlp
 from torch import nn
 
+from sb3_demer.config import REWARD_FORMS, DiscriminatorConfig, check_reward_form
+
 TASKS = ("hb", "a")
-#: reward forms of :func:`reward_from_logits`
-REWARD_FORMS = ("softplus", "logit")
+__all__ = ["REWARD_FORMS", "TASKS", "CompatibleDiscriminator", "DiscriminatorCallback", "check_reward_form",
+           "reward_from_logits"]
 
 
 class CompatibleDiscriminator(nn.Module):
@@ -69,12 +69,6 @@ class CompatibleDiscriminator(nn.Module):
         return logits
 
 
-def check_reward_form(form: str) -> None:
-    """Refuse a reward form other than :data:`REWARD_FORMS`, naming the field."""
-    if form not in REWARD_FORMS:
-        raise ValueError(f"reward_form: expected one of {REWARD_FORMS}, found {form!r}")
-
-
 def reward_from_logits(logits: th.Tensor, max_logit: float = 20.0, form: str = "softplus") -> th.Tensor:
     """The reward of discriminator logits, the logit clamped to ``[-max_logit, max_logit]`` first (bounded reward).
 
@@ -86,26 +80,21 @@ def reward_from_logits(logits: th.Tensor, max_logit: float = 20.0, form: str = "
     return F.softplus(clamped) if form == "softplus" else clamped
 
 
-class DiscriminatorCallback(BaseCallback):
-    """SB3 callback shared by the agents: hands out discriminator rewards and retrains ``D`` every ``K`` steps.
+class DiscriminatorCallback:
+    """The reward callback shared by both agents' simulators, and the discriminator step of Algorithm 1.
 
-    The agent envs record the generated ``(o_A, a_A, a_B)`` of each rollout.  At the end of every rollout the
-    callback takes that env's samples (and clears its record); once every task's agent has completed ``n_generator_steps``
-    (``K``) rollouts since the last update, ``D`` is trained ``n_updates`` times on each task in turn
-    (eqs. 14-15), on minibatches of ``batch_size`` generated samples against as many real ones.
+    Each simulator calls :meth:`reward` for all its trajectories at every step (``r^HB`` with ``act_b``, ``r^A``
+    without).  Every ``K`` generator steps the trainer calls :meth:`train` with the generated samples each simulator
+    recorded; ``D`` then takes ``n_updates`` gradient steps on each task in turn (eqs. 14-15), on minibatches of
+    ``batch_size`` generated samples against as many real ones.
 
-    Logs to ``disc/``: ``loss_<task>``, ``acc_real_<task>`` (real classified real), ``acc_gen_<task>``
-    (generated classified generated), ``mean_reward_<task>``, ``n_updates``.
+    :meth:`train` returns the means the trainer logs under ``disc/``: ``loss_<task>``, ``acc_real_<task>`` (real
+    classified real), ``acc_gen_<task>`` (generated classified generated), ``mean_reward_<task>``.
 
     :param discriminator: the network
     :param real: normalised real samples ``(obs, act_a, act_b)``, each ``(n_real, dim)``
     :param tasks: tasks that have a learning agent (``("hb", "a")``; GAIL only ``("hb",)``)
-    :param n_generator_steps: ``K``, generator steps per discriminator step
-    :param n_updates: gradient steps per task per discriminator step
-    :param batch_size: generated (and real) samples per gradient step
-    :param learning_rate: Adam learning rate
-    :param max_logit: reward bound, see :func:`reward_from_logits`
-    :param reward_form: ``"softplus"`` (paper: ``-log(1 - D)``) or ``"logit"`` (``log D - log(1 - D)``)
+    :param config: updates, batch size, learning rate, reward bound and form
     :param seed: seed of the minibatch sampling
     :param device: torch device of ``D``
     """
@@ -115,73 +104,34 @@ class DiscriminatorCallback(BaseCallback):
         discriminator: CompatibleDiscriminator,
         real: tuple[np.ndarray, np.ndarray, np.ndarray],
         tasks: tuple[str, ...] = TASKS,
-        n_generator_steps: int = 3,
-        n_updates: int = 20,
-        batch_size: int = 512,
-        learning_rate: float = 1e-3,
-        max_logit: float = 20.0,
-        reward_form: str = "softplus",
+        config: DiscriminatorConfig | None = None,
         seed: int | None = None,
         device: th.device | str = "cpu",
-        verbose: int = 0,
     ) -> None:
-        super().__init__(verbose)
-        check_reward_form(reward_form)
         unknown = set(tasks) - set(TASKS)
         if unknown:
             raise ValueError(f"tasks: expected a subset of {TASKS}, found {sorted(unknown)}")
-        for name, value in (("n_generator_steps", n_generator_steps), ("n_updates", n_updates),
-                            ("batch_size", batch_size)):
-            if int(value) < 1:
-                raise ValueError(f"{name}: expected >= 1, found {value}")
+        self.config = config or DiscriminatorConfig()
         self.device = th.device(device)
         self.discriminator = discriminator.to(self.device)
-        self.optimizer = th.optim.Adam(self.discriminator.parameters(), lr=learning_rate)
+        self.optimizer = th.optim.Adam(self.discriminator.parameters(), lr=self.config.learning_rate)
         self.real = tuple(th.as_tensor(x, dtype=th.float32, device=self.device) for x in real)
         self.tasks = tuple(tasks)
-        self.n_generator_steps = int(n_generator_steps)
-        self.n_updates = int(n_updates)
-        self.batch_size = int(batch_size)
-        self.max_logit = float(max_logit)
-        self.reward_form = reward_form
         self.rng = np.random.default_rng(seed)
-        self.latest: dict[str, tuple[th.Tensor, th.Tensor, th.Tensor]] = {}
-        self.rollouts_since_update = dict.fromkeys(self.tasks, 0)
         self.n_disc_updates = 0
-        self.disc_logger: Logger | None = None
-        self.step_fn = lambda: 0
 
-    # ------------------------------------------------------------------ rewards (called inside the envs)
+    # ------------------------------------------------------------------ rewards (called inside the simulators)
     @th.no_grad()
     def reward(self, obs: np.ndarray, act_a: np.ndarray, act_b: np.ndarray | None) -> np.ndarray:
         """Reward ``(n,)`` for normalised samples; ``act_b=None`` gives ``r^A``, otherwise ``r^HB``."""
         to_t = lambda x: th.as_tensor(x, device=self.device)  # noqa: E731
         logits = self.discriminator(to_t(obs), to_t(act_a), None if act_b is None else to_t(act_b))
-        return reward_from_logits(logits, self.max_logit, self.reward_form).cpu().numpy()
-
-    # ------------------------------------------------------------------ SB3 callback hooks
-    def _init_callback(self) -> None:
-        # The same callback serves several agents: SB3 re-initialises it for each, which must not reset counts.
-        pass
-
-    def _on_step(self) -> bool:
-        return True
-
-    def _on_rollout_end(self) -> None:
-        env = self.locals["env"].unwrapped
-        if env.role not in self.rollouts_since_update:
-            return
-        self.latest[env.role] = tuple(th.as_tensor(x, device=self.device) for x in env.generated_samples())
-        env.clear_samples()
-        self.rollouts_since_update[env.role] += 1
-        if all(n >= self.n_generator_steps for n in self.rollouts_since_update.values()):
-            self.train()
+        return reward_from_logits(logits, self.config.max_logit, self.config.reward_form).cpu().numpy()
 
     # ------------------------------------------------------------------ training
-    def _task_loss(self, task: str) -> tuple[th.Tensor, dict[str, float]]:
-        gen = self.latest[task]
+    def _task_loss(self, task: str, gen: tuple[th.Tensor, th.Tensor, th.Tensor]) -> tuple[th.Tensor, dict[str, float]]:
         n_gen, n_real = gen[0].shape[0], self.real[0].shape[0]
-        gi = th.as_tensor(self.rng.integers(0, n_gen, size=min(self.batch_size, n_gen)), device=self.device)
+        gi = th.as_tensor(self.rng.integers(0, n_gen, size=min(self.config.batch_size, n_gen)), device=self.device)
         ri = th.as_tensor(self.rng.integers(0, n_real, size=gi.shape[0]), device=self.device)
         use_b = task == "hb"
         real_logits = self.discriminator(self.real[0][ri], self.real[1][ri], self.real[2][ri] if use_b else None)
@@ -189,36 +139,53 @@ class DiscriminatorCallback(BaseCallback):
         # Real labelled 1, generated 0 (eqs. 14-15 with the sign of a loss to minimise).
         loss = F.binary_cross_entropy_with_logits(real_logits, th.ones_like(real_logits)) + \
             F.binary_cross_entropy_with_logits(gen_logits, th.zeros_like(gen_logits))
+        reward = reward_from_logits(gen_logits.detach(), self.config.max_logit, self.config.reward_form)
         stats = {
             f"loss_{task}": loss.item(),
             f"acc_real_{task}": (real_logits > 0).float().mean().item(),
             f"acc_gen_{task}": (gen_logits < 0).float().mean().item(),
-            f"mean_reward_{task}": reward_from_logits(gen_logits.detach(), self.max_logit, self.reward_form).mean().item(),
+            f"mean_reward_{task}": reward.mean().item(),
         }
         return loss, stats
 
-    def train(self) -> dict[str, float]:
-        """One discriminator step: ``n_updates`` gradient steps per task, the tasks in turn. Returns the stats."""
+    def train(self, samples: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]) -> dict[str, float]:
+        """One discriminator step on generated samples: ``n_updates`` gradient steps per task, the tasks in turn.
+
+        :param samples: per task, the normalised generated ``(obs, act_a, act_b)`` a simulator recorded
+        :return: the mean loss, accuracies and reward per task
+        """
+        missing = [t for t in self.tasks if t not in samples]
+        if missing:
+            raise ValueError(f"samples: expected generated samples for the tasks {list(self.tasks)}, missing {missing}")
+        gen = {t: tuple(th.as_tensor(x, device=self.device) for x in samples[t]) for t in self.tasks}
         stats: dict[str, list[float]] = {}
-        for _ in range(self.n_updates):
+        for _ in range(self.config.n_updates):
             for task in self.tasks:
-                loss, task_stats = self._task_loss(task)
+                loss, task_stats = self._task_loss(task, gen[task])  # type: ignore[arg-type]
                 self.optimizer.zero_grad()
                 loss.backward()
                 self.optimizer.step()
                 for k, v in task_stats.items():
                     stats.setdefault(k, []).append(v)
         self.n_disc_updates += 1
-        self.rollouts_since_update = dict.fromkeys(self.tasks, 0)
         means = {k: float(np.mean(v)) for k, v in stats.items()}
         if not all(np.isfinite(v) for v in means.values()):
             raise FloatingPointError(f"discriminator: non-finite loss after update {self.n_disc_updates}: {means}")
-        if self.disc_logger is not None:
-            for k, v in means.items():
-                self.disc_logger.record(f"disc/{k}", v)
-            self.disc_logger.record("disc/n_updates", self.n_disc_updates)
-            self.disc_logger.dump(self.step_fn())
         return means
 
-    def state(self) -> dict[str, Any]:
+    # ------------------------------------------------------------------ saved and checkpoint state
+    def state_dicts(self) -> dict[str, Any]:
+        """The network's and the optimiser's state dicts (saved as ``disc_<name>.pt``)."""
         return {"discriminator": self.discriminator.state_dict(), "optimizer": self.optimizer.state_dict()}
+
+    def load_state_dicts(self, states: dict[str, Any]) -> None:
+        self.discriminator.load_state_dict(states["discriminator"])
+        self.optimizer.load_state_dict(states["optimizer"])
+
+    def get_state(self) -> dict[str, Any]:
+        """Counters and the minibatch generator, for a checkpoint (JSON values)."""
+        return {"rng": self.rng.bit_generator.state, "n_disc_updates": self.n_disc_updates}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self.rng.bit_generator.state = state["rng"]
+        self.n_disc_updates = int(state["n_disc_updates"])

@@ -60,15 +60,28 @@ class PlatformPolicy:
         self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
         self.clip_obs, self.epsilon = float(clip_obs), float(epsilon)
 
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
+    def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """Raw platform actions ``(n, act_a_dim)`` for raw observations ``(n, obs_dim)`` (the mean action)."""
         obs = np.asarray(obs, np.float64)
         if obs.ndim != 2 or obs.shape[1] != self.obs_mean.shape[0]:
             raise ValueError(f"obs: expected shape (n, {self.obs_mean.shape[0]}), found {obs.shape}")
         x = np.clip((obs - self.obs_mean) / np.sqrt(self.obs_var + self.epsilon), -self.clip_obs, self.clip_obs)
-        action, _ = self.model.predict(x.astype(np.float32), deterministic=True)
+        action, _ = self.model.predict(x.astype(np.float32), deterministic=deterministic)
         if self.base_policy is not None:
             return around_base(action, self.base_policy(obs), self.residual_scale, self.low, self.high)
         return from_unit(action, self.low, self.high)
+
+    def predict(self, observation: np.ndarray, state: Any = None, episode_start: np.ndarray | None = None,
+                deterministic: bool = False) -> tuple[np.ndarray, Any]:
+        """SB3's ``predict``, so ``evaluate_policy`` and ``EvalCallback`` take the policy (raw units).
+
+        :param observation: one raw observation ``(obs_dim,)`` or a batch ``(n, obs_dim)``
+        :param deterministic: the mean action; otherwise a sample of the agent's distribution
+        :return: ``(actions, state)``: one action for one observation, a batch for a batch; ``state`` passed through
+        """
+        obs = np.asarray(observation, np.float64)
+        actions = self(obs[None] if obs.ndim == 1 else obs, deterministic=deterministic)
+        return (actions[0] if obs.ndim == 1 else actions), state
 
     def save(self, path: str | os.PathLike) -> None:
         """One zip: the SB3 agent's own zip and the normalisation/bounds as JSON."""
@@ -94,7 +107,7 @@ class PlatformPolicy:
         """
         import io
 
-        from sb3_demer.trainer import resolve_algo
+        from sb3_demer.config import resolve_algo
 
         path = os.fspath(path)
         if not os.path.exists(path):
@@ -140,7 +153,7 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
     :param residual_scale: largest adjustment per action dimension (required with ``base_policy``)
     :return: the deployable :class:`PlatformPolicy`
     """
-    from sb3_demer.trainer import resolve_algo
+    from sb3_demer.config import resolve_algo
 
     if total_timesteps < 1:
         raise ValueError(f"total_timesteps: expected >= 1, found {total_timesteps}")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -11,9 +10,8 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
-from wrappers.simulated import SimulatedVecEnv, Transition, box, check_reward_output, check_transition_output
-
-PlatformReward = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+from wrappers.common import PlatformReward, Transition, box, check_reward_output, check_transition_output
+from wrappers.simulated import SimulatedVecEnv
 
 
 class ReconstructedEnv(gym.Env):
@@ -29,7 +27,7 @@ class ReconstructedEnv(gym.Env):
         env = model.make_env(reward_fn=my_platform_reward)
         PPO("MlpPolicy", env).learn(100_000)
 
-    :param model: a trained reconstruction (anything with ``spec`` and ``predict_action_b``)
+    :param model: a rebuilt world (anything with ``spec`` and ``predict_action_b``: a reconstruction, its ``world``)
     :param transition: ``transition(obs, act_a, act_b) -> next_obs``, batched
     :param reward_fn: ``reward_fn(obs, act_a, act_b) -> (n,)``, batched
     :param deterministic_response: use the mean response instead of a sample

@@ -26,6 +26,12 @@ def small_model_kwargs(**overrides):
     return kwargs
 
 
+def all_params(model):
+    """Every trained parameter of an adversarial reconstruction (both agents' policies and D), flat."""
+    nets = [model.world.joint_policy, model.world.platform_policy, model.trainer.discriminator.discriminator]
+    return th.cat([p.detach().flatten() for net in nets if net is not None for p in net.parameters()])
+
+
 def ragged_arrays(seed=0, n=6, horizon=5):
     rng = np.random.default_rng(seed)
     obs = rng.normal(size=(n, horizon, 2)).astype(np.float32)

@@ -15,7 +15,7 @@ def test_naive_and_floor_iterations_update_every_part(toy_data):
     naive = NaiveDEMER(world)
     before = [p.detach().clone() for p in naive.joint.policy.parameters()]
     naive.iteration()
-    assert world.disc_callback.n_disc_updates == 1
+    assert world.trainer.discriminator.n_disc_updates == 1
     # K = 2 generator steps of N = 16 trajectories x 8 steps per agent
     assert naive.joint.num_timesteps == naive.policy_a.num_timesteps == 2 * 16 * 8
     assert any(not th.equal(a, b) for a, b in zip(before, naive.joint.policy.parameters(), strict=True))
@@ -24,7 +24,7 @@ def test_naive_and_floor_iterations_update_every_part(toy_data):
     floor = FloorDEMER(world)
     before = [p.detach().clone() for p in floor.pb.parameters()]
     floor.iteration()
-    assert world.disc_callback.n_disc_updates == 2
-    assert world.disc_callback.latest["hb"][0].shape == (16 * 8, 3)
+    assert world.trainer.discriminator.n_disc_updates == 2
+    assert floor.samples["hb"][0].shape == (16 * 8, 3)
     assert any(not th.equal(a, b) for a, b in zip(before, floor.pb.parameters(), strict=True))
     assert all(np.isfinite(p.detach().numpy()).all() for p in floor.pa.parameters())

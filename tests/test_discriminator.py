@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 import torch as th
 
+from sb3_demer.config import DiscriminatorConfig
 from sb3_demer.discriminator import CompatibleDiscriminator, DiscriminatorCallback, reward_from_logits
 
 
@@ -31,79 +32,65 @@ def test_reward_is_bounded_at_saturation():
     assert r.min() >= 0 and r.max() <= 20.0 + 1e-6
 
 
-class _FakeEnv:
-    def __init__(self, role, samples):
-        self.role, self.samples, self.cleared = role, samples, 0
-
-    @property
-    def unwrapped(self):
-        return self
-
-    def generated_samples(self):
-        return self.samples
-
-    def clear_samples(self):
-        self.cleared += 1
-
-
 def test_loss_falls_on_a_separable_toy_and_padding_task_is_separate():
     rng = np.random.default_rng(0)
     n = 2000
     real = (rng.normal(size=(n, 2)).astype(np.float32), rng.normal(size=(n, 1)).astype(np.float32),
             rng.normal(1.0, 0.3, size=(n, 1)).astype(np.float32))
     # generated responses are shifted: separable on a_B (hb task); platform actions shifted for the a task
-    gen_hb = (real[0], real[1], rng.normal(-1.0, 0.3, size=(n, 1)).astype(np.float32))
-    gen_a = (real[0], real[1] + 2.0, real[2])
+    gen = {"hb": (real[0], real[1], rng.normal(-1.0, 0.3, size=(n, 1)).astype(np.float32)),
+           "a": (real[0], real[1] + 2.0, real[2])}
     th.manual_seed(0)
-    cb = DiscriminatorCallback(CompatibleDiscriminator(2, 1, 1, net_arch=[16, 16]), real, n_generator_steps=1,
-                               n_updates=1, batch_size=256, learning_rate=3e-3, seed=0)
-    envs = {"hb": _FakeEnv("hb", gen_hb), "a": _FakeEnv("a", gen_a)}
-    history = []
+    cb = DiscriminatorCallback(CompatibleDiscriminator(2, 1, 1, net_arch=[16, 16]), real,
+                               config=DiscriminatorConfig(n_updates=1, batch_size=256, learning_rate=3e-3), seed=0)
+    first = cb.train(gen)
     for _ in range(60):
-        for role in ("hb", "a"):
-            cb.locals = {"env": envs[role]}
-            cb._on_rollout_end()
-        history.append(cb.n_disc_updates)
-    assert cb.n_disc_updates == 60  # one update per pair of rollouts with K = 1
-    assert envs["hb"].cleared == 60
-    first, last = cb._task_loss("hb")[1], cb.train()
+        last = cb.train(gen)
+    assert cb.n_disc_updates == 61  # one per call: the trainer calls it once every K generator steps
+    assert first["loss_hb"] > last["loss_hb"]
     assert last["loss_hb"] < 0.5 * 1.386  # well below chance level 2 log 2
     assert last["acc_real_hb"] > 0.9 and last["acc_gen_hb"] > 0.9
-    assert last["loss_a"] < 0.7
+    # the a task's classes overlap (unit Gaussians 2 apart: at best ~84% accuracy), so its loss stays higher
+    assert last["loss_a"] < 0.9 and last["acc_real_a"] > 0.7 and last["acc_gen_a"] > 0.7
     r_real = cb.reward(*real)
-    r_gen = cb.reward(*gen_hb)
+    r_gen = cb.reward(*gen["hb"])
     assert r_real.mean() > r_gen.mean() + 1.0  # real-looking pairs earn more
-    assert first["loss_hb"] > 0
 
 
-def test_discriminator_waits_for_k_rollouts_of_every_agent():
+def test_discriminator_step_needs_every_task_and_its_state_round_trips():
     real = tuple(np.zeros((10, d), np.float32) for d in (2, 1, 1))
-    cb = DiscriminatorCallback(CompatibleDiscriminator(2, 1, 1), real, n_generator_steps=3, n_updates=1)
-    env_hb, env_a = _FakeEnv("hb", real), _FakeEnv("a", real)
-    for _k in range(3):
-        cb.locals = {"env": env_hb}
-        cb._on_rollout_end()
-        assert cb.n_disc_updates == 0
-        cb.locals = {"env": env_a}
-        cb._on_rollout_end()
-    assert cb.n_disc_updates == 1
+    cb = DiscriminatorCallback(CompatibleDiscriminator(2, 1, 1), real, config=DiscriminatorConfig(n_updates=1),
+                               seed=3)
+    with pytest.raises(ValueError, match=r"samples: expected generated samples for the tasks \['hb', 'a'\], "
+                                         r"missing \['a'\]"):
+        cb.train({"hb": real})
+    state = cb.get_state()
+    first = cb.train({"hb": real, "a": real})
+    cb.set_state(state)
+    cb.load_state_dicts(cb.state_dicts())
+    assert cb.n_disc_updates == 0 and cb.rng.integers(1000) == np.random.default_rng(3).integers(1000)
+    assert set(first) == {f"{k}_{t}" for k in ("loss", "acc_real", "acc_gen", "mean_reward") for t in ("hb", "a")}
 
 
-def test_bad_callback_settings():
+def test_bad_discriminator_settings():
     real = tuple(np.zeros((4, 1), np.float32) for _ in range(3))
-    with pytest.raises(ValueError, match="n_generator_steps: expected >= 1, found 0"):
-        DiscriminatorCallback(CompatibleDiscriminator(1, 1, 1), real, n_generator_steps=0)
+    with pytest.raises(ValueError, match="n_updates: expected an integer >= 1, found 0"):
+        DiscriminatorConfig(n_updates=0)
+    with pytest.raises(ValueError, match="learning_rate: expected a finite value > 0, found -1"):
+        DiscriminatorConfig(learning_rate=-1)
     with pytest.raises(ValueError, match="tasks: expected a subset"):
         DiscriminatorCallback(CompatibleDiscriminator(1, 1, 1), real, tasks=("x",))
     with pytest.raises(ValueError, match="reward_form: expected one of"):
-        DiscriminatorCallback(CompatibleDiscriminator(1, 1, 1), real, reward_form="airl")
+        DiscriminatorConfig(reward_form="airl")
+    with pytest.raises(ValueError, match=r"DiscriminatorConfig: unknown setting\(s\) \['n_generator_steps'\]"):
+        DiscriminatorConfig.from_dict({"n_generator_steps": 3})
 
 
 def test_logit_form_reaches_the_agents_rewards():
     real = tuple(np.zeros((4, 1), np.float32) for _ in range(3))
     disc = CompatibleDiscriminator(1, 1, 1)
     soft = DiscriminatorCallback(disc, real)
-    logit = DiscriminatorCallback(disc, real, reward_form="logit")
+    logit = DiscriminatorCallback(disc, real, config=DiscriminatorConfig(reward_form="logit"))
     x = np.linspace(-2, 2, 6, dtype=np.float32)[:, None]
     with th.no_grad():
         expected = disc(th.as_tensor(x), th.as_tensor(x), th.as_tensor(x)).numpy().reshape(-1)

@@ -46,7 +46,7 @@ def _constant_data(n=50, horizon=4):
 
 def _zero_response_net(model, mean_norm, log_std):
     """Make the joint policy a known Gaussian: constant mean (normalised units) and std."""
-    policy = model.joint_model.policy
+    policy = model.world.joint_policy
     with th.no_grad():
         for p in policy.action_net.parameters():
             p.zero_()
@@ -74,7 +74,7 @@ def test_monte_carlo_marginal_matches_closed_form():
     """With a_B = c * a_H + noise the marginal over the hidden action is Gaussian with variance c^2 s_h^2 + s_b^2."""
     data = _constant_data()
     model = DEMER(data, lambda o, a, b: o, **small_model_kwargs(net_arch=[4]))
-    policy = model.joint_model.policy
+    policy = model.world.joint_policy
     ex = policy.mlp_extractor
     with th.no_grad():
         for p in ex.confounder.mean_net.parameters():
@@ -135,7 +135,7 @@ def test_baselines_share_the_interface(toy_data, tmp_path):
     train, test, _ = toy_data
     obs, act_a, _ = test.flat()
     gail = GAIL(train, toy.toy_transition, **small_model_kwargs())
-    assert [s.name for s in gail.slots] == ["pi_hb"] and gail.disc_callback.tasks == ("hb",)
+    assert [a.name for a in gail.trainer.agents] == ["pi_hb"] and gail.trainer.discriminator.tasks == ("hb",)
     assert gail.steps_per_iteration == 2 * 16 * 8
     gail.learn(2 * gail.steps_per_iteration)
     sup = SUP(train, toy.toy_transition, seed=0, patience=3)

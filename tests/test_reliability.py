@@ -18,15 +18,11 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from sb3_demer import DEMER
 from sb3_demer.experiments import toy as toy_exp
 from sb3_demer.worlds import toy
-from tests.conftest import small_model_kwargs
+from tests.conftest import all_params, small_model_kwargs
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _params(model):
-    return th.cat([p.detach().flatten() for m in (model.policy_a_model, model.joint_model)
-                   for p in m.policy.parameters()] + [p.detach().flatten() for p in
-                                                       model.disc_callback.discriminator.parameters()])
 
 
 class StopAt(BaseCallback):
@@ -52,10 +48,10 @@ def test_resumed_run_matches_an_uninterrupted_one(toy_data, tmp_path):
     resumed = DEMER(train, toy.toy_transition, **small_model_kwargs())
     resumed.learn(total, resume_from=str(tmp_path / "cut" / "latest.zip"))
     assert resumed.num_timesteps == full.num_timesteps == total
-    for a, b in zip(resumed.slots, full.slots, strict=True):
-        assert a.model.num_timesteps == b.model.num_timesteps and a.iteration == b.iteration
-        assert a.model._n_updates == b.model._n_updates
-    th.testing.assert_close(_params(resumed), _params(full), rtol=0, atol=0)
+    for a, b in zip(resumed.trainer.agents, full.trainer.agents, strict=True):
+        assert a.algo.num_timesteps == b.algo.num_timesteps and a.iteration == b.iteration
+        assert a.algo._n_updates == b.algo._n_updates
+    th.testing.assert_close(all_params(resumed), all_params(full), rtol=0, atol=0)
 
 
 def test_resume_refuses_other_settings_and_plain_worlds(toy_data, tmp_path):
@@ -75,7 +71,7 @@ KILL_SCRIPT = textwrap.dedent("""
     from stable_baselines3.common.callbacks import BaseCallback
     from sb3_demer import DEMER
     from sb3_demer.worlds import toy
-    from tests.conftest import small_model_kwargs
+    from tests.conftest import all_params, small_model_kwargs
     out, mode = sys.argv[1], sys.argv[2]
     data, _ = toy.generate_toy_data(120, seed=0)
     model = DEMER(data, toy.toy_transition, tensorboard_log=out, **small_model_kwargs())
@@ -136,19 +132,20 @@ def test_interrupted_checkpoint_write_keeps_the_previous_one(toy_data, tmp_path,
 
 def test_non_finite_update_stops_with_the_agent_named(toy_data, tmp_path):
     model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
-    original = model.joint_model.train
+    joint_algo = model.trainer.agents[0].algo
+    original = joint_algo.train
 
     def poisoned_train():
         original()
         with th.no_grad():
-            model.joint_model.policy.action_net.weight.fill_(float("nan"))
+            joint_algo.policy.action_net.weight.fill_(float("nan"))
 
-    model.joint_model.train = poisoned_train
+    joint_algo.train = poisoned_train
     with pytest.raises(FloatingPointError, match=r"pi_hb: non-finite parameters after its update 1 at num_timesteps 128"):
         model.learn(model.steps_per_iteration, checkpoint_dir=str(tmp_path))
     good = DEMER.load(tmp_path / "last_good.zip")
-    assert all(th.isfinite(p).all() for p in good.joint_model.policy.parameters())
-    assert all(th.isfinite(p).all() for p in model.joint_model.policy.parameters())
+    assert all(th.isfinite(p).all() for p in good.world.joint_policy.parameters())
+    assert all(th.isfinite(p).all() for p in model.world.joint_policy.parameters())
 
 
 class _Payload:
@@ -178,7 +175,7 @@ def test_loading_never_runs_code_from_the_file(toy_data, tmp_path, monkeypatch):
                 meta["format_version"] = 99
                 data = json.dumps(meta).encode()
             dst.writestr(name, data)
-    with pytest.raises(ValueError, match="expected format_version 1, found 99"):
+    with pytest.raises(ValueError, match=r"expected format_version in \[1, 2\], found 99"):
         DEMER.load(old)
 
 

@@ -6,7 +6,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-from sb3_demer import DEMER, MAIL
+from sb3_demer import DEMER, MAIL, METHODS
 from sb3_demer.evaluation.toy import affine_fit
 from sb3_demer.experiments import toy as toy_exp
 from sb3_demer.worlds import toy
@@ -137,11 +137,11 @@ def test_training_settings_reach_the_constructors_and_user_kwargs_win():
     assert toy_exp.model_kwargs(mine, "MAIL")["agent_kwargs"] == {"sub_sampling_factor": 2}
     # PPO has no Fisher-vector products and SUP no agents: neither gets TRPO's setting
     assert "agent_kwargs" not in toy_exp.model_kwargs(toy_exp.make_config("tiny", algo="PPO"), "DEMER")
-    assert toy_exp.model_kwargs(cfg, "SUP") == {"act_b_margin": 0.1, "agent_kwargs": {"target_kl": 0.02}}
-    model = toy_exp.METHOD_CLASSES["DEMER"](*_tiny_data(), **toy_exp.model_kwargs(cfg, "DEMER"), n_envs=4)
-    assert model.joint_model.sub_sampling_factor == 4 and model.policy_a_model.sub_sampling_factor == 4
-    assert model.disc_callback.optimizer.param_groups[0]["lr"] == 5e-4
-    assert model.disc_callback.reward_form == "logit"
+    assert toy_exp.model_kwargs(cfg, "SUP") == {"act_b_margin": 0.1}  # no algorithm, agents or discriminator
+    model = METHODS["DEMER"](*_tiny_data(), **{**toy_exp.model_kwargs(cfg, "DEMER"), "n_envs": 4})
+    assert [a.algo.sub_sampling_factor for a in model.trainer.agents] == [4, 4]
+    assert model.trainer.discriminator.optimizer.param_groups[0]["lr"] == 5e-4
+    assert model.trainer.discriminator.config.reward_form == "logit"
     defaults = toy_exp.model_kwargs(toy_exp.make_config("default"), "DEMER")
     assert defaults["agent_kwargs"] == {"sub_sampling_factor": 4}
     assert defaults["disc_kwargs"] == {"learning_rate": 1e-3, "reward_form": "softplus"}  # the library's defaults
@@ -163,5 +163,6 @@ def test_cli_passes_the_discriminator_and_trpo_settings(tmp_path):
         config = json.load(f)["config"]
     assert (config["reward_form"], config["disc_learning_rate"], config["sub_sampling_factor"],
             config["act_b_margin"]) == ("logit", 5e-4, 2, 0.0)
-    model = DEMER.load(str(tmp_path / "r" / "models" / "demer_seed0.zip"))
-    assert model.config["disc_kwargs"]["reward_form"] == "logit" and model.config["act_b_margin"] == 0.0
+    model = DEMER.load(str(tmp_path / "r" / "models" / "demer_seed0.zip"), data=_tiny_data()[0],
+                       transition=toy.toy_transition)
+    assert model.trainer.disc_config.reward_form == "logit" and model.world.config.act_b_margin == 0.0

@@ -12,29 +12,26 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from sb3_demer import DEMER, MAIL, TrajectoryDataset, load_any
 from sb3_demer.worlds import toy
-from tests.conftest import small_model_kwargs
+from tests.conftest import all_params, small_model_kwargs
 
 
-def _params(model):
-    return th.cat([p.detach().flatten() for m in (model.policy_a_model, model.joint_model)
-                   for p in m.policy.parameters()] + [p.detach().flatten() for p in
-                                                       model.disc_callback.discriminator.parameters()])
 
 
 @pytest.mark.parametrize("algo", ["TRPO", "PPO"])
 def test_both_algorithms_train_with_continuous_counters(toy_data, algo):
     model = DEMER(toy_data[0], toy.toy_transition, algo=algo, **small_model_kwargs())
-    before = _params(model).clone()
+    before = all_params(model).clone()
     per_iter = model.steps_per_iteration
     assert per_iter == 2 * 2 * 16 * 8
     model.learn(2 * per_iter)
     assert model.num_timesteps == 2 * per_iter
-    for slot in model.slots:
-        assert slot.model.num_timesteps == per_iter  # each agent: half of the total
-        assert slot.iteration == 4  # K = 2 rollouts per iteration, never restarted
-        assert slot.model._current_progress_remaining == pytest.approx(0.0)
-    assert model.disc_callback.n_disc_updates == 2
-    assert not th.allclose(before, _params(model))
+    for agent in model.trainer.agents:
+        assert agent.algo.num_timesteps == per_iter  # each agent: half of the total
+        assert agent.iteration == 4  # K = 2 rollouts per iteration, never restarted
+        assert agent.algo._current_progress_remaining == pytest.approx(0.0)
+        assert agent.algo.policy is (model.world.joint_policy if agent.name == "pi_hb" else model.world.platform_policy)
+    assert model.trainer.discriminator.n_disc_updates == 2
+    assert not th.allclose(before, all_params(model))
 
 
 def test_schedules_run_once_over_the_whole_training(toy_data, tmp_path):
@@ -67,7 +64,7 @@ def test_same_seed_same_result(toy_data):
     for _ in range(2):
         model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
         model.learn(model.steps_per_iteration)
-        runs.append(_params(model))
+        runs.append(all_params(model))
     th.testing.assert_close(runs[0], runs[1], rtol=0, atol=0)
 
 
@@ -257,15 +254,16 @@ def test_act_b_margin_widens_the_response_box_only_and_survives_save_load(toy_da
     np.testing.assert_allclose(wide.spec.act_b_high, hi + 0.25 * (hi - lo), rtol=1e-6)
     np.testing.assert_allclose(wide.spec.act_a_high, plain.spec.act_a_high)  # the platform's box is untouched
     norm = wide.spec.act_b_norm
-    np.testing.assert_allclose(wide.joint_model.action_space.high, norm.normalize(wide.spec.act_b_high), rtol=1e-6)
+    np.testing.assert_allclose(wide.trainer.agents[0].algo.action_space.high, norm.normalize(wide.spec.act_b_high),
+                               rtol=1e-6)
     # the joint policy's mean pushed far above the logged maximum: predictions stop at the widened edge
     with th.no_grad():
-        wide.joint_model.policy.action_net.bias.fill_(100.0)
-        plain.joint_model.policy.action_net.bias.fill_(100.0)
+        wide.world.joint_policy.action_net.bias.fill_(100.0)
+        plain.world.joint_policy.action_net.bias.fill_(100.0)
     obs, act_a, _ = train.flat()
     assert np.allclose(wide.predict_action_b(obs[:5], act_a[:5]), wide.spec.act_b_high, rtol=1e-5)
     assert np.allclose(plain.predict_action_b(obs[:5], act_a[:5]), hi, rtol=1e-5)
     wide.save(str(tmp_path / "wide.zip"))
     back = DEMER.load(str(tmp_path / "wide.zip"), transition=toy.toy_transition)
     np.testing.assert_allclose(back.spec.act_b_high, wide.spec.act_b_high)  # not widened a second time
-    assert back.config["act_b_margin"] == 0.25
+    assert back.world.config.act_b_margin == 0.25

@@ -6,19 +6,19 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from sb3_demer import DEMER, TrajectoryDataset
 from sb3_demer.worlds import toy
 from tests.conftest import small_model_kwargs
-from wrappers import JointAgentVecEnv, PolicyAgentVecEnv, SingleEnvView
+from wrappers import JointAgentVecEnv, PolicyAgentVecEnv, PolicySampler, SingleEnvView
+from wrappers.simulated import platform_action_space, response_action_space
 
 
 def _single_envs(data):
     """Single-trajectory views of both agent envs, wired to a (tiny) model's policies and discriminator."""
     model = DEMER(data, toy.toy_transition, **small_model_kwargs())
-    spec, hid = model.spec, model.config["hidden_dim"]
-    joint = JointAgentVecEnv(spec, toy.toy_transition, 1, hid, seed=0)
-    joint.set_policy_a(model.policy_a_model.policy, model.policy_a_model.action_space)
-    policy = PolicyAgentVecEnv(spec, toy.toy_transition, 1, hid, seed=0)
-    policy.set_joint_policy(model.joint_model.policy, model.joint_model.action_space)
-    for env in (joint, policy):
-        env.reward_fn = model.disc_callback.reward
+    spec, hid, w = model.spec, model.hidden_dim, model.world
+    reward = model.trainer.discriminator.reward
+    joint = JointAgentVecEnv(spec, toy.toy_transition, 1, reward, hid, seed=0,
+                             platform=PolicySampler(w.platform_policy, platform_action_space(spec)))
+    respond = PolicySampler(w.joint_policy, response_action_space(spec))
+    policy = PolicyAgentVecEnv(spec, toy.toy_transition, 1, respond, reward, hid, seed=0)
     return model, joint, policy
 
 
@@ -32,7 +32,7 @@ def test_single_env_views_pass_both_checkers(toy_data, which):
 
 def test_horizon_sets_truncation_and_terminal_observation(toy_data):
     model, _, _ = _single_envs(toy_data[0])
-    env = model.slots[0].env.unwrapped  # the joint agent's batched env, 16 trajectories
+    env = model.trainer.agents[0].env  # the joint agent's batched env, 16 trajectories
     obs = env.reset()
     assert obs.shape == (16, 3 + 1 + 1)
     for t in range(toy.HORIZON):
@@ -60,7 +60,7 @@ def test_variable_length_episodes_end_at_their_own_length():
                                          lengths=lengths)
     step = lambda o, a, b: o + 0.1 * b  # noqa: E731
     model = DEMER(data, step, **small_model_kwargs(n_envs=64))
-    env = model.slots[1].env.unwrapped
+    env = model.trainer.agents[1].env
     env.reset()
     starts = env._length.copy()
     done_at = np.full(64, -1)
@@ -92,3 +92,42 @@ def test_transition_with_wrong_output_is_refused(toy_data):
     joint.transition = lambda o, a, b: o * np.nan
     with pytest.raises(ValueError, match="transition: expected finite next_obs"):
         joint.step(np.zeros((1, 1), np.float32))
+
+
+def test_wrappers_depend_on_no_part_of_sb3_demer():
+    import ast
+    import pathlib
+
+    for path in pathlib.Path(wrappers_dir()).glob("*.py"):
+        tree = ast.parse(path.read_text())
+        imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+        imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        assert not any(m == "sb3_demer" or m.startswith("sb3_demer.") for m in imported), path.name
+
+
+def wrappers_dir():
+    import wrappers
+
+    return wrappers.__path__[0]
+
+
+def test_checkpoint_state_round_trip_continues_the_same_trajectories(toy_data):
+    _, joint, _ = _single_envs(toy_data[0])
+    joint.reset()
+    joint.step(np.zeros((1, 1), np.float32))
+    state = joint.get_state()
+    after = [joint.step(np.full((1, 1), 0.2, np.float32))[0] for _ in range(6)]
+    joint.set_state(state)
+    again = [joint.step(np.full((1, 1), 0.2, np.float32))[0] for _ in range(6)]
+    np.testing.assert_array_equal(np.concatenate(after), np.concatenate(again))
+    with pytest.raises(ValueError, match="state: expected 1 trajectories, found 3"):
+        joint.set_state({**state, "t": np.zeros(3, np.int64)})
+
+
+def test_joint_env_needs_exactly_one_platform_source(toy_data):
+    model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
+    reward = model.trainer.discriminator.reward
+    with pytest.raises(ValueError, match="platform, replay_act_a: expected exactly one source .* found neither"):
+        JointAgentVecEnv(model.spec, toy.toy_transition, 2, reward, 1)
+    with pytest.raises(ValueError, match=r"replay_act_a: expected shape \(120, 8, 1\), found \(3, 8, 1\)"):
+        JointAgentVecEnv(model.spec, toy.toy_transition, 2, reward, 1, replay_act_a=np.zeros((3, 8, 1)))

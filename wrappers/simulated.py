@@ -3,106 +3,60 @@
 Each env runs ``n_envs`` simulated trajectories at once (Algorithm 1, lines 5-17): every step is one call of
 the other agent's policy, one call of the discriminator reward and one call of the user's transition, for all
 trajectories together.  Agents see *normalised* observations and act in normalised action units (the
-:class:`~sb3_demer.data.Normalizer` of the training data); the transition and the reward receive raw units.
+normalisers of the training data); the transition and the reward receive raw units.
 
 * :class:`PolicyAgentVecEnv` -- the platform ``pi_a`` is the learning agent: it emits ``a_A``, the current joint
   policy ``pi_hb`` answers ``a_B`` inside the env, reward ``r^A = -log(1 - D(o_A, a_A, 0))`` (paper eq. 17).
 * :class:`JointAgentVecEnv` -- the joint policy ``pi_hb`` is the learning agent: it observes ``<o_A, a_A, eps>``
-  with ``a_A`` drawn from the current ``pi_a`` inside the env and ``eps ~ N(0, I)`` the exogenous noise of the
-  hidden confounder (see :mod:`sb3_demer.policies`), emits ``a_B``, reward ``r^HB = -log(1 - D(o_A, a_A, a_B))``
-  (paper eq. 16).
+  with ``a_A`` drawn from the current ``pi_a`` inside the env (or replayed from the logs) and ``eps ~ N(0, I)`` the
+  exogenous noise of the hidden confounder (see :mod:`sb3_demer.policies`), emits ``a_B``, reward
+  ``r^HB = -log(1 - D(o_A, a_A, a_B))`` (paper eq. 16).
 
-A trajectory starts from the first observation of a randomly drawn logged episode and lasts as long as that
-episode; at its end the env reports ``terminal_observation`` and ``TimeLimit.truncated = True`` so that SB3
-bootstraps the value (SB3 issue #633), then starts a new trajectory in that slot.
+Collaborators (the other agent's sampler, the reward) arrive through the constructor.  A trajectory starts from
+the first observation of a randomly drawn logged episode and lasts as long as that episode; at its end the env
+reports ``terminal_observation`` and ``TimeLimit.truncated = True`` so that SB3 bootstraps the value (SB3 issue
+#633), then starts a new trajectory in that slot.  :meth:`SimulatedVecEnv.get_state` / ``set_state`` carry the
+trajectory and random-generator state for checkpoints.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 
-from sb3_demer.data import DataSpec
-
-#: ``transition(obs, act_a, act_b) -> next_obs``, batched numpy arrays in raw units.
-Transition = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
-#: ``reward(obs_n, act_a_n, act_b_n | None) -> (n,)`` in normalised units (the discriminator's reward).
-SimReward = Callable[[np.ndarray, np.ndarray, np.ndarray | None], np.ndarray]
+from wrappers.common import Sampler, SimReward, Transition, WorldSpec, box, check_transition_output, unbounded_box
 
 
-def box(low: np.ndarray, high: np.ndarray) -> spaces.Box:
-    """Float32 box from per-dimension bounds."""
-    return spaces.Box(low=np.asarray(low, np.float32), high=np.asarray(high, np.float32), dtype=np.float32)
+def platform_action_space(spec: WorldSpec) -> spaces.Box:
+    """``pi_a``'s action space: the logged range of ``a_A`` in normalised units."""
+    return box(spec.act_a_norm.normalize(spec.act_a_low), spec.act_a_norm.normalize(spec.act_a_high))
 
 
-def unbounded_box(dim: int) -> spaces.Box:
-    return spaces.Box(low=-np.inf, high=np.inf, shape=(dim,), dtype=np.float32)
+def response_action_space(spec: WorldSpec) -> spaces.Box:
+    """``pi_hb``'s action space: the (possibly widened) logged range of ``a_B`` in normalised units."""
+    return box(spec.act_b_norm.normalize(spec.act_b_low), spec.act_b_norm.normalize(spec.act_b_high))
 
 
-def check_transition_output(next_obs: Any, n: int, obs_dim: int) -> np.ndarray:
-    """Validate what a user transition returned for a batch of ``n`` states."""
-    arr = np.asarray(next_obs)
-    if arr.shape != (n, obs_dim):
-        raise ValueError(f"transition: expected next_obs of shape {(n, obs_dim)}, found {arr.shape}")
-    if not np.issubdtype(arr.dtype, np.number):
-        raise TypeError(f"transition: expected numeric next_obs, found dtype {arr.dtype}")
-    if not np.isfinite(arr).all():
-        raise ValueError("transition: expected finite next_obs, found NaN/inf")
-    return arr.astype(np.float32, copy=False)
-
-
-def check_reward_output(reward: Any, n: int, where: str = "") -> np.ndarray:
-    """Validate what a user reward function returned for a batch of ``n`` rows: one finite number per row.
-
-    :param where: appended to the error message (e.g. ``" at step 3"``)
-    :return: the rewards as float64 ``(n,)``
-    """
-    arr = np.asarray(reward, dtype=np.float64).reshape(-1)
-    if arr.shape != (n,) or not np.isfinite(arr).all():
-        raise ValueError(f"reward_fn: expected {n} finite rewards (one per row), found shape {arr.shape} with "
-                         f"{int((~np.isfinite(arr)).sum())} non-finite{where}")
-    return arr
-
-
-class PolicySampler:
-    """Batched actions of an SB3 actor-critic policy, drawn with the caller's own torch generator.
-
-    Sampling with an explicit generator keeps a seeded env reproducible whatever else uses torch's global RNG
-    (``generator=None`` uses the global one).
-
-    :param policy: an SB3 policy with a diagonal Gaussian action distribution
-    :param action_space: actions are clipped to it, as SB3 does before ``env.step``
-    """
-
-    def __init__(self, policy: BasePolicy, action_space: spaces.Box) -> None:
-        self.policy = policy
-        self.low = th.as_tensor(action_space.low)
-        self.high = th.as_tensor(action_space.high)
-
-    @th.no_grad()
-    def __call__(self, obs: np.ndarray, generator: th.Generator | None, deterministic: bool = False) -> np.ndarray:
-        """:param obs: normalised observations ``(n, obs_dim)`` -> actions ``(n, act_dim)``"""
-        dist = self.policy.get_distribution(th.as_tensor(obs, device=self.policy.device)).distribution
-        action = dist.mean.cpu()
-        if not deterministic:
-            action = action + dist.stddev.cpu() * th.randn(action.shape, generator=generator)
-        return th.clamp(action, self.low, self.high).numpy()
+def joint_observation_space(spec: WorldSpec, hidden_dim: int) -> spaces.Box:
+    """``pi_hb``'s observation ``<o_A, a_A, eps>``."""
+    return unbounded_box(spec.obs_dim + spec.act_a_dim + hidden_dim)
 
 
 class SimulatedVecEnv(VecEnv):
-    """Shared trajectory machinery of the two agent envs; subclasses say who acts and which reward applies.
+    """Shared trajectory machinery of the agent envs; subclasses say who acts and which reward applies.
 
     :param spec: statistics of the logged data (start states, lengths, normalisers, action ranges)
     :param transition: the predefined transition ``transition(obs, act_a, act_b) -> next_obs`` (raw units)
     :param n_envs: number of simulated trajectories ``N``
+    :param observation_space: the learning agent's observation space
+    :param action_space: the learning agent's action space
     :param hidden_dim: dimension of the hidden confounder's exogenous noise (0: no confounder, as in MAIL)
     :param seed: seed of the env's own random generators
     """
@@ -112,8 +66,8 @@ class SimulatedVecEnv(VecEnv):
 
     def __init__(
         self,
-        spec: DataSpec,
-        transition: Transition | None,
+        spec: WorldSpec,
+        transition: Transition,
         n_envs: int,
         observation_space: spaces.Box,
         action_space: spaces.Box,
@@ -122,12 +76,13 @@ class SimulatedVecEnv(VecEnv):
     ) -> None:
         if n_envs < 1:
             raise ValueError(f"n_envs: expected >= 1, found {n_envs}")
+        if not callable(transition):
+            raise TypeError(f"transition: expected a callable (obs, act_a, act_b) -> next_obs, found {transition!r}")
         self.render_mode = None
         super().__init__(n_envs, observation_space, action_space)
         self.data_spec = spec
         self.transition = transition
         self.hidden_dim = hidden_dim
-        self.reward_fn: SimReward | None = None
         self._actions: np.ndarray | None = None
         self._obs_raw = np.zeros((n_envs, spec.obs_dim), np.float32)
         self._t = np.zeros(n_envs, np.int64)
@@ -179,8 +134,6 @@ class SimulatedVecEnv(VecEnv):
 
     def step_wait(self) -> VecEnvStepReturn:
         assert self._actions is not None, "step_async must be called before step_wait"
-        if self.transition is None:
-            raise RuntimeError("transition: this world was loaded without a transition; pass transition= to load()")
         actions = np.clip(self._actions, self.action_space.low, self.action_space.high)
         obs_n = self.data_spec.obs_norm.normalize(self._obs_raw)
         act_a_n, act_b_n = self._joint_actions(actions)
@@ -188,12 +141,11 @@ class SimulatedVecEnv(VecEnv):
         if self.record_samples:
             self._samples.append((obs_n, act_a_n, act_b_n))
 
+        s = self.data_spec
         next_raw = check_transition_output(
-            self.transition(
-                self._obs_raw.copy(), self.data_spec.act_a_norm.denormalize(act_a_n), self.data_spec.act_b_norm.denormalize(act_b_n)
-            ),
+            self.transition(self._obs_raw.copy(), s.act_a_norm.denormalize(act_a_n), s.act_b_norm.denormalize(act_b_n)),
             self.num_envs,
-            self.data_spec.obs_dim,
+            s.obs_dim,
         )
         self._t += 1
         dones = self._t >= self._length
@@ -237,9 +189,25 @@ class SimulatedVecEnv(VecEnv):
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]
 
+    # ------------------------------------------------------------------ checkpoint state
+    def get_state(self) -> dict[str, Any]:
+        """The trajectories in flight and the random generators: ``np.ndarray``, ``torch.Tensor`` and JSON values."""
+        return {"obs_raw": self._obs_raw.copy(), "t": self._t.copy(), "length": self._length.copy(),
+                "episode": self._episode.copy(), "rng": self._rng.bit_generator.state,
+                "torch_rng": self._torch_rng.get_state()}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Continue exactly where :meth:`get_state` was taken (same spec and ``n_envs``)."""
+        if np.shape(state["t"]) != (self.num_envs,):
+            raise ValueError(f"state: expected {self.num_envs} trajectories, found {np.shape(state['t'])[0]}")
+        self._obs_raw = np.array(state["obs_raw"], np.float32)
+        self._t, self._length, self._episode = (np.array(state[k], np.int64) for k in ("t", "length", "episode"))
+        self._rng.bit_generator.state = state["rng"]
+        self._torch_rng.set_state(state["torch_rng"])
+
     # ------------------------------------------------------------------ generated samples for the discriminator
     def clear_samples(self) -> None:
-        """Forget the recorded generated samples (called at the start of every rollout)."""
+        """Forget the recorded generated samples (the trainer calls it before every rollout)."""
         self._samples = []
 
     def generated_samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -253,67 +221,63 @@ class PolicyAgentVecEnv(SimulatedVecEnv):
     """The policy agent ``pi_a``'s world: it emits ``a_A``; the joint policy ``pi_hb`` answers inside.
 
     Observation: normalised ``o_A`` ``(obs_dim,)``.  Action: normalised ``a_A`` within the logged range.
-    Reward: ``r^A = -log(1 - D(o_A, a_A, 0))``.  Call :meth:`set_joint_policy` before stepping.
+    Reward: ``r^A = reward_fn(o_A, a_A, None)``, the discriminator's ``-log(1 - D(o_A, a_A, 0))``.
+
+    :param respond: ``pi_hb``'s batched sampler ``(<o_A, a_A, eps>_n, generator) -> a_B_n``
+    :param reward_fn: the discriminator's reward
     """
 
     role = "a"
 
-    def __init__(self, spec: DataSpec, transition: Transition | None, n_envs: int, hidden_dim: int = 0,
-                 seed: int | None = None) -> None:
-        act_space = box(spec.act_a_norm.normalize(spec.act_a_low), spec.act_a_norm.normalize(spec.act_a_high))
-        super().__init__(spec, transition, n_envs, unbounded_box(spec.obs_dim), act_space, hidden_dim, seed)
-        self.joint_sampler: PolicySampler | None = None
-
-    def set_joint_policy(self, policy: BasePolicy, action_space: spaces.Box) -> None:
-        self.joint_sampler = PolicySampler(policy, action_space)
+    def __init__(self, spec: WorldSpec, transition: Transition, n_envs: int, respond: Sampler, reward_fn: SimReward,
+                 hidden_dim: int = 0, seed: int | None = None) -> None:
+        super().__init__(spec, transition, n_envs, unbounded_box(spec.obs_dim), platform_action_space(spec),
+                         hidden_dim, seed)
+        self.respond, self.reward_fn = respond, reward_fn
 
     def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, t: np.ndarray) -> np.ndarray:
         return self.data_spec.obs_norm.normalize(obs_raw)
 
     def _joint_actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        assert self.joint_sampler is not None, "call set_joint_policy() first"
         obs_n = self.data_spec.obs_norm.normalize(self._obs_raw)
         eps = self._rng.standard_normal((self.num_envs, self.hidden_dim)).astype(np.float32)
-        act_b = self.joint_sampler(np.concatenate([obs_n, actions, eps], axis=1), self._torch_rng)
+        act_b = self.respond(np.concatenate([obs_n, actions, eps], axis=1), self._torch_rng)
         return actions, act_b
 
     def _reward(self, obs_n: np.ndarray, act_a_n: np.ndarray, act_b_n: np.ndarray) -> np.ndarray:
-        assert self.reward_fn is not None, "no reward_fn: attach a DiscriminatorCallback"
         return self.reward_fn(obs_n, act_a_n, None)
 
 
 class JointAgentVecEnv(SimulatedVecEnv):
     """The joint policy ``pi_hb``'s world: it observes ``<o_A, a_A, eps>`` and emits ``a_B``.
 
-    ``a_A`` comes from the current ``pi_a`` (call :meth:`set_policy_a`) or, with :meth:`set_replay`, is replayed
-    from the logged episode whose start state the trajectory uses (GAIL's static platform; the terminal
-    observation, used only for SB3's value bootstrap, repeats the episode's last logged action).
-    Reward: ``r^HB = -log(1 - D(o_A, a_A, a_B))``.
+    ``a_A`` comes from ``platform`` (the current ``pi_a``) or, with ``replay_act_a``, is replayed from the logged
+    episode whose start state the trajectory uses (GAIL's static platform; the terminal observation, used only for
+    SB3's value bootstrap, repeats the episode's last logged action).
+    Reward: ``r^HB = reward_fn(o_A, a_A, a_B)``, the discriminator's ``-log(1 - D(o_A, a_A, a_B))``.
+
+    :param reward_fn: the discriminator's reward
+    :param platform: ``pi_a``'s batched sampler ``(o_A_n, generator) -> a_A_n``
+    :param replay_act_a: normalised logged ``a_A`` ``(n_episodes, T, act_a_dim)``, episodes as in the spec
     """
 
     role = "hb"
 
-    def __init__(self, spec: DataSpec, transition: Transition | None, n_envs: int, hidden_dim: int = 0,
+    def __init__(self, spec: WorldSpec, transition: Transition, n_envs: int, reward_fn: SimReward,
+                 hidden_dim: int = 0, platform: Sampler | None = None, replay_act_a: np.ndarray | None = None,
                  seed: int | None = None) -> None:
-        obs_dim = spec.obs_dim + spec.act_a_dim + hidden_dim
-        act_space = box(spec.act_b_norm.normalize(spec.act_b_low), spec.act_b_norm.normalize(spec.act_b_high))
-        super().__init__(spec, transition, n_envs, unbounded_box(obs_dim), act_space, hidden_dim, seed)
-        self.policy_a_sampler: PolicySampler | None = None
-        self.replay_act_a: np.ndarray | None = None
+        if (platform is None) == (replay_act_a is None):
+            raise ValueError("platform, replay_act_a: expected exactly one source of platform actions, found "
+                             f"{'both' if platform is not None else 'neither'}")
+        super().__init__(spec, transition, n_envs, joint_observation_space(spec, hidden_dim),
+                         response_action_space(spec), hidden_dim, seed)
+        if replay_act_a is not None:
+            expected = (spec.init_obs.shape[0], int(spec.lengths.max()), spec.act_a_dim)
+            if np.shape(replay_act_a) != expected:
+                raise ValueError(f"replay_act_a: expected shape {expected}, found {np.shape(replay_act_a)}")
+            replay_act_a = np.asarray(replay_act_a, np.float32)
+        self.platform, self.replay_act_a, self.reward_fn = platform, replay_act_a, reward_fn
         self._act_a_n = np.zeros((n_envs, spec.act_a_dim), np.float32)
-
-    def set_policy_a(self, policy: BasePolicy, action_space: spaces.Box) -> None:
-        self.policy_a_sampler = PolicySampler(policy, action_space)
-
-    def set_replay(self, act_a: np.ndarray) -> None:
-        """Replay logged platform actions instead of querying ``pi_a``.
-
-        :param act_a: normalised logged ``a_A`` ``(n_episodes, T, act_a_dim)``, episodes as in the spec
-        """
-        expected = (self.data_spec.init_obs.shape[0], int(self.data_spec.lengths.max()), self.data_spec.act_a_dim)
-        if act_a.shape != expected:
-            raise ValueError(f"act_a: expected replay actions of shape {expected}, found {act_a.shape}")
-        self.replay_act_a = act_a.astype(np.float32)
 
     def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, t: np.ndarray) -> np.ndarray:
         obs_n = self.data_spec.obs_norm.normalize(obs_raw)
@@ -321,8 +285,8 @@ class JointAgentVecEnv(SimulatedVecEnv):
             step = np.minimum(t, self.data_spec.lengths[episode] - 1)
             act_a = self.replay_act_a[episode, step]
         else:
-            assert self.policy_a_sampler is not None, "call set_policy_a() or set_replay() first"
-            act_a = self.policy_a_sampler(obs_n, self._torch_rng)
+            assert self.platform is not None
+            act_a = self.platform(obs_n, self._torch_rng)
         eps = self._rng.standard_normal((obs_raw.shape[0], self.hidden_dim)).astype(np.float32)
         # The last num_envs rows are the observations the trajectories continue from.
         self._act_a_n = act_a[-self.num_envs :]
@@ -332,5 +296,11 @@ class JointAgentVecEnv(SimulatedVecEnv):
         return self._act_a_n, actions
 
     def _reward(self, obs_n: np.ndarray, act_a_n: np.ndarray, act_b_n: np.ndarray) -> np.ndarray:
-        assert self.reward_fn is not None, "no reward_fn: attach a DiscriminatorCallback"
         return self.reward_fn(obs_n, act_a_n, act_b_n)
+
+    def get_state(self) -> dict[str, Any]:
+        return {**super().get_state(), "act_a_n": self._act_a_n.copy()}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        super().set_state(state)
+        self._act_a_n = np.array(state["act_a_n"], np.float32)

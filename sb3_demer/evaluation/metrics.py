@@ -21,7 +21,7 @@ import numpy as np
 import torch as th
 
 from sb3_demer.data import TrajectoryDataset
-from wrappers.simulated import check_reward_output
+from wrappers.common import check_reward_output
 
 #: an indicator of the response: a column index of ``a_B`` or ``f(obs, act_a, act_b) -> (n,)``
 Indicator = int | Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -97,7 +97,7 @@ def log_likelihood(model: Any, data: TrajectoryDataset, n_samples: int = 64, see
     obs, act_a, act_b = data.flat()
     out: dict[str, Any] = {
         "response": float(np.mean(model.log_prob_b(obs, act_a, act_b, n_samples=n_samples, seed=seed))),
-        "n_samples": int(n_samples) if model.config.get("hidden_dim", 0) > 0 else 1,
+        "n_samples": int(n_samples) if getattr(model, "hidden_dim", 0) > 0 else 1,
         "n_pairs": int(obs.shape[0]),
     }
     try:

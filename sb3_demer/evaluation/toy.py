@@ -72,12 +72,12 @@ def toy_metrics(model: Any, test: TrajectoryDataset, test_hidden: np.ndarray, se
     :param test_hidden: true ``a_h`` of the held-out episodes ``(n, T, 1)``
     """
     obs, act_a, act_b = test.flat()
-    learns_platform = getattr(model, "policy_a_model", None) is not None
+    learns_platform = getattr(model, "learns_platform", False)
     out: dict[str, Any] = {"pi_d_error": float(np.mean(np.abs(model.predict_action_b(obs, act_a)[:, 0] - act_b[:, 0])))}
     if learns_platform:
         true_p = toy.pi_p(obs[:, 0], obs[:, 1], obs[:, 2])
         out["pi_p_error"] = float(np.mean(np.abs(model.predict_action_a(obs)[:, 0] - true_p)))
-    if hasattr(model, "predict_hidden"):
+    if getattr(model, "hidden_dim", 0) > 0:
         a_h = test_hidden[test.mask][:, 0]
         hidden = model.predict_hidden(obs, act_a)
         _, r, mae = affine_fit(hidden, a_h)

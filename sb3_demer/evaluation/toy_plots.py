@@ -41,10 +41,10 @@ def policy_maps(models: dict[str, Any], hidden_ref: dict[str, tuple[np.ndarray, 
         maps["pi_h"].setdefault("truth", []).append(true_h.reshape(aa.shape))
         maps["pi_d"].setdefault("truth", []).append(true_d.reshape(aa.shape))
         for name, model in models.items():
-            if getattr(model, "policy_a_model", None) is not None:
+            if getattr(model, "learns_platform", False):
                 maps["pi_p"].setdefault(name, []).append(model.predict_action_a(obs_p)[:, 0].reshape(tt.shape))
             maps["pi_d"].setdefault(name, []).append(model.predict_action_b(obs_h, act)[:, 0].reshape(aa.shape))
-            if hasattr(model, "predict_hidden") and hidden_ref is not None and name in hidden_ref:
+            if getattr(model, "hidden_dim", 0) > 0 and hidden_ref is not None and name in hidden_ref:
                 ref_obs, ref_act, ref_h = hidden_ref[name]
                 design = model.predict_hidden(ref_obs, ref_act)
                 x = np.concatenate([design, np.ones((design.shape[0], 1))], axis=1)

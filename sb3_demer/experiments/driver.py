@@ -29,17 +29,16 @@ from typing import Any
 
 import numpy as np
 
-from sb3_demer.baselines import GAIL, SUP
+from sb3_demer import METHODS
+from sb3_demer.config import METHOD_NAMES
 from sb3_demer.data import TrajectoryDataset
-from sb3_demer.demer import DEMER, MAIL
 from sb3_demer.evaluation.ab_test import ab_markdown, ab_test, driver_totals
 from sb3_demer.evaluation.metrics import fidelity_markdown, fidelity_report, policy_return, spearman
-from sb3_demer.experiments.jobs import ProgressReporter, iteration_steps, run_jobs
-from sb3_demer.experiments.settings import RunSettings, from_preset
+from sb3_demer.experiments.jobs import ProgressReporter, run_jobs
+from sb3_demer.experiments.settings import RunSettings, from_preset, method_kwargs
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
 from sb3_demer.worlds import driver as W
 
-METHOD_CLASSES = {"SUP": SUP, "GAIL": GAIL, "MAIL": MAIL, "DEMER": DEMER}
 #: reconstructions from the test-period logs that serve as evaluators (paper: EvalEnv-MAIL, EvalEnv-DEMER)
 EVAL_METHODS = ("MAIL", "DEMER")
 ORACLE, LOGGED = "oracle", "logged"
@@ -100,7 +99,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 def make_config(preset: str = "quick", **overrides: Any) -> DriverConfig:
     """A :class:`DriverConfig` from a preset name and field overrides (``None`` overrides are ignored)."""
-    cfg = from_preset(DriverConfig, PRESETS, preset, overrides, "driver", METHOD_CLASSES)
+    cfg = from_preset(DriverConfig, PRESETS, preset, overrides, "driver", METHOD_NAMES)
     for m in EVAL_METHODS:
         if m not in cfg.methods:
             raise ValueError(f"methods: expected {list(EVAL_METHODS)} among them (the evaluators), found "
@@ -178,7 +177,8 @@ def _recon_budget(cfg: DriverConfig, method: str, n_steps: int) -> int:
     """Steps of one reconstruction: SUP counts logged samples, the others simulated steps (both agents)."""
     if method == "SUP":
         return cfg.sup_epochs * n_steps
-    return cfg.iterations * iteration_steps(method, cfg.n_generator_steps, cfg.n_envs, cfg.horizon)
+    return cfg.iterations * METHODS[method].iteration_steps(  # type: ignore[attr-defined]
+        cfg.n_generator_steps, cfg.n_envs, cfg.horizon)
 
 
 def _job(cfg: DriverConfig, kind: str, name: str, period: str, run_dir: str, queue: Any = None,
@@ -196,9 +196,10 @@ def _job(cfg: DriverConfig, kind: str, name: str, period: str, run_dir: str, que
     t0 = time.perf_counter()
     if kind == "recon":
         data = read_logs(os.path.join(run_dir, "data", f"{period}.parquet"))
-        model = METHOD_CLASSES[name](data, W.driver_transition, algo=cfg.algo, n_envs=cfg.n_envs,
-                                     n_generator_steps=cfg.n_generator_steps, seed=cfg.seed, tensorboard_log=tb,
-                                     **cfg.model_kwargs)
+        shared = {"algo": cfg.algo, "n_envs": cfg.n_envs, "n_generator_steps": cfg.n_generator_steps,
+                  **cfg.model_kwargs}
+        model = METHODS[name](data, W.driver_transition, seed=cfg.seed, tensorboard_log=tb,
+                              **method_kwargs(name, shared))
         budget = _recon_budget(cfg, name, data.n_steps)
         model.learn(budget, callback=callback, tb_log_name=f"{name}_{period}", progress_bar=show_bar)
         model.save(_model_path(run_dir, name, period))
@@ -210,7 +211,7 @@ def _job(cfg: DriverConfig, kind: str, name: str, period: str, run_dir: str, que
         venv = ReconstructedVecEnv(response, W.driver_transition, W.platform_reward, cfg.policy_n_envs,
                                    seed=cfg.seed)
     else:
-        model = METHOD_CLASSES[name].load(_model_path(run_dir, name, "train"), transition=W.driver_transition)
+        model = METHODS[name].load(_model_path(run_dir, name, "train"), transition=W.driver_transition)
         venv = model.make_vec_env(cfg.policy_n_envs, W.platform_reward, seed=cfg.seed)
     policy = train_platform_policy(venv, cfg.policy_algo, cfg.policy_timesteps, seed=cfg.seed, tensorboard_log=tb,
                                    tb_log_name=f"policy_{name}", callback=callback, progress_bar=show_bar,
@@ -303,9 +304,9 @@ def run_driver(cfg: DriverConfig) -> str:
         for (kind, name, period), out in zip(phase, outs, strict=True):
             timings[f"{kind}:{name}:{period}"] = out
 
-    models = {m: METHOD_CLASSES[m].load(_model_path(run_dir, m, "train"), transition=W.driver_transition)
+    models = {m: METHODS[m].load(_model_path(run_dir, m, "train"), transition=W.driver_transition)
               for m in cfg.methods}
-    eval_envs = {f"EvalEnv-{m}": METHOD_CLASSES[m].load(_model_path(run_dir, m, "test"),
+    eval_envs = {f"EvalEnv-{m}": METHODS[m].load(_model_path(run_dir, m, "test"),
                                                         transition=W.driver_transition) for m in EVAL_METHODS}
     indicators = {"fos": 0, "tdi": tdi_indicator}
     fidelity = fidelity_report(models, train, test, W.driver_transition, indicators, os.path.join(run_dir, "fidelity"),

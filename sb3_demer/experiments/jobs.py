@@ -1,7 +1,7 @@
 """Run an experiment's training jobs, several at a time in separate processes, under one progress bar.
 
 Each job is ``fn(*args, queue=..., job=i)``; it reports its step count through :class:`ProgressReporter`
-(one message per rollout, or per epoch for SUP).  Worker processes are spawned (no forked torch state) and each
+(at most one message per half second, and at the end of every rollout).  Worker processes are spawned (no forked torch state) and each
 should set one torch thread: two processes with several threads each on a 2-core machine run many times slower.
 """
 
@@ -16,33 +16,32 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_demer.progress import progress_bar as progress_bar_for
 
 
-def iteration_steps(method: str, n_generator_steps: int, n_envs: int, horizon: int) -> int:
-    """Simulated steps of one reconstruction iteration, as the trainer's ``steps_per_iteration`` counts them.
-
-    ``K`` generator steps x learning agents x ``N`` trajectories x ``T`` steps; GAIL learns one agent, the others
-    two (SUP simulates nothing: its budget counts logged samples instead).
-    """
-    return n_generator_steps * (1 if method == "GAIL" else 2) * n_envs * horizon
-
-
 class ProgressReporter(BaseCallback):
-    """Sends a job's step count to the parent process (after each rollout; after each epoch for SUP)."""
+    """Sends a job's step count to the parent process: at the end of each rollout, and from ``on_step`` at most
+    every ``interval`` seconds (SUP calls it once per epoch, an adversarial agent once per simulated step).
 
-    def __init__(self, queue: Any, job: int) -> None:
+    :param queue: the parent's queue
+    :param job: this job's index
+    :param interval: seconds between messages sent from ``on_step``
+    """
+
+    def __init__(self, queue: Any, job: int, interval: float = 0.5) -> None:
         super().__init__()
-        self.queue, self.job, self.last = queue, job, -1
+        self.queue, self.job, self.last, self.interval, self.sent_at = queue, job, -1, interval, 0.0
 
     def _on_step(self) -> bool:
-        from sb3_demer.baselines import SUP
-
-        if isinstance(self.model, SUP):
+        if time.monotonic() - self.sent_at >= self.interval:
             self._send()
         return True
 
     def _on_rollout_end(self) -> None:
         self._send()
 
+    def _on_training_end(self) -> None:
+        self._send()
+
     def _send(self) -> None:
+        self.sent_at = time.monotonic()
         if self.model.num_timesteps != self.last:
             self.last = self.model.num_timesteps
             self.queue.put((self.job, self.last))

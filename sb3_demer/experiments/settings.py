@@ -28,6 +28,21 @@ class RunSettings:
     """extra keyword arguments of the reconstruction constructors"""
 
 
+#: constructor arguments only the adversarial methods take (SUP trains by maximum likelihood)
+ADVERSARIAL_ONLY = ("algo", "n_envs", "n_generator_steps", "disc_kwargs", "disc_net_arch", "agent_kwargs",
+                    "bc_warmstart_epochs")
+
+
+def method_kwargs(method: str, kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """An experiment's shared constructor arguments, less those ``METHODS[method]`` does not take."""
+    from sb3_demer import METHODS
+    from sb3_demer.demer import AdversarialReconstruction
+
+    if issubclass(METHODS[method], AdversarialReconstruction):
+        return dict(kwargs)
+    return {k: v for k, v in kwargs.items() if k not in ADVERSARIAL_ONLY}
+
+
 def from_preset(cls: type[C], presets: Mapping[str, Mapping[str, Any]], preset: str, overrides: Mapping[str, Any],
                 experiment: str, methods: Iterable[str]) -> C:
     """``cls(preset=preset, **presets[preset], **overrides)``, refusing unknown presets, fields and methods.

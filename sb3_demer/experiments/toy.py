@@ -18,17 +18,15 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_demer.baselines import GAIL, SUP
-from sb3_demer.demer import DEMER, MAIL
-from sb3_demer.discriminator import check_reward_form
+from sb3_demer import METHODS
+from sb3_demer.config import METHOD_NAMES, AdversarialConfig, DiscriminatorConfig, WorldConfig
 from sb3_demer.evaluation.metrics import fidelity_report
 from sb3_demer.evaluation.toy import toy_metrics
 from sb3_demer.evaluation.toy_plots import policy_maps, save_learning_curves, save_policy_maps
-from sb3_demer.experiments.jobs import ProgressReporter, iteration_steps, run_jobs
-from sb3_demer.experiments.settings import RunSettings, from_preset
+from sb3_demer.experiments.jobs import ProgressReporter, run_jobs
+from sb3_demer.experiments.settings import RunSettings, from_preset, method_kwargs
 from sb3_demer.worlds import toy
 
-METHOD_CLASSES = {"DEMER": DEMER, "MAIL": MAIL, "GAIL": GAIL, "SUP": SUP}
 #: Targets of the default run, averaged over seeds.
 TARGETS = {"pi_p_error": ("<=", 0.01), "pi_d_error": ("<=", 0.01), "hidden_abs_corr": (">=", 0.95)}
 
@@ -87,31 +85,32 @@ def make_config(preset: str = "default", **overrides: Any) -> ToyConfig:
 
     Bad values are refused here, before any training starts.
     """
-    cfg = from_preset(ToyConfig, PRESETS, preset, overrides, "toy", METHOD_CLASSES)
-    for name in ("iterations", "n_envs", "n_generator_steps", "n_train_episodes", "n_test_episodes", "sup_epochs",
-                 "eval_every", "sub_sampling_factor"):
+    cfg = from_preset(ToyConfig, PRESETS, preset, overrides, "toy", METHOD_NAMES)
+    for name in ("iterations", "n_train_episodes", "n_test_episodes", "sup_epochs", "eval_every",
+                 "sub_sampling_factor"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name}: expected an integer >= 1, found {getattr(cfg, name)}")
-    if not (np.isfinite(cfg.act_b_margin) and cfg.act_b_margin >= 0):
-        raise ValueError(f"act_b_margin: expected a finite value >= 0, found {cfg.act_b_margin}")
-    if not cfg.disc_learning_rate > 0:
+    if not cfg.disc_learning_rate > 0:  # named as the experiment names it; the discriminator's config checks the rest
         raise ValueError(f"disc_learning_rate: expected > 0, found {cfg.disc_learning_rate}")
-    check_reward_form(cfg.reward_form)
+    # The components' own configurations validate the settings they receive, here in the parent process.
+    WorldConfig(act_b_margin=cfg.act_b_margin)
+    AdversarialConfig(n_envs=cfg.n_envs, n_generator_steps=cfg.n_generator_steps)
+    DiscriminatorConfig(learning_rate=cfg.disc_learning_rate, reward_form=cfg.reward_form)
     if not cfg.seeds:
         raise ValueError("seeds: expected at least one seed, found none")
     return cfg
 
 
 def model_kwargs(cfg: ToyConfig, method: str) -> dict[str, Any]:
-    """Constructor keyword arguments of ``method``: the config's training settings under ``cfg.model_kwargs``."""
-    kwargs = {"act_b_margin": cfg.act_b_margin, **copy.deepcopy(cfg.model_kwargs)}
-    if method == "SUP":
-        return kwargs
+    """Constructor keyword arguments of ``method`` (but the seed and the TensorBoard folder): the config's training
+    settings under ``cfg.model_kwargs``, less those the method does not take (SUP has no agents)."""
+    kwargs = {"algo": cfg.algo, "n_envs": cfg.n_envs, "n_generator_steps": cfg.n_generator_steps,
+              "act_b_margin": cfg.act_b_margin, **copy.deepcopy(cfg.model_kwargs)}
     kwargs["disc_kwargs"] = {"learning_rate": cfg.disc_learning_rate, "reward_form": cfg.reward_form,
                              **kwargs.get("disc_kwargs", {})}
     if str(cfg.algo).upper() == "TRPO":
         kwargs["agent_kwargs"] = {"sub_sampling_factor": cfg.sub_sampling_factor, **kwargs.get("agent_kwargs", {})}
-    return kwargs
+    return method_kwargs(method, kwargs)
 
 
 class MetricsCurveCallback(BaseCallback):
@@ -199,7 +198,7 @@ def _budget(cfg: ToyConfig, method: str) -> tuple[int, int]:
         n_steps = cfg.n_train_episodes * toy.HORIZON
         n_evals = max(1, cfg.iterations // cfg.eval_every)
         return cfg.sup_epochs * n_steps, max(1, cfg.sup_epochs // n_evals) * n_steps
-    per_iter = iteration_steps(method, cfg.n_generator_steps, cfg.n_envs, toy.HORIZON)
+    per_iter = METHODS[method].iteration_steps(cfg.n_generator_steps, cfg.n_envs, toy.HORIZON)  # type: ignore[attr-defined]
     return cfg.iterations * per_iter, cfg.eval_every * per_iter
 
 
@@ -211,10 +210,8 @@ def _train_one(cfg: ToyConfig, method: str, seed: int, run_dir: str, queue: Any 
     if cfg.torch_threads:
         th.set_num_threads(cfg.torch_threads)
     train, test, test_hidden = _toy_data(cfg)
-    model = METHOD_CLASSES[method](
-        train, toy.toy_transition, algo=cfg.algo, n_envs=cfg.n_envs, n_generator_steps=cfg.n_generator_steps,
-        seed=seed, tensorboard_log=os.path.join(run_dir, "tb"), **model_kwargs(cfg, method),
-    )
+    model = METHODS[method](train, toy.toy_transition, seed=seed, tensorboard_log=os.path.join(run_dir, "tb"),
+                            **model_kwargs(cfg, method))
     budget, every = _budget(cfg, method)
     if method != "SUP":
         assert budget == cfg.iterations * model.steps_per_iteration, "budget out of step with the trainer"
@@ -251,7 +248,7 @@ def run_toy(cfg: ToyConfig) -> str:
         results[method][str(seed)] = out
         curves[method].append(out["curve"])
     # Figures and the fidelity suite use each method's last seed, loaded back from its saved file.
-    last_models = {m: METHOD_CLASSES[m].load(os.path.join(run_dir, "models", f"{m.lower()}_seed{cfg.seeds[-1]}.zip"),
+    last_models = {m: METHODS[m].load(os.path.join(run_dir, "models", f"{m.lower()}_seed{cfg.seeds[-1]}.zip"),
                                              transition=toy.toy_transition) for m in cfg.methods}
     aggregate = {m: _aggregate(r) for m, r in results.items()}
     obs, act_a, _ = test.flat()

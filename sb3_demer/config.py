@@ -1,0 +1,232 @@
+"""One typed, frozen configuration per component, each validated once when it is made.
+
+* :class:`WorldConfig` -- what a rebuilt world needs to rebuild its networks (saved with the world);
+* :class:`AdversarialConfig` -- the alternating trainer of DEMER, MAIL and GAIL (Algorithm 1);
+* :class:`DiscriminatorConfig` -- the compatible discriminator and its training;
+* :class:`BCConfig` -- SUP's behaviour cloning.
+
+Also here: the method names (:data:`METHOD_NAMES`), the on-policy algorithms the trainer accepts
+(:func:`resolve_algo`, :data:`ALGO_DEFAULTS`) and the one formula of an iteration's simulated steps
+(:func:`iteration_steps`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import numbers
+from dataclasses import dataclass, field
+from typing import Any
+
+#: the reconstruction methods, in the order tables show them; ``sb3_demer.METHODS`` maps them to classes
+METHOD_NAMES = ("DEMER", "MAIL", "GAIL", "SUP")
+#: activation names accepted by ``activation_fn`` (torch.nn classes)
+ACTIVATIONS = {"tanh": "Tanh", "relu": "ReLU", "elu": "ELU"}
+#: reward forms of the discriminator (see :func:`sb3_demer.discriminator.reward_from_logits`)
+REWARD_FORMS = ("softplus", "logit")
+#: Algorithm defaults on top of SB3's, per algorithm name; ``agent_kwargs`` overrides them.
+ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
+    "TRPO": {"gamma": 0.99, "gae_lambda": 0.95, "target_kl": 0.01, "n_critic_updates": 10},
+    "PPO": {"gamma": 0.99, "gae_lambda": 0.95, "n_epochs": 10, "learning_rate": 3e-4},
+}
+
+
+def _integer(name: str, value: Any, minimum: int) -> int:
+    """``value`` as an ``int`` if it is a whole number >= ``minimum`` (numpy integers too), else a clear error."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise ValueError(f"{name}: expected an integer >= {minimum}, found {value!r}")
+    return int(value)
+
+
+def _arch(name: str, arch: Any, allow_none: bool = True) -> tuple[int, ...] | None:
+    if arch is None and allow_none:
+        return None
+    try:
+        sizes = tuple(int(h) for h in arch)
+    except (TypeError, ValueError):
+        sizes = ()
+    if not sizes or any(h < 1 for h in sizes):
+        raise ValueError(f"{name}: expected a non-empty list of positive layer sizes, found {arch!r}")
+    return sizes
+
+
+def check_reward_form(form: str) -> None:
+    """Refuse a reward form other than :data:`REWARD_FORMS`, naming the field."""
+    if form not in REWARD_FORMS:
+        raise ValueError(f"reward_form: expected one of {REWARD_FORMS}, found {form!r}")
+
+
+class _Config:
+    """JSON round trip shared by the configurations (values JSON cannot hold are kept as their ``repr``)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self), default=repr))  # type: ignore[call-overload]
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> Any:
+        names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(f"{cls.__name__}: unknown setting(s) {unknown}, expected some of {sorted(names)}")
+        return cls(**values)
+
+    def differing(self, other: _Config) -> list[str]:
+        """Names of the settings whose values differ from ``other``'s (compared as saved)."""
+        a, b = self.to_dict(), other.to_dict()
+        return sorted(k for k in a if a[k] != b.get(k))
+
+
+@dataclass(frozen=True)
+class WorldConfig(_Config):
+    """The networks of a rebuilt world: what :meth:`~sb3_demer.world.ReconstructedWorld.load` rebuilds.
+
+    :param method: the method that trained it (``"DEMER"``, ``"MAIL"``, ``"GAIL"``, ``"SUP"``)
+    :param hidden_dim: dimension of the hidden action ``a_H`` (``0``: no confounder)
+    :param net_arch: hidden layers of ``pi_a``, ``pi_h`` and of the critics (paper: ``[64, 64]``)
+    :param joint_net_arch: hidden layers of ``pi_b`` (``None``: ``net_arch``)
+    :param activation_fn: ``"tanh"`` (paper), ``"relu"`` or ``"elu"``
+    :param policy_kwargs: extra ``policy_kwargs`` of both policies (e.g. ``log_std_init``)
+    :param learn_platform: the world has a learned platform policy ``pi_a``
+    :param act_b_margin: ``a_B``'s action box is the logged range widened by this fraction of it on each side
+    """
+
+    method: str = "DEMER"
+    hidden_dim: int = 0
+    net_arch: tuple[int, ...] = (64, 64)
+    joint_net_arch: tuple[int, ...] | None = None
+    activation_fn: str = "tanh"
+    policy_kwargs: dict[str, Any] = field(default_factory=dict)
+    learn_platform: bool = True
+    act_b_margin: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden_dim", _integer("hidden_dim", self.hidden_dim, 0))
+        object.__setattr__(self, "net_arch", _arch("net_arch", self.net_arch, allow_none=False))
+        object.__setattr__(self, "joint_net_arch", _arch("joint_net_arch", self.joint_net_arch))
+        if self.activation_fn not in ACTIVATIONS:
+            raise ValueError(f"activation_fn: expected one of {sorted(ACTIVATIONS)}, found {self.activation_fn!r}")
+        if not isinstance(self.policy_kwargs, dict):
+            raise TypeError(f"policy_kwargs: expected a dict, found {type(self.policy_kwargs).__name__}")
+        object.__setattr__(self, "policy_kwargs", dict(self.policy_kwargs))
+        margin = float(self.act_b_margin)
+        if not (math.isfinite(margin) and margin >= 0):
+            raise ValueError(f"act_b_margin: expected a finite value >= 0, found {self.act_b_margin}")
+        object.__setattr__(self, "act_b_margin", margin)
+
+    @property
+    def joint_arch(self) -> tuple[int, ...]:
+        """Hidden layers of ``pi_b``."""
+        return self.joint_net_arch or self.net_arch
+
+
+@dataclass(frozen=True)
+class AdversarialConfig(_Config):
+    """The alternating trainer (Algorithm 1): the agents' algorithm and the simulation budget per step.
+
+    :param algo: name of the SB3 on-policy algorithm of every learning agent (``"TRPO"``, ``"PPO"``, ``"A2C"`` or
+        a class name given as a class to the trainer)
+    :param n_envs: ``N``, trajectories simulated per generator step and agent
+    :param n_generator_steps: ``K``, generator steps per discriminator step
+    :param agent_kwargs: passed to every agent's algorithm (over :data:`ALGO_DEFAULTS`)
+    :param bc_warmstart_epochs: epochs of behaviour cloning of the agents' actors before adversarial training
+    :param seed: seed of everything (agents, simulators, discriminator)
+    """
+
+    algo: str = "TRPO"
+    n_envs: int = 200
+    n_generator_steps: int = 3
+    agent_kwargs: dict[str, Any] = field(default_factory=dict)
+    bc_warmstart_epochs: int = 0
+    seed: int | None = None
+
+    def __post_init__(self) -> None:
+        for name, minimum in (("n_envs", 1), ("n_generator_steps", 1), ("bc_warmstart_epochs", 0)):
+            object.__setattr__(self, name, _integer(name, getattr(self, name), minimum))
+        if not isinstance(self.agent_kwargs, dict):
+            raise TypeError(f"agent_kwargs: expected a dict, found {type(self.agent_kwargs).__name__}")
+        object.__setattr__(self, "agent_kwargs", dict(self.agent_kwargs))
+
+
+@dataclass(frozen=True)
+class DiscriminatorConfig(_Config):
+    """The compatible discriminator (paper §3.2) and its step of Algorithm 1.
+
+    :param net_arch: hidden layers (``None``: the world's ``net_arch``, as the paper)
+    :param n_updates: gradient steps per task per discriminator step
+    :param batch_size: generated (and as many real) samples per gradient step
+    :param learning_rate: Adam learning rate
+    :param max_logit: the logit is clamped to ``[-max_logit, max_logit]`` before the reward (bounded rewards)
+    :param reward_form: ``"softplus"`` (paper: ``-log(1 - D)``) or ``"logit"`` (``log D - log(1 - D)``)
+    """
+
+    net_arch: tuple[int, ...] | None = None
+    n_updates: int = 20
+    batch_size: int = 512
+    learning_rate: float = 1e-3
+    max_logit: float = 20.0
+    reward_form: str = "softplus"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "net_arch", _arch("disc_net_arch", self.net_arch))
+        for name in ("n_updates", "batch_size"):
+            object.__setattr__(self, name, _integer(name, getattr(self, name), 1))
+        for name in ("learning_rate", "max_logit"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: expected a finite value > 0, found {value!r}")
+        check_reward_form(self.reward_form)
+
+
+@dataclass(frozen=True)
+class BCConfig(_Config):
+    """Behaviour cloning of the response (SUP): maximum likelihood with a held-out early stop.
+
+    :param val_fraction: share of the training episodes held out for early stopping
+    :param patience: epochs without held-out improvement before stopping
+    :param batch_size: minibatch size
+    :param learning_rate: Adam learning rate
+    :param seed: seed of the split, the minibatches and the networks
+    """
+
+    val_fraction: float = 0.1
+    patience: int = 10
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+    seed: int | None = None
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction: expected a value in (0, 1), found {self.val_fraction}")
+        for name in ("patience", "batch_size"):
+            object.__setattr__(self, name, _integer(name, getattr(self, name), 1))
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate: expected > 0, found {self.learning_rate}")
+
+
+def iteration_steps(n_agents: int, n_generator_steps: int, n_envs: int, horizon: int) -> int:
+    """Simulated steps of one adversarial iteration: ``K`` generator steps x learning agents x ``N`` x ``T``.
+
+    9,600 with the paper's ``K = 3``, two agents, ``N = 200``, ``T = 8``.
+    """
+    return n_generator_steps * n_agents * n_envs * horizon
+
+
+def resolve_algo(algo: Any) -> tuple[str, type]:
+    """``"TRPO"``, ``"PPO"``, ``"A2C"`` or any SB3 ``OnPolicyAlgorithm`` subclass -> ``(name, class)``."""
+    from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+
+    if isinstance(algo, type):
+        if not issubclass(algo, OnPolicyAlgorithm):
+            raise TypeError(f"algo: expected an SB3 OnPolicyAlgorithm subclass, found {algo.__name__}")
+        return algo.__name__, algo
+    name = str(algo).upper()
+    if name == "TRPO":
+        from sb3_contrib import TRPO
+
+        return name, TRPO
+    if name in ("PPO", "A2C"):
+        import stable_baselines3
+
+        return name, getattr(stable_baselines3, name)
+    raise ValueError(f"algo: expected 'TRPO', 'PPO', 'A2C' or an OnPolicyAlgorithm class, found {algo!r}")

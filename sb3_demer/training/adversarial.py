@@ -1,0 +1,302 @@
+"""The adversarial trainer behind DEMER, MAIL and GAIL: Algorithm 1 of the paper with SB3 agents.
+
+.. code-block:: text
+
+    for each iteration:
+        for k in 1..K:                          # generator steps
+            pi_hb: N simulated trajectories in JointAgentVecEnv  -> TRPO/PPO update
+            pi_a : N simulated trajectories in PolicyAgentVecEnv -> TRPO/PPO update
+        D: n_updates gradient steps per task on the samples the simulators recorded in their K-th rollout
+
+Composition, not inheritance: the trainer takes the logs, the transition and one configuration per component,
+and builds a :class:`~sb3_demer.world.ReconstructedWorld` (the networks it trains and hands out), the shared
+:class:`~sb3_demer.discriminator.DiscriminatorCallback` (every simulator's reward), the simulators with their
+collaborators, and one :class:`~sb3_demer.training.agents.Agent` per learning agent.  GAIL is the same trainer with
+one agent and the logged platform actions replayed.
+"""
+
+from __future__ import annotations
+
+import inspect
+import os
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_demer.bootstrap import BatchedTimeoutBootstrap
+from sb3_demer.config import (
+    ACTIVATIONS,
+    ALGO_DEFAULTS,
+    AdversarialConfig,
+    DiscriminatorConfig,
+    WorldConfig,
+    iteration_steps,
+    resolve_algo,
+)
+from sb3_demer.data import TrajectoryDataset
+from sb3_demer.discriminator import CompatibleDiscriminator, DiscriminatorCallback
+from sb3_demer.progress import progress_bar as progress_bar_for
+from sb3_demer.run_logger import PrefixedLogger
+from sb3_demer.serialization import SavedFile, read_file
+from sb3_demer.training import checkpoint
+from sb3_demer.training.agents import Agent, ForwardCallback
+from sb3_demer.training.base import TrainerBase, check_transition, torch_threads
+from sb3_demer.training.bc import fit_actors, normalised_steps
+from sb3_demer.world import ReconstructedWorld
+from wrappers.common import PolicySampler, Transition
+from wrappers.simulated import JointAgentVecEnv, PolicyAgentVecEnv, platform_action_space, response_action_space
+
+#: saved names of the training state beyond the world's weights
+_OPTIMIZERS = {"pi_hb": "joint_optimizer", "pi_a": "policy_a_optimizer"}
+
+
+class AdversarialTrainer(TrainerBase):
+    """Trains a world's ``pi_hb`` (and ``pi_a``) against one compatible discriminator.
+
+    :param data: logged episodes (``o_A``, ``a_A``, ``a_B``)
+    :param transition: the predefined transition ``transition(obs, act_a, act_b) -> next_obs`` (batched, raw units)
+    :param world_config: the networks
+    :param config: algorithm, ``N``, ``K``, seed
+    :param disc_config: the discriminator
+    :param algo: the algorithm class when it is not one of the names :func:`~sb3_demer.config.resolve_algo` knows
+    :param init: a saved file to continue from (its weights, optimisers, discriminator and step counters)
+    :param kwargs: ``tensorboard_log``, ``device``, ``verbose``, ``n_threads`` (see :class:`TrainerBase`)
+    """
+
+    def __init__(self, data: TrajectoryDataset, transition: Transition, world_config: WorldConfig,
+                 config: AdversarialConfig, disc_config: DiscriminatorConfig, algo: Any = None,
+                 init: SavedFile | None = None, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        check_transition(data, transition)
+        self.data, self.transition = data, transition
+        self.world_config, self.config, self.disc_config = world_config, config, disc_config
+        self.algo_name, algo_class = resolve_algo(algo if algo is not None else config.algo)
+        spec = data.spec().with_act_b_margin(world_config.act_b_margin)
+        horizon = int(spec.lengths.max())
+        algo_kwargs = {**ALGO_DEFAULTS.get(self.algo_name, {}), **config.agent_kwargs}
+        params = inspect.signature(algo_class.__init__).parameters
+        if "batch_size" in params:
+            algo_kwargs.setdefault("batch_size", max(2, config.n_envs * horizon // 4))
+        seed = config.seed
+        sub_seed = lambda k: None if seed is None else seed + k  # noqa: E731
+
+        # The networks, seeded as SB3 seeds its algorithms' policies (pi_hb: seed, pi_a: seed + 1), then D.
+        lr = algo_kwargs.get("learning_rate", params["learning_rate"].default)
+        self.world = ReconstructedWorld.build(spec, world_config, transition, lr, seed, self.device)
+        disc = CompatibleDiscriminator(spec.obs_dim, spec.act_a_dim, spec.act_b_dim,
+                                       net_arch=list(disc_config.net_arch or world_config.net_arch),
+                                       activation_fn=getattr(th.nn, ACTIVATIONS[world_config.activation_fn]))
+        rng_after_networks = th.get_rng_state()
+        tasks = ("hb", "a") if world_config.learn_platform else ("hb",)
+        self.discriminator = DiscriminatorCallback(disc, normalised_steps(spec, data), tasks, disc_config,
+                                                   seed=sub_seed(300), device=self.device)
+
+        # The simulators, each with the other agent's sampler and the discriminator's reward, and the agents.
+        w, n, hid, reward = self.world, config.n_envs, world_config.hidden_dim, self.discriminator.reward
+        if w.platform_policy is not None:
+            joint_env = JointAgentVecEnv(spec, transition, n, reward, hid, seed=sub_seed(100),
+                                         platform=PolicySampler(w.platform_policy, platform_action_space(spec)))
+        else:  # GAIL: the logged platform actions are replayed as a static environment
+            joint_env = JointAgentVecEnv(spec, transition, n, reward, hid, seed=sub_seed(100),
+                                         replay_act_a=spec.act_a_norm.normalize(data.act_a))
+        build = lambda name, env, policy, k: Agent.build(name, env, policy, algo_class, algo_kwargs,  # noqa: E731
+                                                         sub_seed(k), self.device, self.verbose)
+        self.agents = [build("pi_hb", joint_env, w.joint_policy, 0)]
+        if w.platform_policy is not None:
+            respond = PolicySampler(w.joint_policy, response_action_space(spec))
+            policy_env = PolicyAgentVecEnv(spec, transition, n, respond, reward, hid, seed=sub_seed(200))
+            self.agents.append(build("pi_a", policy_env, w.platform_policy, 1))
+        # SB3's constructors re-seed torch's global generator; put it back where building the networks left it, so
+        # that a run's random stream does not depend on how many agents were constructed after them.
+        th.set_rng_state(rng_after_networks)
+        #: bootstrap truncated trajectories with one batched value call (see :mod:`sb3_demer.bootstrap`)
+        self.batched_bootstrap = True
+        if init is not None:
+            self._load_training_state(init)
+
+    # ------------------------------------------------------------------ counters
+    @property
+    def num_timesteps(self) -> int:
+        """Simulated steps collected so far by all learning agents together."""
+        return int(sum(a.algo.num_timesteps for a in self.agents))
+
+    @property
+    def steps_per_iteration(self) -> int:
+        """Simulated steps of one iteration (:func:`~sb3_demer.config.iteration_steps`)."""
+        c = self.config
+        return iteration_steps(len(self.agents), c.n_generator_steps, c.n_envs, int(self.world.spec.lengths.max()))
+
+    def settings(self) -> dict[str, Any]:
+        """Every setting that shapes what is learned, flat (the hyper-parameter table; the resume check)."""
+        return {**self.world_config.to_dict(), **self.config.to_dict(), "algo": self.algo_name,
+                **{f"disc_{k}": v for k, v in self.disc_config.to_dict().items()}}
+
+    # ------------------------------------------------------------------ Algorithm 1
+    def learn(self, total_timesteps: int, callback: BaseCallback | None = None, log_interval: int = 1,
+              tb_log_name: str = "DEMER", reset_num_timesteps: bool = True, progress_bar: bool = False,
+              checkpoint_dir: str | None = None, checkpoint_every: int = 10,
+              resume_from: str | os.PathLike | None = None) -> None:
+        """Train until ``total_timesteps`` more simulated steps (or a resumed run's target); see the facade's docs.
+
+        :param callback: an SB3 callback already initialised with the object it should see as ``self.model``
+        """
+        if int(total_timesteps) < 1:
+            raise ValueError(f"total_timesteps: expected >= 1, found {total_timesteps}")
+        if checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every: expected >= 1, found {checkpoint_every}")
+        resumed = self._read_checkpoint(resume_from) if resume_from is not None else None
+        with torch_threads(self.n_threads):
+            target = self._setup_learn(int(total_timesteps), callback, tb_log_name, reset_num_timesteps, resumed)
+            bar = progress_bar_for(target - self.num_timesteps, progress_bar, "step", self.world.method)
+            stop, iteration = False, 0
+            try:
+                while not stop and self.num_timesteps < target:
+                    for _ in range(self.config.n_generator_steps):
+                        for agent in self.agents:  # pi_hb first, then pi_a (paper §3.1)
+                            before = self.num_timesteps
+                            stop = not self._generator_step(agent, log_interval, checkpoint_dir)
+                            bar.update(self.num_timesteps - before)
+                            if stop:
+                                break
+                        if stop:
+                            break
+                    if stop:
+                        break
+                    self._discriminator_step()
+                    iteration += 1
+                    if checkpoint_dir is not None and (iteration % checkpoint_every == 0 or self.num_timesteps >= target):
+                        os.makedirs(checkpoint_dir, exist_ok=True)
+                        self.save(os.path.join(checkpoint_dir, "latest.zip"), resumable={"target": target})
+            finally:
+                bar.close()
+            for agent in self.agents:
+                assert agent.callback is not None
+                agent.callback.on_training_end()
+            if callback is not None:
+                callback.on_training_end()
+            self.logger.dump(self.num_timesteps)
+
+    def _generator_step(self, agent: Agent, log_interval: int, checkpoint_dir: str | None) -> bool:
+        """One rollout and one update of one agent; ``False`` if a callback stopped the rollout.
+
+        If the update leaves a non-finite parameter, the weights before it are put back and saved as
+        ``last_good.zip`` (in ``checkpoint_dir``, else the log folder or the working directory) and training stops
+        with a ``FloatingPointError`` naming the agent and the step.
+        """
+        if not agent.rollout():
+            return False
+        if not agent.update(log_interval):
+            folder = checkpoint_dir or self.logger.get_dir() or os.getcwd()
+            path = os.path.join(folder, "last_good.zip")
+            self.save(path)
+            raise FloatingPointError(f"{agent.name}: non-finite parameters after its update {agent.iteration} at "
+                                     f"num_timesteps {self.num_timesteps}; the weights before that update were "
+                                     f"saved to {path}")
+        return True
+
+    def _discriminator_step(self) -> None:
+        """Algorithm 1, line 18: ``D`` on the generated samples of every agent's last (``K``-th) rollout."""
+        stats = self.discriminator.train({a.role: a.env.generated_samples() for a in self.agents})
+        for k, v in stats.items():
+            self.logger.record(f"disc/{k}", v)
+        self.logger.record("disc/n_updates", self.discriminator.n_disc_updates)
+        self.logger.dump(self.num_timesteps)
+
+    def _setup_learn(self, total: int, callback: BaseCallback | None, tb_log_name: str, reset: bool,
+                     resumed: SavedFile | None) -> int:
+        """Logger, SB3's ``_setup_learn`` for every agent, a resumed state; returns the target step count."""
+        state = None
+        if resumed is not None:
+            self._load_training_state(resumed)
+            state = checkpoint.join(resumed.train_json, resumed.arrays.get("train_state", {}),  # type: ignore[arg-type]
+                                    resumed.tensors.get("train_state", {}))
+            reset = False
+        self._open_run(tb_log_name, reset, state["log_dir"] if state else None)
+        per_agent = -(-total // len(self.agents))
+        for agent in self.agents:
+            agent.algo.set_logger(PrefixedLogger(self.logger, f"{agent.name}/"))
+            callbacks: list[BaseCallback] = [BatchedTimeoutBootstrap()] if self.batched_bootstrap else []
+            if callback is not None:
+                callbacks.append(ForwardCallback(callback))
+            agent.setup_learn(per_agent, callbacks, reset, tb_log_name)
+        if state is not None:
+            self._set_state(state)
+            target = int(state["target"])
+        else:
+            target = self.num_timesteps + total
+        if reset:
+            self._log_hparams({**self.settings(), "method": self.world.method}, "disc/loss_hb")
+            if self.config.bc_warmstart_epochs > 0:
+                self.pretrain_bc(self.config.bc_warmstart_epochs)
+        if callback is not None:
+            callback.on_training_start(locals(), globals())
+        return target
+
+    # ------------------------------------------------------------------ behaviour-cloning warm start
+    def pretrain_bc(self, n_epochs: int, batch_size: int = 256, learning_rate: float = 1e-3) -> dict[str, float]:
+        """Maximum-likelihood warm start of the agents' actors on the logged data (critics are left alone).
+
+        ``pi_a`` maximises ``log pi_a(a_A | o_A)``; ``pi_hb`` maximises ``log pi_hb(a_B | o_A, a_A, eps)`` with fresh
+        ``eps ~ N(0, I)`` per sample.  Returns the final negative log-likelihoods per agent.
+        """
+        seed = 0 if self.config.seed is None else self.config.seed
+        roles = {a.name: ("a" if a.role == "a" else "hb", a.algo.policy) for a in self.agents}
+        out = fit_actors(roles, normalised_steps(self.world.spec, self.data), self.world.hidden_dim, n_epochs,
+                         batch_size, learning_rate, th.Generator().manual_seed(seed), self.device)
+        for name, nll in out.items():
+            self.logger.record(f"bc/{name}_nll", nll)
+        self.logger.dump(self.num_timesteps)
+        return out
+
+    # ------------------------------------------------------------------ saved and checkpoint state
+    def save(self, path: str | os.PathLike, resumable: dict[str, Any] | None = None) -> None:
+        """The world plus what further training needs; with ``resumable`` (the run's ``target``) a checkpoint."""
+        training = {"kind": "adversarial", "algo": self.algo_name, "config": self.config.to_dict(),
+                    "disc": self.disc_config.to_dict(), "num_timesteps": {a.name: a.algo.num_timesteps
+                                                                          for a in self.agents}}
+        tensors = {_OPTIMIZERS[a.name]: a.algo.policy.optimizer.state_dict() for a in self.agents}
+        tensors.update({f"disc_{k}": v for k, v in self.discriminator.state_dicts().items()})
+        arrays, train_json = {}, None
+        if resumable is not None:
+            train_json, arrays["train_state"], tensors["train_state"] = self._get_state(resumable)
+        self.world.num_timesteps = self.num_timesteps
+        self.world.save(path, training, tensors, arrays, train_json)
+
+    def _get_state(self, extra: dict[str, Any]) -> tuple[dict[str, Any], dict[str, np.ndarray], dict[str, Any]]:
+        state = {**extra, "log_dir": self.logger.get_dir(), "agents": {a.name: a.get_state() for a in self.agents},
+                 "disc": self.discriminator.get_state(), "rng": checkpoint.global_rng_state()}
+        return checkpoint.split(state)
+
+    def _set_state(self, state: dict[str, Any]) -> None:
+        for agent in self.agents:
+            agent.set_state(state["agents"][agent.name])
+        self.discriminator.set_state(state["disc"])
+        checkpoint.set_global_rng_state(state["rng"])
+
+    def _read_checkpoint(self, path: str | os.PathLike) -> SavedFile:
+        saved = read_file(path, method=self.world.method)
+        if not saved.is_checkpoint:
+            raise ValueError(f"resume_from: {os.fspath(path)} is a saved world, not a checkpoint written by learn()")
+        if saved.meta["format_version"] != 2:
+            raise ValueError(f"resume_from: {os.fspath(path)} is a format-{saved.meta['format_version']} checkpoint; "
+                             f"resume it with the sb3_demer version that wrote it (its weights load as a world)")
+        training = saved.meta["training"]
+        theirs = {**saved.meta["world"], **training["config"], "algo": training["algo"],
+                  **{f"disc_{k}": v for k, v in training["disc"].items()}}
+        ours = self.settings()
+        differ = sorted(k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k))
+        if differ:
+            raise ValueError(f"resume_from: the checkpoint was trained with other settings {differ}")
+        return saved
+
+    def _load_training_state(self, saved: SavedFile) -> None:
+        """Weights, optimisers, discriminator and step counters from a saved file (a checkpoint or a world)."""
+        self.world.load_state_dicts(saved.tensors)
+        counts = saved.meta["training"].get("num_timesteps", {})
+        for agent in self.agents:
+            agent.algo.policy.optimizer.load_state_dict(saved.tensors[_OPTIMIZERS[agent.name]])
+            agent.algo.num_timesteps = int(counts.get(agent.name, 0))
+        self.discriminator.load_state_dicts({"discriminator": saved.tensors["disc_discriminator"],
+                                             "optimizer": saved.tensors["disc_optimizer"]})

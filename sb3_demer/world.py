@@ -1,0 +1,317 @@
+"""The rebuilt world: what every reconstruction method produces and what users keep, predict with and deploy.
+
+A :class:`ReconstructedWorld` holds the statistics of the logged data (:class:`~sb3_demer.data.DataSpec`), the
+learned joint response policy ``pi_hb = pi_b o pi_h`` (:class:`~sb3_demer.policies.ConfounderPolicy`) and, where
+the method learns one, the platform policy ``pi_a``.  It predicts in raw units, hosts new platform policies
+(:meth:`make_env`, :meth:`make_vec_env`) and saves/loads itself.  It holds no optimiser, agent or discriminator:
+those belong to the trainers in :mod:`sb3_demer.training`, and loading a world to predict builds none of them.
+
+.. code-block:: python
+
+    world = ReconstructedWorld.load("world.zip", transition=my_transition)
+    a_A, _ = world.predict(obs)                       # SB3-style: the learned platform policy
+    a_B = world.predict_action_b(obs, a_A)            # the learned response, hidden action at its mean
+    venv = world.make_vec_env(256, reward_fn=my_platform_reward)
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.utils import get_device, set_random_seed
+from torch import nn
+
+from sb3_demer.config import ACTIVATIONS, WorldConfig
+from sb3_demer.data import DataSpec
+from sb3_demer.policies import ConfounderPolicy
+from sb3_demer.serialization import SavedFile, read_file, write_file
+from wrappers.common import PlatformReward, PolicySampler, Transition, unbounded_box
+from wrappers.simulated import joint_observation_space, platform_action_space, response_action_space
+
+
+def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
+    """Constructor arguments of the joint policy ``pi_hb`` beyond its spaces and learning-rate schedule."""
+    return {
+        "obs_act_dim": spec.obs_dim + spec.act_a_dim,
+        "hidden_dim": config.hidden_dim,
+        "hidden_net_arch": list(config.net_arch),
+        "net_arch": {"pi": list(config.joint_arch), "vf": list(config.net_arch)},
+        "activation_fn": getattr(nn, ACTIVATIONS[config.activation_fn]),
+        **config.policy_kwargs,
+    }
+
+
+def platform_policy_kwargs(config: WorldConfig) -> dict[str, Any]:
+    """Constructor arguments of the platform policy ``pi_a`` (an SB3 ``MlpPolicy``)."""
+    return {"net_arch": {"pi": list(config.net_arch), "vf": list(config.net_arch)},
+            "activation_fn": getattr(nn, ACTIVATIONS[config.activation_fn]), **config.policy_kwargs}
+
+
+def _batch(name: str, x: Any, dim: int) -> np.ndarray:
+    """``x`` as float32 ``(n, dim)`` (one row from a 1-d input), finite, or an error naming ``name``."""
+    arr = np.asarray(x, dtype=np.float32)
+    if arr.ndim == 1:
+        arr = arr[None]
+    if arr.ndim != 2 or arr.shape[1] != dim:
+        raise ValueError(f"{name}: expected shape (n, {dim}), found {np.shape(x)}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name}: expected finite values, found NaN/inf")
+    return arr
+
+
+class ReconstructedWorld:
+    """A rebuilt world: data statistics, the learned response ``pi_hb`` and, where learned, the platform ``pi_a``.
+
+    Build one with :meth:`build` (fresh networks, for a trainer) or :meth:`load` (a saved file); the reconstruction
+    classes (:class:`~sb3_demer.DEMER`, ...) hand theirs out as ``model.world``.
+
+    :param spec: statistics of the training data
+    :param config: what the networks are
+    :param joint_policy: ``pi_hb``
+    :param platform_policy: ``pi_a`` (``None`` for GAIL and SUP, whose platform acts from the data)
+    :param transition: the predefined transition, needed to simulate (``make_env``, ``make_vec_env``)
+    :param num_timesteps: steps its training took (simulated steps, or logged samples for SUP)
+    """
+
+    def __init__(self, spec: DataSpec, config: WorldConfig, joint_policy: ConfounderPolicy,
+                 platform_policy: ActorCriticPolicy | None = None, transition: Transition | None = None,
+                 num_timesteps: int = 0) -> None:
+        if config.learn_platform != (platform_policy is not None):
+            raise ValueError(f"platform_policy: expected {'a policy' if config.learn_platform else 'None'} "
+                             f"(learn_platform={config.learn_platform}), found {type(platform_policy).__name__}")
+        self.spec, self.config = spec, config
+        self.joint_policy, self.platform_policy = joint_policy, platform_policy
+        self.transition = transition
+        self.num_timesteps = int(num_timesteps)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def build(cls, spec: DataSpec, config: WorldConfig, transition: Transition | None = None,
+              learning_rate: Any = 3e-4, seed: int | None = None, device: th.device | str = "auto") -> ReconstructedWorld:
+        """Fresh networks.  With a seed, ``pi_hb`` is built after ``set_random_seed(seed)`` and ``pi_a`` after
+        ``set_random_seed(seed + 1)``, exactly as SB3 builds the policy of an algorithm with those seeds.
+
+        :param learning_rate: the agents' learning rate or schedule (SB3's policies own their optimiser)
+        """
+        device = get_device(device)
+        schedule = learning_rate if callable(learning_rate) else (lambda _progress: float(learning_rate))
+        if seed is not None:
+            set_random_seed(seed, using_cuda=device.type == "cuda")
+        joint = ConfounderPolicy(joint_observation_space(spec, config.hidden_dim), response_action_space(spec),
+                                 schedule, **joint_policy_kwargs(spec, config)).to(device)
+        platform = None
+        if config.learn_platform:
+            if seed is not None:
+                set_random_seed(seed + 1, using_cuda=device.type == "cuda")
+            platform = ActorCriticPolicy(unbounded_box(spec.obs_dim), platform_action_space(spec), schedule,
+                                         **platform_policy_kwargs(config)).to(device)
+        return cls(spec, config, joint, platform, transition)
+
+    @property
+    def method(self) -> str:
+        return self.config.method
+
+    @property
+    def hidden_dim(self) -> int:
+        return self.config.hidden_dim
+
+    @property
+    def learns_platform(self) -> bool:
+        """Whether the world has a learned platform policy ``pi_a``."""
+        return self.platform_policy is not None
+
+    @property
+    def device(self) -> th.device:
+        return self.joint_policy.device
+
+    # ------------------------------------------------------------------ predictions (raw units in and out)
+    def _require_platform(self) -> ActorCriticPolicy:
+        if self.platform_policy is None:
+            raise NotImplementedError(f"{self.method} learns no platform policy: its platform acts from the data")
+        return self.platform_policy
+
+    def predict_action_a(self, obs: np.ndarray, deterministic: bool = True,
+                         generator: th.Generator | None = None) -> np.ndarray:
+        """Platform actions of the learned ``pi_a``: ``obs`` ``(n, obs_dim)`` -> ``a_A`` ``(n, act_a_dim)``."""
+        policy = self._require_platform()
+        obs_n = self.spec.obs_norm.normalize(_batch("obs", obs, self.spec.obs_dim))
+        act = PolicySampler(policy, platform_action_space(self.spec))(obs_n, generator, deterministic)
+        return self.spec.act_a_norm.denormalize(act)
+
+    def predict(self, observation: np.ndarray, state: Any = None, episode_start: np.ndarray | None = None,
+                deterministic: bool = False) -> tuple[np.ndarray, Any]:
+        """SB3's ``predict`` for the learned platform policy ``pi_a`` (raw units), so ``evaluate_policy`` takes it.
+
+        :param observation: one observation ``(obs_dim,)`` or a batch ``(n, obs_dim)``
+        :return: ``(actions, state)``: one action ``(act_a_dim,)`` for one observation, else ``(n, act_a_dim)``;
+            ``state`` is passed through (the policy has no memory)
+        """
+        single = np.ndim(observation) == 1
+        actions = self.predict_action_a(observation, deterministic=deterministic)
+        return (actions[0] if single else actions), state
+
+    def _joint_input(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
+        obs = _batch("obs", obs, self.spec.obs_dim)
+        act_a = _batch("act_a", act_a, self.spec.act_a_dim)
+        if act_a.shape[0] != obs.shape[0]:
+            raise ValueError(f"act_a: expected {obs.shape[0]} rows as obs, found {act_a.shape[0]}")
+        return np.concatenate([self.spec.obs_norm.normalize(obs), self.spec.act_a_norm.normalize(act_a)], axis=1)
+
+    def predict_action_b(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = True,
+                         generator: th.Generator | None = None) -> np.ndarray:
+        """Responses of the learned joint policy ``pi_hb``: ``(n, obs_dim), (n, act_a_dim)`` -> ``(n, act_b_dim)``.
+
+        :param deterministic: the hidden action at its mean (``eps = 0``) and ``a_B`` at its mean; otherwise
+            both are sampled
+        """
+        x = self._joint_input(obs, act_a)
+        eps = np.zeros((x.shape[0], self.hidden_dim), np.float32)
+        if not deterministic:
+            eps = th.randn(eps.shape, generator=generator).numpy()
+        sampler = PolicySampler(self.joint_policy, response_action_space(self.spec))
+        return self.spec.act_b_norm.denormalize(sampler(np.concatenate([x, eps], axis=1), generator, deterministic))
+
+    def predict_hidden(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = True,
+                       generator: th.Generator | None = None) -> np.ndarray:
+        """Hidden actions of the learned ``pi_h``: ``(n, obs_dim), (n, act_a_dim)`` -> ``a_H`` ``(n, hidden_dim)``.
+
+        ``a_H`` has no logged units: it lives in the space the joint policy learned, identified only up to an
+        invertible map (compare it with a true confounder after e.g. the best affine fit).
+
+        :param deterministic: the mean hidden action (``eps = 0``); otherwise a sample
+        """
+        return self.joint_policy.hidden_action(self._joint_input(obs, act_a), deterministic, generator)
+
+    @th.no_grad()
+    def log_prob_b(self, obs: np.ndarray, act_a: np.ndarray, act_b: np.ndarray, n_samples: int = 64,
+                   seed: int = 0, chunk: int = 8192) -> np.ndarray:
+        """``log p(a_B | o_A, a_A)`` per row ``(n,)``, in raw units (densities of the unclipped Gaussians).
+
+        With a hidden confounder the hidden action is marginalised by Monte Carlo:
+        ``log (1/S) sum_s p(a_B | o_A, a_A, eps_s)`` with ``S = n_samples`` draws of ``eps`` (log-mean-exp); without
+        one (MAIL, GAIL, SUP) the Gaussian is exact and ``n_samples`` is ignored.
+        """
+        x = self._joint_input(obs, act_a)
+        y = self.spec.act_b_norm.normalize(_batch("act_b", act_b, self.spec.act_b_dim))
+        if y.shape[0] != x.shape[0]:
+            raise ValueError(f"act_b: expected {x.shape[0]} rows as obs, found {y.shape[0]}")
+        hid = self.hidden_dim
+        s = n_samples if hid > 0 else 1
+        gen = th.Generator().manual_seed(seed)
+        out = []
+        for i in range(0, x.shape[0], chunk):
+            xb, yb = th.as_tensor(x[i : i + chunk]), th.as_tensor(y[i : i + chunk])
+            m = xb.shape[0]
+            eps = th.randn(s, m, hid, generator=gen)
+            inp = th.cat([xb.expand(s, m, -1), eps], dim=2).reshape(s * m, -1).to(self.device)
+            lp = self.joint_policy.get_distribution(inp).log_prob(yb.repeat(s, 1).to(self.device)).reshape(s, m)
+            out.append((th.logsumexp(lp, dim=0) - np.log(s)).cpu().numpy())
+        # normalised -> raw units: p_raw(y) = p_norm((y - mean) / std) / prod(std)
+        return np.concatenate(out) - float(np.log(self.spec.act_b_norm.std).sum())
+
+    @th.no_grad()
+    def log_prob_a(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
+        """``log pi_a(a_A | o_A)`` per row ``(n,)`` in raw units (learned platform policy only)."""
+        policy = self._require_platform()
+        x = th.as_tensor(self.spec.obs_norm.normalize(_batch("obs", obs, self.spec.obs_dim)))
+        y = th.as_tensor(self.spec.act_a_norm.normalize(_batch("act_a", act_a, self.spec.act_a_dim)))
+        lp = policy.get_distribution(x.to(self.device)).log_prob(y.to(self.device))
+        return lp.cpu().numpy() - float(np.log(self.spec.act_a_norm.std).sum())
+
+    # ------------------------------------------------------------------ hosting a new platform policy
+    def _require_transition(self, transition: Transition | None) -> Transition:
+        transition = transition or self.transition
+        if transition is None:
+            raise ValueError("transition: this world was loaded without a transition; pass transition=")
+        return transition
+
+    def make_env(self, reward_fn: PlatformReward, transition: Transition | None = None,
+                 deterministic_response: bool = False) -> Any:
+        """The rebuilt world as a ``gymnasium.Env`` for training a new platform policy.
+
+        The platform acts ``a_A`` (raw units, within the logged range), the learned ``pi_hb`` responds, the
+        transition moves the state, ``reward_fn(obs, act_a, act_b) -> (n,)`` scores the step.
+
+        :param reward_fn: the platform's batched reward
+        :param transition: overrides the transition given at construction/load
+        :param deterministic_response: respond with the mean response instead of sampling
+        """
+        from sb3_demer.reconstructed_env import ReconstructedEnv
+
+        return ReconstructedEnv(self, self._require_transition(transition), reward_fn,
+                                deterministic_response=deterministic_response)
+
+    def make_vec_env(self, n_envs: int, reward_fn: PlatformReward, transition: Transition | None = None,
+                     deterministic_response: bool = False, seed: int | None = None) -> Any:
+        """The rebuilt world for ``n_envs`` trajectories at once, as a batched SB3 ``VecEnv``.
+
+        Same semantics as :meth:`make_env`, one call of the response model per step for all trajectories.
+        """
+        from sb3_demer.reconstructed_env import ReconstructedVecEnv
+
+        return ReconstructedVecEnv(self, self._require_transition(transition), reward_fn, n_envs,
+                                   deterministic_response, seed)
+
+    # ------------------------------------------------------------------ save / load
+    def save(self, path: str | os.PathLike, training: dict[str, Any] | None = None,
+             tensors: dict[str, Any] | None = None, arrays: dict[str, dict[str, np.ndarray]] | None = None,
+             train_json: dict[str, Any] | None = None) -> None:
+        """Write the world to one zip (see :mod:`sb3_demer.serialization`); a trainer adds its own state.
+
+        :param training: the trainer's configuration and counters (``meta.json``'s ``training``)
+        :param tensors: further state dicts (optimisers, discriminator, checkpoint state)
+        :param arrays: further ``.npz`` groups
+        :param train_json: a checkpoint's JSON state
+        """
+        meta = {"method": self.method, "world": self.config.to_dict(), "training": training,
+                "num_timesteps": self.num_timesteps}
+        all_tensors = {"joint": self.joint_policy.state_dict()}
+        if self.platform_policy is not None:
+            all_tensors["policy_a"] = self.platform_policy.state_dict()
+        write_file(path, meta, {"spec": self.spec.to_arrays(), **(arrays or {})}, {**all_tensors, **(tensors or {})},
+                   train_json)
+
+    @classmethod
+    def from_saved(cls, saved: SavedFile, transition: Transition | None = None,
+                   device: th.device | str = "auto") -> ReconstructedWorld:
+        """The world in a parsed file (see :func:`~sb3_demer.serialization.read_file`)."""
+        meta = saved.meta
+        config = WorldConfig.from_dict(meta["world"])
+        world = cls.build(DataSpec.from_arrays(saved.arrays["spec"]), config, transition, device=device)
+        world.load_state_dicts(saved.tensors)
+        world.num_timesteps = int(meta.get("num_timesteps", 0))
+        return world
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, transition: Transition | None = None,
+             device: th.device | str = "auto") -> ReconstructedWorld:
+        """Read the world from a file written by any reconstruction's ``save`` (never runs code from it).
+
+        :param transition: the predefined transition, needed to simulate
+        """
+        return cls.from_saved(read_file(path), transition, device)
+
+    def state_dicts(self) -> dict[str, Any]:
+        """The networks' state dicts, as saved (``joint``, ``policy_a``)."""
+        out = {"joint": self.joint_policy.state_dict()}
+        if self.platform_policy is not None:
+            out["policy_a"] = self.platform_policy.state_dict()
+        return out
+
+    def load_state_dicts(self, states: dict[str, Any]) -> None:
+        """Load ``joint`` (and ``policy_a``) weights, e.g. another world's :meth:`state_dicts`."""
+        self.joint_policy.load_state_dict(states["joint"])
+        if self.platform_policy is not None:
+            self.platform_policy.load_state_dict(states["policy_a"])
+
+    def __repr__(self) -> str:
+        s = self.spec
+        return (f"ReconstructedWorld(method={self.method}, obs_dim={s.obs_dim}, act_a_dim={s.act_a_dim}, "
+                f"act_b_dim={s.act_b_dim}, hidden_dim={self.hidden_dim}, learns_platform={self.learns_platform})")
+
+
+__all__ = ["ReconstructedWorld", "joint_policy_kwargs", "platform_policy_kwargs"]
