@@ -1,0 +1,185 @@
+"""The rebuilt world as its own object: prediction-only loading, format-1 files, SB3 interop, threads, SUP resume."""
+
+import ast
+import os
+import pathlib
+import zipfile
+from dataclasses import FrozenInstanceError
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_demer import DEMER, MAIL, SUP, ReconstructedWorld, WorldConfig, load_any
+from sb3_demer.config import AdversarialConfig
+from sb3_demer.platform import train_platform_policy
+from sb3_demer.worlds import toy
+from tests.conftest import small_model_kwargs
+
+DATA = pathlib.Path(__file__).parent / "data"
+ROOT = pathlib.Path(__file__).parent.parent
+
+
+def test_loading_to_predict_builds_no_trainer(toy_data, tmp_path):
+    train, test, _ = toy_data
+    model = DEMER(train, toy.toy_transition, **small_model_kwargs())
+    model.learn(model.steps_per_iteration)
+    model.save(tmp_path / "w.zip")
+    loaded = DEMER.load(tmp_path / "w.zip")
+    assert loaded._trainer is None  # no agent, simulator or discriminator until learn() asks for one
+    world = ReconstructedWorld.load(tmp_path / "w.zip", transition=toy.toy_transition)
+    obs, act_a, act_b = test.flat()
+    for other in (loaded, world):
+        np.testing.assert_array_equal(other.predict_action_b(obs, act_a), model.predict_action_b(obs, act_a))
+        np.testing.assert_array_equal(other.log_prob_b(obs, act_a, act_b, n_samples=8),
+                                      model.log_prob_b(obs, act_a, act_b, n_samples=8))
+    assert world.num_timesteps == model.num_timesteps and world.method == "DEMER" and world.learns_platform
+    # saving a loaded, untrained model keeps the file's training state
+    loaded.save(tmp_path / "again.zip")
+    with zipfile.ZipFile(tmp_path / "w.zip") as a, zipfile.ZipFile(tmp_path / "again.zip") as b:
+        assert set(a.namelist()) == set(b.namelist())
+
+
+def test_format_1_files_load_with_the_same_predictions():
+    expected = np.load(DATA / "v1_predictions.npz")
+    obs, act_a, act_b = expected["obs"], expected["act_a"], expected["act_b"]
+    demer = DEMER.load(DATA / "v1_demer.zip", transition=toy.toy_transition)
+    np.testing.assert_allclose(demer.predict_action_a(obs), expected["demer_a"], rtol=1e-6)
+    np.testing.assert_allclose(demer.predict_action_b(obs, act_a), expected["demer_b"], rtol=1e-6)
+    np.testing.assert_allclose(demer.predict_hidden(obs, act_a), expected["demer_h"], rtol=1e-6)
+    np.testing.assert_allclose(demer.log_prob_b(obs, act_a, act_b, n_samples=16), expected["demer_lp"], rtol=1e-5)
+    assert demer.world.config == WorldConfig(method="DEMER", hidden_dim=1, net_arch=(8, 8))
+    sup = load_any(DATA / "v1_sup.zip")
+    assert isinstance(sup, SUP)
+    np.testing.assert_allclose(sup.predict_action_b(obs, act_a), expected["sup_b"], rtol=1e-6)
+    np.testing.assert_allclose(sup.log_prob_b(obs, act_a, act_b), expected["sup_lp"], rtol=1e-5)
+
+
+def test_format_1_files_continue_training_and_checkpoints_are_refused(toy_data, tmp_path):
+    data, _ = toy.generate_toy_data(30, seed=0)
+    demer = DEMER.load(DATA / "v1_demer.zip", data=data, transition=toy.toy_transition)
+    assert demer.num_timesteps == 128  # the counters the file recorded
+    demer.learn(demer.steps_per_iteration, reset_num_timesteps=False)
+    assert demer.num_timesteps == 2 * 128 and demer.trainer.config.n_envs == 8
+    checkpoint = tmp_path / "v1_checkpoint.zip"
+    with zipfile.ZipFile(DATA / "v1_demer.zip") as src, zipfile.ZipFile(checkpoint, "w") as dst:
+        for name in src.namelist():
+            dst.writestr(name, src.read(name))
+        dst.writestr("train_state.json", "{}")
+    with pytest.raises(ValueError, match="format-1 checkpoint; resume it with the sb3_demer version that wrote it"):
+        demer.learn(10, resume_from=checkpoint)
+
+
+def test_sb3_evaluate_policy_and_eval_callback_take_the_learned_platform_policy(toy_data, tmp_path):
+    model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
+    true_world = DummyVecEnv([toy.ToyWorldEnv])
+    mean, std = evaluate_policy(model, true_world, n_eval_episodes=3, deterministic=True)
+    assert np.isfinite(mean) and std >= 0
+    action, state = model.predict(np.array([1.0, 1.0, 9.0], np.float32), deterministic=True)
+    assert action.shape == (1,) and state is None  # one observation in, one action out, as SB3's predict
+    assert model.predict(np.ones((4, 3), np.float32))[0].shape == (4, 1)
+    evaluate_policy(model.world, model.world.make_vec_env(4, reward_fn=lambda o, a, b: b[:, 0]), n_eval_episodes=4)
+    eval_cb = EvalCallback(true_world, eval_freq=8, n_eval_episodes=2, best_model_save_path=str(tmp_path),
+                           log_path=str(tmp_path), verbose=0)
+    model.learn(model.steps_per_iteration, callback=eval_cb)
+    # on_step runs 4 rollouts x 8 steps = 32 times: evaluations at calls 8, 16, 24, 32, on the simulated-step axis
+    assert eval_cb.evaluations_timesteps == [128, 256, 384, 512] and np.isfinite(eval_cb.best_mean_reward)
+    assert isinstance(DEMER.load(tmp_path / "best_model"), DEMER)  # EvalCallback saved through model.save
+    with pytest.raises(NotImplementedError, match="SUP learns no platform policy"):
+        SUP(toy_data[0], toy.toy_transition, seed=0).predict(np.ones(3))
+
+
+def test_platform_policy_predict_follows_sb3(toy_data):
+    model = MAIL(toy_data[0], toy.toy_transition, **small_model_kwargs())
+    venv = model.make_vec_env(8, reward_fn=lambda o, a, b: b[:, 0], seed=0)
+    policy = train_platform_policy(venv, total_timesteps=256, seed=0, algo_kwargs={"n_steps": 8, "batch_size": 64})
+    obs = np.ones((5, 3), np.float32)
+    np.testing.assert_array_equal(policy.predict(obs, deterministic=True)[0], policy(obs))
+    assert policy.predict(obs[0], deterministic=True)[0].shape == (1,)
+    mean, _ = evaluate_policy(policy, DummyVecEnv([toy.ToyWorldEnv]), n_eval_episodes=2)
+    assert np.isfinite(mean)
+
+
+def test_learn_uses_one_torch_thread_by_default_and_restores_the_setting(toy_data):
+    class Threads(BaseCallback):
+        seen: set = set()
+
+        def _on_step(self):
+            self.seen.add(th.get_num_threads())
+            return True
+
+    th.set_num_threads(2)
+    try:
+        for n_threads, expected in ((1, {1}), (None, {2})):
+            cb = Threads()
+            cb.seen = set()
+            model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs(n_threads=n_threads))
+            model.learn(model.steps_per_iteration, callback=cb)
+            assert cb.seen == expected and th.get_num_threads() == 2
+    finally:
+        th.set_num_threads(1)
+    with pytest.raises(ValueError, match="n_threads: expected an integer >= 1 or None, found 0"):
+        DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs(n_threads=0))
+
+
+class _StopAtEpoch(BaseCallback):
+    def __init__(self, epoch):
+        super().__init__()
+        self.epoch = epoch
+
+    def _on_step(self):
+        return self.locals["run"]["epoch"] < self.epoch
+
+
+def test_sup_checkpoint_resume_is_bit_identical(toy_data, tmp_path):
+    train = toy_data[0]
+    budget = 12 * train.n_steps
+    full = SUP(train, toy.toy_transition, seed=0, patience=50).learn(budget)
+    cut = SUP(train, toy.toy_transition, seed=0, patience=50)
+    cut.learn(budget, checkpoint_dir=str(tmp_path), checkpoint_every=2, callback=_StopAtEpoch(5))
+    assert cut.n_epochs_trained == 5
+    resumed = SUP(train, toy.toy_transition, seed=0, patience=50)
+    resumed.learn(1, resume_from=tmp_path / "latest.zip")  # the checkpoint's target, from epoch 4
+    assert resumed.n_epochs_trained == full.n_epochs_trained and resumed.num_timesteps == full.num_timesteps
+    for a, b in zip(resumed.world.joint_policy.parameters(), full.world.joint_policy.parameters(), strict=True):
+        assert th.equal(a, b)
+    other = SUP(train, toy.toy_transition, seed=0, patience=3)
+    with pytest.raises(ValueError, match=r"other settings \['patience'\]"):
+        other.learn(1, resume_from=tmp_path / "latest.zip")
+
+
+def test_configurations_are_frozen_and_validated_once():
+    cfg = AdversarialConfig(n_envs=np.int64(4))
+    assert cfg.n_envs == 4 and type(cfg.n_envs) is int
+    with pytest.raises(FrozenInstanceError):
+        cfg.n_envs = 8  # type: ignore[misc]
+    with pytest.raises(ValueError, match="AdversarialConfig: unknown setting"):
+        AdversarialConfig.from_dict({"n_env": 4})
+    assert AdversarialConfig(n_envs=4).differing(AdversarialConfig(n_envs=8)) == ["n_envs"]
+    with pytest.raises(ValueError, match=r"n_updates: expected an integer >= 1, found 0"):
+        DEMER(toy.generate_toy_data(10)[0], toy.toy_transition, disc_kwargs={"n_updates": 0})
+    with pytest.raises(ValueError, match=r"DiscriminatorConfig: unknown setting\(s\) \['n_update'\]"):
+        DEMER(toy.generate_toy_data(10)[0], toy.toy_transition, disc_kwargs={"n_update": 3})
+    with pytest.raises(TypeError, match=r"SUP: unexpected argument\(s\) \['n_envs'\]"):
+        SUP(toy.generate_toy_data(10)[0], toy.toy_transition, n_envs=4)
+
+
+def _classes(path):
+    tree = ast.parse(path.read_text())
+    return [(n.name, n.end_lineno - n.lineno + 1) for n in ast.walk(tree) if isinstance(n, ast.ClassDef)]
+
+
+def test_layout_keeps_classes_small_and_the_method_registry_single():
+    import train
+    from sb3_demer import METHODS
+    from sb3_demer.config import METHOD_NAMES
+
+    long = [(p.name, c, n) for p in (ROOT / "sb3_demer").rglob("*.py") for c, n in _classes(p) if n > 350]
+    assert not long, long
+    assert tuple(METHODS) == METHOD_NAMES
+    choices = next(a.choices for a in train.build_parser()._actions if a.dest == "method")
+    assert {c.upper() for c in choices} - {"ALL"} == set(METHOD_NAMES)
+    assert os.path.exists(ROOT / "docs" / "design.md")
