@@ -113,6 +113,11 @@ class Reconstruction:
         agents = getattr(self._trainer, "agents", None)
         return agents[0].monitor if agents else None
 
+    def get_vec_normalize_env(self) -> None:
+        """SB3 callbacks ask for it (``EvalCallback``, ``CheckpointCallback``): the simulators are not normalised by a
+        ``VecNormalize`` (the agents' units are the world's own normalisers)."""
+        return None
+
     # ------------------------------------------------------------------ the world (raw units in and out)
     @property
     def spec(self) -> DataSpec:

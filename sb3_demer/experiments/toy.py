@@ -62,7 +62,7 @@ class ToyConfig(RunSettings):
     act_b_margin: float = 0.1
     """every method's ``a_B`` box: the logged range widened by this fraction of it on each side (the logged
     ``a_d`` has a point mass exactly at its maximum, where clipping at the logged range biases the adversarial
-    methods; README)"""
+    methods; docs/toy.md)"""
     disc_learning_rate: float = 1e-3
     """Adam learning rate of the discriminator"""
     reward_form: str = "softplus"
