@@ -9,7 +9,12 @@ Prints a table and writes ``benchmarks/results.json``.  Everything runs on the p
 4. ``scaling``: seconds per iteration against ``N`` and against the dataset size; load time and peak RSS of a
    10^6-episode parquet log (in a fresh process);
 5. ``time_to_quality``: wall-clock seconds until ``pi_p`` error <= 0.02, ``pi_d`` error <= 0.02 and
-   ``|corr(a_H, a_h)| >= 0.9`` (evaluation time excluded).
+   ``|corr(a_H, a_h)| >= 0.9`` (evaluation time excluded);
+6. ``threads_under_load``: a TRPO iteration while another process keeps every core busy with torch (as a second
+   training would), with the library's default thread setting, one thread, and torch's default.
+
+Sections 1-5 train with the process's torch threads (``--threads``, else torch's default), not the library's
+one-thread default, so that they measure the code rather than the setting; section 6 measures the setting.
 """
 
 from __future__ import annotations
@@ -33,10 +38,17 @@ from sb3_demer.worlds import toy
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
+#: ``n_threads`` of the benchmarked worlds unless a section says otherwise: the process's torch setting
+PROCESS_THREADS = None
+_DEFAULT = object()
+
+
 def _world(n_envs: int = 200, n_episodes: int = 1000, algo: str = "TRPO", seed: int = 0,
-           agent_kwargs: dict[str, Any] | None = None) -> DEMER:
+           agent_kwargs: dict[str, Any] | None = None, n_threads: Any = PROCESS_THREADS) -> DEMER:
+    """The toy world's DEMER; ``n_threads=_DEFAULT`` keeps the library's default."""
     data, _ = toy.generate_toy_data(n_episodes, seed=1234)
-    return DEMER(data, toy.toy_transition, algo=algo, n_envs=n_envs, seed=seed, agent_kwargs=agent_kwargs)
+    threads = {} if n_threads is _DEFAULT else {"n_threads": n_threads}
+    return DEMER(data, toy.toy_transition, algo=algo, n_envs=n_envs, seed=seed, agent_kwargs=agent_kwargs, **threads)
 
 
 def _time(fn, repeats: int) -> float:
@@ -49,8 +61,8 @@ def _time(fn, repeats: int) -> float:
 
 
 def bench_iteration(algo: str, repeats: int, n_envs: int = 200, n_episodes: int = 1000,
-                    agent_kwargs: dict[str, Any] | None = None) -> dict[str, float]:
-    model = _world(n_envs, n_episodes, algo, agent_kwargs=agent_kwargs)
+                    agent_kwargs: dict[str, Any] | None = None, n_threads: Any = PROCESS_THREADS) -> dict[str, float]:
+    model = _world(n_envs, n_episodes, algo, agent_kwargs=agent_kwargs, n_threads=n_threads)
     per = model.steps_per_iteration
     first = [True]
 
@@ -78,6 +90,35 @@ def bench_floor(repeats: int) -> dict[str, float]:
     floor = FloorDEMER(world)
     sec = _time(floor.iteration, repeats)
     return {"seconds_per_iteration": sec, "env_steps_per_second": world.steps_per_iteration / sec}
+
+
+LOAD_PROCESS = """
+from sb3_demer import DEMER
+from sb3_demer.worlds import toy
+data, _ = toy.generate_toy_data(1000, seed=1234)
+model = DEMER(data, toy.toy_transition, seed=1, n_threads=None)  # a second training, torch's default threads
+while True:
+    model.learn(model.steps_per_iteration, reset_num_timesteps=False)
+"""
+
+
+def bench_threads_under_load(repeats: int) -> dict[str, Any]:
+    """Seconds per TRPO iteration while :data:`LOAD_PROCESS` runs, per thread setting of ``learn``."""
+    settings = {"library default": _DEFAULT, "1 thread": 1, "torch default": None}
+    before = th.get_num_threads()
+    th.set_num_threads(os.cpu_count() or 1)  # what torch's default would be in a fresh process
+    load = subprocess.Popen([sys.executable, "-c", LOAD_PROCESS], cwd=os.path.dirname(HERE))
+    try:
+        time.sleep(8.0)  # past its start-up
+        out = {name: bench_iteration("TRPO", repeats, n_threads=n)["seconds_per_iteration"]
+               for name, n in settings.items()}
+    finally:
+        load.kill()
+        load.wait()
+        th.set_num_threads(before)
+    out["default_speed_over_one_thread"] = out["1 thread"] / out["library default"]
+    out["torch_default_slowdown"] = out["torch default"] / out["1 thread"]
+    return out
 
 
 LOAD_SCRIPT = """
@@ -159,6 +200,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     res["ratios"]["dataset_cost_spread"] = max(flat) / min(flat) - 1.0
     res["parquet"] = bench_parquet(10**4 if q else 10**6)
     res["time_to_quality"] = bench_time_to_quality(5 if q else 120)
+    res["threads_under_load"] = bench_threads_under_load(1 if q else 2)
     with open(args.out, "w") as f:
         json.dump(res, f, indent=2)
     print(table(res))
@@ -192,6 +234,12 @@ def table(res: dict[str, Any]) -> str:
         "| time to quality (pi_p, pi_d <= 0.02, corr >= 0.9) | "
         + (f"{ttq['seconds']:.0f} s ({ttq['iteration']} iterations)" if ttq else "not reached") + " |",
     ]
+    if "threads_under_load" in res:
+        tl = res["threads_under_load"]
+        lines.append(f"| TRPO iteration under a competing load: library default / 1 thread / torch default | "
+                     f"{tl['library default']:.2f} s / {tl['1 thread']:.2f} s / {tl['torch default']:.2f} s -> the "
+                     f"default runs at {tl['default_speed_over_one_thread']:.2f}x one thread's speed; torch's default "
+                     f"is {tl['torch_default_slowdown']:.1f}x slower |")
     return "\n".join(lines)
 
 

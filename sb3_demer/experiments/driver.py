@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from sb3_demer import METHODS
-from sb3_demer.config import METHOD_NAMES
+from sb3_demer.config import METHOD_NAMES, AdversarialConfig
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.evaluation.ab_test import ab_markdown, ab_test, driver_totals
 from sb3_demer.evaluation.metrics import fidelity_markdown, fidelity_report, policy_return, spearman
@@ -109,10 +109,10 @@ def make_config(preset: str = "quick", **overrides: Any) -> DriverConfig:
     for name in ("scale", "ab_scale"):
         if getattr(cfg, name) <= 0:
             raise ValueError(f"{name}: expected > 0, found {getattr(cfg, name)}")
-    for name in ("horizon", "iterations", "n_envs", "n_generator_steps", "sup_epochs", "policy_timesteps",
-                 "policy_n_envs", "ll_samples"):
+    for name in ("horizon", "iterations", "sup_epochs", "policy_timesteps", "policy_n_envs", "ll_samples"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name}: expected an integer >= 1, found {getattr(cfg, name)}")
+    AdversarialConfig(n_envs=cfg.n_envs, n_generator_steps=cfg.n_generator_steps)  # the trainer's own checks
     return cfg
 
 
