@@ -129,8 +129,20 @@ class AdversarialConfig(_Config):
     :param n_envs: ``N``, trajectories simulated per generator step and agent
     :param n_generator_steps: ``K``, generator steps per discriminator step
     :param agent_kwargs: passed to every agent's algorithm (over :data:`ALGO_DEFAULTS`)
-    :param bc_warmstart_epochs: epochs of behaviour cloning of the agents' actors before adversarial training
+    :param bc_warmstart_epochs: epochs of maximum (marginal) likelihood of the agents' actors before adversarial
+        training
     :param seed: seed of everything (agents, simulators, discriminator)
+    :param likelihood_lr: Adam step size of the likelihood term: after every policy update the agent's actor takes
+        ``likelihood_steps`` steps on the logged data's negative marginal log-likelihood (``0``: off, the paper's
+        plain adversarial algorithm; :mod:`sb3_demer.training.likelihood`)
+    :param likelihood_steps: Adam steps of the likelihood term after each update
+    :param likelihood_batch_size: logged samples per step of the likelihood term
+    :param likelihood_samples: Monte-Carlo draws of the hidden noise per sample in the marginal likelihood (warm
+        start, likelihood term, model selection)
+    :param val_fraction: share of the training episodes held out for model selection: every ``select_every``
+        iterations ``pi_hb``'s marginal likelihood on them is measured and ``learn`` ends on the best iterate, as
+        SUP does (``0``: no hold-out, the last iterate)
+    :param select_every: iterations between model-selection measurements
     """
 
     algo: str = "TRPO"
@@ -139,10 +151,23 @@ class AdversarialConfig(_Config):
     agent_kwargs: dict[str, Any] = field(default_factory=dict)
     bc_warmstart_epochs: int = 0
     seed: int | None = None
+    likelihood_lr: float = 0.0
+    likelihood_steps: int = 1
+    likelihood_batch_size: int = 512
+    likelihood_samples: int = 16
+    val_fraction: float = 0.0
+    select_every: int = 5
 
     def __post_init__(self) -> None:
-        for name, minimum in (("n_envs", 1), ("n_generator_steps", 1), ("bc_warmstart_epochs", 0)):
+        for name, minimum in (("n_envs", 1), ("n_generator_steps", 1), ("bc_warmstart_epochs", 0),
+                              ("likelihood_steps", 1), ("likelihood_batch_size", 1), ("likelihood_samples", 1),
+                              ("select_every", 1)):
             object.__setattr__(self, name, _integer(name, getattr(self, name), minimum))
+        if not (isinstance(self.likelihood_lr, int | float) and math.isfinite(self.likelihood_lr)
+                and self.likelihood_lr >= 0):
+            raise ValueError(f"likelihood_lr: expected a finite value >= 0, found {self.likelihood_lr!r}")
+        if not (isinstance(self.val_fraction, int | float) and 0.0 <= self.val_fraction < 1.0):
+            raise ValueError(f"val_fraction: expected a value in [0, 1), found {self.val_fraction!r}")
         if not isinstance(self.agent_kwargs, dict):
             raise TypeError(f"agent_kwargs: expected a dict, found {type(self.agent_kwargs).__name__}")
         object.__setattr__(self, "agent_kwargs", dict(self.agent_kwargs))

@@ -53,6 +53,15 @@ class AdversarialReconstruction(Reconstruction):
     :param verbose: 0 silent, 1 SB3's stdout tables
     :param n_threads: torch threads while ``learn`` runs (default 1, safe when other work shares the cores;
         ``None`` leaves torch's setting; see docs/design.md)
+    :param likelihood_lr: beyond the paper, off by default: the weight (Adam step size) of a likelihood term that
+        grounds every agent in the logs, ``likelihood_steps`` steps on the logged data's negative marginal
+        log-likelihood after each policy update (:mod:`sb3_demer.training.likelihood`)
+    :param likelihood_steps: steps of the likelihood term per update
+    :param likelihood_batch_size: logged samples per step of the likelihood term
+    :param likelihood_samples: hidden-noise draws in the marginal likelihood (warm start, term, selection)
+    :param val_fraction: beyond the paper: hold out this share of the training episodes and end ``learn`` on the
+        iterate whose marginal likelihood on them was best (measured every ``select_every`` iterations)
+    :param select_every: iterations between those measurements
     """
 
     #: whether the method learns a platform policy (two agents) or replays the logged one (one agent)
@@ -81,6 +90,12 @@ class AdversarialReconstruction(Reconstruction):
         device: str = "auto",
         verbose: int = 0,
         n_threads: int | None = 1,
+        likelihood_lr: float = 0.0,
+        likelihood_steps: int = 1,
+        likelihood_batch_size: int = 512,
+        likelihood_samples: int = 16,
+        val_fraction: float = 0.0,
+        select_every: int = 5,
     ) -> None:
         if not isinstance(data, TrajectoryDataset):
             raise TypeError(f"data: expected a TrajectoryDataset, found {type(data).__name__}")
@@ -91,7 +106,9 @@ class AdversarialReconstruction(Reconstruction):
             policy_kwargs=dict(policy_kwargs or {}), learn_platform=learn_platform, act_b_margin=act_b_margin)
         self.config = AdversarialConfig(
             algo=resolve_algo(algo)[0], n_envs=n_envs, n_generator_steps=n_generator_steps,
-            agent_kwargs=dict(agent_kwargs or {}), bc_warmstart_epochs=bc_warmstart_epochs, seed=seed)
+            agent_kwargs=dict(agent_kwargs or {}), bc_warmstart_epochs=bc_warmstart_epochs, seed=seed,
+            likelihood_lr=likelihood_lr, likelihood_steps=likelihood_steps, likelihood_batch_size=likelihood_batch_size,
+            likelihood_samples=likelihood_samples, val_fraction=val_fraction, select_every=select_every)
         self.disc_config = DiscriminatorConfig.from_dict({"net_arch": disc_net_arch, **(disc_kwargs or {})})
         self._init(data, transition, None, tensorboard_log, device, verbose, n_threads)
         self.world = self.trainer.world

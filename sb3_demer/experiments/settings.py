@@ -30,7 +30,8 @@ class RunSettings:
 
 #: constructor arguments only the adversarial methods take (SUP trains by maximum likelihood)
 ADVERSARIAL_ONLY = ("algo", "n_envs", "n_generator_steps", "disc_kwargs", "disc_net_arch", "agent_kwargs",
-                    "bc_warmstart_epochs")
+                    "bc_warmstart_epochs", "likelihood_lr", "likelihood_steps", "likelihood_batch_size",
+                    "likelihood_samples", "val_fraction", "select_every")
 
 
 def method_kwargs(method: str, kwargs: Mapping[str, Any]) -> dict[str, Any]:

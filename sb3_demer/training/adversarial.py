@@ -43,7 +43,7 @@ from sb3_demer.serialization import SavedFile, read_file
 from sb3_demer.training import checkpoint
 from sb3_demer.training.agents import Agent, ForwardCallback
 from sb3_demer.training.base import TrainerBase, check_transition, torch_threads
-from sb3_demer.training.bc import fit_actors, normalised_steps
+from sb3_demer.training.likelihood import LikelihoodTerm, fit_actors, normalised_steps, validation_nll
 from sb3_demer.world import ReconstructedWorld
 from wrappers.common import PolicySampler, Transition
 from wrappers.simulated import JointAgentVecEnv, PolicyAgentVecEnv, platform_action_space, response_action_space
@@ -90,8 +90,11 @@ class AdversarialTrainer(TrainerBase):
                                        activation_fn=getattr(th.nn, ACTIVATIONS[world_config.activation_fn]))
         rng_after_networks = th.get_rng_state()
         tasks = ("hb", "a") if world_config.learn_platform else ("hb",)
-        self.discriminator = DiscriminatorCallback(disc, normalised_steps(spec, data), tasks, disc_config,
-                                                   seed=sub_seed(300), device=self.device)
+        # Held-out episodes for model selection; the discriminator and the likelihood term see the others only.
+        fit, val = data.split(config.val_fraction, seed=seed) if config.val_fraction > 0 else (data, None)
+        fit_steps = normalised_steps(spec, fit)
+        self.discriminator = DiscriminatorCallback(disc, fit_steps, tasks, disc_config, seed=sub_seed(300),
+                                                   device=self.device)
 
         # The simulators, each with the other agent's sampler and the discriminator's reward, and the agents.
         w, n, hid, reward = self.world, config.n_envs, world_config.hidden_dim, self.discriminator.reward
@@ -113,6 +116,15 @@ class AdversarialTrainer(TrainerBase):
         th.set_rng_state(rng_after_networks)
         #: bootstrap truncated trajectories with one batched value call (see :mod:`sb3_demer.bootstrap`)
         self.batched_bootstrap = True
+        self._fit_steps = fit_steps
+        self.likelihood = None if config.likelihood_lr == 0 else LikelihoodTerm(
+            {a.name: (a.role, a.algo.policy) for a in self.agents}, fit_steps, hid, config.likelihood_lr,
+            config.likelihood_steps, config.likelihood_batch_size, config.likelihood_samples, sub_seed(400),
+            self.device)
+        self._val = None if val is None else tuple(th.as_tensor(x, device=self.device)
+                                                   for x in normalised_steps(spec, val))
+        self.iteration = 0  # discriminator steps so far
+        self.best_val_nll, self._best_state = float("inf"), None
         if init is not None:
             self._load_training_state(init)
 
@@ -150,7 +162,7 @@ class AdversarialTrainer(TrainerBase):
         with torch_threads(self.n_threads):
             target = self._setup_learn(int(total_timesteps), callback, tb_log_name, reset_num_timesteps, resumed)
             bar = progress_bar_for(target - self.num_timesteps, progress_bar, "step", self.world.method)
-            stop, iteration = False, 0
+            stop = False
             try:
                 while not stop and self.num_timesteps < target:
                     for _ in range(self.config.n_generator_steps):
@@ -165,12 +177,18 @@ class AdversarialTrainer(TrainerBase):
                     if stop:
                         break
                     self._discriminator_step()
-                    iteration += 1
-                    if checkpoint_dir is not None and (iteration % checkpoint_every == 0 or self.num_timesteps >= target):
+                    self.iteration += 1
+                    if self._val is not None and self.iteration % self.config.select_every == 0:
+                        self._select()
+                    if checkpoint_dir is not None and (self.iteration % checkpoint_every == 0
+                                                       or self.num_timesteps >= target):
                         os.makedirs(checkpoint_dir, exist_ok=True)
                         self.save(os.path.join(checkpoint_dir, "latest.zip"), resumable={"target": target})
             finally:
                 bar.close()
+            if self._best_state is not None:  # keep the best iterate on the held-out episodes, as SUP does
+                self.world.load_state_dicts(self._best_state)
+                self.logger.record("likelihood/best_val_nll", self.best_val_nll)
             for agent in self.agents:
                 assert agent.callback is not None
                 agent.callback.on_training_end()
@@ -179,7 +197,8 @@ class AdversarialTrainer(TrainerBase):
             self.logger.dump(self.num_timesteps)
 
     def _generator_step(self, agent: Agent, log_interval: int, checkpoint_dir: str | None) -> bool:
-        """One rollout and one update of one agent; ``False`` if a callback stopped the rollout.
+        """One rollout and one update of one agent (then the likelihood term, if on); ``False`` if a callback
+        stopped the rollout.
 
         If the update leaves a non-finite parameter, the weights before it are put back and saved as
         ``last_good.zip`` (in ``checkpoint_dir``, else the log folder or the working directory) and training stops
@@ -194,13 +213,34 @@ class AdversarialTrainer(TrainerBase):
             raise FloatingPointError(f"{agent.name}: non-finite parameters after its update {agent.iteration} at "
                                      f"num_timesteps {self.num_timesteps}; the weights before that update were "
                                      f"saved to {path}")
+        if self.likelihood is not None:
+            nll_value = self.likelihood.step(agent.name)
+            if not np.isfinite(nll_value):
+                raise FloatingPointError(f"{agent.name}: non-finite negative log-likelihood {nll_value} in the "
+                                         f"likelihood term at num_timesteps {self.num_timesteps}")
         return True
+
+    def _select(self) -> None:
+        """Model selection: ``pi_hb``'s marginal likelihood on the held-out episodes; remember the best iterate."""
+        assert self._val is not None
+        c = self.config
+        val = validation_nll(self.world.joint_policy, self._val, self.world.hidden_dim, c.likelihood_samples,
+                             seed=0 if c.seed is None else c.seed)
+        self.logger.record("likelihood/val_nll", val)
+        if val < self.best_val_nll:
+            self.best_val_nll = val
+            self._best_state = {k: {n: t.detach().clone() for n, t in sd.items()}
+                                for k, sd in self.world.state_dicts().items()}
+        self.logger.dump(self.num_timesteps)
 
     def _discriminator_step(self) -> None:
         """Algorithm 1, line 18: ``D`` on the generated samples of every agent's last (``K``-th) rollout."""
         stats = self.discriminator.train({a.role: a.env.generated_samples() for a in self.agents})
         for k, v in stats.items():
             self.logger.record(f"disc/{k}", v)
+        if self.likelihood is not None:
+            for name, value in self.likelihood.last.items():
+                self.logger.record(f"likelihood/{name}_nll", value)
         self.logger.record("disc/n_updates", self.discriminator.n_disc_updates)
         self.logger.dump(self.num_timesteps)
 
@@ -228,27 +268,52 @@ class AdversarialTrainer(TrainerBase):
             target = self.num_timesteps + total
         if reset:
             self._log_hparams({**self.settings(), "method": self.world.method}, "disc/loss_hb")
-            if self.config.bc_warmstart_epochs > 0:
-                self.pretrain_bc(self.config.bc_warmstart_epochs)
         if callback is not None:
             callback.on_training_start(locals(), globals())
+        if reset and self.config.bc_warmstart_epochs > 0:
+            self.pretrain_bc(self.config.bc_warmstart_epochs)
+            self._warm_up_critics_and_discriminator()
         return target
 
     # ------------------------------------------------------------------ behaviour-cloning warm start
     def pretrain_bc(self, n_epochs: int, batch_size: int = 256, learning_rate: float = 1e-3) -> dict[str, float]:
-        """Maximum-likelihood warm start of the agents' actors on the logged data (critics are left alone).
+        """Maximum-likelihood warm start of the agents' actors on the logged training episodes.
 
-        ``pi_a`` maximises ``log pi_a(a_A | o_A)``; ``pi_hb`` maximises ``log pi_hb(a_B | o_A, a_A, eps)`` with fresh
-        ``eps ~ N(0, I)`` per sample.  Returns the final negative log-likelihoods per agent.
+        ``pi_a`` maximises ``log pi_a(a_A | o_A)``; ``pi_hb`` the marginal ``log pi_hb(a_B | o_A, a_A)``, the hidden
+        action integrated out with ``likelihood_samples`` draws (:func:`~sb3_demer.training.likelihood.marginal_nll`).
+        Returns the final negative log-likelihoods per agent.
         """
         seed = 0 if self.config.seed is None else self.config.seed
-        roles = {a.name: ("a" if a.role == "a" else "hb", a.algo.policy) for a in self.agents}
-        out = fit_actors(roles, normalised_steps(self.world.spec, self.data), self.world.hidden_dim, n_epochs,
-                         batch_size, learning_rate, th.Generator().manual_seed(seed), self.device)
+        roles = {a.name: (a.role, a.algo.policy) for a in self.agents}
+        out = fit_actors(roles, self._fit_steps, self.world.hidden_dim, n_epochs, batch_size, learning_rate,
+                         th.Generator().manual_seed(seed), self.device, self.config.likelihood_samples)
         for name, nll in out.items():
             self.logger.record(f"bc/{name}_nll", nll)
         self.logger.dump(self.num_timesteps)
         return out
+
+    def _warm_up_critics_and_discriminator(self, n_epochs: int = 10) -> None:
+        """After the actors' warm start, so that the first generator updates do not undo it: one rollout per agent
+        trains ``D``; a second, rewarded by that ``D``, fits each critic to its returns (no actor update).  The
+        rollouts are simulated steps and count towards ``total_timesteps``."""
+        if not all(agent.rollout() for agent in self.agents):
+            return
+        self._discriminator_step()
+        for agent in self.agents:
+            if not agent.rollout():
+                return
+            algo = agent.algo
+            values = [p for n, p in algo.policy.named_parameters() if "value" in n]
+            for _ in range(n_epochs):
+                for batch in algo.rollout_buffer.get(algo.batch_size if hasattr(algo, "batch_size") else None):
+                    loss = th.nn.functional.mse_loss(algo.policy.predict_values(batch.observations).flatten(),
+                                                     batch.returns)
+                    algo.policy.optimizer.zero_grad()
+                    loss.backward()
+                    th.nn.utils.clip_grad_norm_(values, 0.5)
+                    algo.policy.optimizer.step()
+            self.logger.record(f"bc/{agent.name}_critic_loss", loss.item())
+        self.logger.dump(self.num_timesteps)
 
     # ------------------------------------------------------------------ saved and checkpoint state
     def save(self, path: str | os.PathLike, resumable: dict[str, Any] | None = None) -> None:
@@ -258,6 +323,8 @@ class AdversarialTrainer(TrainerBase):
                                                                           for a in self.agents}}
         tensors = {_OPTIMIZERS[a.name]: a.algo.policy.optimizer.state_dict() for a in self.agents}
         tensors.update({f"disc_{k}": v for k, v in self.discriminator.state_dicts().items()})
+        if self.likelihood is not None:
+            tensors.update({f"likelihood_optimizer_{k}": v for k, v in self.likelihood.state_dicts().items()})
         arrays, train_json = {}, None
         if resumable is not None:
             train_json, arrays["train_state"], tensors["train_state"] = self._get_state(resumable)
@@ -266,7 +333,9 @@ class AdversarialTrainer(TrainerBase):
 
     def _get_state(self, extra: dict[str, Any]) -> tuple[dict[str, Any], dict[str, np.ndarray], dict[str, Any]]:
         state = {**extra, "log_dir": self.logger.get_dir(), "agents": {a.name: a.get_state() for a in self.agents},
-                 "disc": self.discriminator.get_state(), "rng": checkpoint.global_rng_state()}
+                 "disc": self.discriminator.get_state(), "rng": checkpoint.global_rng_state(),
+                 "iteration": self.iteration, "best_val_nll": self.best_val_nll, "best_state": self._best_state,
+                 "likelihood": None if self.likelihood is None else self.likelihood.get_state()}
         return checkpoint.split(state)
 
     def _set_state(self, state: dict[str, Any]) -> None:
@@ -274,6 +343,10 @@ class AdversarialTrainer(TrainerBase):
             agent.set_state(state["agents"][agent.name])
         self.discriminator.set_state(state["disc"])
         checkpoint.set_global_rng_state(state["rng"])
+        self.iteration, self.best_val_nll = int(state["iteration"]), float(state["best_val_nll"])
+        self._best_state = state["best_state"]
+        if self.likelihood is not None:
+            self.likelihood.set_state(state["likelihood"])
 
     def _read_checkpoint(self, path: str | os.PathLike) -> SavedFile:
         saved = read_file(path, method=self.world.method)
@@ -282,9 +355,10 @@ class AdversarialTrainer(TrainerBase):
         if saved.meta["format_version"] != 2:
             raise ValueError(f"resume_from: {os.fspath(path)} is a format-{saved.meta['format_version']} checkpoint; "
                              f"resume it with the sb3_demer version that wrote it (its weights load as a world)")
-        training = saved.meta["training"]
-        theirs = {**saved.meta["world"], **training["config"], "algo": training["algo"],
-                  **{f"disc_{k}": v for k, v in training["disc"].items()}}
+        training = saved.meta["training"]  # as configurations, so that settings added since compare at their defaults
+        theirs = {**WorldConfig.from_dict(saved.meta["world"]).to_dict(),
+                  **AdversarialConfig.from_dict(training["config"]).to_dict(), "algo": training["algo"],
+                  **{f"disc_{k}": v for k, v in DiscriminatorConfig.from_dict(training["disc"]).to_dict().items()}}
         ours = self.settings()
         differ = sorted(k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k))
         if differ:
@@ -300,3 +374,6 @@ class AdversarialTrainer(TrainerBase):
             agent.algo.num_timesteps = int(counts.get(agent.name, 0))
         self.discriminator.load_state_dicts({"discriminator": saved.tensors["disc_discriminator"],
                                              "optimizer": saved.tensors["disc_optimizer"]})
+        if self.likelihood is not None and all(f"likelihood_optimizer_{a.name}" in saved.tensors for a in self.agents):
+            self.likelihood.load_state_dicts({a.name: saved.tensors[f"likelihood_optimizer_{a.name}"]
+                                              for a in self.agents})

@@ -1,4 +1,4 @@
-"""Behaviour cloning: maximum likelihood of logged actions, the whole of SUP and DEMER's optional warm start.
+"""Behaviour cloning: maximum likelihood of the logged responses, the whole of SUP.
 
 :class:`BehaviourCloningTrainer` fits a world's response policy ``pi_b(a_B | o_A, a_A)`` (no platform agent, no
 hidden confounder) by minibatch Adam on the negative log-likelihood, holds out part of the training episodes and
@@ -17,67 +17,16 @@ from typing import Any
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.policies import ActorCriticPolicy
-from torch import nn
 
 from sb3_demer.config import BCConfig, WorldConfig
-from sb3_demer.data import DataSpec, TrajectoryDataset
+from sb3_demer.data import TrajectoryDataset
 from sb3_demer.progress import progress_bar as progress_bar_for
 from sb3_demer.serialization import SavedFile, read_file
 from sb3_demer.training import checkpoint
 from sb3_demer.training.base import TrainerBase, check_transition, torch_threads
+from sb3_demer.training.likelihood import actor_parameters, nll, normalised_steps
 from sb3_demer.world import ReconstructedWorld
 from wrappers.common import Transition
-
-
-def actor_parameters(policy: nn.Module) -> list[nn.Parameter]:
-    """The actor's parameters, by the rule sb3-contrib's TRPO uses: names without "value"."""
-    return [p for n, p in policy.named_parameters() if "value" not in n]
-
-
-def normalised_steps(spec: DataSpec, data: TrajectoryDataset) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The valid logged steps of ``data`` in the agents' normalised units: ``(obs, act_a, act_b)``, each ``(n, dim)``."""
-    obs, act_a, act_b = data.flat()
-    return spec.obs_norm.normalize(obs), spec.act_a_norm.normalize(act_a), spec.act_b_norm.normalize(act_b)
-
-
-def nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th.Tensor, act_b: th.Tensor, hidden_dim: int,
-        generator: th.Generator | None = None) -> th.Tensor:
-    """Mean negative log-likelihood of logged (normalised) actions under an agent's policy.
-
-    :param role: ``"a"``: ``-log pi_a(a_A | o_A)``; ``"hb"``: ``-log pi_hb(a_B | o_A, a_A, eps)`` with fresh exogenous
-        noise ``eps`` per sample, the likelihood given one draw of the hidden action (a stochastic estimate whose
-        gradient is unbiased for that objective; without a confounder it is exact)
-    """
-    if role == "a":
-        x, y = obs, act_a
-    else:
-        eps = th.randn(obs.shape[0], hidden_dim, generator=generator).to(obs.device)
-        x, y = th.cat([obs, act_a, eps], dim=1), act_b
-    _, log_prob, _ = policy.evaluate_actions(x, y)
-    return -log_prob.mean()
-
-
-def fit_actors(policies: dict[str, tuple[str, ActorCriticPolicy]], samples: tuple[np.ndarray, ...], hidden_dim: int,
-               n_epochs: int, batch_size: int, learning_rate: float, generator: th.Generator,
-               device: th.device) -> dict[str, float]:
-    """``n_epochs`` of minibatch Adam on :func:`nll` for each ``{name: (role, policy)}``; the last loss per name."""
-    data = tuple(th.as_tensor(x, device=device) for x in samples)
-    n = data[0].shape[0]
-    out = {}
-    for name, (role, policy) in policies.items():
-        opt = th.optim.Adam(actor_parameters(policy), lr=learning_rate)
-        last = float("nan")
-        for _ in range(n_epochs):
-            perm = th.randperm(n, generator=generator).to(device)
-            for i in range(0, n, batch_size):
-                loss = nll(policy, role, *(x[perm[i : i + batch_size]] for x in data), hidden_dim, generator)
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                last = loss.item()
-        out[name] = last
-    return out
 
 
 class BehaviourCloningTrainer(TrainerBase):
