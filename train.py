@@ -19,6 +19,8 @@ import sys
 import time
 
 TASKS = ("toy", "driver")
+#: the likelihood-grounding flags both tasks take
+GROUNDING = ("likelihood_lr", "likelihood_steps", "val_fraction", "bc_warmstart_epochs", "adversarial_updates")
 PRESETS = {"toy": ("default", "paper", "tiny"), "driver": ("quick", "paper", "tiny")}
 
 
@@ -55,6 +57,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="toy: Adam learning rate of the discriminator (1e-3)")
     p.add_argument("--sub-sampling-factor", type=int, default=None, dest="sub_sampling_factor",
                    help="toy, TRPO: Fisher-vector products on every k-th sample of a batch (1: all)")
+    p.add_argument("--likelihood-lr", type=float, default=None, dest="likelihood_lr",
+                   help="adversarial methods: weight of the likelihood term (0: the paper's algorithm, the default)")
+    p.add_argument("--likelihood-steps", type=int, default=None, dest="likelihood_steps",
+                   help="adversarial methods: likelihood steps after each policy update (1)")
+    p.add_argument("--val-fraction", type=float, default=None, dest="val_fraction",
+                   help="adversarial methods: held-out share of episodes to keep the best iterate (0: last iterate)")
+    p.add_argument("--bc-warmstart", type=int, default=None, dest="bc_warmstart_epochs",
+                   help="adversarial methods: epochs of the marginal-likelihood warm start (0)")
+    p.add_argument("--likelihood-only", action="store_const", const=False, default=None, dest="adversarial_updates",
+                   help="adversarial methods: train by the likelihood term alone, no policy-gradient update (ablation)")
     p.add_argument("--out", default=None, dest="out_dir", help="output folder (default: logs)")
     p.add_argument("--run-name", default=None, dest="run_name", help="run folder name")
     p.add_argument("--workers", type=int, default=None, help="runs trained at once in separate processes (2)")
@@ -77,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     methods = ("DEMER", "MAIL", "GAIL", "SUP") if "all" in args.method else tuple(m.upper() for m in args.method)
     overrides = {k: getattr(args, k) for k in ("iterations", "seeds", "n_generator_steps", "n_envs", "eval_every",
                                                "out_dir", "run_name", "workers", "reward_form",
-                                               "disc_learning_rate", "sub_sampling_factor", "act_b_margin")}
+                                               "disc_learning_rate", "sub_sampling_factor", "act_b_margin",
+                                               *GROUNDING)}
     overrides["methods"] = methods
     overrides["algo"] = args.algo.upper() if args.algo else None
     if args.no_progress:
@@ -118,7 +131,7 @@ def run_driver_task(args: argparse.Namespace, preset: str) -> int:
     if toy_only:
         raise SystemExit(f"{'/'.join(toy_only)}: toy settings, not used by the driver task")
     overrides = {k: getattr(args, k) for k in ("iterations", "n_generator_steps", "n_envs", "out_dir", "run_name",
-                                               "workers", "policy_timesteps", "policy_space")}
+                                               "workers", "policy_timesteps", "policy_space", *GROUNDING)}
     overrides.update(methods=methods, algo=args.algo.upper() if args.algo else None,
                      policy_algo=args.policy_algo.upper() if args.policy_algo else None,
                      seed=args.seeds[0] if args.seeds else None)

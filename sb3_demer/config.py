@@ -143,6 +143,8 @@ class AdversarialConfig(_Config):
         iterations ``pi_hb``'s marginal likelihood on them is measured and ``learn`` ends on the best iterate, as
         SUP does (``0``: no hold-out, the last iterate)
     :param select_every: iterations between model-selection measurements
+    :param adversarial_updates: the agents' policy-gradient updates on the discriminator's reward (``False`` with
+        ``likelihood_lr > 0``: the likelihood term alone, everything else unchanged; an ablation)
     """
 
     algo: str = "TRPO"
@@ -157,6 +159,7 @@ class AdversarialConfig(_Config):
     likelihood_samples: int = 16
     val_fraction: float = 0.0
     select_every: int = 5
+    adversarial_updates: bool = True
 
     def __post_init__(self) -> None:
         for name, minimum in (("n_envs", 1), ("n_generator_steps", 1), ("bc_warmstart_epochs", 0),
@@ -168,6 +171,9 @@ class AdversarialConfig(_Config):
             raise ValueError(f"likelihood_lr: expected a finite value >= 0, found {self.likelihood_lr!r}")
         if not (isinstance(self.val_fraction, int | float) and 0.0 <= self.val_fraction < 1.0):
             raise ValueError(f"val_fraction: expected a value in [0, 1), found {self.val_fraction!r}")
+        if not self.adversarial_updates and self.likelihood_lr == 0:
+            raise ValueError("adversarial_updates: False leaves nothing to train the agents; set likelihood_lr > 0 "
+                             "(the likelihood term alone) or keep the adversarial updates")
         if not isinstance(self.agent_kwargs, dict):
             raise TypeError(f"agent_kwargs: expected a dict, found {type(self.agent_kwargs).__name__}")
         object.__setattr__(self, "agent_kwargs", dict(self.agent_kwargs))

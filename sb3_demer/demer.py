@@ -62,6 +62,8 @@ class AdversarialReconstruction(Reconstruction):
     :param val_fraction: beyond the paper: hold out this share of the training episodes and end ``learn`` on the
         iterate whose marginal likelihood on them was best (measured every ``select_every`` iterations)
     :param select_every: iterations between those measurements
+    :param adversarial_updates: ``False`` (with ``likelihood_lr > 0``) trains by the likelihood term alone, the
+        ablation of the adversarial objective
     """
 
     #: whether the method learns a platform policy (two agents) or replays the logged one (one agent)
@@ -96,6 +98,7 @@ class AdversarialReconstruction(Reconstruction):
         likelihood_samples: int = 16,
         val_fraction: float = 0.0,
         select_every: int = 5,
+        adversarial_updates: bool = True,
     ) -> None:
         if not isinstance(data, TrajectoryDataset):
             raise TypeError(f"data: expected a TrajectoryDataset, found {type(data).__name__}")
@@ -108,7 +111,8 @@ class AdversarialReconstruction(Reconstruction):
             algo=resolve_algo(algo)[0], n_envs=n_envs, n_generator_steps=n_generator_steps,
             agent_kwargs=dict(agent_kwargs or {}), bc_warmstart_epochs=bc_warmstart_epochs, seed=seed,
             likelihood_lr=likelihood_lr, likelihood_steps=likelihood_steps, likelihood_batch_size=likelihood_batch_size,
-            likelihood_samples=likelihood_samples, val_fraction=val_fraction, select_every=select_every)
+            likelihood_samples=likelihood_samples, val_fraction=val_fraction, select_every=select_every,
+            adversarial_updates=adversarial_updates)
         self.disc_config = DiscriminatorConfig.from_dict({"net_arch": disc_net_arch, **(disc_kwargs or {})})
         self._init(data, transition, None, tensorboard_log, device, verbose, n_threads)
         self.world = self.trainer.world

@@ -86,6 +86,23 @@ def test_tiny_run_measures_every_policy_in_every_world(tiny_run):
     assert set(metrics["targets"]) >= {"best_test_log_likelihood", "trend_pearson_fos", "oracle_share"}
 
 
+def test_tiny_run_measures_counterfactual_fidelity(tiny_run):
+    run_dir, metrics = tiny_run
+    cf = metrics["counterfactual"]
+    assert set(cf["worlds"]) == {"SUP", "GAIL", "MAIL", "DEMER", "true world"}
+    assert cf["offsets"] == {"0": [-4.0, -2.0, 0.0, 2.0, 4.0], "1": [-8.0, -4.0, 0.0, 4.0, 8.0]}
+    for per_dim in cf["worlds"].values():
+        for rows in per_dim.values():
+            assert set(rows) == {"A", "B", "C", "all"}
+            assert all(np.isfinite(r) for r in rows["all"]["reward"]) and len(rows["all"]["act_b"]) == 5
+    assert cf["slopes"]["true world"]["1/all"]["error"] == 0.0
+    errors = metrics["evaluation"]["return_errors"]
+    assert set(errors) == set(metrics["evaluation"]["sim_returns"])
+    assert all(e["mean_abs_relative_error"] >= 0 for e in errors.values())
+    assert "dose_response.png" in metrics["figures"]
+    assert "Counterfactual fidelity" in open(os.path.join(run_dir, "report.md")).read()
+
+
 def test_cli_refuses_driver_settings_it_cannot_honour():
     import train
 

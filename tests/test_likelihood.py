@@ -102,3 +102,41 @@ def test_bad_likelihood_settings_are_refused():
         DEMER(data, toy.toy_transition, val_fraction=1.0)
     with pytest.raises(ValueError, match="likelihood_samples: expected an integer >= 1, found 0"):
         DEMER(data, toy.toy_transition, likelihood_samples=0)
+
+
+def test_experiments_pass_grounding_to_the_adversarial_methods_only(tmp_path):
+    import json
+
+    import train
+    from sb3_demer.experiments import toy as toy_exp
+    from sb3_demer.experiments.settings import grounding_kwargs
+
+    cfg = toy_exp.make_config("tiny", likelihood_lr=1e-3, val_fraction=0.25)
+    assert grounding_kwargs(cfg) == {"likelihood_lr": 1e-3, "val_fraction": 0.25}
+    assert toy_exp.model_kwargs(cfg, "DEMER")["likelihood_lr"] == 1e-3
+    assert "likelihood_lr" not in toy_exp.model_kwargs(cfg, "SUP")
+    assert grounding_kwargs(toy_exp.make_config("tiny")) == {}  # the paper's algorithm by default
+    with pytest.raises(ValueError, match=r"val_fraction: expected a value in \[0, 1\)"):
+        toy_exp.make_config("tiny", val_fraction=1.5)
+    assert train.main(["toy", "--preset", "tiny", "--method", "demer", "--iterations", "2", "--likelihood-lr", "1e-3",
+                       "--likelihood-steps", "2", "--val-fraction", "0.2", "--bc-warmstart", "1", "--out",
+                       str(tmp_path), "--run-name", "g", "--no-progress"]) == 0
+    with open(tmp_path / "g" / "metrics.json") as f:
+        config = json.load(f)["config"]
+    assert (config["likelihood_lr"], config["likelihood_steps"], config["val_fraction"],
+            config["bc_warmstart_epochs"]) == (1e-3, 2, 0.2, 1)
+    saved = DEMER.load(tmp_path / "g" / "models" / "demer_seed0.zip", data=toy.generate_toy_data(200, seed=1234)[0],
+                       transition=toy.toy_transition)
+    assert saved.trainer.config.likelihood_lr == 1e-3 and saved.trainer.config.val_fraction == 0.2
+
+
+def test_likelihood_only_ablation_makes_no_policy_gradient_update(toy_data):
+    model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs(**GROUNDED, adversarial_updates=False))
+    critic = [p.detach().clone() for n, p in model.world.joint_policy.named_parameters() if "value" in n]
+    model.learn(2 * model.steps_per_iteration)
+    assert [a.iteration for a in model.trainer.agents] == [0, 0]  # no SB3 update
+    after = [p for n, p in model.world.joint_policy.named_parameters() if "value" in n]
+    assert all(th.equal(a, b) for a, b in zip(critic, after, strict=True))  # critics untouched, actors fitted
+    assert model.trainer.likelihood.last["pi_hb"] < 2.0
+    with pytest.raises(ValueError, match="adversarial_updates: False leaves nothing to train"):
+        DEMER(toy_data[0], toy.toy_transition, adversarial_updates=False)

@@ -82,3 +82,28 @@ def save_original_distribution(train: Any, test: Any, tdi: Any, run_dir: str, na
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return name
+
+
+def save_dose_response_figure(result: dict[str, Any], dim_names: dict[str, str], resp_names: list[str], truth: str,
+                              run_dir: str, name: str = "dose_response.png") -> str:
+    """Mean responses and reward (columns) against each program dimension's offset (rows), every world a line."""
+    plt = _plt()
+    dims = list(result["offsets"])
+    cols = [*resp_names, "platform reward"]
+    fig, axes = plt.subplots(len(dims), len(cols), figsize=(3.4 * len(cols), 2.8 * len(dims)),
+                             constrained_layout=True, squeeze=False)
+    for r, dim in enumerate(dims):
+        x = result["offsets"][dim]
+        for c, col in enumerate(cols):
+            ax = axes[r][c]
+            for world, per_dim in result["worlds"].items():
+                rows = per_dim[dim]["all"]
+                y = rows["reward"] if c == len(resp_names) else [v[c] for v in rows["act_b"]]
+                ax.plot(x, y, "k-o" if world == truth else "--", lw=2 if world == truth else 1, label=world)
+            ax.set_xlabel(f"{dim_names.get(dim, dim)} offset")
+            ax.set_ylabel(f"mean {col}")
+    axes[0][0].legend(fontsize=7)
+    path = os.path.join(run_dir, name)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return name

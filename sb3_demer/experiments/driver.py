@@ -33,15 +33,18 @@ from sb3_demer import METHODS
 from sb3_demer.config import METHOD_NAMES, AdversarialConfig
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.evaluation.ab_test import ab_markdown, ab_test, driver_totals
+from sb3_demer.evaluation.counterfactual import dose_response, dose_response_markdown, return_errors, slope_errors
 from sb3_demer.evaluation.metrics import fidelity_markdown, fidelity_report, policy_return, spearman
 from sb3_demer.experiments.jobs import ProgressReporter, run_jobs
-from sb3_demer.experiments.settings import RunSettings, from_preset, method_kwargs
+from sb3_demer.experiments.settings import RunSettings, from_preset, grounding_kwargs, method_kwargs
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
 from sb3_demer.worlds import driver as W
 
 #: reconstructions from the test-period logs that serve as evaluators (paper: EvalEnv-MAIL, EvalEnv-DEMER)
 EVAL_METHODS = ("MAIL", "DEMER")
-ORACLE, LOGGED = "oracle", "logged"
+ORACLE, LOGGED, TRUTH = "oracle", "logged", "true world"
+#: the program dimensions by index, for the dose-response tables
+DIM_NAMES = {"0": "target", "1": "bonus"}
 
 
 @dataclass
@@ -86,13 +89,16 @@ class DriverConfig(RunSettings):
     drivers, so that per-city 95% intervals are about +-2%)"""
     ll_samples: int = 256
     """Monte-Carlo draws of the hidden noise for DEMER's log-likelihood"""
+    dose_states: int = 4000
+    """test-log states of the dose-response curves (each reconstruction and the truth, 20 samples per state)"""
 
 
 PRESETS: dict[str, dict[str, Any]] = {
     "quick": {},
     "paper": {"scale": 0.5, "iterations": 200, "n_envs": 200, "policy_timesteps": 400_000},
     "tiny": {"scale": 0.02, "iterations": 2, "n_envs": 16, "sup_epochs": 3, "policy_timesteps": 1024,
-             "policy_n_envs": 16, "ab_scale": 0.05, "ll_samples": 4, "progress_bar": False, "workers": 1,
+             "policy_n_envs": 16, "ab_scale": 0.05, "ll_samples": 4, "dose_states": 200, "progress_bar": False,
+             "workers": 1,
              "model_kwargs": {"net_arch": [16, 16], "disc_kwargs": {"n_updates": 2, "batch_size": 64}}},
 }
 
@@ -109,10 +115,12 @@ def make_config(preset: str = "quick", **overrides: Any) -> DriverConfig:
     for name in ("scale", "ab_scale"):
         if getattr(cfg, name) <= 0:
             raise ValueError(f"{name}: expected > 0, found {getattr(cfg, name)}")
-    for name in ("horizon", "iterations", "sup_epochs", "policy_timesteps", "policy_n_envs", "ll_samples"):
+    for name in ("horizon", "iterations", "sup_epochs", "policy_timesteps", "policy_n_envs", "ll_samples",
+                 "dose_states"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name}: expected an integer >= 1, found {getattr(cfg, name)}")
-    AdversarialConfig(n_envs=cfg.n_envs, n_generator_steps=cfg.n_generator_steps)  # the trainer's own checks
+    AdversarialConfig(n_envs=cfg.n_envs, n_generator_steps=cfg.n_generator_steps,  # the trainer's own checks
+                      **grounding_kwargs(cfg))
     return cfg
 
 
@@ -197,7 +205,7 @@ def _job(cfg: DriverConfig, kind: str, name: str, period: str, run_dir: str, que
     if kind == "recon":
         data = read_logs(os.path.join(run_dir, "data", f"{period}.parquet"))
         shared = {"algo": cfg.algo, "n_envs": cfg.n_envs, "n_generator_steps": cfg.n_generator_steps,
-                  **cfg.model_kwargs}
+                  **grounding_kwargs(cfg), **cfg.model_kwargs}
         model = METHODS[name](data, W.driver_transition, seed=cfg.seed, tensorboard_log=tb,
                               **method_kwargs(name, shared))
         budget = _recon_budget(cfg, name, data.n_steps)
@@ -252,7 +260,24 @@ def evaluate_policies(cfg: DriverConfig, policies: dict[str, Any], evaluators: d
     ab = {p: ab_test(true, pol, None, "test", seed=cfg.seed) for p, pol in policies.items() if p != LOGGED}
     means = {p: {k: float(v.mean()) for k, v in t.items()} for p, t in true_totals.items()}
     return {"sim_returns": sim_returns, "true_returns": true_returns, "true_means": means,
-            "ranking_spearman": ranking, "oracle_share": share, "ab_test": ab, "n_true_drivers": true.n_drivers}
+            "ranking_spearman": ranking, "oracle_share": share, "ab_test": ab, "n_true_drivers": true.n_drivers,
+            "return_errors": return_errors(sim_returns, true_returns)}
+
+
+def counterfactual_fidelity(cfg: DriverConfig, models: dict[str, Any], test: TrajectoryDataset) -> dict[str, Any]:
+    """Dose-response of every training reconstruction and the true world (test period) over the residual range:
+    the logged heuristic's program at ``dose_states`` test-log states, target and bonus each shifted by up to
+    ``residual_scale``, per city."""
+    obs = test.flat()[0]
+    rng = np.random.default_rng(cfg.seed)
+    obs = obs[rng.choice(obs.shape[0], size=min(cfg.dose_states, obs.shape[0]), replace=False)]
+    offsets = {d: np.linspace(-s, s, 5) for d, s in enumerate(cfg.residual_scale)}
+    worlds = {**models, TRUTH: W.TrueResponse(log_world(cfg), test.spec(), "test", seed=cfg.seed)}
+    cities = np.array([W.CITIES[i].name for i in W._city_index(obs)])
+    result = dose_response(worlds, obs, W.logged_program(obs), offsets, W.platform_reward, W.clip_program, cities,
+                           seed=cfg.seed)
+    result["slopes"] = slope_errors(result, TRUTH)
+    return result
 
 
 def _targets(fidelity: dict[str, Any], evaluation: dict[str, Any]) -> dict[str, Any]:
@@ -284,7 +309,12 @@ def _targets(fidelity: dict[str, Any], evaluation: dict[str, Any]) -> dict[str, 
 # ---------------------------------------------------------------------------------------------------- run
 def run_driver(cfg: DriverConfig) -> str:
     """Run the experiment; returns the run folder."""
-    from sb3_demer.evaluation.driver_plots import save_ab_figure, save_original_distribution, save_trend_figure
+    from sb3_demer.evaluation.driver_plots import (
+        save_ab_figure,
+        save_dose_response_figure,
+        save_original_distribution,
+        save_trend_figure,
+    )
 
     run_name = cfg.run_name or f"driver__{cfg.preset}__{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = os.path.join(cfg.out_dir, run_name)
@@ -317,14 +347,17 @@ def run_driver(cfg: DriverConfig) -> str:
     evaluators = {**eval_envs, **{f"{m} (train logs)": models[m] for m in cfg.methods},
                   "true world (log drivers)": W.TrueResponse(log_world(cfg), test.spec(), "test", seed=cfg.seed)}
     evaluation = evaluate_policies(cfg, policies, evaluators, test)
+    counterfactual = counterfactual_fidelity(cfg, models, test)
     figures = [save_original_distribution(train, test, tdi_indicator, run_dir), save_trend_figure(fidelity, run_dir),
-               save_ab_figure(evaluation["ab_test"], run_dir)]
+               save_ab_figure(evaluation["ab_test"], run_dir),
+               save_dose_response_figure(counterfactual, DIM_NAMES, list(W.ACT_B_NAMES), TRUTH, run_dir)]
     figures += [f"fidelity/distribution{e}_{k}.png" for k in indicators for e in ("", "_error")]
     metrics = {
         "config": dataclasses.asdict(cfg),
         "data": {"train": repr(train), "test": repr(test), "ab_drivers": evaluation["n_true_drivers"]},
         "fidelity": fidelity,
         "evaluation": evaluation,
+        "counterfactual": counterfactual,
         "targets": _targets(fidelity, evaluation),
         "timings": timings,
         "figures": figures,
@@ -367,6 +400,11 @@ def report_markdown(metrics: dict[str, Any]) -> str:
              fidelity_markdown(metrics["fidelity"], ["fos", "tdi"]),
              "## Platform policies: mean 14-day platform return (FOs - 0.1 x bonus paid) per driver", "",
              returns_markdown(ev),
+             "Mean absolute relative error of each world's predicted returns (the six policies): "
+             + ", ".join(f"{w} {100 * e['mean_abs_relative_error']:.1f}%" for w, e in ev["return_errors"].items()),
+             "",
+             "## Counterfactual fidelity: the logged program shifted across the residual range (test-log states)", "",
+             dose_response_markdown(metrics["counterfactual"], DIM_NAMES, TRUTH),
              f"## A/B tests in the true world ({ev['n_true_drivers']} drivers, test period)", "",
              ab_markdown(ev["ab_test"]),
              "## Targets (DEMER)", "", "| target | goal | measured | met |", "|---|---|---|---|"]

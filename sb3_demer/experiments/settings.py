@@ -26,12 +26,31 @@ class RunSettings:
     """torch threads per job (0: torch's default); one per process avoids thread oversubscription"""
     model_kwargs: dict[str, Any] = field(default_factory=dict)
     """extra keyword arguments of the reconstruction constructors"""
+    likelihood_lr: float = 0.0
+    """adversarial methods: weight (Adam step size) of the likelihood term (0: the paper's plain algorithm)"""
+    likelihood_steps: int = 1
+    """adversarial methods: steps of the likelihood term after each policy update"""
+    val_fraction: float = 0.0
+    """adversarial methods: share of training episodes held out to keep the best iterate (0: the last iterate)"""
+    bc_warmstart_epochs: int = 0
+    """adversarial methods: epochs of the marginal-likelihood warm start (0: none)"""
+    adversarial_updates: bool = True
+    """adversarial methods: ``False`` trains by the likelihood term alone (an ablation)"""
+
+
+def grounding_kwargs(cfg: RunSettings) -> dict[str, Any]:
+    """The likelihood-grounding settings of an experiment as constructor arguments (only the ones that are on)."""
+    on = {"likelihood_lr": cfg.likelihood_lr, "likelihood_steps": cfg.likelihood_steps,
+          "val_fraction": cfg.val_fraction, "bc_warmstart_epochs": cfg.bc_warmstart_epochs,
+          "adversarial_updates": cfg.adversarial_updates}
+    defaults = {f.name: f.default for f in dataclasses.fields(RunSettings)}
+    return {k: v for k, v in on.items() if v != defaults[k]}
 
 
 #: constructor arguments only the adversarial methods take (SUP trains by maximum likelihood)
 ADVERSARIAL_ONLY = ("algo", "n_envs", "n_generator_steps", "disc_kwargs", "disc_net_arch", "agent_kwargs",
                     "bc_warmstart_epochs", "likelihood_lr", "likelihood_steps", "likelihood_batch_size",
-                    "likelihood_samples", "val_fraction", "select_every")
+                    "likelihood_samples", "val_fraction", "select_every", "adversarial_updates")
 
 
 def method_kwargs(method: str, kwargs: Mapping[str, Any]) -> dict[str, Any]:

@@ -206,7 +206,7 @@ class AdversarialTrainer(TrainerBase):
         """
         if not agent.rollout():
             return False
-        if not agent.update(log_interval):
+        if self.config.adversarial_updates and not agent.update(log_interval):
             folder = checkpoint_dir or self.logger.get_dir() or os.getcwd()
             path = os.path.join(folder, "last_good.zip")
             self.save(path)
