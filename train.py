@@ -82,8 +82,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--preset: expected one of {list(PRESETS[args.task])} for {args.task}, found {preset!r}")
     if args.task == "driver":
         return run_driver_task(args, preset)
-    from sb3_demer.experiments import toy as toy_exp
     from sb3_demer import DEMER
+    from sb3_demer.experiments import toy as toy_exp
     from sb3_demer.worlds import toy as toy_world
 
     methods = ("DEMER", "MAIL", "GAIL", "SUP") if "all" in args.method else tuple(m.upper() for m in args.method)

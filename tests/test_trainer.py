@@ -15,8 +15,6 @@ from sb3_demer.worlds import toy
 from tests.conftest import all_params, small_model_kwargs
 
 
-
-
 @pytest.mark.parametrize("algo", ["TRPO", "PPO"])
 def test_both_algorithms_train_with_continuous_counters(toy_data, algo):
     model = DEMER(toy_data[0], toy.toy_transition, algo=algo, **small_model_kwargs())
