@@ -265,3 +265,29 @@ def test_act_b_margin_widens_the_response_box_only_and_survives_save_load(toy_da
     back = DEMER.load(str(tmp_path / "wide.zip"), transition=toy.toy_transition)
     np.testing.assert_allclose(back.spec.act_b_high, wide.spec.act_b_high)  # not widened a second time
     assert back.world.config.act_b_margin == 0.25
+
+
+def test_progress_bar_counts_the_steps_that_run(toy_data, monkeypatch):
+    from sb3_demer.training import adversarial
+
+    import io
+
+    from tqdm import tqdm
+
+    bars = []
+
+    def recording(total, enabled, unit, desc):
+        bars.append(tqdm(total=total, disable=not enabled, unit=unit, desc=desc, file=io.StringIO()))
+        return bars[-1]
+
+    monkeypatch.setattr(adversarial, "progress_bar_for", recording)
+    model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
+    model.learn(model.steps_per_iteration + 1, progress_bar=True)  # two whole iterations run
+    assert bars[0].total == bars[0].n == 2 * model.steps_per_iteration == model.num_timesteps
+
+
+def test_sb3_progress_bar_works_in_a_rebuilt_world(toy_data):
+    model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
+    agent = PPO("MlpPolicy", model.make_vec_env(4, reward_fn=lambda o, a, b: b[:, 0]), n_steps=8, batch_size=32)
+    agent.learn(32, progress_bar=True)  # SB3's own bar needs tqdm and rich, both dependencies
+    assert agent.num_timesteps >= 32

@@ -161,7 +161,10 @@ class AdversarialTrainer(TrainerBase):
         resumed = self._read_checkpoint(resume_from) if resume_from is not None else None
         with torch_threads(self.n_threads):
             target = self._setup_learn(int(total_timesteps), callback, tb_log_name, reset_num_timesteps, resumed)
-            bar = progress_bar_for(target - self.num_timesteps, progress_bar, "step", self.world.method)
+            # training runs whole iterations until the target is reached: the bar counts the steps that will run
+            remaining = max(0, target - self.num_timesteps)
+            planned = -(-remaining // self.steps_per_iteration) * self.steps_per_iteration
+            bar = progress_bar_for(planned, progress_bar, "step", self.world.method)
             stop = False
             try:
                 while not stop and self.num_timesteps < target:
