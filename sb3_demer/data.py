@@ -44,6 +44,20 @@ def _check_column_list(name: str, columns: Any) -> list[str]:
     return [str(c) for c in columns]
 
 
+def _column_groups(obs: Any, act_a: Any, act_b: Any, episode: str, step: str) -> dict[str, list[str]]:
+    """The three column lists, each column in one of them only and none of them the episode or step column."""
+    groups = {"obs": _check_column_list("obs", obs), "act_a": _check_column_list("act_a", act_a),
+              "act_b": _check_column_list("act_b", act_b)}
+    seen: dict[str, str] = {episode: "episode", step: "step"}
+    for field, cols in groups.items():
+        for c in cols:
+            if c in seen:
+                raise ValueError(f"{field}: column {c!r} is already used as {seen[c]}; expected every column in "
+                                 f"one role only")
+            seen[c] = field
+    return groups
+
+
 @dataclass(frozen=True)
 class Normalizer:
     """Affine map ``x -> (x - mean) / std`` per feature, fitted on the valid steps of a dataset.
@@ -306,8 +320,7 @@ class TrajectoryDataset:
 
         if not isinstance(df, pd.DataFrame):
             raise TypeError(f"df: expected a pandas.DataFrame, found {type(df).__name__}")
-        groups = {"obs": _check_column_list("obs", obs), "act_a": _check_column_list("act_a", act_a),
-                  "act_b": _check_column_list("act_b", act_b)}
+        groups = _column_groups(obs, act_a, act_b, episode, step)
         for field, col in (("episode", episode), ("step", step)):
             if col not in df.columns:
                 raise ValueError(f"{field}: expected column {col!r}, found columns {list(df.columns)}")
@@ -374,8 +387,8 @@ class TrajectoryDataset:
         path = os.fspath(path)
         if not os.path.exists(path):
             raise FileNotFoundError(f"path: no such file {path!r}")
-        columns = [episode, step, *_check_column_list("obs", obs), *_check_column_list("act_a", act_a),
-                   *_check_column_list("act_b", act_b)]
+        columns = [episode, step, *(c for cols in _column_groups(obs, act_a, act_b, episode, step).values()
+                                    for c in cols)]
         try:
             import pyarrow.parquet as pq
 

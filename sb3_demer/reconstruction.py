@@ -55,12 +55,11 @@ class Reconstruction:
     def trainer(self) -> Any:
         """The procedure that trains :attr:`world` (built on first use after :meth:`load`; needs the data)."""
         if self._trainer is None:
-            if self.data is None:
-                raise ValueError("data: this world was loaded without its training data; pass data= to load() to "
-                                 "train it")
-            if self.transition is None:
-                raise ValueError("transition: this world was loaded without a transition; pass transition= to load() "
-                                 "to train it")
+            missing = [name for name, value in (("data", self.data), ("transition", self.transition)) if value is None]
+            if missing:
+                raise ValueError(f"{', '.join(missing)}: this world was loaded without its "
+                                 f"{' and '.join('training data' if m == 'data' else 'transition' for m in missing)};"
+                                 f" pass {', '.join(m + '=' for m in missing)} to load() to train it")
             self._trainer = self._make_trainer(self._saved)
             self.world = self._trainer.world
             self._saved = None

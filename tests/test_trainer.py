@@ -268,11 +268,11 @@ def test_act_b_margin_widens_the_response_box_only_and_survives_save_load(toy_da
 
 
 def test_progress_bar_counts_the_steps_that_run(toy_data, monkeypatch):
-    from sb3_demer.training import adversarial
-
     import io
 
     from tqdm import tqdm
+
+    from sb3_demer.training import adversarial
 
     bars = []
 
@@ -291,3 +291,31 @@ def test_sb3_progress_bar_works_in_a_rebuilt_world(toy_data):
     agent = PPO("MlpPolicy", model.make_vec_env(4, reward_fn=lambda o, a, b: b[:, 0]), n_steps=8, batch_size=32)
     agent.learn(32, progress_bar=True)  # SB3's own bar needs tqdm and rich, both dependencies
     assert agent.num_timesteps >= 32
+
+
+def test_messages_a_new_user_meets(toy_data, tmp_path, capsys):
+    import warnings
+
+    import pandas as pd
+
+    df = pd.DataFrame({"ep": [0, 0, 1, 1], "t": [0, 1, 0, 1], "x": [1.0, 2.0, 3.0, 4.0], "a": [0.1, 0.2, 0.3, 0.4]})
+    with pytest.raises(ValueError, match="act_b: column 'x' is already used as obs; expected every column in one role"):
+        TrajectoryDataset.from_dataframe(df, episode="ep", step="t", obs=["x"], act_a=["a"], act_b=["x"])
+    with pytest.raises(ValueError, match="obs: column 't' is already used as step"):
+        TrajectoryDataset.from_dataframe(df, episode="ep", step="t", obs=["t"], act_a=["a"], act_b=["x"])
+
+    def per_row(o, a, b):  # written for one state at a time
+        tw, r, v = o
+        return o
+
+    with pytest.raises(ValueError, match=r"it must be batched: \(n, 3\), \(n, 1\), \(n, 1\) arrays -> \(n, 3\)"):
+        DEMER(toy_data[0], per_row, **small_model_kwargs())
+    model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs(verbose=1))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model.learn(model.steps_per_iteration)
+    assert not [w for w in caught if "empty key-value dict" in str(w.message)]
+    model.save(tmp_path / "w.zip")
+    with pytest.raises(ValueError, match=r"data, transition: this world was loaded without its training data and "
+                                         r"transition; pass data=, transition= to load\(\) to train it"):
+        DEMER.load(tmp_path / "w.zip").learn(10)

@@ -197,7 +197,8 @@ class AdversarialTrainer(TrainerBase):
                 agent.callback.on_training_end()
             if callback is not None:
                 callback.on_training_end()
-            self.logger.dump(self.num_timesteps)
+            if self.logger.name_to_value:  # what callbacks recorded at the end (an empty dump warns on stdout)
+                self.logger.dump(self.num_timesteps)
 
     def _generator_step(self, agent: Agent, log_interval: int, checkpoint_dir: str | None) -> bool:
         """One rollout and one update of one agent (then the likelihood term, if on); ``False`` if a callback

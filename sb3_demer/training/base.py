@@ -23,7 +23,9 @@ def check_transition(data: TrajectoryDataset, transition: Transition) -> None:
     try:
         out = transition(obs.copy(), act_a.copy(), act_b.copy())
     except Exception as err:
-        raise ValueError(f"transition: calling it on {obs.shape[0]} logged steps raised {err!r}") from err
+        raise ValueError(f"transition: calling it on {obs.shape[0]} logged steps raised {err!r}; it must be batched: "
+                         f"(n, {obs.shape[1]}), (n, {act_a.shape[1]}), (n, {act_b.shape[1]}) arrays -> "
+                         f"(n, {obs.shape[1]})") from err
     check_transition_output(out, obs.shape[0], obs.shape[1])
 
 
@@ -102,5 +104,5 @@ class TrainerBase:
 
         flat = {k: (v if isinstance(v, int | float | str | bool) else json.dumps(v, default=repr))
                 for k, v in settings.items()}
+        # recorded now, written with the first dump (a dump of it alone leaves stdout an empty table to warn about)
         self.logger.record("hparams", HParam(flat, {metric: 0.0}), exclude=("stdout", "log", "json", "csv"))
-        self.logger.dump(0)

@@ -137,7 +137,8 @@ class BehaviourCloningTrainer(TrainerBase):
         self.best_val_nll, self.n_epochs_trained = run["best_val"], run["epoch"]
         if callback is not None:
             callback.on_training_end()
-        self.logger.dump(self.num_timesteps)
+        if self.logger.name_to_value:  # what callbacks recorded at the end (an empty dump warns on stdout)
+            self.logger.dump(self.num_timesteps)
 
     # ------------------------------------------------------------------ saved and checkpoint state
     def save(self, path: str | os.PathLike, resumable: dict[str, Any] | None = None) -> None:
