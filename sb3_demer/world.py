@@ -51,13 +51,37 @@ def platform_policy_kwargs(config: WorldConfig) -> dict[str, Any]:
             "activation_fn": getattr(nn, ACTIVATIONS[config.activation_fn]), **config.policy_kwargs}
 
 
-def _batch(name: str, x: Any, dim: int) -> np.ndarray:
-    """``x`` as float32 ``(n, dim)`` (one row from a 1-d input), finite, or an error naming ``name``."""
+def _observations(x: Any, dim: int) -> tuple[np.ndarray, bool]:
+    """Observations as float32 ``(n, dim)`` and whether one observation ``(dim,)`` was given (as SB3's ``predict``)."""
     arr = np.asarray(x, dtype=np.float32)
-    if arr.ndim == 1:
+    if not ((arr.ndim == 1 and arr.shape[0] == dim) or (arr.ndim == 2 and arr.shape[1] == dim)):
+        raise ValueError(f"obs: expected shape ({dim},) or (n, {dim}), found {np.shape(x)}")
+    return _finite("obs", arr.reshape(-1, dim)), arr.ndim == 1
+
+
+def _companion(name: str, x: Any, dim: int, n: int, single: bool) -> np.ndarray:
+    """An action that goes with ``n`` observations, as float32 ``(n, dim)``.
+
+    Accepted: ``(n, dim)``; for one observation ``(dim,)``; where ``dim == 1`` a scalar (broadcast to every row) or
+    ``(n,)`` (one value per row).
+    """
+    arr = np.asarray(x, dtype=np.float32)
+    if arr.ndim == 0 and dim == 1:
+        arr = np.full((n, 1), arr, np.float32)
+    elif arr.ndim == 1 and single and arr.shape[0] == dim:
         arr = arr[None]
-    if arr.ndim != 2 or arr.shape[1] != dim:
-        raise ValueError(f"{name}: expected shape (n, {dim}), found {np.shape(x)}")
+    elif arr.ndim == 1 and dim == 1 and arr.shape[0] == n:
+        arr = arr[:, None]
+    elif arr.ndim == 2 and arr.shape[1] == dim and arr.shape[0] != n:
+        raise ValueError(f"{name}: expected {n} rows as obs, found {arr.shape[0]}")
+    elif not (arr.ndim == 2 and arr.shape == (n, dim)):
+        expected = f"{(dim,)} for one observation" if single else f"{(n, dim)} for {n} observations"
+        raise ValueError(f"{name}: expected shape {expected}{' (or a scalar)' if dim == 1 else ''}, "
+                         f"found {np.shape(x)}")
+    return _finite(name, arr)
+
+
+def _finite(name: str, arr: np.ndarray) -> np.ndarray:
     if not np.isfinite(arr).all():
         raise ValueError(f"{name}: expected finite values, found NaN/inf")
     return arr
@@ -136,11 +160,17 @@ class ReconstructedWorld:
 
     def predict_action_a(self, obs: np.ndarray, deterministic: bool = True,
                          generator: th.Generator | None = None) -> np.ndarray:
-        """Platform actions of the learned ``pi_a``: ``obs`` ``(n, obs_dim)`` -> ``a_A`` ``(n, act_a_dim)``."""
+        """Platform actions of the learned ``pi_a``: ``obs`` ``(n, obs_dim)`` -> ``a_A`` ``(n, act_a_dim)``.
+
+        Shapes, for every ``predict_*`` and ``log_prob_*``: one observation ``(obs_dim,)`` in, one result out (an
+        action ``(dim,)``, a log-probability ``()``); a batch ``(n, obs_dim)`` in, a batch out.
+        """
         policy = self._require_platform()
-        obs_n = self.spec.obs_norm.normalize(_batch("obs", obs, self.spec.obs_dim))
-        act = PolicySampler(policy, platform_action_space(self.spec))(obs_n, generator, deterministic)
-        return self.spec.act_a_norm.denormalize(act)
+        obs, single = _observations(obs, self.spec.obs_dim)
+        act = PolicySampler(policy, platform_action_space(self.spec))(self.spec.obs_norm.normalize(obs), generator,
+                                                                      deterministic)
+        out = self.spec.act_a_norm.denormalize(act)
+        return out[0] if single else out
 
     def predict(self, observation: np.ndarray, state: Any = None, episode_start: np.ndarray | None = None,
                 deterministic: bool = False) -> tuple[np.ndarray, Any]:
@@ -150,16 +180,14 @@ class ReconstructedWorld:
         :return: ``(actions, state)``: one action ``(act_a_dim,)`` for one observation, else ``(n, act_a_dim)``;
             ``state`` is passed through (the policy has no memory)
         """
-        single = np.ndim(observation) == 1
-        actions = self.predict_action_a(observation, deterministic=deterministic)
-        return (actions[0] if single else actions), state
+        return self.predict_action_a(observation, deterministic=deterministic), state
 
-    def _joint_input(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
-        obs = _batch("obs", obs, self.spec.obs_dim)
-        act_a = _batch("act_a", act_a, self.spec.act_a_dim)
-        if act_a.shape[0] != obs.shape[0]:
-            raise ValueError(f"act_a: expected {obs.shape[0]} rows as obs, found {act_a.shape[0]}")
-        return np.concatenate([self.spec.obs_norm.normalize(obs), self.spec.act_a_norm.normalize(act_a)], axis=1)
+    def _joint_input(self, obs: np.ndarray, act_a: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Normalised ``<o_A, a_A>`` ``(n, obs_dim + act_a_dim)`` and whether one observation was given."""
+        obs, single = _observations(obs, self.spec.obs_dim)
+        act_a = _companion("act_a", act_a, self.spec.act_a_dim, obs.shape[0], single)
+        x = np.concatenate([self.spec.obs_norm.normalize(obs), self.spec.act_a_norm.normalize(act_a)], axis=1)
+        return x, single
 
     def predict_action_b(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = True,
                          generator: th.Generator | None = None) -> np.ndarray:
@@ -168,12 +196,13 @@ class ReconstructedWorld:
         :param deterministic: the hidden action at its mean (``eps = 0``) and ``a_B`` at its mean; otherwise
             both are sampled
         """
-        x = self._joint_input(obs, act_a)
+        x, single = self._joint_input(obs, act_a)
         eps = np.zeros((x.shape[0], self.hidden_dim), np.float32)
         if not deterministic:
             eps = th.randn(eps.shape, generator=generator).numpy()
         sampler = PolicySampler(self.joint_policy, response_action_space(self.spec))
-        return self.spec.act_b_norm.denormalize(sampler(np.concatenate([x, eps], axis=1), generator, deterministic))
+        out = self.spec.act_b_norm.denormalize(sampler(np.concatenate([x, eps], axis=1), generator, deterministic))
+        return out[0] if single else out
 
     def predict_hidden(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = True,
                        generator: th.Generator | None = None) -> np.ndarray:
@@ -184,7 +213,9 @@ class ReconstructedWorld:
 
         :param deterministic: the mean hidden action (``eps = 0``); otherwise a sample
         """
-        return self.joint_policy.hidden_action(self._joint_input(obs, act_a), deterministic, generator)
+        x, single = self._joint_input(obs, act_a)
+        out = self.joint_policy.hidden_action(x, deterministic, generator)
+        return out[0] if single else out
 
     @th.no_grad()
     def log_prob_b(self, obs: np.ndarray, act_a: np.ndarray, act_b: np.ndarray, n_samples: int = 64,
@@ -195,10 +226,8 @@ class ReconstructedWorld:
         ``log (1/S) sum_s p(a_B | o_A, a_A, eps_s)`` with ``S = n_samples`` draws of ``eps`` (log-mean-exp); without
         one (MAIL, GAIL, SUP) the Gaussian is exact and ``n_samples`` is ignored.
         """
-        x = self._joint_input(obs, act_a)
-        y = self.spec.act_b_norm.normalize(_batch("act_b", act_b, self.spec.act_b_dim))
-        if y.shape[0] != x.shape[0]:
-            raise ValueError(f"act_b: expected {x.shape[0]} rows as obs, found {y.shape[0]}")
+        x, single = self._joint_input(obs, act_a)
+        y = self.spec.act_b_norm.normalize(_companion("act_b", act_b, self.spec.act_b_dim, x.shape[0], single))
         hid = self.hidden_dim
         s = n_samples if hid > 0 else 1
         gen = th.Generator().manual_seed(seed)
@@ -211,16 +240,20 @@ class ReconstructedWorld:
             lp = self.joint_policy.get_distribution(inp).log_prob(yb.repeat(s, 1).to(self.device)).reshape(s, m)
             out.append((th.logsumexp(lp, dim=0) - np.log(s)).cpu().numpy())
         # normalised -> raw units: p_raw(y) = p_norm((y - mean) / std) / prod(std)
-        return np.concatenate(out) - float(np.log(self.spec.act_b_norm.std).sum())
+        lp = np.concatenate(out) - float(np.log(self.spec.act_b_norm.std).sum())
+        return lp[0] if single else lp
 
     @th.no_grad()
     def log_prob_a(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
         """``log pi_a(a_A | o_A)`` per row ``(n,)`` in raw units (learned platform policy only)."""
         policy = self._require_platform()
-        x = th.as_tensor(self.spec.obs_norm.normalize(_batch("obs", obs, self.spec.obs_dim)))
-        y = th.as_tensor(self.spec.act_a_norm.normalize(_batch("act_a", act_a, self.spec.act_a_dim)))
-        lp = policy.get_distribution(x.to(self.device)).log_prob(y.to(self.device))
-        return lp.cpu().numpy() - float(np.log(self.spec.act_a_norm.std).sum())
+        obs, single = _observations(obs, self.spec.obs_dim)
+        act_a = _companion("act_a", act_a, self.spec.act_a_dim, obs.shape[0], single)
+        x = th.as_tensor(self.spec.obs_norm.normalize(obs))
+        y = th.as_tensor(self.spec.act_a_norm.normalize(act_a))
+        lp = policy.get_distribution(x.to(self.device)).log_prob(y.to(self.device)).cpu().numpy()
+        lp = lp - float(np.log(self.spec.act_a_norm.std).sum())
+        return lp[0] if single else lp
 
     # ------------------------------------------------------------------ hosting a new platform policy
     def _require_transition(self, transition: Transition | None) -> Transition:

@@ -105,8 +105,8 @@ def test_load_refuses_bad_files(toy_data, tmp_path):
 
 def test_predictions_check_their_input(toy_data):
     model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
-    assert model.predict_action_a(np.array([1.0, 1.0, 9.0])).shape == (1, 1)
-    with pytest.raises(ValueError, match=r"obs: expected shape \(n, 3\), found \(2, 2\)"):
+    assert model.predict_action_a(np.array([1.0, 1.0, 9.0])).shape == (1,)  # one observation in, one action out
+    with pytest.raises(ValueError, match=r"obs: expected shape \(3,\) or \(n, 3\), found \(2, 2\)"):
         model.predict_action_a(np.zeros((2, 2)))
     with pytest.raises(ValueError, match="act_a: expected 2 rows as obs, found 3"):
         model.predict_action_b(np.zeros((2, 3)), np.zeros((3, 1)))
@@ -319,3 +319,20 @@ def test_messages_a_new_user_meets(toy_data, tmp_path, capsys):
     with pytest.raises(ValueError, match=r"data, transition: this world was loaded without its training data and "
                                          r"transition; pass data=, transition= to load\(\) to train it"):
         DEMER.load(tmp_path / "w.zip").learn(10)
+
+
+def test_one_shape_rule_for_every_prediction(toy_data):
+    model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
+    one, four = np.array([1.0, 1.0, 9.0]), np.tile([1.0, 1.0, 9.0], (4, 1))
+    a_one, a_four = model.predict_action_a(one), model.predict_action_a(four)
+    assert a_one.shape == (1,) and a_four.shape == (4, 1)
+    for fn in (model.predict_action_b, model.predict_hidden):
+        assert fn(one, a_one).shape == (1,) and fn(four, a_four).shape == (4, 1)
+        np.testing.assert_array_equal(fn(four, 0.5), fn(four, np.full((4, 1), 0.5)))  # a scalar broadcasts
+        np.testing.assert_array_equal(fn(four, np.full(4, 0.5)), fn(four, np.full((4, 1), 0.5)))  # one per row
+        np.testing.assert_allclose(fn(one, 0.5), fn(four, 0.5)[0], rtol=1e-5, atol=1e-6)  # batch rounding
+    assert np.shape(model.log_prob_b(one, 0.5, 0.2)) == () and model.log_prob_b(four, 0.5, 0.2).shape == (4,)
+    assert np.shape(model.log_prob_a(one, 0.5)) == () and model.log_prob_a(four, a_four).shape == (4,)
+    with pytest.raises(ValueError, match=r"act_a: expected shape \(4, 1\) for 4 observations \(or a scalar\), "
+                                         r"found \(3,\)"):
+        model.predict_action_b(four, np.full(3, 0.5))
