@@ -7,6 +7,9 @@ should set one torch thread: two processes with several threads each on a 2-core
 
 from __future__ import annotations
 
+import signal
+import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -60,20 +63,45 @@ def run_jobs(fn: Callable[..., Any], jobs: Sequence[tuple], totals: Sequence[int
 
     ctx = mp.get_context("spawn")
     manager = ctx.Manager()
-    queue = manager.Queue()
-    done = [0] * len(jobs)
-    with ctx.Pool(min(workers, len(jobs))) as pool, progress_bar_for(sum(totals), progress_bar, "step", desc) as bar:
-        pending = [pool.apply_async(fn, args, {"queue": queue, "job": i}) for i, args in enumerate(jobs)]
-        while not all(p.ready() for p in pending):
-            time.sleep(0.5)
-            while not queue.empty():
-                job, steps = queue.get()
-                bar.update(max(0, steps - done[job]))
-                done[job] = max(done[job], steps)
-            for i, p in enumerate(pending):
-                if p.ready() and done[i] < totals[i]:  # a job that stopped early (SUP) counts as complete
-                    bar.update(totals[i] - done[i])
-                    done[i] = totals[i]
-        results = [p.get() for p in pending]
-    manager.shutdown()
-    return results
+    pool = ctx.Pool(min(workers, len(jobs)))
+    # SIGTERM (kill, timeout, a scheduler) becomes an exception here, so that the workers are stopped with us
+    # instead of being re-parented and running on; Ctrl-C already arrives as KeyboardInterrupt.
+    previous = signal.signal(signal.SIGTERM, _terminated) if threading.current_thread() is threading.main_thread() \
+        else None
+    try:
+        queue = manager.Queue()
+        done = [0] * len(jobs)
+        with progress_bar_for(sum(totals), progress_bar, "step", desc) as bar:
+            pending = [pool.apply_async(fn, args, {"queue": queue, "job": i}) for i, args in enumerate(jobs)]
+            while not all(p.ready() for p in pending):
+                time.sleep(0.5)
+                while not queue.empty():
+                    job, steps = queue.get()
+                    bar.update(max(0, steps - done[job]))
+                    done[job] = max(done[job], steps)
+                for i, p in enumerate(pending):
+                    if p.ready() and done[i] < totals[i]:  # a job that stopped early (SUP) counts as complete
+                        bar.update(totals[i] - done[i])
+                        done[i] = totals[i]
+            results = [p.get() for p in pending]
+        pool.close()  # close and join (not terminate): the workers exit cleanly and leak no semaphores
+        return results
+    except BaseException as err:
+        finished = sum(p.ready() for p in locals().get("pending", []))
+        pool.terminate()
+        print(f"{desc}: stopped ({type(err).__name__}) with {finished} of {len(jobs)} jobs finished; the workers were "
+              "stopped; what finished jobs saved is kept", file=sys.stderr)
+        raise
+    finally:
+        pool.join()
+        manager.shutdown()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+class Terminated(SystemExit):
+    """Raised in the parent process when it receives SIGTERM while jobs run (exit status 128 + 15)."""
+
+
+def _terminated(signum: int, frame: Any) -> None:
+    raise Terminated(128 + signum)
