@@ -302,11 +302,8 @@ class ReconstructedWorld:
         """
         meta = {"method": self.method, "world": self.config.to_dict(), "training": training,
                 "num_timesteps": self.num_timesteps}
-        all_tensors = {"joint": self.joint_policy.state_dict()}
-        if self.platform_policy is not None:
-            all_tensors["policy_a"] = self.platform_policy.state_dict()
-        write_file(path, meta, {"spec": self.spec.to_arrays(), **(arrays or {})}, {**all_tensors, **(tensors or {})},
-                   train_json)
+        write_file(path, meta, {"spec": self.spec.to_arrays(), **(arrays or {})},
+                   {**self.state_dicts(), **(tensors or {})}, train_json)
 
     @classmethod
     def from_saved(cls, saved: SavedFile, transition: Transition | None = None,

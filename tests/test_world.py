@@ -149,6 +149,9 @@ def test_sup_checkpoint_resume_is_bit_identical(toy_data, tmp_path):
     other = SUP(train, toy.toy_transition, seed=0, patience=3)
     with pytest.raises(ValueError, match=r"other settings \['patience'\]"):
         other.learn(1, resume_from=tmp_path / "latest.zip")
+    full.save(tmp_path / "world.zip")
+    with pytest.raises(ValueError, match="is a saved world, not a checkpoint written by learn"):
+        other.learn(1, resume_from=tmp_path / "world.zip")
 
 
 def test_configurations_are_frozen_and_validated_once():

@@ -39,7 +39,7 @@ from sb3_demer.data import TrajectoryDataset
 from sb3_demer.discriminator import CompatibleDiscriminator, DiscriminatorCallback
 from sb3_demer.progress import progress_bar as progress_bar_for
 from sb3_demer.run_logger import PrefixedLogger
-from sb3_demer.serialization import SavedFile, read_file
+from sb3_demer.serialization import SavedFile
 from sb3_demer.training import checkpoint
 from sb3_demer.training.agents import Agent, ForwardCallback
 from sb3_demer.training.base import TrainerBase, check_transition, torch_threads
@@ -158,7 +158,7 @@ class AdversarialTrainer(TrainerBase):
             raise ValueError(f"total_timesteps: expected >= 1, found {total_timesteps}")
         if checkpoint_every < 1:
             raise ValueError(f"checkpoint_every: expected >= 1, found {checkpoint_every}")
-        resumed = self._read_checkpoint(resume_from) if resume_from is not None else None
+        resumed = self._read_checkpoint(resume_from, self.world.method) if resume_from is not None else None
         with torch_threads(self.n_threads):
             target = self._setup_learn(int(total_timesteps), callback, tb_log_name, reset_num_timesteps, resumed)
             # training runs whole iterations until the target is reached: the bar counts the steps that will run
@@ -352,22 +352,11 @@ class AdversarialTrainer(TrainerBase):
         if self.likelihood is not None:
             self.likelihood.set_state(state["likelihood"])
 
-    def _read_checkpoint(self, path: str | os.PathLike) -> SavedFile:
-        saved = read_file(path, method=self.world.method)
-        if not saved.is_checkpoint:
-            raise ValueError(f"resume_from: {os.fspath(path)} is a saved world, not a checkpoint written by learn()")
-        if saved.meta["format_version"] != 2:
-            raise ValueError(f"resume_from: {os.fspath(path)} is a format-{saved.meta['format_version']} checkpoint; "
-                             f"resume it with the sb3_demer version that wrote it (its weights load as a world)")
-        training = saved.meta["training"]  # as configurations, so that settings added since compare at their defaults
-        theirs = {**WorldConfig.from_dict(saved.meta["world"]).to_dict(),
-                  **AdversarialConfig.from_dict(training["config"]).to_dict(), "algo": training["algo"],
-                  **{f"disc_{k}": v for k, v in DiscriminatorConfig.from_dict(training["disc"]).to_dict().items()}}
-        ours = self.settings()
-        differ = sorted(k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k))
-        if differ:
-            raise ValueError(f"resume_from: the checkpoint was trained with other settings {differ}")
-        return saved
+    def _saved_settings(self, saved: SavedFile) -> dict[str, Any]:
+        training = saved.meta["training"]
+        return {**WorldConfig.from_dict(saved.meta["world"]).to_dict(),
+                **AdversarialConfig.from_dict(training["config"]).to_dict(), "algo": training["algo"],
+                **{f"disc_{k}": v for k, v in DiscriminatorConfig.from_dict(training["disc"]).to_dict().items()}}
 
     def _load_training_state(self, saved: SavedFile) -> None:
         """Weights, optimisers, discriminator and step counters from a saved file (a checkpoint or a world)."""

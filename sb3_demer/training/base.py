@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import os
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -12,6 +13,7 @@ from stable_baselines3.common.logger import HParam, Logger, configure
 from stable_baselines3.common.utils import configure_logger, get_device
 
 from sb3_demer.data import TrajectoryDataset
+from sb3_demer.serialization import SavedFile, read_file
 from wrappers.common import Transition, check_transition_output
 
 
@@ -97,6 +99,29 @@ class TrainerBase:
             self._logger = configure(log_dir, ["tensorboard"] + (["stdout"] if self.verbose else []))
         else:
             self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
+
+    def settings(self) -> dict[str, Any]:
+        """Every setting that shapes what is learned, flat (the hyper-parameter table; the resume check)."""
+        raise NotImplementedError
+
+    def _saved_settings(self, saved: SavedFile) -> dict[str, Any]:
+        """:meth:`settings` as a saved file recorded them, through the configurations (settings added since
+        compare at their defaults)."""
+        raise NotImplementedError
+
+    def _read_checkpoint(self, path: str | os.PathLike, method: str) -> SavedFile:
+        """A checkpoint written by ``learn`` of this version with this trainer's settings, or a clear refusal."""
+        saved = read_file(path, method=method)
+        if not saved.is_checkpoint:
+            raise ValueError(f"resume_from: {os.fspath(path)} is a saved world, not a checkpoint written by learn()")
+        if saved.meta["format_version"] != 2:
+            raise ValueError(f"resume_from: {os.fspath(path)} is a format-{saved.meta['format_version']} checkpoint; "
+                             f"resume it with the sb3_demer version that wrote it (its weights load as a world)")
+        ours, theirs = self.settings(), self._saved_settings(saved)
+        differ = sorted(k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k))
+        if differ:
+            raise ValueError(f"resume_from: the checkpoint was trained with other settings {differ}")
+        return saved
 
     def _log_hparams(self, settings: dict[str, Any], metric: str) -> None:
         """The settings as TensorBoard's hyper-parameter table (non-scalar values as JSON text)."""

@@ -21,7 +21,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_demer.config import BCConfig, WorldConfig
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.progress import progress_bar as progress_bar_for
-from sb3_demer.serialization import SavedFile, read_file
+from sb3_demer.serialization import SavedFile
 from sb3_demer.training import checkpoint
 from sb3_demer.training.base import TrainerBase, check_transition, torch_threads
 from sb3_demer.training.likelihood import actor_parameters, nll, normalised_steps
@@ -64,6 +64,10 @@ class BehaviourCloningTrainer(TrainerBase):
 
     def settings(self) -> dict[str, Any]:
         return {**self.world_config.to_dict(), **self.config.to_dict()}
+
+    def _saved_settings(self, saved: SavedFile) -> dict[str, Any]:
+        return {**WorldConfig.from_dict(saved.meta["world"]).to_dict(),
+                **BCConfig.from_dict(saved.meta["training"]["config"]).to_dict()}
 
     def _val_nll(self) -> float:
         seed = 0 if self.config.seed is None else self.config.seed + 1
@@ -156,13 +160,7 @@ class BehaviourCloningTrainer(TrainerBase):
         self.world.save(path, training, tensors, arrays, train_json)
 
     def _resume(self, path: str | os.PathLike) -> dict[str, Any]:
-        saved = read_file(path, method=self.world.method)
-        if not saved.is_checkpoint or saved.meta["format_version"] != 2:
-            raise ValueError(f"resume_from: {os.fspath(path)} is not a checkpoint written by learn() of this version")
-        theirs = {**saved.meta["world"], **saved.meta["training"]["config"]}
-        differ = sorted(k for k, v in self.settings().items() if theirs.get(k) != v)
-        if differ:
-            raise ValueError(f"resume_from: the checkpoint was trained with other settings {differ}")
+        saved = self._read_checkpoint(path, self.world.method)
         self._load_training_state(saved)
         run = checkpoint.join(saved.train_json, saved.arrays.get("train_state", {}),  # type: ignore[arg-type]
                               saved.tensors.get("train_state", {}))
