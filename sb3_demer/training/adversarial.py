@@ -309,7 +309,7 @@ class AdversarialTrainer(TrainerBase):
             algo = agent.algo
             values = [p for n, p in algo.policy.named_parameters() if "value" in n]
             for _ in range(n_epochs):
-                for batch in algo.rollout_buffer.get(algo.batch_size if hasattr(algo, "batch_size") else None):
+                for batch in algo.rollout_buffer.get(getattr(algo, "batch_size", None)):
                     loss = th.nn.functional.mse_loss(algo.policy.predict_values(batch.observations).flatten(),
                                                      batch.returns)
                     algo.policy.optimizer.zero_grad()
