@@ -46,6 +46,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "noise (residual, the default) or act anywhere in the action box (free)")
     p.add_argument("--policy-algo", default=None, dest="policy_algo", choices=("ppo", "trpo", "a2c"),
                    help="driver: SB3 algorithm of every platform policy (PPO)")
+    p.add_argument("--ensemble", type=int, default=None, dest="ensemble_size",
+                   help="driver: members of the SUP and DEMER ensembles (0: none, the default)")
+    p.add_argument("--penalty-coefs", type=float, nargs="+", default=None, dest="penalty_coefs",
+                   help="driver: penalty weights tried for pessimistic policies (needs --ensemble >= 2); the weight "
+                        "is chosen by the lower-bound return over the ensemble's members")
+    p.add_argument("--penalties", nargs="+", default=None, choices=("ensemble", "discriminator"),
+                   help="driver: uncertainties of the pessimistic policies (both)")
+    p.add_argument("--worlds-from", default=None, dest="worlds_from",
+                   help="driver: reuse the logs and reconstructions of this finished run folder (same world "
+                        "settings); only the platform policies are trained")
     p.add_argument("--K", type=int, default=None, dest="n_generator_steps", help="generator steps per D step (3)")
     p.add_argument("--N", type=int, default=None, dest="n_envs", help="trajectories per generator step (200)")
     p.add_argument("--eval-every", type=int, default=None, dest="eval_every", help="iterations between evaluations")
@@ -131,7 +141,10 @@ def run_driver_task(args: argparse.Namespace, preset: str) -> int:
     if toy_only:
         raise SystemExit(f"{'/'.join(toy_only)}: toy settings, not used by the driver task")
     overrides = {k: getattr(args, k) for k in ("iterations", "n_generator_steps", "n_envs", "out_dir", "run_name",
-                                               "workers", "policy_timesteps", "policy_space", *GROUNDING)}
+                                               "workers", "policy_timesteps", "policy_space", "ensemble_size",
+                                               "worlds_from", *GROUNDING)}
+    overrides.update(penalty_coefs=tuple(args.penalty_coefs) if args.penalty_coefs else None,
+                     penalties=tuple(args.penalties) if args.penalties else None)
     overrides.update(methods=methods, algo=args.algo.upper() if args.algo else None,
                      policy_algo=args.policy_algo.upper() if args.policy_algo else None,
                      seed=args.seeds[0] if args.seeds else None)

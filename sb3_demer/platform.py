@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize
 
 from wrappers.rescale import VecRescaleAction, VecResidualAction, around_base, from_unit
@@ -30,6 +31,37 @@ PLATFORM_DEFAULTS: dict[str, dict[str, Any]] = {
     "TRPO": {"n_steps": 32, "gamma": 0.95},
     "A2C": {"n_steps": 16, "gamma": 0.95},
 }
+
+
+class UncertaintyLogger(BaseCallback):
+    """Logs a penalised world's uncertainty to TensorBoard, once per rollout, from the steps' ``info``.
+
+    ``penalty/uncertainty_mean``, ``penalty/uncertainty_max``, ``penalty/penalty_mean`` (the reward subtracted per
+    step) and ``penalty/halt_rate`` (halted trajectories per step); :func:`train_platform_policy` adds it for a world
+    built with a ``penalty``.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._u: list[float] = []
+        self._p: list[float] = []
+        self._halts = 0
+
+    def _on_step(self) -> bool:
+        for info in self.locals.get("infos", []):
+            if "uncertainty" in info:
+                self._u.append(info["uncertainty"])
+                self._p.append(info["penalty"])
+                self._halts += bool(info.get("halted", False))
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self._u:
+            self.logger.record("penalty/uncertainty_mean", float(np.mean(self._u)))
+            self.logger.record("penalty/uncertainty_max", float(np.max(self._u)))
+            self.logger.record("penalty/penalty_mean", float(np.mean(self._p)))
+            self.logger.record("penalty/halt_rate", self._halts / len(self._u))
+        self._u, self._p, self._halts = [], [], 0
 
 
 class PlatformPolicy:
@@ -143,7 +175,8 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
     The agent acts in ``[-1, 1]`` (:class:`~wrappers.rescale.VecRescaleAction`), sees normalised observations and
     rewards (``VecNormalize``); episode returns are logged in raw units (``VecMonitor``: ``rollout/ep_rew_mean``).
 
-    :param venv: the world, e.g. ``model.make_vec_env(...)`` or a ``ReconstructedVecEnv`` on a true response
+    :param venv: the world, e.g. ``model.make_vec_env(...)`` (with a ``penalty``, its uncertainty is logged under
+        ``penalty/``: :class:`UncertaintyLogger`) or a ``ReconstructedVecEnv`` on a true response
     :param algo: ``"PPO"``, ``"TRPO"``, ``"A2C"`` or an SB3 algorithm class
     :param total_timesteps: environment steps
     :param algo_kwargs: over :data:`PLATFORM_DEFAULTS`
@@ -170,6 +203,10 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
     env = VecNormalize(VecMonitor(rescaled), norm_obs=True, norm_reward=True, gamma=kwargs.get("gamma", 0.99))
     model = algo_class("MlpPolicy", env, seed=seed, tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs,
                        verbose=verbose, **kwargs)
+    if getattr(venv, "uncertainty", None) is not None:  # a penalised world: its uncertainty in TensorBoard
+        user = [] if callback is None else list(callback) if isinstance(callback, list) else [callback]
+        callback = CallbackList([UncertaintyLogger()] + [c if isinstance(c, BaseCallback) else ConvertCallback(c)
+                                                         for c in user])
     model.learn(total_timesteps, callback=callback, tb_log_name=tb_log_name, progress_bar=progress_bar)
     return PlatformPolicy(model, env.obs_rms.mean, env.obs_rms.var, rescaled.low, rescaled.high, env.clip_obs,
                           env.epsilon, base_policy, None if base_policy is None else rescaled.scale)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -94,26 +95,53 @@ class ReconstructedVecEnv(SimulatedVecEnv):
         venv = model.make_vec_env(n_envs=256, reward_fn=my_platform_reward, seed=0)
         PPO("MlpPolicy", venv).learn(1_000_000)
 
-    :param model: a trained reconstruction
+    **Pessimism** (offline model-based RL's answer to a policy exploiting the world's errors): with an
+    ``uncertainty`` score ``u(obs, act_a) -> (n,)`` (:mod:`sb3_demer.uncertainty`), the reward is
+    ``reward_fn(...) - penalty_coef * u`` (MOPO) and, with ``halt_threshold``, a trajectory whose ``u`` exceeds it
+    ends there, *terminated* (no value bootstrap), after receiving ``-halt_penalty`` on top (MOReL).  Every step's
+    ``info`` holds ``uncertainty`` and ``penalty``, a halted one ``halted=True``;
+    :func:`~sb3_demer.platform.train_platform_policy` logs them to TensorBoard (``penalty/``).
+
+    :param model: a trained reconstruction (or an :class:`~sb3_demer.ensemble.Ensemble`, or any object with ``spec``
+        and ``predict_action_b``)
     :param transition: ``transition(obs, act_a, act_b) -> next_obs``, batched
     :param reward_fn: ``reward_fn(obs, act_a, act_b) -> (n,)``, batched
     :param n_envs: number of trajectories
     :param deterministic_response: use the mean response instead of a sample
     :param seed: seed of start states and response sampling
+    :param uncertainty: the score ``(obs, act_a) -> (n,)`` in raw units (``None``: no penalty, no halting)
+    :param penalty_coef: ``lambda``, the weight of the uncertainty subtracted from every reward
+    :param halt_threshold: end a trajectory where ``u`` exceeds it (``None``: never)
+    :param halt_penalty: extra reward subtracted at a halting step
     """
 
     role = "platform"
 
     def __init__(self, model: Any, transition: Transition, reward_fn: PlatformReward, n_envs: int,
-                 deterministic_response: bool = False, seed: int | None = None) -> None:
+                 deterministic_response: bool = False, seed: int | None = None,
+                 uncertainty: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None, penalty_coef: float = 0.0,
+                 halt_threshold: float | None = None, halt_penalty: float = 0.0) -> None:
         if not callable(reward_fn):
             raise TypeError(f"reward_fn: expected a callable (obs, act_a, act_b) -> reward, found {reward_fn!r}")
+        if uncertainty is not None and not callable(uncertainty):
+            raise TypeError(f"uncertainty: expected a callable (obs, act_a) -> (n,), found {uncertainty!r}")
+        for name, value in (("penalty_coef", penalty_coef), ("halt_penalty", halt_penalty)):
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}: expected a finite value >= 0, found {value}")
+        if halt_threshold is not None and not np.isfinite(halt_threshold):
+            raise ValueError(f"halt_threshold: expected a finite value or None, found {halt_threshold}")
+        if uncertainty is None and (penalty_coef > 0 or halt_threshold is not None):
+            raise ValueError("uncertainty: penalty_coef > 0 or a halt_threshold needs an uncertainty score, found None")
         s = model.spec
         super().__init__(s, transition, n_envs, spaces.Box(-np.inf, np.inf, shape=(s.obs_dim,), dtype=np.float32),
                          box(s.act_a_low, s.act_a_high), seed=seed)
         self.model, self.platform_reward = model, reward_fn
         self.deterministic_response = deterministic_response
         self.record_samples = False
+        self.uncertainty, self.penalty_coef = uncertainty, float(penalty_coef)
+        self.halt_threshold, self.halt_penalty = halt_threshold, float(halt_penalty)
+        self._u = np.zeros(n_envs)
+        self._halt: np.ndarray | None = None
 
     def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, t: np.ndarray) -> np.ndarray:
         return obs_raw.astype(np.float32)
@@ -121,10 +149,31 @@ class ReconstructedVecEnv(SimulatedVecEnv):
     def _joint_actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         act_b = self.model.predict_action_b(self._obs_raw, actions, deterministic=self.deterministic_response,
                                             generator=self._torch_rng)
+        if self.uncertainty is not None:
+            self._u = check_reward_output(self.uncertainty(self._obs_raw.copy(), actions.copy()), self.num_envs,
+                                          name="uncertainty")
         s = self.data_spec
         return s.act_a_norm.normalize(actions), s.act_b_norm.normalize(act_b)
 
     def _reward(self, obs_n: np.ndarray, act_a_n: np.ndarray, act_b_n: np.ndarray) -> np.ndarray:
         s = self.data_spec
-        return check_reward_output(self.platform_reward(self._obs_raw.copy(), s.act_a_norm.denormalize(act_a_n),
-                                                        s.act_b_norm.denormalize(act_b_n)), self.num_envs)
+        reward = check_reward_output(self.platform_reward(self._obs_raw.copy(), s.act_a_norm.denormalize(act_a_n),
+                                                          s.act_b_norm.denormalize(act_b_n)), self.num_envs)
+        if self.uncertainty is None:
+            return reward
+        reward = reward - self.penalty_coef * self._u
+        if self.halt_threshold is not None:
+            self._halt = self._u > self.halt_threshold
+            reward = reward - self.halt_penalty * self._halt
+        return reward
+
+    def _halted(self) -> np.ndarray | None:
+        return self._halt
+
+    def step_wait(self) -> Any:
+        obs, rewards, dones, infos = super().step_wait()
+        if self.uncertainty is not None:
+            for i, info in enumerate(infos):
+                info["uncertainty"] = float(self._u[i])
+                info["penalty"] = float(self.penalty_coef * self._u[i])
+        return obs, rewards, dones, infos

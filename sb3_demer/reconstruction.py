@@ -164,9 +164,35 @@ class Reconstruction:
         return self.world.make_env(reward_fn, transition or self.transition, deterministic_response)
 
     def make_vec_env(self, n_envs: int, reward_fn: PlatformReward, transition: Transition | None = None,
-                     deterministic_response: bool = False, seed: int | None = None) -> Any:
-        """The rebuilt world as a batched SB3 ``VecEnv`` (see :meth:`ReconstructedWorld.make_vec_env`)."""
-        return self.world.make_vec_env(n_envs, reward_fn, transition or self.transition, deterministic_response, seed)
+                     deterministic_response: bool = False, seed: int | None = None, penalty: Any = None,
+                     penalty_coef: float = 1.0, halt_threshold: float | None = None,
+                     halt_penalty: float = 0.0) -> Any:
+        """The rebuilt world as a batched SB3 ``VecEnv`` (see :meth:`ReconstructedWorld.make_vec_env`).
+
+        :param penalty: ``None``, an uncertainty score ``(obs, act_a) -> (n,)`` or ``"discriminator"``
+            (:meth:`discriminator_score`, DEMER and MAIL): ``reward - penalty_coef * u``
+        """
+        if penalty == "discriminator":
+            penalty = self.discriminator_score()
+        return self.world.make_vec_env(n_envs, reward_fn, transition or self.transition, deterministic_response, seed,
+                                       penalty, penalty_coef, halt_threshold, halt_penalty)
+
+    def discriminator_score(self) -> Any:
+        """The compatible discriminator's platform task as an uncertainty score ``(obs, act_a) -> (n,)``
+        (:class:`~sb3_demer.uncertainty.DiscriminatorScore`; a snapshot: further training does not change it)."""
+        import copy
+
+        from sb3_demer.uncertainty import DiscriminatorScore
+
+        disc = getattr(self._trainer, "discriminator", None)
+        if disc is not None:
+            if "a" not in disc.tasks:
+                raise ValueError(f"penalty: 'discriminator' needs a discriminator with a platform task (DEMER, MAIL); "
+                                 f"{self.method_name}'s platform is replayed from the logs")
+            return DiscriminatorScore(copy.deepcopy(disc.discriminator), self.spec)
+        if self._saved is not None:
+            return DiscriminatorScore.from_saved(self._saved, self.spec)
+        raise ValueError(f"penalty: 'discriminator' needs an adversarial world (DEMER, MAIL), found {self.method_name}")
 
     # ------------------------------------------------------------------ save / load
     def save(self, path: str | os.PathLike) -> None:

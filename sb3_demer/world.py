@@ -279,15 +279,28 @@ class ReconstructedWorld:
                                 deterministic_response=deterministic_response)
 
     def make_vec_env(self, n_envs: int, reward_fn: PlatformReward, transition: Transition | None = None,
-                     deterministic_response: bool = False, seed: int | None = None) -> Any:
+                     deterministic_response: bool = False, seed: int | None = None, penalty: Any = None,
+                     penalty_coef: float = 1.0, halt_threshold: float | None = None,
+                     halt_penalty: float = 0.0) -> Any:
         """The rebuilt world for ``n_envs`` trajectories at once, as a batched SB3 ``VecEnv``.
 
         Same semantics as :meth:`make_env`, one call of the response model per step for all trajectories.
+
+        :param penalty: an uncertainty score ``(obs, act_a) -> (n,)`` whose ``penalty_coef`` multiple is subtracted
+            from every reward (see :class:`~sb3_demer.reconstructed_env.ReconstructedVecEnv`); a world alone has no
+            discriminator or ensemble: ``"discriminator"`` is offered by the reconstruction (``model.make_vec_env``),
+            ``"ensemble"`` by :class:`~sb3_demer.ensemble.Ensemble`
+        :param penalty_coef: ``lambda``
+        :param halt_threshold: end a trajectory where the uncertainty exceeds it (MOReL); ``None``: never
+        :param halt_penalty: extra reward subtracted at a halting step
         """
         from sb3_demer.reconstructed_env import ReconstructedVecEnv
+        from sb3_demer.uncertainty import resolve_uncertainty
 
-        return ReconstructedVecEnv(self, self._require_transition(transition), reward_fn, n_envs,
-                                   deterministic_response, seed)
+        transition = self._require_transition(transition)
+        uncertainty = resolve_uncertainty(self, penalty, transition)
+        return ReconstructedVecEnv(self, transition, reward_fn, n_envs, deterministic_response, seed, uncertainty,
+                                   penalty_coef if uncertainty is not None else 0.0, halt_threshold, halt_penalty)
 
     # ------------------------------------------------------------------ save / load
     def save(self, path: str | os.PathLike, training: dict[str, Any] | None = None,

@@ -114,3 +114,43 @@ def test_cli_refuses_driver_settings_it_cannot_honour():
         train.main(["driver", "--preset", "tiny", "--timesteps", "100"])
     with pytest.raises(SystemExit, match="--reward-form: toy settings"):
         train.main(["driver", "--preset", "tiny", "--reward-form", "logit"])
+
+
+def test_pessimistic_policies_are_chosen_without_the_true_world_and_reported(tmp_path):
+    cfg = D.make_config("tiny", out_dir=str(tmp_path), run_name="pess", ensemble_size=2, penalty_coefs=(2.0,))
+    run_dir = D.run_driver(cfg)
+    with open(os.path.join(run_dir, "metrics.json")) as f:
+        metrics = json.load(f)
+    assert os.path.isfile(os.path.join(run_dir, "models", "demer_train_member1.zip"))
+    selection = metrics["penalty_selection"]
+    assert set(selection) == {"SUP+ens", "DEMER+ens", "DEMER+disc"}
+    for name, rec in selection.items():
+        assert set(rec["candidates"]) == {"0", "2"}
+        best = max(rec["candidates"], key=lambda c: rec["candidates"][c]["lower_bound"])
+        assert rec["chosen_coef"] == float(best)
+        assert name in metrics["evaluation"]["true_returns"] and name in metrics["evaluation"]["overrating"]
+    assert set(metrics["counterfactual"]["uncertainty_ranking"]) == set(selection)
+    report = open(os.path.join(run_dir, "report.md")).read()
+    assert "## Pessimistic policies" in report and "## Targets (pessimism)" in report
+
+    # the other policy space on the same worlds: no reconstruction is trained again
+    free = D.make_config("tiny", out_dir=str(tmp_path), run_name="free", ensemble_size=2, penalty_coefs=(2.0,),
+                         policy_space="free", worlds_from=run_dir)
+    with open(os.path.join(D.run_driver(free), "metrics.json")) as f:
+        timings = json.load(f)["timings"]
+    assert not any(k.startswith(("recon", "member")) for k in timings) and "policy:oracle:test" in timings
+    with pytest.raises(ValueError, match="worlds_from: .* other world settings: ensemble_size 2 \\(this run 3\\)"):
+        D.make_config("tiny", ensemble_size=3, worlds_from=run_dir)
+
+
+def test_pessimism_settings_are_checked_up_front():
+    with pytest.raises(ValueError, match="ensemble_size: expected 0 \\(none\\) or at least 2 members, found 1"):
+        D.make_config("tiny", ensemble_size=1)
+    with pytest.raises(ValueError, match="penalty_coefs: the penalty weight is chosen on the ensemble"):
+        D.make_config("tiny", penalty_coefs=(1.0,))
+    with pytest.raises(ValueError, match="penalties: expected a subset"):
+        D.make_config("tiny", ensemble_size=2, penalties=("variance",))
+    with pytest.raises(ValueError, match="ensemble_methods: expected a subset of methods"):
+        D.make_config("tiny", methods=("MAIL", "DEMER"), ensemble_size=2)
+    with pytest.raises(ValueError, match="worlds_from: expected a finished driver run folder"):
+        D.make_config("tiny", worlds_from="/nonexistent")

@@ -73,15 +73,17 @@ def check_transition_output(next_obs: Any, n: int, obs_dim: int) -> np.ndarray:
     return arr.astype(np.float32, copy=False)
 
 
-def check_reward_output(reward: Any, n: int, where: str = "") -> np.ndarray:
+def check_reward_output(reward: Any, n: int, where: str = "", name: str = "reward_fn") -> np.ndarray:
     """Validate what a user reward function returned for a batch of ``n`` rows: one finite number per row.
 
     :param where: appended to the error message (e.g. ``" at step 3"``)
+    :param name: the function named in the error message
     :return: the rewards as float64 ``(n,)``
     """
     arr = np.asarray(reward, dtype=np.float64).reshape(-1)
     if arr.shape != (n,) or not np.isfinite(arr).all():
-        raise ValueError(f"reward_fn: expected {n} finite rewards (one per row), found shape {arr.shape} with "
+        what = "rewards" if name == "reward_fn" else "values"
+        raise ValueError(f"{name}: expected {n} finite {what} (one per row), found shape {arr.shape} with "
                          f"{int((~np.isfinite(arr)).sum())} non-finite{where}")
     return arr
 

@@ -108,6 +108,11 @@ class SimulatedVecEnv(VecEnv):
     def _reward(self, obs_n: np.ndarray, act_a_n: np.ndarray, act_b_n: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
+    def _halted(self) -> np.ndarray | None:
+        """Trajectories that end at this step before their time limit (``(n_envs,)`` bool, after ``_reward``):
+        they end *terminated* (SB3 does not bootstrap them) and ``info["halted"]`` is set; ``None``: none."""
+        return None
+
     # ------------------------------------------------------------------ VecEnv API
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
         """Re-seed the env's numpy and torch generators (start states, hidden noise, the other agent's samples)."""
@@ -148,7 +153,9 @@ class SimulatedVecEnv(VecEnv):
             s.obs_dim,
         )
         self._t += 1
-        dones = self._t >= self._length
+        halted = self._halted()
+        timed_out = self._t >= self._length
+        dones = timed_out if halted is None else timed_out | halted
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         if dones.any():
             # One batched call of the other agent's policy for both the terminal observations (SB3 bootstraps the
@@ -166,7 +173,10 @@ class SimulatedVecEnv(VecEnv):
             terminal, new_obs = both[: done_idx.size], both[done_idx.size :]
             for j, i in enumerate(done_idx):
                 infos[i]["terminal_observation"] = terminal[j]
-                infos[i]["TimeLimit.truncated"] = True
+                if halted is not None and halted[i]:
+                    infos[i]["halted"] = True
+                else:
+                    infos[i]["TimeLimit.truncated"] = True
         else:
             new_raw = next_raw
             new_obs = self._agent_obs(new_raw, self._episode, self._t)

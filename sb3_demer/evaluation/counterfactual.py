@@ -79,6 +79,40 @@ def slope_errors(result: dict[str, Any], truth: str) -> dict[str, dict[str, dict
     return out
 
 
+def uncertainty_ranking(result: dict[str, Any], scores: dict[str, tuple[str, Callable[[np.ndarray, np.ndarray],
+                                                                             np.ndarray]]],
+                        obs: np.ndarray, base: np.ndarray, offsets: dict[int, np.ndarray],
+                        clip: Callable[[np.ndarray], np.ndarray], groups: np.ndarray, truth: str) -> dict[str, Any]:
+    """Does an uncertainty score rank a world's counterfactual errors?  Per score, over the grid points of a
+    :func:`dose_response` result (dimension x offset x group): the mean uncertainty of the shifted programs and the
+    absolute error of its world's mean reward against ``truth``'s, and their Spearman correlation.
+
+    :param scores: ``{label: (name of the world in result, score (obs, act_a) -> (n,))}``
+    :param obs: ``base``, ``offsets``, ``clip``: as given to :func:`dose_response`; ``groups``: its groups (required)
+    """
+    from sb3_demer.evaluation.metrics import spearman
+
+    obs, groups = np.asarray(obs, np.float32), np.asarray(groups)
+    labels = [str(g) for g in np.unique(groups)]
+    out: dict[str, Any] = {}
+    for label, (world, score) in scores.items():
+        u_pts, e_pts, where = [], [], []
+        for dim, grid in offsets.items():
+            for k, off in enumerate(np.asarray(grid, np.float32)):
+                act_a = base.astype(np.float32).copy()
+                act_a[:, dim] += off
+                u = np.asarray(score(obs, clip(act_a).astype(np.float32)), np.float64)
+                for g in labels:
+                    mask = groups.astype(str) == g
+                    u_pts.append(float(u[mask].mean()))
+                    e_pts.append(abs(result["worlds"][world][str(dim)][g]["reward"][k]
+                                     - result["worlds"][truth][str(dim)][g]["reward"][k]))
+                    where.append(f"{dim}/{float(off):+g}/{g}")
+        out[label] = {"world": world, "spearman": spearman(np.array(u_pts), np.array(e_pts)), "points": where,
+                      "uncertainty": u_pts, "abs_error": e_pts}
+    return out
+
+
 def return_errors(sim_returns: dict[str, dict[str, float]], true_returns: dict[str, float]) -> dict[str, Any]:
     """Each world's relative error in predicting each policy's true return, and their mean absolute value.
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -32,12 +33,20 @@ import numpy as np
 from sb3_demer import METHODS
 from sb3_demer.config import METHOD_NAMES, AdversarialConfig
 from sb3_demer.data import TrajectoryDataset
+from sb3_demer.ensemble import Ensemble, bootstrap_episodes
 from sb3_demer.evaluation.ab_test import ab_markdown, ab_test, driver_totals
-from sb3_demer.evaluation.counterfactual import dose_response, dose_response_markdown, return_errors, slope_errors
+from sb3_demer.evaluation.counterfactual import (
+    dose_response,
+    dose_response_markdown,
+    return_errors,
+    slope_errors,
+    uncertainty_ranking,
+)
 from sb3_demer.evaluation.metrics import fidelity_markdown, fidelity_report, policy_return, spearman
-from sb3_demer.experiments.jobs import ProgressReporter, run_jobs
 from sb3_demer.experiments.settings import RunSettings, from_preset, grounding_kwargs, method_kwargs
+from sb3_demer.jobs import ProgressReporter, run_jobs
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
+from sb3_demer.uncertainty import PENALTIES, select_penalty_coef
 from sb3_demer.worlds import driver as W
 
 #: reconstructions from the test-period logs that serve as evaluators (paper: EvalEnv-MAIL, EvalEnv-DEMER)
@@ -91,6 +100,20 @@ class DriverConfig(RunSettings):
     """Monte-Carlo draws of the hidden noise for DEMER's log-likelihood"""
     dose_states: int = 4000
     """test-log states of the dose-response curves (each reconstruction and the truth, 20 samples per state)"""
+    ensemble_size: int = 0
+    """members of each ensemble (0: no ensembles): member 0 is the method's reconstruction from all training logs,
+    members 1.. bootstrap resamples of the training drivers seeded ``seed + i``"""
+    ensemble_methods: tuple[str, ...] = ("SUP", "DEMER")
+    """methods that get an ensemble (and penalised policies)"""
+    penalty_coefs: tuple[float, ...] = ()
+    """penalty weights tried for the penalised policies (empty: none); the weight is chosen per method and penalty by
+    the lower-bound return over the ensemble's members, with the unpenalised policy as the candidate ``0``"""
+    penalties: tuple[str, ...] = ("ensemble", "discriminator")
+    """uncertainties of the penalised policies: ``"ensemble"`` (the members' disagreement, the ensemble as the
+    world) and ``"discriminator"`` (DEMER's and MAIL's discriminator score, the single reconstruction as the world)"""
+    worlds_from: str | None = None
+    """a finished run folder whose logs and reconstructions (same world settings) this run reuses: only the
+    platform policies are trained (e.g. the other policy space)"""
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -121,7 +144,43 @@ def make_config(preset: str = "quick", **overrides: Any) -> DriverConfig:
             raise ValueError(f"{name}: expected an integer >= 1, found {getattr(cfg, name)}")
     AdversarialConfig(n_envs=cfg.n_envs, n_generator_steps=cfg.n_generator_steps,  # the trainer's own checks
                       **grounding_kwargs(cfg))
+    if cfg.ensemble_size == 1 or cfg.ensemble_size < 0:
+        raise ValueError(f"ensemble_size: expected 0 (none) or at least 2 members, found {cfg.ensemble_size}")
+    bad = [m for m in cfg.ensemble_methods if m not in cfg.methods]
+    if cfg.ensemble_size and bad:
+        raise ValueError(f"ensemble_methods: expected a subset of methods {list(cfg.methods)}, found {bad}")
+    bad = [p for p in cfg.penalties if p not in PENALTIES]
+    if bad:
+        raise ValueError(f"penalties: expected a subset of {list(PENALTIES)}, found {bad}")
+    if any(not (np.isfinite(c) and c > 0) for c in cfg.penalty_coefs):
+        raise ValueError(f"penalty_coefs: expected finite values > 0, found {list(cfg.penalty_coefs)}")
+    if cfg.penalty_coefs and cfg.ensemble_size < 2:
+        raise ValueError("penalty_coefs: the penalty weight is chosen on the ensemble's members; set ensemble_size "
+                         f">= 2, found {cfg.ensemble_size}")
+    if cfg.worlds_from is not None:
+        _check_reusable(cfg)
     return cfg
+
+
+#: settings that decide the logs and the reconstructions (a run with ``worlds_from`` must share them)
+WORLD_FIELDS = ("methods", "seed", "data_seed", "scale", "horizon", "iterations", "algo", "n_envs",
+                "n_generator_steps", "sup_epochs", "model_kwargs", "likelihood_lr", "likelihood_steps", "val_fraction",
+                "bc_warmstart_epochs", "adversarial_updates", "ensemble_size", "ensemble_methods")
+
+
+def _check_reusable(cfg: DriverConfig) -> None:
+    """Refuse ``worlds_from`` unless that run finished with the same world settings."""
+    path = os.path.join(str(cfg.worlds_from), "metrics.json")
+    if not os.path.exists(path):
+        raise ValueError(f"worlds_from: expected a finished driver run folder (with metrics.json), found "
+                         f"{cfg.worlds_from!r}")
+    with open(path) as f:
+        old = json.load(f)["config"]
+    new = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    diff = [k for k in WORLD_FIELDS if old.get(k, DriverConfig.__dataclass_fields__[k].default) != new[k]]
+    if diff:
+        raise ValueError(f"worlds_from: {cfg.worlds_from} was run with other world settings: "
+                         + ", ".join(f"{k} {old.get(k)!r} (this run {new[k]!r})" for k in diff))
 
 
 # ---------------------------------------------------------------------------------------------------- data
@@ -189,9 +248,40 @@ def _recon_budget(cfg: DriverConfig, method: str, n_steps: int) -> int:
         cfg.n_generator_steps, cfg.n_envs, cfg.horizon)
 
 
-def _job(cfg: DriverConfig, kind: str, name: str, period: str, run_dir: str, queue: Any = None,
+def _member_path(run_dir: str, method: str, i: int) -> str:
+    return os.path.join(run_dir, "models", f"{method.lower()}_train_member{i}.zip")
+
+
+#: short names of the penalties in policy names (``DEMER+ens``, ``DEMER+disc``)
+PENALTY_TAGS = {"ensemble": "ens", "discriminator": "disc"}
+
+
+def _penalised_name(method: str, penalty: str, coef: float | None = None) -> str:
+    return f"{method}+{PENALTY_TAGS[penalty]}" + ("" if coef is None else f"@{coef:g}")
+
+
+def _penalties_of(cfg: DriverConfig, method: str) -> list[str]:
+    """The penalties that apply to ``method``'s world (the discriminator needs a platform task)."""
+    return [p for p in cfg.penalties if p == "ensemble" or method in ("DEMER", "MAIL")]
+
+
+def load_ensemble(cfg: DriverConfig, run_dir: str, method: str) -> Ensemble:
+    """Member 0 (the reconstruction from all training logs) and the bootstrap members."""
+    cls = METHODS[method]
+    members = [cls.load(_model_path(run_dir, method, "train"), transition=W.driver_transition)]
+    members += [cls.load(_member_path(run_dir, method, i), transition=W.driver_transition)
+                for i in range(1, cfg.ensemble_size)]
+    return Ensemble.from_members(members, transition=W.driver_transition)
+
+
+def _job(cfg: DriverConfig, kind: str, name: str, variant: str, run_dir: str, queue: Any = None,
          job: int = 0) -> dict[str, Any]:
-    """One training job (a reconstruction or a platform policy); runs in a worker process when ``workers > 1``."""
+    """One training job; runs in a worker process when ``workers > 1``.
+
+    ``kind``: ``"recon"`` (``name`` trained on the ``variant`` period's logs), ``"member"`` (bootstrap member
+    ``variant`` of ``name``'s ensemble), ``"policy"`` (a platform policy in ``name``'s training world, or the oracle)
+    or ``"penalised"`` (a policy in ``name``'s world penalised as ``variant = "<penalty>@<coef>"``).
+    """
     import torch as th
 
     from sb3_demer.reconstructed_env import ReconstructedVecEnv
@@ -202,31 +292,71 @@ def _job(cfg: DriverConfig, kind: str, name: str, period: str, run_dir: str, que
     show_bar = cfg.progress_bar and queue is None
     tb = os.path.join(run_dir, "tb")
     t0 = time.perf_counter()
-    if kind == "recon":
-        data = read_logs(os.path.join(run_dir, "data", f"{period}.parquet"))
+    if kind in ("recon", "member"):
+        data = read_logs(os.path.join(run_dir, "data", f"{'train' if kind == 'member' else variant}.parquet"))
+        seed, path, run = cfg.seed, _model_path(run_dir, name, variant), f"{name}_{variant}"
+        if kind == "member":
+            i = int(variant)
+            data, seed = bootstrap_episodes(data, cfg.seed + 1000 + i), cfg.seed + i
+            path, run = _member_path(run_dir, name, i), f"{name}_member{i}"
         shared = {"algo": cfg.algo, "n_envs": cfg.n_envs, "n_generator_steps": cfg.n_generator_steps,
                   **grounding_kwargs(cfg), **cfg.model_kwargs}
-        model = METHODS[name](data, W.driver_transition, seed=cfg.seed, tensorboard_log=tb,
+        model = METHODS[name](data, W.driver_transition, seed=seed, tensorboard_log=tb,
                               **method_kwargs(name, shared))
         budget = _recon_budget(cfg, name, data.n_steps)
-        model.learn(budget, callback=callback, tb_log_name=f"{name}_{period}", progress_bar=show_bar)
-        model.save(_model_path(run_dir, name, period))
+        model.learn(budget, callback=callback, tb_log_name=run, progress_bar=show_bar)
+        model.save(path)
         return {"train_seconds": time.perf_counter() - t0, "num_timesteps": int(model.num_timesteps),
                 "budget": budget}
+    policy_name = name
     if name == ORACLE:
         test = read_logs(os.path.join(run_dir, "data", "test.parquet"))
         response = W.TrueResponse(log_world(cfg), test.spec(), "test", seed=cfg.seed + 1)
         venv = ReconstructedVecEnv(response, W.driver_transition, W.platform_reward, cfg.policy_n_envs,
                                    seed=cfg.seed)
+    elif kind == "penalised":
+        penalty, coef = variant.split("@")
+        policy_name = _penalised_name(name, penalty, float(coef))
+        world = (load_ensemble(cfg, run_dir, name) if penalty == "ensemble" else
+                 METHODS[name].load(_model_path(run_dir, name, "train"), transition=W.driver_transition))
+        venv = world.make_vec_env(cfg.policy_n_envs, W.platform_reward, seed=cfg.seed, penalty=penalty,
+                                  penalty_coef=float(coef))
     else:
         model = METHODS[name].load(_model_path(run_dir, name, "train"), transition=W.driver_transition)
         venv = model.make_vec_env(cfg.policy_n_envs, W.platform_reward, seed=cfg.seed)
     policy = train_platform_policy(venv, cfg.policy_algo, cfg.policy_timesteps, seed=cfg.seed, tensorboard_log=tb,
-                                   tb_log_name=f"policy_{name}", callback=callback, progress_bar=show_bar,
+                                   tb_log_name=f"policy_{policy_name}", callback=callback, progress_bar=show_bar,
                                    base_policy=_base_policy(cfg), residual_scale=cfg.residual_scale)
-    policy.save(_policy_path(run_dir, name))
+    policy.save(_policy_path(run_dir, policy_name))
     return {"train_seconds": time.perf_counter() - t0, "num_timesteps": int(policy.model.num_timesteps),
             "budget": cfg.policy_timesteps}
+
+
+def select_penalised(cfg: DriverConfig, run_dir: str, train: TrajectoryDataset,
+                     plain: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """For every method and penalty, the candidate (the unpenalised policy as weight 0, then ``penalty_coefs``)
+    with the highest lower-bound return over the method's ensemble members, from the training logs' start states.
+    No true world is used to choose; each candidate's true return is measured afterwards, for the report.
+
+    :return: ``({"<method>+<tag>": chosen policy}, {"<method>+<tag>": selection record})``
+    """
+    base = _base_policy(cfg)
+    chosen, records = {}, {}
+    true = ab_world(cfg)
+    for m in cfg.ensemble_methods if cfg.penalty_coefs else ():
+        members = load_ensemble(cfg, run_dir, m).members
+        for penalty in _penalties_of(cfg, m):
+            candidates = {0.0: plain[m]}
+            candidates.update({float(c): PlatformPolicy.load(_policy_path(run_dir, _penalised_name(m, penalty, c)),
+                                                             base_policy=base) for c in cfg.penalty_coefs})
+            best, scores = select_penalty_coef(candidates, members, W.platform_reward, train.obs[:, 0], train.lengths,
+                                               W.driver_transition, seed=cfg.seed)
+            for c, pol in candidates.items():
+                scores[c]["true_return"] = float(driver_totals(true.rollout(pol, "test", seed=cfg.seed))["reward"].mean())
+            name = _penalised_name(m, penalty)
+            chosen[name] = candidates[best]
+            records[name] = {"chosen_coef": best, "candidates": {f"{c:g}": v for c, v in scores.items()}}
+    return chosen, records
 
 
 # ---------------------------------------------------------------------------------------------------- evaluation
@@ -264,20 +394,65 @@ def evaluate_policies(cfg: DriverConfig, policies: dict[str, Any], evaluators: d
             "return_errors": return_errors(sim_returns, true_returns)}
 
 
-def counterfactual_fidelity(cfg: DriverConfig, models: dict[str, Any], test: TrajectoryDataset) -> dict[str, Any]:
-    """Dose-response of every training reconstruction and the true world (test period) over the residual range:
-    the logged heuristic's program at ``dose_states`` test-log states, target and bonus each shifted by up to
-    ``residual_scale``, per city."""
+def counterfactual_fidelity(cfg: DriverConfig, models: dict[str, Any], test: TrajectoryDataset,
+                            ensembles: dict[str, Ensemble] | None = None) -> dict[str, Any]:
+    """Dose-response of every training reconstruction (and ensemble) and the true world (test period) over the
+    residual range: the logged heuristic's program at ``dose_states`` test-log states, target and bonus each shifted
+    by up to ``residual_scale``, per city; with ensembles, how well each uncertainty ranks the worlds' errors there."""
+    from sb3_demer.uncertainty import EnsembleDisagreement
+
     obs = test.flat()[0]
     rng = np.random.default_rng(cfg.seed)
     obs = obs[rng.choice(obs.shape[0], size=min(cfg.dose_states, obs.shape[0]), replace=False)]
     offsets = {d: np.linspace(-s, s, 5) for d, s in enumerate(cfg.residual_scale)}
     worlds = {**models, TRUTH: W.TrueResponse(log_world(cfg), test.spec(), "test", seed=cfg.seed)}
     cities = np.array([W.CITIES[i].name for i in W._city_index(obs)])
-    result = dose_response(worlds, obs, W.logged_program(obs), offsets, W.platform_reward, W.clip_program, cities,
-                           seed=cfg.seed)
+    base = W.logged_program(obs)
+    result = dose_response(worlds, obs, base, offsets, W.platform_reward, W.clip_program, cities, seed=cfg.seed)
     result["slopes"] = slope_errors(result, TRUTH)
+    scores: dict[str, Any] = {}
+    for m, ens in (ensembles or {}).items():
+        for penalty in _penalties_of(cfg, m):
+            scores[_penalised_name(m, penalty)] = ((f"{m} ensemble", EnsembleDisagreement(ens, W.driver_transition))
+                                                   if penalty == "ensemble" else (m, models[m].discriminator_score()))
+    result["uncertainty_ranking"] = uncertainty_ranking(result, scores, obs, base, offsets, W.clip_program, cities,
+                                                        TRUTH)
     return result
+
+
+def overrating(evaluation: dict[str, Any], cfg: DriverConfig) -> dict[str, dict[str, Any]]:
+    """How much each simulator-trained policy's own world overrates it: simulated minus true return, relative."""
+    out = {}
+    for p, true_r in evaluation["true_returns"].items():
+        if p in (ORACLE, LOGGED):
+            continue
+        m, _, tag = p.partition("+")
+        world = f"{m} ensemble (train logs)" if tag == PENALTY_TAGS["ensemble"] else f"{m} (train logs)"
+        sim = evaluation["sim_returns"][world][p]
+        out[p] = {"world": world, "simulated": sim, "true": true_r, "relative": (sim - true_r) / abs(true_r)}
+    return out
+
+
+def _penalty_targets(cfg: DriverConfig, evaluation: dict[str, Any], counterfactual: dict[str, Any]) -> dict[str, Any]:
+    """The pessimism targets, as measured (penalised rows only where penalised policies were trained)."""
+    r, share = evaluation["true_returns"], evaluation["oracle_share"]
+    over = {p: o["relative"] for p, o in evaluation["overrating"].items()}
+    out: dict[str, Any] = {"overrating_within_3pct": {"target": "own world's (simulated - true) / true <= 3%",
+                                                      "value": over, "met": all(v <= 0.03 for v in over.values())}}
+    for p in (p for p in r if "+" in p):
+        m = p.partition("+")[0]
+        if cfg.policy_space == "free":
+            out[f"{p}_beats_logged"] = {"target": "true return >= the logged policy's",
+                                        "value": {p: r[p], LOGGED: r[LOGGED]}, "met": bool(r[p] >= r[LOGGED])}
+            out[f"{p}_oracle_share"] = {"target": ">= 0.6", "value": share[p],
+                                        "met": share[p] is not None and share[p] >= 0.6}
+        else:
+            out[f"{p}_no_worse"] = {"target": f"true return >= unpenalised {m}'s", "value": {p: r[p], m: r[m]},
+                                    "met": bool(r[p] >= r[m])}
+    for label, rank in counterfactual.get("uncertainty_ranking", {}).items():
+        out[f"{label}_ranks_errors"] = {"target": "Spearman(uncertainty, |reward error|) >= 0.7 on the dose grid",
+                                        "value": rank["spearman"], "met": bool(rank["spearman"] >= 0.7)}
+    return out
 
 
 def _targets(fidelity: dict[str, Any], evaluation: dict[str, Any]) -> dict[str, Any]:
@@ -320,16 +495,27 @@ def run_driver(cfg: DriverConfig) -> str:
     run_dir = os.path.join(cfg.out_dir, run_name)
     os.makedirs(run_dir, exist_ok=True)
     t_start = time.perf_counter()
-    paths = write_logs(cfg, run_dir)
+    if cfg.worlds_from is not None:  # the logs and reconstructions of an earlier run with the same world settings
+        for folder in ("data", "models"):
+            shutil.copytree(os.path.join(cfg.worlds_from, folder), os.path.join(run_dir, folder), dirs_exist_ok=True)
+        paths = {p: os.path.join(run_dir, "data", f"{p}.parquet") for p in ("train", "test")}
+    else:
+        paths = write_logs(cfg, run_dir)
     train, test = read_logs(paths["train"]), read_logs(paths["test"])
 
-    # Phase 1: every reconstruction and the oracle; phase 2: a platform policy in each training reconstruction.
+    # Phase 1: every reconstruction (and ensemble member) and the oracle; phase 2: a platform policy in each
+    # training reconstruction, and the penalised candidates.
     phase1 = [("recon", m, "train") for m in cfg.methods] + [("recon", m, "test") for m in EVAL_METHODS]
+    phase1 += [("member", m, str(i)) for m in cfg.ensemble_methods for i in range(1, cfg.ensemble_size)]
+    phase1 = [] if cfg.worlds_from is not None else phase1
     phase1 = sorted(phase1, key=lambda j: -_recon_budget(cfg, j[1], train.n_steps)) + [("policy", ORACLE, "test")]
     phase2 = [("policy", m, "train") for m in cfg.methods]
+    phase2 += [("penalised", m, f"{p}@{c:g}") for m in cfg.ensemble_methods if cfg.penalty_coefs
+               for p in _penalties_of(cfg, m) for c in cfg.penalty_coefs]
     timings: dict[str, Any] = {}
     for phase, desc in ((phase1, "driver: worlds"), (phase2, "driver: policies")):
-        totals = [cfg.policy_timesteps if k == "policy" else _recon_budget(cfg, n, train.n_steps) for k, n, _ in phase]
+        totals = [_recon_budget(cfg, n, train.n_steps) if k in ("recon", "member") else cfg.policy_timesteps
+                  for k, n, _ in phase]
         outs = run_jobs(_job, [(cfg, *j, run_dir) for j in phase], totals, cfg.workers, cfg.progress_bar, desc)
         for (kind, name, period), out in zip(phase, outs, strict=True):
             timings[f"{kind}:{name}:{period}"] = out
@@ -344,10 +530,16 @@ def run_driver(cfg: DriverConfig) -> str:
     base = _base_policy(cfg)
     policies: dict[str, Any] = {LOGGED: None, ORACLE: PlatformPolicy.load(_policy_path(run_dir, ORACLE), base_policy=base)}
     policies.update({m: PlatformPolicy.load(_policy_path(run_dir, m), base_policy=base) for m in cfg.methods})
+    penalised, selection = select_penalised(cfg, run_dir, train, policies)
+    policies.update(penalised)
+    ensembles = {m: load_ensemble(cfg, run_dir, m) for m in cfg.ensemble_methods} if cfg.ensemble_size else {}
     evaluators = {**eval_envs, **{f"{m} (train logs)": models[m] for m in cfg.methods},
+                  **{f"{m} ensemble (train logs)": e for m, e in ensembles.items()},
                   "true world (log drivers)": W.TrueResponse(log_world(cfg), test.spec(), "test", seed=cfg.seed)}
     evaluation = evaluate_policies(cfg, policies, evaluators, test)
-    counterfactual = counterfactual_fidelity(cfg, models, test)
+    evaluation["overrating"] = overrating(evaluation, cfg)
+    counterfactual = counterfactual_fidelity(cfg, {**models, **{f"{m} ensemble": e for m, e in ensembles.items()}},
+                                             test, ensembles)
     figures = [save_original_distribution(train, test, tdi_indicator, run_dir), save_trend_figure(fidelity, run_dir),
                save_ab_figure(evaluation["ab_test"], run_dir),
                save_dose_response_figure(counterfactual, DIM_NAMES, list(W.ACT_B_NAMES), TRUTH, run_dir)]
@@ -358,7 +550,9 @@ def run_driver(cfg: DriverConfig) -> str:
         "fidelity": fidelity,
         "evaluation": evaluation,
         "counterfactual": counterfactual,
+        "penalty_selection": selection,
         "targets": _targets(fidelity, evaluation),
+        "penalty_targets": _penalty_targets(cfg, evaluation, counterfactual),
         "timings": timings,
         "figures": figures,
         "wall_seconds": time.perf_counter() - t_start,
@@ -407,11 +601,44 @@ def report_markdown(metrics: dict[str, Any]) -> str:
              dose_response_markdown(metrics["counterfactual"], DIM_NAMES, TRUTH),
              f"## A/B tests in the true world ({ev['n_true_drivers']} drivers, test period)", "",
              ab_markdown(ev["ab_test"]),
-             "## Targets (DEMER)", "", "| target | goal | measured | met |", "|---|---|---|---|"]
-    for key, t in metrics["targets"].items():
+             ]
+    if metrics.get("penalty_selection"):
+        lines += ["## Pessimistic policies: the penalty weight chosen on the ensemble's members", "",
+                  penalty_markdown(metrics["penalty_selection"], ev), ""]
+    if metrics.get("counterfactual", {}).get("uncertainty_ranking"):
+        lines += ["Spearman between each uncertainty and its world's absolute reward error over the dose-response "
+                  "grid (dimension x offset x city): " + ", ".join(
+                      f"{k} {v['spearman']:.3f}" for k, v in metrics["counterfactual"]["uncertainty_ranking"].items()),
+                  ""]
+    lines += _targets_markdown("Targets (DEMER)", metrics["targets"])
+    if metrics.get("penalty_targets"):
+        lines += _targets_markdown("Targets (pessimism)", metrics["penalty_targets"])
+    lines += ["## Figures", ""] + [f"![{f}]({f})" for f in metrics["figures"]]
+    return "\n".join(lines) + "\n"
+
+
+def _targets_markdown(title: str, targets: dict[str, Any]) -> list[str]:
+    lines = [f"## {title}", "", "| target | goal | measured | met |", "|---|---|---|---|"]
+    for key, t in targets.items():
         value = t["value"]
         shown = (f"{value:.3f}" if isinstance(value, float) else
-                 ", ".join(f"{k} {v:.2f}" for k, v in value.items()) if isinstance(value, dict) else str(value))
+                 ", ".join(f"{k} {'n/a' if v is None else f'{v:.3f}'}" for k, v in value.items())
+                 if isinstance(value, dict) else str(value))
         lines.append(f"| {key} | {t['target']} | {shown} | {'yes' if t['met'] else 'no'} |")
-    lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in metrics["figures"]]
-    return "\n".join(lines) + "\n"
+    return lines + [""]
+
+
+def penalty_markdown(selection: dict[str, Any], evaluation: dict[str, Any]) -> str:
+    """Per penalised world: every candidate weight's lower-bound return over the members (what chose it) and its
+    true return (measured afterwards, not used to choose), and the overrating of each policy by its own world."""
+    lines = ["| policy | weight | lower bound over members | members' returns | true return | chosen |",
+             "|---|---|---|---|---|---|"]
+    for name, rec in selection.items():
+        for coef, c in rec["candidates"].items():
+            mark = "**yes**" if float(coef) == rec["chosen_coef"] else ""
+            lines.append(f"| {name} | {coef} | {c['lower_bound']:.2f} | "
+                         + " / ".join(f"{v:.2f}" for v in c["returns"]) + f" | {c['true_return']:.2f} | {mark} |")
+    lines += ["", "| policy | its own world | simulated return | true return | overrating |", "|---|---|---|---|---|"]
+    lines += [f"| {p} | {o['world']} | {o['simulated']:.2f} | {o['true']:.2f} | {o['relative']:+.1%} |"
+              for p, o in evaluation.get("overrating", {}).items()]
+    return "\n".join(lines)

@@ -23,8 +23,8 @@ from sb3_demer.config import METHOD_NAMES, AdversarialConfig, DiscriminatorConfi
 from sb3_demer.evaluation.metrics import fidelity_report
 from sb3_demer.evaluation.toy import toy_metrics
 from sb3_demer.evaluation.toy_plots import policy_maps, save_learning_curves, save_policy_maps
-from sb3_demer.experiments.jobs import ProgressReporter, run_jobs
 from sb3_demer.experiments.settings import RunSettings, from_preset, grounding_kwargs, method_kwargs
+from sb3_demer.jobs import ProgressReporter, run_jobs
 from sb3_demer.worlds import toy
 
 #: Targets of the default run, averaged over seeds.

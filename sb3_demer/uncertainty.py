@@ -1,0 +1,159 @@
+"""How far to trust a rebuilt world at a program: uncertainty scores, and choosing the penalty weight.
+
+A platform policy trained freely in a rebuilt world drifts to programs the logs never show, where the world is
+wrong and usually too optimistic.  Offline model-based RL answers with pessimism: MOPO subtracts ``lambda x`` an
+uncertainty from the reward, MOReL ends an episode where the uncertainty is high.  This module provides the
+uncertainties; :class:`~sb3_demer.reconstructed_env.ReconstructedVecEnv` applies them (``make_vec_env(...,
+penalty=..., penalty_coef=..., halt_threshold=...)``).
+
+Every score is a batched callable ``(obs, act_a) -> (n,)`` in raw units, higher meaning less trustworthy:
+
+* :class:`EnsembleDisagreement` -- how much the members of an :class:`~sb3_demer.ensemble.Ensemble` disagree on the
+  response ``a_B`` and on the next observation it leads to, in the data's standard deviations;
+* :class:`DiscriminatorScore` -- ``-log D(o_A, a_A, 0)`` of an adversarial world's compatible discriminator (its
+  platform task, paper eq. 15): how little the program looks like a logged one.
+
+:func:`select_penalty_coef` picks the penalty weight without the true world: each candidate policy is scored by its
+lower-bound return over several validation worlds (by default the ensemble's members), the highest wins.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch as th
+
+from sb3_demer.config import ACTIVATIONS
+from sb3_demer.discriminator import CompatibleDiscriminator
+from wrappers.common import Transition
+
+#: the named uncertainties ``make_vec_env(penalty=...)`` accepts
+PENALTIES = ("ensemble", "discriminator")
+Uncertainty = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+class EnsembleDisagreement:
+    """``u(o, a_A)``: the members' disagreement on the response and the next observation, in the data's units.
+
+    ``u = sqrt(sum_d Var_e[mu_e,d(o, a_A)] / sigma_d^2)`` over the response dimensions (``mu_e`` a member's mean
+    response, hidden action at its mean, ``sigma`` the logged standard deviation) and, with a transition, over the
+    dimensions of the next observation ``transition(o, a_A, mu_e)`` too: the norm of the ensemble's standard deviation
+    in standardised units (MOPO's ``max_e ||Sigma_e||`` is the single-member analogue).  One batched call of every
+    member (and of the transition) per step.
+
+    :param ensemble: an :class:`~sb3_demer.ensemble.Ensemble` (its members' ``predict_action_b``)
+    :param transition: the predefined transition (``None``: the response only)
+    """
+
+    def __init__(self, ensemble: Any, transition: Transition | None = None) -> None:
+        if len(ensemble.members) < 2:
+            raise ValueError(f"ensemble: expected at least 2 members to disagree, found {len(ensemble.members)}")
+        self.ensemble, self.transition = ensemble, transition
+
+    def __call__(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
+        obs, act_a = np.asarray(obs, np.float32), np.asarray(act_a, np.float32)
+        spec = self.ensemble.spec
+        means = self.ensemble.member_action_b(obs, act_a, deterministic=True)  # (E, n, act_b_dim)
+        var = (means.var(axis=0) / spec.act_b_norm.std**2).sum(axis=1)
+        if self.transition is not None:
+            nxt = np.stack([np.asarray(self.transition(obs.copy(), act_a.copy(), m), np.float64) for m in means])
+            var = var + (nxt.var(axis=0) / spec.obs_norm.std**2).sum(axis=1)
+        return np.sqrt(var)
+
+
+class DiscriminatorScore:
+    """``u(o, a_A) = -log D(o_A, a_A, 0) = softplus(-logit)``: the compatible discriminator's platform task.
+
+    ``D`` was trained to tell logged programs from ``pi_a``'s; the score is near 0 where it is sure a program is
+    logged, ``log 2`` where it cannot tell, large where it is sure the program is not.  It is defined only for worlds
+    whose discriminator has a platform task (DEMER and MAIL; GAIL's platform is replayed from the logs).
+
+    :param discriminator: the trained network
+    :param spec: the world's data statistics (its normalisers)
+    """
+
+    def __init__(self, discriminator: CompatibleDiscriminator, spec: Any) -> None:
+        self.discriminator, self.spec = discriminator.eval(), spec
+
+    @classmethod
+    def from_saved(cls, saved: Any, spec: Any) -> DiscriminatorScore:
+        """The discriminator in a parsed saved file (:func:`~sb3_demer.serialization.read_file`)."""
+        training = saved.meta.get("training") or {}
+        world = saved.meta["world"]
+        if training.get("kind") != "adversarial" or "disc_discriminator" not in saved.tensors:
+            raise ValueError(f"penalty: 'discriminator' needs an adversarial world (DEMER, MAIL), found "
+                             f"{saved.meta.get('method')}")
+        if not world.get("learn_platform", False):
+            raise ValueError(f"penalty: 'discriminator' needs a discriminator with a platform task (DEMER, MAIL); "
+                             f"{saved.meta.get('method')}'s platform is replayed from the logs")
+        disc = CompatibleDiscriminator(spec.obs_dim, spec.act_a_dim, spec.act_b_dim,
+                                       net_arch=list(training["disc"].get("net_arch") or world["net_arch"]),
+                                       activation_fn=getattr(th.nn, ACTIVATIONS[world["activation_fn"]]))
+        disc.load_state_dict(saved.tensors["disc_discriminator"])
+        return cls(disc, spec)
+
+    @th.no_grad()
+    def __call__(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
+        device = next(self.discriminator.parameters()).device
+        o = th.as_tensor(self.spec.obs_norm.normalize(np.asarray(obs, np.float32)), device=device)
+        a = th.as_tensor(self.spec.act_a_norm.normalize(np.asarray(act_a, np.float32)), device=device)
+        return th.nn.functional.softplus(-self.discriminator(o, a, None)).cpu().numpy().astype(np.float64)
+
+
+def resolve_uncertainty(model: Any, penalty: str | Uncertainty | None, transition: Transition | None) -> Uncertainty | None:
+    """The score ``make_vec_env(penalty=...)`` names: ``None``, a callable ``(obs, act_a) -> (n,)``, ``"ensemble"``
+    (an :class:`~sb3_demer.ensemble.Ensemble`'s disagreement) or ``"discriminator"`` (its discriminator score)."""
+    if penalty is None or callable(penalty):
+        return penalty
+    if penalty == "ensemble":
+        if not hasattr(model, "member_action_b"):
+            raise ValueError(f"penalty: 'ensemble' needs an Ensemble of reconstructions, found {type(model).__name__} "
+                             "(build one with sb3_demer.Ensemble, or use penalty='discriminator')")
+        return EnsembleDisagreement(model, transition)
+    if penalty == "discriminator":
+        if not hasattr(model, "discriminator_score"):
+            raise ValueError(f"penalty: 'discriminator' needs the reconstruction that holds the discriminator "
+                             f"(DEMER, MAIL: model.make_vec_env), found {type(model).__name__}")
+        return model.discriminator_score()
+    raise ValueError(f"penalty: expected None, a callable (obs, act_a) -> (n,) or one of {list(PENALTIES)}, "
+                     f"found {penalty!r}")
+
+
+def lower_bound_return(policy: Any, worlds: Sequence[Any], reward_fn: Callable, init_obs: np.ndarray,
+                       lengths: np.ndarray, transition: Transition, seed: int = 0) -> tuple[float, list[float]]:
+    """The policy's smallest mean return over ``worlds`` (each evaluated from the same start states), and all of them.
+
+    :param worlds: validation worlds: an ensemble's members, a reconstruction from held-out logs, ...
+    """
+    from sb3_demer.evaluation.metrics import policy_return
+
+    returns = [policy_return(w, policy, reward_fn, init_obs, lengths, transition, seed=seed) for w in worlds]
+    return float(min(returns)), returns
+
+
+def select_penalty_coef(policies: Mapping[float, Any], worlds: Sequence[Any], reward_fn: Callable,
+                        init_obs: np.ndarray, lengths: np.ndarray, transition: Transition,
+                        seed: int = 0) -> tuple[float, dict[float, dict[str, Any]]]:
+    """The penalty weight whose policy has the highest lower-bound return over ``worlds`` (no true world needed).
+
+    A policy that exploits one member's error scores well in that member only; its minimum over the members is low.
+
+    :param policies: ``{penalty_coef: policy trained with it}`` (include ``0.0`` for the unpenalised policy)
+    :return: ``(best coefficient, {coefficient: {"lower_bound": ..., "returns": [...]}})``
+    """
+    if not policies:
+        raise ValueError("policies: expected at least one candidate, found none")
+    if not worlds:
+        raise ValueError("worlds: expected at least one validation world, found none")
+    scores = {}
+    for coef, policy in policies.items():
+        low, returns = lower_bound_return(policy, worlds, reward_fn, init_obs, lengths, transition, seed)
+        scores[float(coef)] = {"lower_bound": low, "returns": returns}
+    best = max(scores, key=lambda c: scores[c]["lower_bound"])
+    return best, scores
+
+
+__all__ = ["PENALTIES", "DiscriminatorScore", "EnsembleDisagreement", "lower_bound_return", "resolve_uncertainty",
+           "select_penalty_coef"]

@@ -1,0 +1,203 @@
+"""Ensembles, uncertainty scores, penalised worlds (MOPO's penalty, MOReL's halt) and the penalty-weight choice."""
+
+import numpy as np
+import pytest
+import torch as th
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from sb3_demer import DEMER, GAIL, SUP, TrajectoryDataset
+from sb3_demer.ensemble import Ensemble, bootstrap_episodes
+from sb3_demer.platform import train_platform_policy
+from sb3_demer.reconstructed_env import ReconstructedVecEnv
+from sb3_demer.uncertainty import EnsembleDisagreement, select_penalty_coef
+from sb3_demer.worlds import driver as W
+
+from conftest import small_model_kwargs
+
+
+@pytest.fixture(scope="module")
+def logs():
+    world = W.DriverWorld(scale=0.02, horizon=5, seed=0)
+    return TrajectoryDataset.from_dataframe(world.generate_logs("train"), episode="driver_id", step="day",
+                                            obs=list(W.OBS_NAMES), act_a=list(W.ACT_A_NAMES), act_b=list(W.ACT_B_NAMES))
+
+
+@pytest.fixture(scope="module")
+def sup_ensemble(logs):
+    th.set_num_threads(1)
+    ens = Ensemble("SUP", logs, W.driver_transition, n_members=3, seed=0, net_arch=[16, 16])
+    return ens.learn(5 * logs.n_steps)
+
+
+@pytest.fixture(scope="module")
+def tiny_demer(logs):
+    th.set_num_threads(1)
+    model = DEMER(logs, W.driver_transition, **small_model_kwargs())
+    return model.learn(model.steps_per_iteration)
+
+
+def test_bootstrap_resamples_episodes_with_replacement(logs):
+    a, b = bootstrap_episodes(logs, 1), bootstrap_episodes(logs, 1)
+    assert a.n_episodes == logs.n_episodes and np.array_equal(a.obs, b.obs)
+    ids = a.episode_ids.tolist()
+    assert len(set(ids)) < len(ids)  # some drivers drawn twice, some not at all
+    assert not np.array_equal(bootstrap_episodes(logs, 2).obs, a.obs)
+
+
+def test_ensemble_members_differ_and_its_response_is_their_mean_or_one_of_them(sup_ensemble, logs):
+    obs, act_a, act_b = (x[:50] for x in logs.flat())
+    per_member = sup_ensemble.member_action_b(obs, act_a)
+    assert per_member.shape == (3, 50, 2) and not np.allclose(per_member[0], per_member[1])
+    np.testing.assert_allclose(sup_ensemble.predict_action_b(obs, act_a), per_member.mean(axis=0), rtol=1e-6)
+    assert sup_ensemble.predict_action_b(obs[0], act_a[0]).shape == (2,)
+    sampled = sup_ensemble.predict_action_b(obs, act_a, deterministic=False, generator=th.Generator().manual_seed(0))
+    members = sup_ensemble.member_action_b(obs, act_a, deterministic=False, generator=th.Generator().manual_seed(0))
+    assert sampled.shape == (50, 2)
+    assert all(any(np.allclose(sampled[i], members[e, i]) for e in range(3)) for i in range(50))
+    lp = np.stack([m.log_prob_b(obs, act_a, act_b) for m in sup_ensemble.members])
+    np.testing.assert_allclose(sup_ensemble.log_prob_b(obs, act_a, act_b),
+                               np.log(np.exp(lp).mean(axis=0)), rtol=1e-5)
+
+
+def test_ensemble_saves_and_loads_as_one_file(sup_ensemble, logs, tmp_path):
+    path = tmp_path / "ens.zip"
+    sup_ensemble.save(path)
+    loaded = Ensemble.load(path, transition=W.driver_transition)
+    obs, act_a, _ = (x[:20] for x in logs.flat())
+    assert len(loaded) == 3 and loaded.method == "SUP"
+    np.testing.assert_array_equal(loaded.member_action_b(obs, act_a), sup_ensemble.member_action_b(obs, act_a))
+    np.testing.assert_array_equal(loaded.spec.init_obs, sup_ensemble.spec.init_obs)
+    sup_ensemble.members[0].save(tmp_path / "one.zip")
+    with pytest.raises(ValueError, match="not an ensemble"):
+        Ensemble.load(tmp_path / "one.zip")
+
+
+def test_ensemble_refuses_bad_settings(logs):
+    with pytest.raises(ValueError, match="n_members: expected an integer >= 2, found 1"):
+        Ensemble("SUP", logs, W.driver_transition, n_members=1)
+    with pytest.raises(ValueError, match="method: expected one of"):
+        Ensemble("BC", logs, W.driver_transition)
+    with pytest.raises(ValueError, match="workers: expected an integer >= 1, found 0"):
+        Ensemble("SUP", logs, W.driver_transition, n_members=2).learn(logs.n_steps, workers=0)
+    with pytest.raises(TypeError, match="picklable transition"):
+        Ensemble("SUP", logs, lambda o, a, b: o, n_members=2).learn(logs.n_steps, workers=2)
+    with pytest.raises(RuntimeError, match="not trained yet"):
+        Ensemble("SUP", logs, W.driver_transition, n_members=2).predict_action_b(logs.flat()[0], logs.flat()[1])
+
+
+def test_disagreement_is_the_standardised_spread_of_the_members(sup_ensemble, logs):
+    obs, act_a, _ = (x[:30] for x in logs.flat())
+    spec = sup_ensemble.spec
+    means = sup_ensemble.member_action_b(obs, act_a)
+    nxt = np.stack([W.driver_transition(obs, act_a, m) for m in means])
+    expected = np.sqrt((means.var(axis=0) / spec.act_b_norm.std**2).sum(1) + (nxt.var(axis=0) / spec.obs_norm.std**2).sum(1))
+    np.testing.assert_allclose(EnsembleDisagreement(sup_ensemble, W.driver_transition)(obs, act_a), expected, rtol=1e-5)
+    same = Ensemble.from_members([sup_ensemble.members[0]] * 2)
+    np.testing.assert_allclose(EnsembleDisagreement(same, W.driver_transition)(obs, act_a), 0.0, atol=1e-6)
+    assert EnsembleDisagreement(sup_ensemble)(obs, act_a).shape == (30,)  # the response alone, without transition
+
+
+def _const_u(value):
+    return lambda obs, act_a: np.full(len(obs), value)
+
+
+def test_penalty_is_subtracted_and_reported_per_step(sup_ensemble):
+    model = sup_ensemble.members[0]
+    plain = model.make_vec_env(6, W.platform_reward, seed=3)
+    pen = ReconstructedVecEnv(model, W.driver_transition, W.platform_reward, 6, seed=3, uncertainty=_const_u(2.0),
+                              penalty_coef=0.5)
+    plain.reset(), pen.reset()
+    action = np.tile(plain.action_space.sample(), (6, 1))
+    _, r0, _, _ = plain.step(action)
+    _, r1, _, infos = pen.step(action)
+    np.testing.assert_allclose(r1, r0 - 1.0, rtol=1e-5)
+    assert infos[0]["uncertainty"] == 2.0 and infos[0]["penalty"] == 1.0
+
+
+def test_halt_ends_only_the_uncertain_trajectories_as_terminated(sup_ensemble):
+    model = sup_ensemble.members[0]
+    u = lambda obs, act_a: np.where(np.arange(len(obs)) == 1, 5.0, 0.1)  # noqa: E731
+    venv = ReconstructedVecEnv(model, W.driver_transition, W.platform_reward, 4, seed=0, uncertainty=u,
+                               penalty_coef=0.0, halt_threshold=1.0, halt_penalty=10.0)
+    plain = model.make_vec_env(4, W.platform_reward, seed=0)
+    venv.reset(), plain.reset()
+    action = np.tile(venv.action_space.sample(), (4, 1))
+    _, r, dones, infos = venv.step(action)
+    _, r0, _, _ = plain.step(action)
+    assert dones.tolist() == [False, True, False, False]
+    assert infos[1]["halted"] and "TimeLimit.truncated" not in infos[1] and "terminal_observation" in infos[1]
+    np.testing.assert_allclose(r, r0 - 10.0 * np.array([0, 1, 0, 0]), rtol=1e-5)
+
+
+def test_penalised_world_refuses_bad_settings(sup_ensemble):
+    model = sup_ensemble.members[0]
+    with pytest.raises(ValueError, match="needs an uncertainty score"):
+        ReconstructedVecEnv(model, W.driver_transition, W.platform_reward, 2, penalty_coef=1.0)
+    with pytest.raises(ValueError, match="penalty_coef: expected a finite value >= 0, found -1"):
+        ReconstructedVecEnv(model, W.driver_transition, W.platform_reward, 2, uncertainty=_const_u(1), penalty_coef=-1)
+    with pytest.raises(ValueError, match="'ensemble' needs an Ensemble"):
+        model.make_vec_env(2, W.platform_reward, penalty="ensemble")
+    with pytest.raises(ValueError, match="needs an adversarial world"):
+        model.make_vec_env(2, W.platform_reward, penalty="discriminator")
+    with pytest.raises(ValueError, match="penalty: expected None, a callable"):
+        sup_ensemble.make_vec_env(2, W.platform_reward, penalty="variance")
+    bad = ReconstructedVecEnv(model, W.driver_transition, W.platform_reward, 2, uncertainty=_const_u(np.nan),
+                              penalty_coef=1.0)
+    bad.reset()
+    with pytest.raises(ValueError, match="uncertainty: expected 2 finite values"):
+        bad.step(np.tile(bad.action_space.sample(), (2, 1)))
+
+
+def test_discriminator_score_is_minus_log_d_of_the_platform_task(tiny_demer, logs, tmp_path):
+    obs, act_a, _ = (x[:40] for x in logs.flat())
+    score = tiny_demer.discriminator_score()
+    disc = tiny_demer.trainer.discriminator.discriminator
+    s = tiny_demer.spec
+    with th.no_grad():
+        logits = disc(th.as_tensor(s.obs_norm.normalize(obs)), th.as_tensor(s.act_a_norm.normalize(act_a)), None)
+    np.testing.assert_allclose(score(obs, act_a), -np.log(th.sigmoid(logits).numpy()), rtol=1e-4)
+    tiny_demer.save(tmp_path / "d.zip")
+    loaded = DEMER.load(tmp_path / "d.zip", transition=W.driver_transition)
+    np.testing.assert_allclose(loaded.discriminator_score()(obs, act_a), score(obs, act_a), rtol=1e-6)
+    venv = loaded.make_vec_env(3, W.platform_reward, penalty="discriminator", penalty_coef=1.0, seed=0)
+    venv.reset()
+    _, _, _, infos = venv.step(np.tile(venv.action_space.sample(), (3, 1)))
+    assert infos[0]["uncertainty"] > 0
+
+
+def test_gail_has_no_platform_task_to_score(logs):
+    model = GAIL(logs, W.driver_transition, **small_model_kwargs())
+    with pytest.raises(ValueError, match="platform task"):
+        model.discriminator_score()
+
+
+def test_penalty_weight_chosen_by_the_lower_bound_over_worlds():
+    # two worlds: in one, a high a_A pays; in the other it costs. A cautious policy is best in the worst case.
+    worlds = [lambda o, a: a * 2.0, lambda o, a: -a * 2.0 + 0.5]
+    reward = lambda o, a, b: b[:, 0]  # noqa: E731
+    greedy = lambda o: np.full((len(o), 1), 1.0)  # noqa: E731
+    cautious = lambda o: np.full((len(o), 1), 0.1)  # noqa: E731
+    obs, lengths = np.zeros((10, 1), np.float32), np.full(10, 3)
+    best, scores = select_penalty_coef({0.0: greedy, 2.0: cautious}, worlds, reward, obs, lengths,
+                                       lambda o, a, b: o)
+    assert best == 2.0
+    assert scores[0.0]["returns"] == pytest.approx([6.0, -4.5]) and scores[0.0]["lower_bound"] == pytest.approx(-4.5)
+    assert scores[2.0]["returns"] == pytest.approx([0.6, 0.9]) and scores[2.0]["lower_bound"] == pytest.approx(0.6)
+
+
+def test_training_in_a_penalised_world_logs_the_uncertainty(sup_ensemble, tmp_path):
+    venv = sup_ensemble.make_vec_env(8, W.platform_reward, seed=0, penalty_coef=1.0)
+    train_platform_policy(venv, total_timesteps=512, seed=0, tensorboard_log=str(tmp_path),
+                          algo_kwargs={"n_steps": 32, "batch_size": 64, "n_epochs": 1})
+    ea = EventAccumulator(str(tmp_path / "platform_1"))
+    ea.Reload()
+    tags = ea.Tags()["scalars"]
+    for key in ("penalty/uncertainty_mean", "penalty/uncertainty_max", "penalty/penalty_mean", "penalty/halt_rate"):
+        assert key in tags
+    assert ea.Scalars("penalty/uncertainty_mean")[0].value > 0
+
+
+def test_sup_trains_members_in_worker_processes(logs):
+    ens = Ensemble(SUP, logs, W.driver_transition, n_members=2, seed=5, net_arch=[8]).learn(2 * logs.n_steps,
+                                                                                            workers=2)
+    assert len(ens) == 2 and ens.members[0].num_timesteps > 0
