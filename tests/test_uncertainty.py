@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch as th
+from conftest import small_model_kwargs
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sb3_demer import DEMER, GAIL, SUP, TrajectoryDataset
@@ -11,8 +12,6 @@ from sb3_demer.platform import train_platform_policy
 from sb3_demer.reconstructed_env import ReconstructedVecEnv
 from sb3_demer.uncertainty import EnsembleDisagreement, select_penalty_coef
 from sb3_demer.worlds import driver as W
-
-from conftest import small_model_kwargs
 
 
 @pytest.fixture(scope="module")
