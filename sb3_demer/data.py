@@ -231,22 +231,23 @@ class TrajectoryDataset:
                     f"lengths: expected values in [1, T={horizon}], found {lengths_arr[bad[0]]} at episode {bad[0]}"
                 )
 
+        if episode_ids is not None:
+            episode_ids = np.array(episode_ids, copy=True)
+            if episode_ids.shape != (n_episodes,):
+                raise ValueError(f"episode_ids: expected shape ({n_episodes},), found {episode_ids.shape}")
         mask = np.arange(horizon)[None, :] < lengths_arr[:, None]
         for name, arr in arrays.items():
             finite = np.isfinite(arr).all(axis=2) | ~mask
             if not finite.all():
                 ep, t = np.argwhere(~finite)[0]
-                raise ValueError(f"{name}: expected finite values, found NaN/inf at episode {ep}, step {t}")
+                where = f"episode {_plain(episode_ids[ep])!r} (row {ep})" if episode_ids is not None else f"episode {ep}"
+                raise ValueError(f"{name}: expected finite values, found NaN/inf at {where}, step {t} of the episode")
 
         self.obs = arrays["obs"]
         self.act_a = arrays["act_a"]
         self.act_b = arrays["act_b"]
         self.lengths = lengths_arr
         self.mask = mask
-        if episode_ids is not None:
-            episode_ids = np.array(episode_ids, copy=True)
-            if episode_ids.shape != (n_episodes,):
-                raise ValueError(f"episode_ids: expected shape ({n_episodes},), found {episode_ids.shape}")
         self.episode_ids = episode_ids
 
     # ------------------------------------------------------------------ constructors
