@@ -91,21 +91,27 @@ def save_policy_maps(maps: dict[str, dict[str, list[np.ndarray]]], out_dir: str,
 
     # Main figure: the three functions at the largest r (paper: r = 1.3).
     row_names = list(maps["pi_d"].keys())
-    fig, axes = plt.subplots(len(row_names), 3, figsize=(10, 2.6 * len(row_names)), squeeze=False)
-    for i, row in enumerate(row_names):
-        for j, fn in enumerate(("pi_p", "pi_h", "pi_d")):
+    fig, axes = plt.subplots(len(row_names), 3, figsize=(11, 2.6 * len(row_names)), squeeze=False,
+                             layout="constrained")
+    not_learned = {"pi_p": "learns no platform policy", "pi_h": "no hidden confounder"}
+    for j, fn in enumerate(("pi_p", "pi_h", "pi_d")):
+        truth = maps[fn]["truth"][-1]
+        im = None
+        for i, row in enumerate(row_names):
             ax = axes[i, j]
-            truth = maps[fn]["truth"][-1]
             if row in maps[fn]:
-                ax.imshow(maps[fn][row][-1], origin="lower", aspect="auto", extent=extents[fn],
-                          vmin=float(truth.min()), vmax=float(truth.max()), cmap="viridis")
-            else:
-                ax.text(0.5, 0.5, "not learned", ha="center", va="center", transform=ax.transAxes)
+                im = ax.imshow(maps[fn][row][-1], origin="lower", aspect="auto", extent=extents[fn],
+                               vmin=float(truth.min()), vmax=float(truth.max()), cmap="viridis")
+                ax.set_xlabel("v")
+                ax.set_ylabel(ylabels[fn])
+            else:  # a method without this function: say why, no empty axes
+                ax.set_axis_off()
+                ax.text(0.5, 0.5, f"{row}\n{not_learned.get(fn, 'not learned')}", ha="center", va="center",
+                        transform=ax.transAxes, fontsize=9, color="0.35")
             ax.set_title(f"{row}: {fn}", fontsize=9)
-            ax.set_xlabel("v")
-            ax.set_ylabel(ylabels[fn])
+        if im is not None:  # one colour scale per function (the truth's range), shared down the column
+            fig.colorbar(im, ax=axes[:, j], shrink=0.6, location="bottom", label=fn)
     fig.suptitle(f"Policy functions at r={r_values[-1]} (pi_h, pi_d at tw={TW_FIXED}; learned a_H affinely mapped)")
-    fig.tight_layout()
     path = os.path.join(out_dir, "policy_maps.png")
     fig.savefig(path, dpi=90)
     plt.close(fig)

@@ -275,7 +275,7 @@ def run_toy(cfg: ToyConfig) -> str:
 
 
 def summary_table(metrics: dict[str, Any]) -> str:
-    """Markdown table of the aggregated metrics (mean +- std over seeds)."""
+    """Markdown table of the aggregated metrics: the mean, and ``± std`` over seeds where there are several."""
     keys = ["pi_p_error", "pi_d_error", "hidden_abs_corr", "hidden_spearman", "hidden_affine_mae", *(
         f"rollout_v_error.{p}" for p in ("learned", "const_0", "const_0.5", "const_1", "uniform"))]
     methods = list(metrics["aggregate"])
@@ -285,6 +285,7 @@ def summary_table(metrics: dict[str, Any]) -> str:
         cells = []
         for m in methods:
             a = metrics["aggregate"][m].get(key)
-            cells.append(f"{a['mean']:.4f} ± {a['std']:.4f}" if a else "—")
+            cells.append("—" if not a else f"{a['mean']:.4f}" if a.get("n", 2) < 2 else
+                         f"{a['mean']:.4f} ± {a['std']:.4f}")
         lines.append(f"| {key} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
