@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -103,17 +104,35 @@ def test_tiny_run_measures_counterfactual_fidelity(tiny_run):
     assert "Counterfactual fidelity" in open(os.path.join(run_dir, "report.md")).read()
 
 
-def test_cli_refuses_driver_settings_it_cannot_honour():
+@pytest.mark.parametrize("argv, message", [
+    (["driver", "--preset", "default"], "argument --preset: invalid choice: 'default'"),  # a toy preset
+    (["driver", "--preset", "tiny", "--seed", "1", "2"], "unrecognized arguments: 2"),
+    (["driver", "--preset", "tiny", "--timesteps", "100"], "unrecognized arguments: --timesteps"),
+    (["driver", "--preset", "tiny", "--reward-form", "logit"], "unrecognized arguments: --reward-form"),
+    (["toy", "--preset", "tiny", "--policy-timesteps", "5"], "unrecognized arguments: --policy-timesteps"),
+    (["toy", "--preset", "tiny", "--iterations", "0"], "argument --iterations: expected an integer >= 1, found 0"),
+    (["driver", "--preset", "tiny", "--ensemble", "1"], "ensemble_size: expected 0 \\(none\\) or at least 2"),
+    (["driver", "--preset", "tiny", "--penalty-coefs", "1"], "penalty_coefs: the penalty weight is chosen"),
+])
+def test_cli_refuses_settings_with_a_usage_error(argv, message, capsys):
     import train
 
-    with pytest.raises(SystemExit):
-        train.main(["driver", "--preset", "default"])  # a toy preset
-    with pytest.raises(SystemExit):
-        train.main(["driver", "--preset", "tiny", "--seed", "1", "2"])
-    with pytest.raises(SystemExit):
-        train.main(["driver", "--preset", "tiny", "--timesteps", "100"])
-    with pytest.raises(SystemExit, match="--reward-form: toy settings"):
-        train.main(["driver", "--preset", "tiny", "--reward-form", "logit"])
+    with pytest.raises(SystemExit) as exit_info:
+        train.main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: train.py " + argv[0])
+    assert re.search(message, err), err
+
+
+def test_cli_help_is_per_task(capsys):
+    import train
+
+    for task, has, lacks in (("driver", "--policy-space", "--reward-form"), ("toy", "--reward-form", "--ensemble")):
+        with pytest.raises(SystemExit):
+            train.main([task, "--help"])
+        out = capsys.readouterr().out
+        assert has in out and lacks not in out and "``" not in out
 
 
 def test_pessimistic_policies_are_chosen_without_the_true_world_and_reported(tmp_path):

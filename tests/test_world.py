@@ -183,6 +183,7 @@ def test_layout_keeps_classes_small_and_the_method_registry_single():
     long = [(p.name, c, n) for p in (ROOT / "sb3_demer").rglob("*.py") for c, n in _classes(p) if n > 350]
     assert not long, long
     assert tuple(METHODS) == METHOD_NAMES
-    choices = next(a.choices for a in train.build_parser()._actions if a.dest == "method")
-    assert {c.upper() for c in choices} - {"ALL"} == set(METHOD_NAMES)
+    for task in train.TASKS:
+        choices = next(a.choices for a in train.build_parser().task_parsers[task]._actions if a.dest == "method")
+        assert {c.upper() for c in choices} - {"ALL"} == set(METHOD_NAMES)
     assert os.path.exists(ROOT / "docs" / "design.md")
