@@ -53,6 +53,12 @@ def test_tensorboard_has_both_agents_disc_and_hparams(toy_data, tmp_path):
                 "pi_hb/train/value_loss", "pi_a/rollout/ep_rew_mean", "pi_hb/time/fps"):
         assert tag in tags, tag
     assert len(ea.Scalars("disc/loss_hb")) == 2
+    # one x-axis, the steps of both agents together: every group ends in the last iteration (an agent's own
+    # step count would end at half the total)
+    last = {tag: ea.Scalars(tag)[-1].step for tag in ("disc/loss_hb", "pi_a/train/value_loss",
+                                                      "pi_hb/train/value_loss")}
+    assert last["disc/loss_hb"] == model.num_timesteps, last
+    assert all(model.num_timesteps - model.steps_per_iteration < s <= model.num_timesteps for s in last.values()), last
     plugins = ea.PluginTagToContent("hparams") if hasattr(ea, "PluginTagToContent") else {}
     assert plugins, "hyper-parameters are logged"
 

@@ -260,7 +260,8 @@ class AdversarialTrainer(TrainerBase):
         self._open_run(tb_log_name, reset, state["log_dir"] if state else None)
         per_agent = -(-total // len(self.agents))
         for agent in self.agents:
-            agent.algo.set_logger(PrefixedLogger(self.logger, f"{agent.name}/"))
+            # one x-axis for every group: the steps of all agents together (what total_timesteps counts)
+            agent.algo.set_logger(PrefixedLogger(self.logger, f"{agent.name}/", step=lambda: self.num_timesteps))
             callbacks: list[BaseCallback] = [BatchedTimeoutBootstrap()] if self.batched_bootstrap else []
             if callback is not None:
                 callbacks.append(ForwardCallback(callback))
