@@ -36,6 +36,36 @@ def _plain(value: Any) -> Any:
     return value.item() if isinstance(value, np.generic) else value
 
 
+def _check_feature_names(names: Any, dims: dict[str, int]) -> dict[str, tuple[str, ...]] | None:
+    """``{field: names}`` validated against the fields' dimensions (``None`` when no field is named)."""
+    if names is None:
+        return None
+    if not isinstance(names, dict) or set(names) - set(dims):
+        raise ValueError(f"feature_names: expected a dict with keys among {list(dims)}, found {names!r}")
+    out = {}
+    for field, cols in names.items():
+        if cols is None:
+            continue
+        cols = tuple(_check_column_list(f"{field}_names", list(cols)))
+        if len(cols) != dims[field]:
+            raise ValueError(f"{field}_names: expected {dims[field]} names (the {field} dimension), found {len(cols)}")
+        out[field] = cols
+    return out or None
+
+
+def check_same_features(expected: DataSpec, data: TrajectoryDataset, what: str = "the saved world") -> None:
+    """Refuse ``data`` whose column names differ from those ``expected`` was trained on (where both are known)."""
+    known, found = expected.feature_names or {}, data.feature_names or {}
+    problems = []
+    for field in FIELDS:
+        if field in known and field in found and known[field] != found[field]:
+            a, b = list(known[field]), list(found[field])
+            how = " (the same names in another order)" if sorted(a) == sorted(b) else ""
+            problems.append(f"{field}: expected columns {a} as {what}, found {b}{how}")
+    if problems:
+        raise ValueError("data: " + "; ".join(problems))
+
+
 def _check_column_list(name: str, columns: Any) -> list[str]:
     if isinstance(columns, str):
         columns = [columns]
@@ -103,6 +133,8 @@ class DataSpec:
     :param act_a_high: largest logged ``a_A`` per dimension
     :param act_b_low: smallest logged ``a_B`` per dimension
     :param act_b_high: largest logged ``a_B`` per dimension
+    :param feature_names: ``{"obs": names, "act_a": ..., "act_b": ...}`` of the training data's columns, where known
+        (a field may be missing); saved with the world, checked against new data and used to read DataFrames
     """
 
     obs_dim: int
@@ -118,6 +150,7 @@ class DataSpec:
     act_a_high: np.ndarray
     act_b_low: np.ndarray
     act_b_high: np.ndarray
+    feature_names: dict[str, tuple[str, ...]] | None = None
 
     def with_act_b_margin(self, margin: float) -> DataSpec:
         """This spec with ``a_B``'s range widened by ``margin`` times its width on each side (``0``: itself).
@@ -144,6 +177,8 @@ class DataSpec:
             norm = getattr(self, name)
             out[f"{name}_mean"] = norm.mean
             out[f"{name}_std"] = norm.std
+        for field, names in (self.feature_names or {}).items():
+            out[f"{field}_names"] = np.array(names, dtype=str)  # a unicode array: no pickle
         return out
 
     @classmethod
@@ -161,8 +196,48 @@ class DataSpec:
             act_a_high=arrays["act_a_high"],
             act_b_low=arrays["act_b_low"],
             act_b_high=arrays["act_b_high"],
+            feature_names={f: tuple(str(n) for n in arrays[f"{f}_names"]) for f in FIELDS
+                           if f"{f}_names" in arrays} or None,
             **norms,
         )
+
+
+def _padded_from_long(df: Any, episode: str, steps: np.ndarray,
+                      groups: dict[str, list[str]]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """A validated long table as padded ``(n_episodes, T, dim)`` arrays per field, the lengths and the sorted
+    episode ids; refuses duplicate keys and gaps in an episode's steps."""
+    import pandas as pd
+
+    codes, uniques = pd.factorize(df[episode], sort=True)
+    order = np.lexsort((steps, codes))
+    codes_sorted, steps_sorted = codes[order], steps[order]
+    same_ep = codes_sorted[1:] == codes_sorted[:-1]
+    dup = same_ep & (steps_sorted[1:] == steps_sorted[:-1])
+    if dup.any():
+        i = int(np.flatnonzero(dup)[0])
+        raise ValueError(
+            f"step: expected one row per (episode, step), found duplicate key "
+            f"({_plain(uniques[codes_sorted[i]])!r}, {steps_sorted[i]})"
+        )
+    gap = same_ep & (steps_sorted[1:] != steps_sorted[:-1] + 1)
+    if gap.any():
+        i = int(np.flatnonzero(gap)[0])
+        raise ValueError(
+            f"step: expected consecutive steps within an episode, found {steps_sorted[i]} followed by "
+            f"{steps_sorted[i + 1]} in episode {_plain(uniques[codes_sorted[i]])!r}"
+        )
+    n_episodes = len(uniques)
+    lengths = np.bincount(codes_sorted, minlength=n_episodes)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    position = np.arange(len(order)) - starts[codes_sorted]
+    horizon = int(lengths.max())
+    out = {}
+    for field, cols in groups.items():
+        values = df[cols].to_numpy(dtype=np.float64)[order]
+        arr = np.zeros((n_episodes, horizon, len(cols)), dtype=np.float32)
+        arr[codes_sorted, position] = values
+        out[field] = arr
+    return out, lengths, np.asarray(uniques)
 
 
 class TrajectoryDataset:
@@ -182,6 +257,9 @@ class TrajectoryDataset:
     :param act_b: ``(n_episodes, T, act_b_dim)``
     :param lengths: ``(n_episodes,)`` number of valid steps per episode (default: all ``T``)
     :param episode_ids: optional ``(n_episodes,)`` identifiers kept for the user (e.g. driver ids)
+    :param feature_names: optional ``{"obs": [...], "act_a": [...], "act_b": [...]}`` column names (any subset of
+        the fields); the table loaders set them from their column lists. A world trained on named data keeps them:
+        loading it with data whose names differ is refused, and its ``predict_*`` accept DataFrames
     """
 
     def __init__(
@@ -191,6 +269,7 @@ class TrajectoryDataset:
         act_b: np.ndarray,
         lengths: np.ndarray | None = None,
         episode_ids: np.ndarray | None = None,
+        feature_names: dict[str, Sequence[str]] | None = None,
     ) -> None:
         arrays = {name: _as_float_array(name, value) for name, value in zip(FIELDS, (obs, act_a, act_b), strict=True)}
         for name, arr in arrays.items():
@@ -248,6 +327,7 @@ class TrajectoryDataset:
         self.act_b = arrays["act_b"]
         self.lengths = lengths_arr
         self.mask = mask
+        self.feature_names = _check_feature_names(feature_names, {f: a.shape[2] for f, a in arrays.items()})
         self.episode_ids = episode_ids
 
     # ------------------------------------------------------------------ constructors
@@ -259,9 +339,17 @@ class TrajectoryDataset:
         act_b: np.ndarray,
         lengths: np.ndarray | None = None,
         episode_ids: np.ndarray | None = None,
+        obs_names: Sequence[str] | None = None,
+        act_a_names: Sequence[str] | None = None,
+        act_b_names: Sequence[str] | None = None,
     ) -> TrajectoryDataset:
-        """From padded arrays ``(n_episodes, T, dim)``; see the class docstring."""
-        return cls(obs, act_a, act_b, lengths=lengths, episode_ids=episode_ids)
+        """From padded arrays ``(n_episodes, T, dim)``; see the class docstring.
+
+        :param obs_names: names of the ``obs`` features (and likewise ``act_a_names``, ``act_b_names``), kept with
+            the world (see ``feature_names``)
+        """
+        names = {f: n for f, n in (("obs", obs_names), ("act_a", act_a_names), ("act_b", act_b_names)) if n is not None}
+        return cls(obs, act_a, act_b, lengths=lengths, episode_ids=episode_ids, feature_names=names or None)
 
     @classmethod
     def from_npz(
@@ -341,36 +429,9 @@ class TrajectoryDataset:
             raise TypeError(f"step: column {step!r} expected integer steps, found dtype {df[step].dtype} or non-integers")
         steps = steps.astype(np.int64)
 
-        codes, uniques = pd.factorize(df[episode], sort=True)
-        order = np.lexsort((steps, codes))
-        codes_sorted, steps_sorted = codes[order], steps[order]
-        same_ep = codes_sorted[1:] == codes_sorted[:-1]
-        dup = same_ep & (steps_sorted[1:] == steps_sorted[:-1])
-        if dup.any():
-            i = int(np.flatnonzero(dup)[0])
-            raise ValueError(
-                f"step: expected one row per (episode, step), found duplicate key "
-                f"({_plain(uniques[codes_sorted[i]])!r}, {steps_sorted[i]})"
-            )
-        gap = same_ep & (steps_sorted[1:] != steps_sorted[:-1] + 1)
-        if gap.any():
-            i = int(np.flatnonzero(gap)[0])
-            raise ValueError(
-                f"step: expected consecutive steps within an episode, found {steps_sorted[i]} followed by "
-                f"{steps_sorted[i + 1]} in episode {_plain(uniques[codes_sorted[i]])!r}"
-            )
-        n_episodes = len(uniques)
-        lengths = np.bincount(codes_sorted, minlength=n_episodes)
-        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-        position = np.arange(len(order)) - starts[codes_sorted]
-        horizon = int(lengths.max())
-        out = {}
-        for field, cols in groups.items():
-            values = df[cols].to_numpy(dtype=np.float64)[order]
-            arr = np.zeros((n_episodes, horizon, len(cols)), dtype=np.float32)
-            arr[codes_sorted, position] = values
-            out[field] = arr
-        return cls(out["obs"], out["act_a"], out["act_b"], lengths=lengths, episode_ids=np.asarray(uniques))
+        out, lengths, uniques = _padded_from_long(df, episode, steps, groups)
+        return cls(out["obs"], out["act_a"], out["act_b"], lengths=lengths, episode_ids=uniques,
+                   feature_names=groups)
 
     @classmethod
     def from_parquet(
@@ -415,7 +476,9 @@ class TrajectoryDataset:
         act_a: Sequence[str] | None = None,
         act_b: Sequence[str] | None = None,
     ) -> Any:
-        """Long-format ``pandas.DataFrame`` (one row per valid step), the inverse of :meth:`from_dataframe`."""
+        """Long-format ``pandas.DataFrame`` (one row per valid step), the inverse of :meth:`from_dataframe`.
+
+        Columns are named by the arguments, else by the dataset's ``feature_names``, else ``<field>_<i>``."""
         import pandas as pd
 
         ep_idx, t_idx = np.nonzero(self.mask)
@@ -423,7 +486,9 @@ class TrajectoryDataset:
         table: dict[str, Any] = {episode: ids[ep_idx], step: t_idx}
         for field, names in (("obs", obs), ("act_a", act_a), ("act_b", act_b)):
             arr = getattr(self, field)
-            names = list(names) if names is not None else [f"{field}_{i}" for i in range(arr.shape[2])]
+            known = (self.feature_names or {}).get(field)
+            names = list(names) if names is not None else list(known) if known else [f"{field}_{i}"
+                                                                                     for i in range(arr.shape[2])]
             if len(names) != arr.shape[2]:
                 raise ValueError(f"{field}: expected {arr.shape[2]} column names, found {len(names)}")
             for i, name in enumerate(names):
@@ -457,7 +522,8 @@ class TrajectoryDataset:
         """Episodes ``index`` as a new dataset."""
         index = np.asarray(index)
         ids = self.episode_ids[index] if self.episode_ids is not None else None
-        return TrajectoryDataset(self.obs[index], self.act_a[index], self.act_b[index], self.lengths[index], ids)
+        return TrajectoryDataset(self.obs[index], self.act_a[index], self.act_b[index], self.lengths[index], ids,
+                                 self.feature_names)
 
     def split(self, test_fraction: float = 0.2, seed: int | None = 0) -> tuple[TrajectoryDataset, TrajectoryDataset]:
         """Episode-level random split into ``(train, test)``; both keep at least one episode."""
@@ -486,6 +552,7 @@ class TrajectoryDataset:
             act_a_high=act_a.max(axis=0),
             act_b_low=act_b.min(axis=0),
             act_b_high=act_b.max(axis=0),
+            feature_names=self.feature_names,
         )
 
     def __len__(self) -> int:

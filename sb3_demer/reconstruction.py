@@ -18,7 +18,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import configure_logger
 
-from sb3_demer.data import DataSpec, TrajectoryDataset
+from sb3_demer.data import DataSpec, TrajectoryDataset, check_same_features
 from sb3_demer.serialization import SavedFile, read_file
 from sb3_demer.training.base import init_user_callback
 from sb3_demer.world import ReconstructedWorld
@@ -229,6 +229,8 @@ class Reconstruction:
         if data is not None and data.dims != (s.obs_dim, s.act_a_dim, s.act_b_dim):
             raise ValueError(f"data: expected dims {(s.obs_dim, s.act_a_dim, s.act_b_dim)} as the saved world, "
                              f"found {data.dims}")
+        if data is not None:
+            check_same_features(s, data)
         return obj
 
     def __repr__(self) -> str:

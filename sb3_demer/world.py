@@ -51,21 +51,37 @@ def platform_policy_kwargs(config: WorldConfig) -> dict[str, Any]:
             "activation_fn": getattr(nn, ACTIVATIONS[config.activation_fn]), **config.policy_kwargs}
 
 
-def _observations(x: Any, dim: int) -> tuple[np.ndarray, bool]:
+def _from_frame(field: str, x: Any, names: dict[str, tuple[str, ...]] | None) -> Any:
+    """A pandas DataFrame's columns of ``field`` (by the world's feature names) as ``(n, dim)``; else ``x`` itself."""
+    if not (hasattr(x, "columns") and hasattr(x, "to_numpy")):
+        return x
+    cols = (names or {}).get(field)
+    if cols is None:
+        raise ValueError(f"{field}: a DataFrame is read by the feature names the world was trained with, and this "
+                         f"world has none for {field} (train on named data: from_dataframe, or from_arrays(..., "
+                         f"{field}_names=...)); pass an array instead")
+    missing = [c for c in cols if c not in x.columns]
+    if missing:
+        raise ValueError(f"{field}: expected columns {list(cols)}, missing {missing} (found {list(x.columns)})")
+    return x[list(cols)].to_numpy(dtype=np.float32)
+
+
+def _observations(x: Any, dim: int, names: dict[str, tuple[str, ...]] | None = None) -> tuple[np.ndarray, bool]:
     """Observations as float32 ``(n, dim)`` and whether one observation ``(dim,)`` was given (as SB3's ``predict``)."""
-    arr = np.asarray(x, dtype=np.float32)
+    arr = np.asarray(_from_frame("obs", x, names), dtype=np.float32)
     if not ((arr.ndim == 1 and arr.shape[0] == dim) or (arr.ndim == 2 and arr.shape[1] == dim)):
         raise ValueError(f"obs: expected shape ({dim},) or (n, {dim}), found {np.shape(x)}")
     return _finite("obs", arr.reshape(-1, dim)), arr.ndim == 1
 
 
-def _companion(name: str, x: Any, dim: int, n: int, single: bool) -> np.ndarray:
+def _companion(name: str, x: Any, dim: int, n: int, single: bool,
+               names: dict[str, tuple[str, ...]] | None = None) -> np.ndarray:
     """An action that goes with ``n`` observations, as float32 ``(n, dim)``.
 
     Accepted: ``(n, dim)``; for one observation ``(dim,)``; where ``dim == 1`` a scalar (broadcast to every row) or
-    ``(n,)`` (one value per row).
+    ``(n,)`` (one value per row); a DataFrame with the world's columns of ``name``.
     """
-    arr = np.asarray(x, dtype=np.float32)
+    arr = np.asarray(_from_frame(name, x, names), dtype=np.float32)
     if arr.ndim == 0 and dim == 1:
         arr = np.full((n, 1), arr, np.float32)
     elif arr.ndim == 1 and single and arr.shape[0] == dim:
@@ -163,10 +179,12 @@ class ReconstructedWorld:
         """Platform actions of the learned ``pi_a``: ``obs`` ``(n, obs_dim)`` -> ``a_A`` ``(n, act_a_dim)``.
 
         Shapes, for every ``predict_*`` and ``log_prob_*``: one observation ``(obs_dim,)`` in, one result out (an
-        action ``(dim,)``, a log-probability ``()``); a batch ``(n, obs_dim)`` in, a batch out.
+        action ``(dim,)``, a log-probability ``()``); a batch ``(n, obs_dim)`` in, a batch out.  A world trained on
+        named columns also takes pandas DataFrames: ``obs`` (and ``act_a``, ``act_b``) are read from their columns
+        by name (one frame may hold all of them).
         """
         policy = self._require_platform()
-        obs, single = _observations(obs, self.spec.obs_dim)
+        obs, single = _observations(obs, self.spec.obs_dim, self.spec.feature_names)
         act = PolicySampler(policy, platform_action_space(self.spec))(self.spec.obs_norm.normalize(obs), generator,
                                                                       deterministic)
         out = self.spec.act_a_norm.denormalize(act)
@@ -184,8 +202,9 @@ class ReconstructedWorld:
 
     def _joint_input(self, obs: np.ndarray, act_a: np.ndarray) -> tuple[np.ndarray, bool]:
         """Normalised ``<o_A, a_A>`` ``(n, obs_dim + act_a_dim)`` and whether one observation was given."""
-        obs, single = _observations(obs, self.spec.obs_dim)
-        act_a = _companion("act_a", act_a, self.spec.act_a_dim, obs.shape[0], single)
+        names = self.spec.feature_names
+        obs, single = _observations(obs, self.spec.obs_dim, names)
+        act_a = _companion("act_a", act_a, self.spec.act_a_dim, obs.shape[0], single, names)
         x = np.concatenate([self.spec.obs_norm.normalize(obs), self.spec.act_a_norm.normalize(act_a)], axis=1)
         return x, single
 
@@ -227,7 +246,8 @@ class ReconstructedWorld:
         one (MAIL, GAIL, SUP) the Gaussian is exact and ``n_samples`` is ignored.
         """
         x, single = self._joint_input(obs, act_a)
-        y = self.spec.act_b_norm.normalize(_companion("act_b", act_b, self.spec.act_b_dim, x.shape[0], single))
+        y = self.spec.act_b_norm.normalize(_companion("act_b", act_b, self.spec.act_b_dim, x.shape[0], single,
+                                                      self.spec.feature_names))
         hid = self.hidden_dim
         s = n_samples if hid > 0 else 1
         gen = th.Generator().manual_seed(seed)
@@ -247,8 +267,9 @@ class ReconstructedWorld:
     def log_prob_a(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
         """``log pi_a(a_A | o_A)`` per row ``(n,)`` in raw units (learned platform policy only)."""
         policy = self._require_platform()
-        obs, single = _observations(obs, self.spec.obs_dim)
-        act_a = _companion("act_a", act_a, self.spec.act_a_dim, obs.shape[0], single)
+        names = self.spec.feature_names
+        obs, single = _observations(obs, self.spec.obs_dim, names)
+        act_a = _companion("act_a", act_a, self.spec.act_a_dim, obs.shape[0], single, names)
         x = th.as_tensor(self.spec.obs_norm.normalize(obs))
         y = th.as_tensor(self.spec.act_a_norm.normalize(act_a))
         lp = policy.get_distribution(x.to(self.device)).log_prob(y.to(self.device)).cpu().numpy()

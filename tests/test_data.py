@@ -2,7 +2,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from sb3_demer import TrajectoryDataset
+from sb3_demer import DataSpec, TrajectoryDataset
 from tests.conftest import ragged_arrays
 
 
@@ -193,3 +193,20 @@ def test_spec_normalizers():
     np.testing.assert_allclose(o.std(0), 1, atol=1e-4)
     np.testing.assert_allclose(spec.obs_norm.denormalize(o), data.flat()[0], atol=1e-5)
     assert spec.init_obs.shape == (50, 2)
+
+
+def test_feature_names_come_from_the_loaders_and_travel_with_subsets_and_specs():
+    df = _long_df()
+    data = TrajectoryDataset.from_dataframe(df, episode="ep", step="t", obs=["x"], act_a=["p"], act_b=["b"])
+    assert data.feature_names == {"obs": ("x",), "act_a": ("p",), "act_b": ("b",)}
+    train, test = data.split(0.5, seed=0)
+    assert train.feature_names == test.feature_names == data.feature_names
+    spec = DataSpec.from_arrays(data.spec().to_arrays())
+    assert spec.feature_names == data.feature_names
+    assert list(data.to_dataframe(episode="ep", step="t").columns) == ["ep", "t", "x", "p", "b"]
+    arrays = TrajectoryDataset.from_arrays(**_arrays(), obs_names=["u", "v"])
+    assert arrays.feature_names == {"obs": ("u", "v")}
+    assert DataSpec.from_arrays(arrays.spec().to_arrays()).feature_names == {"obs": ("u", "v")}
+    assert TrajectoryDataset.from_arrays(**_arrays()).spec().feature_names is None
+    with pytest.raises(ValueError, match="act_b_names: expected 3 names \\(the act_b dimension\\), found 1"):
+        TrajectoryDataset.from_arrays(**_arrays(), act_b_names=["only"])

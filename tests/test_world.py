@@ -187,3 +187,37 @@ def test_layout_keeps_classes_small_and_the_method_registry_single():
         choices = next(a.choices for a in train.build_parser().task_parsers[task]._actions if a.dest == "method")
         assert {c.upper() for c in choices} - {"ALL"} == set(METHOD_NAMES)
     assert os.path.exists(ROOT / "docs" / "design.md")
+
+
+def test_a_world_keeps_its_feature_names_checks_new_data_and_reads_dataframes(tmp_path):
+    import pandas as pd
+
+    from sb3_demer import SUP, TrajectoryDataset
+    from sb3_demer.worlds import driver as W
+
+    df = W.DriverWorld(scale=0.02, horizon=4, seed=0).generate_logs("train")
+    cols = {"obs": list(W.OBS_NAMES), "act_a": list(W.ACT_A_NAMES), "act_b": list(W.ACT_B_NAMES)}
+    data = TrajectoryDataset.from_dataframe(df, episode="driver_id", step="day", **cols)
+    model = SUP(data, W.driver_transition, seed=0, net_arch=[8])
+    model.learn(data.n_steps)
+    model.save(tmp_path / "w.zip")
+    world = ReconstructedWorld.load(tmp_path / "w.zip", transition=W.driver_transition)
+    assert world.spec.feature_names == {k: tuple(v) for k, v in cols.items()}
+    rows = df.sample(7, random_state=0)
+    by_name = world.predict_action_b(rows, rows)  # one frame holds obs and act_a
+    by_position = world.predict_action_b(rows[cols["obs"]].to_numpy(), rows[cols["act_a"]].to_numpy())
+    np.testing.assert_array_equal(by_name, by_position)
+    np.testing.assert_array_equal(world.log_prob_b(rows, rows, rows),
+                                  world.log_prob_b(rows[cols["obs"]].to_numpy(), rows[cols["act_a"]].to_numpy(),
+                                                   rows[cols["act_b"]].to_numpy()))
+    with pytest.raises(ValueError, match=r"obs: expected columns .*, missing \['tenure'\]"):
+        world.predict_action_b(rows.drop(columns="tenure"), rows)
+    swapped = TrajectoryDataset.from_dataframe(df, episode="driver_id", step="day", obs=cols["obs"],
+                                               act_a=cols["act_a"][::-1], act_b=cols["act_b"])
+    with pytest.raises(ValueError, match=r"act_a: expected columns \['target', 'bonus'\] as the saved world, found "
+                                         r"\['bonus', 'target'\] \(the same names in another order\)"):
+        SUP.load(tmp_path / "w.zip", data=swapped, transition=W.driver_transition)
+    unnamed = SUP(TrajectoryDataset.from_arrays(data.obs, data.act_a, data.act_b, data.lengths), W.driver_transition,
+                  net_arch=[8])
+    with pytest.raises(ValueError, match="obs: a DataFrame is read by the feature names"):
+        unnamed.predict_action_b(pd.DataFrame(rows), rows)

@@ -130,7 +130,8 @@ def simulate_open_loop(response: Response | Any, data: TrajectoryDataset,
         act_b[:, t] = b
         if t + 1 < horizon:
             o = np.asarray(transition(o.copy(), a.copy(), b.copy()), np.float32)
-    return TrajectoryDataset(obs, data.act_a, act_b, lengths=data.lengths, episode_ids=data.episode_ids)
+    return TrajectoryDataset(obs, data.act_a, act_b, lengths=data.lengths, episode_ids=data.episode_ids,
+                             feature_names=data.feature_names)
 
 
 def indicator_values(data: TrajectoryDataset, indicator: Indicator) -> np.ndarray:
