@@ -17,18 +17,21 @@ ensemble has the interface of one world (``predict_action_b``, ``log_prob_b``, `
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pickle
 import tempfile
+import warnings
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
 import torch as th
 
 from sb3_demer.data import DataSpec, TrajectoryDataset
+from sb3_demer.world import ExtrapolationWarning, RangeMonitor, columns_of
 from wrappers.common import PlatformReward, Transition
 
 ENSEMBLE_FORMAT = 1
@@ -92,6 +95,7 @@ class Ensemble:
         self.tensorboard_log, self.method_kwargs = tensorboard_log, dict(method_kwargs)
         self.members: list[Any] = []
         self._spec = data.spec()
+        self.act_a_range = RangeMonitor(self._spec.act_a_low, self._spec.act_a_high)
 
     @classmethod
     def from_members(cls, members: Sequence[Any], spec: DataSpec | None = None,
@@ -115,6 +119,7 @@ class Ensemble:
         obj.tensorboard_log, obj.method_kwargs = None, {}
         obj.members = list(members)
         obj._spec = spec or members[0].spec
+        obj.act_a_range = RangeMonitor(obj._spec.act_a_low, obj._spec.act_a_high)
         return obj
 
     # ------------------------------------------------------------------ training
@@ -175,10 +180,21 @@ class Ensemble:
     def learns_platform(self) -> bool:
         return all(m.learns_platform for m in self._require_members())
 
+    @contextlib.contextmanager
+    def _quiet_members(self, act_a: Any) -> Iterator[None]:
+        """Check ``act_a`` against the full logs' range (this ensemble's :attr:`act_a_range`); inside, the members,
+        whose bootstrap ranges are narrower, do not warn on their own."""
+        self.act_a_range.check(np.asarray(columns_of("act_a", act_a, self.spec.feature_names), np.float32))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ExtrapolationWarning)
+            yield
+
     def member_action_b(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = True,
                         generator: th.Generator | None = None) -> np.ndarray:
         """Every member's response, stacked: ``(E, n, act_b_dim)`` (``(E, act_b_dim)`` for one observation)."""
-        return np.stack([m.predict_action_b(obs, act_a, deterministic, generator) for m in self._require_members()])
+        members = self._require_members()
+        with self._quiet_members(act_a):
+            return np.stack([m.predict_action_b(obs, act_a, deterministic, generator) for m in members])
 
     def predict_action_b(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = True,
                          generator: th.Generator | None = None) -> np.ndarray:
@@ -195,7 +211,9 @@ class Ensemble:
     def log_prob_b(self, obs: np.ndarray, act_a: np.ndarray, act_b: np.ndarray, n_samples: int = 64,
                    seed: int = 0, chunk: int = 8192) -> np.ndarray:
         """``log p(a_B | o_A, a_A)`` of the equal-weight mixture of the members, per row (raw units)."""
-        lps = np.stack([m.log_prob_b(obs, act_a, act_b, n_samples, seed, chunk) for m in self._require_members()])
+        members = self._require_members()
+        with self._quiet_members(act_a):
+            lps = np.stack([m.log_prob_b(obs, act_a, act_b, n_samples, seed, chunk) for m in members])
         return np.logaddexp.reduce(lps, axis=0) - np.log(len(lps))
 
     def predict_action_a(self, obs: np.ndarray, deterministic: bool = True,

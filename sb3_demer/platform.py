@@ -33,22 +33,28 @@ PLATFORM_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 
-class UncertaintyLogger(BaseCallback):
-    """Logs a penalised world's uncertainty to TensorBoard, once per rollout, from the steps' ``info``.
+class WorldInfoLogger(BaseCallback):
+    """Logs what a rebuilt world reports in its steps' ``info`` to TensorBoard, once per rollout.
 
-    ``penalty/uncertainty_mean``, ``penalty/uncertainty_max``, ``penalty/penalty_mean`` (the reward subtracted per
-    step) and ``penalty/halt_rate`` (halted trajectories per step); :func:`train_platform_policy` adds it for a world
-    built with a ``penalty``.
+    ``world/action_clipped_rate`` (share of steps whose action was outside the action box and clipped) and, in a
+    penalised world, ``penalty/uncertainty_mean``, ``penalty/uncertainty_max``, ``penalty/penalty_mean`` (the reward
+    subtracted per step) and ``penalty/halt_rate`` (halted trajectories per step).  :func:`train_platform_policy`
+    adds it for a :class:`~sb3_demer.reconstructed_env.ReconstructedVecEnv`.
     """
 
     def __init__(self) -> None:
         super().__init__()
+        self._reset()
+
+    def _reset(self) -> None:
         self._u: list[float] = []
         self._p: list[float] = []
-        self._halts = 0
+        self._halts = self._clipped = self._steps = 0
 
     def _on_step(self) -> bool:
         for info in self.locals.get("infos", []):
+            self._steps += 1
+            self._clipped += bool(info.get("action_clipped", False))
             if "uncertainty" in info:
                 self._u.append(info["uncertainty"])
                 self._p.append(info["penalty"])
@@ -56,12 +62,14 @@ class UncertaintyLogger(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:
+        if self._steps:
+            self.logger.record("world/action_clipped_rate", self._clipped / self._steps)
         if self._u:
             self.logger.record("penalty/uncertainty_mean", float(np.mean(self._u)))
             self.logger.record("penalty/uncertainty_max", float(np.max(self._u)))
             self.logger.record("penalty/penalty_mean", float(np.mean(self._p)))
             self.logger.record("penalty/halt_rate", self._halts / len(self._u))
-        self._u, self._p, self._halts = [], [], 0
+        self._reset()
 
 
 class PlatformPolicy:
@@ -175,8 +183,8 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
     The agent acts in ``[-1, 1]`` (:class:`~wrappers.rescale.VecRescaleAction`), sees normalised observations and
     rewards (``VecNormalize``); episode returns are logged in raw units (``VecMonitor``: ``rollout/ep_rew_mean``).
 
-    :param venv: the world, e.g. ``model.make_vec_env(...)`` (with a ``penalty``, its uncertainty is logged under
-        ``penalty/``: :class:`UncertaintyLogger`) or a ``ReconstructedVecEnv`` on a true response
+    :param venv: the world, e.g. ``model.make_vec_env(...)`` (its clipped actions and, with a ``penalty``, its
+        uncertainty are logged under ``world/`` and ``penalty/``: :class:`WorldInfoLogger`) or a ``ReconstructedVecEnv`` on a true response
     :param algo: ``"PPO"``, ``"TRPO"``, ``"A2C"`` or an SB3 algorithm class
     :param total_timesteps: environment steps
     :param algo_kwargs: over :data:`PLATFORM_DEFAULTS`
@@ -187,6 +195,7 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
     :return: the deployable :class:`PlatformPolicy`
     """
     from sb3_demer.config import resolve_algo
+    from sb3_demer.reconstructed_env import ReconstructedVecEnv
 
     if total_timesteps < 1:
         raise ValueError(f"total_timesteps: expected >= 1, found {total_timesteps}")
@@ -203,9 +212,9 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
     env = VecNormalize(VecMonitor(rescaled), norm_obs=True, norm_reward=True, gamma=kwargs.get("gamma", 0.99))
     model = algo_class("MlpPolicy", env, seed=seed, tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs,
                        verbose=verbose, **kwargs)
-    if getattr(venv, "uncertainty", None) is not None:  # a penalised world: its uncertainty in TensorBoard
+    if isinstance(venv, ReconstructedVecEnv):  # what the world reports per step (clipping, uncertainty) in TensorBoard
         user = [] if callback is None else list(callback) if isinstance(callback, list) else [callback]
-        callback = CallbackList([UncertaintyLogger()] + [c if isinstance(c, BaseCallback) else ConvertCallback(c)
+        callback = CallbackList([WorldInfoLogger()] + [c if isinstance(c, BaseCallback) else ConvertCallback(c)
                                                          for c in user])
     model.learn(total_timesteps, callback=callback, tb_log_name=tb_log_name, progress_bar=progress_bar)
     return PlatformPolicy(model, env.obs_rms.mean, env.obs_rms.var, rescaled.low, rescaled.high, env.clip_obs,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -11,8 +12,12 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
+from sb3_demer.world import ExtrapolationWarning
 from wrappers.common import PlatformReward, Transition, box, check_reward_output, check_transition_output
 from wrappers.simulated import SimulatedVecEnv
+
+_CLIP_MESSAGE = ("action: {} is outside the logged action box [{}, {}] and is clipped to it (every step's info says "
+                 "action_clipped; this warning is shown once per env)")
 
 
 class ReconstructedEnv(gym.Env):
@@ -20,8 +25,9 @@ class ReconstructedEnv(gym.Env):
 
     Each episode starts from the first observation of a randomly drawn logged episode and lasts as long as that
     episode (the end is a time limit: ``truncated=True``).  A step: the platform acts ``a_A`` (clipped to the
-    logged range), the learned joint policy responds ``a_B``, ``reward_fn(obs, a_A, a_B)`` scores it and the
-    transition gives the next observation.  ``info`` holds ``act_b``.
+    logged range; ``info["action_clipped"]`` says so, and the first time an ``ExtrapolationWarning``), the learned
+    joint policy responds ``a_B``, ``reward_fn(obs, a_A, a_B)`` scores it and the transition gives the next
+    observation.  ``info`` holds ``act_b``.
 
     .. code-block:: python
 
@@ -52,6 +58,7 @@ class ReconstructedEnv(gym.Env):
         self._obs = np.zeros(s.obs_dim, np.float32)
         self._t = 0
         self._length = 1
+        self._warned_clip = False
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
@@ -63,7 +70,13 @@ class ReconstructedEnv(gym.Env):
         return self._obs.copy(), {}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
-        act_a = np.clip(np.asarray(action, np.float32).reshape(1, -1), self.action_space.low, self.action_space.high)
+        raw = np.asarray(action, np.float32).reshape(1, -1)
+        act_a = np.clip(raw, self.action_space.low, self.action_space.high)
+        clipped = bool((act_a != raw).any())
+        if clipped and not self._warned_clip:
+            self._warned_clip = True
+            warnings.warn(_CLIP_MESSAGE.format(raw[0].tolist(), self.action_space.low.tolist(),
+                                               self.action_space.high.tolist()), ExtrapolationWarning, stacklevel=2)
         obs = self._obs[None]
         act_b = self.model.predict_action_b(obs, act_a, deterministic=self.deterministic_response,
                                             generator=self._generator)
@@ -71,7 +84,7 @@ class ReconstructedEnv(gym.Env):
         self._obs = check_transition_output(self.transition(obs.copy(), act_a, act_b), 1, obs.shape[1])[0]
         self._t += 1
         truncated = self._t >= self._length
-        return self._obs.copy(), float(reward[0]), False, truncated, {"act_b": act_b[0]}
+        return self._obs.copy(), float(reward[0]), False, truncated, {"act_b": act_b[0], "action_clipped": clipped}
 
 
 def make_reconstructed_env(path: str | os.PathLike, transition: Transition, reward_fn: PlatformReward,
@@ -142,6 +155,7 @@ class ReconstructedVecEnv(SimulatedVecEnv):
         self.halt_threshold, self.halt_penalty = halt_threshold, float(halt_penalty)
         self._u = np.zeros(n_envs)
         self._halt: np.ndarray | None = None
+        self._warned_clip = False
 
     def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, t: np.ndarray) -> np.ndarray:
         return obs_raw.astype(np.float32)
@@ -171,7 +185,17 @@ class ReconstructedVecEnv(SimulatedVecEnv):
         return self._halt
 
     def step_wait(self) -> Any:
+        assert self._actions is not None, "step_async must be called before step_wait"
+        low, high = self.action_space.low, self.action_space.high
+        clipped = ((self._actions < low) | (self._actions > high)).any(axis=1)
+        if clipped.any() and not self._warned_clip:
+            self._warned_clip = True
+            first = self._actions[int(np.flatnonzero(clipped)[0])]
+            warnings.warn(_CLIP_MESSAGE.format(first.tolist(), low.tolist(), high.tolist()), ExtrapolationWarning,
+                          stacklevel=2)
         obs, rewards, dones, infos = super().step_wait()
+        for i, info in enumerate(infos):
+            info["action_clipped"] = bool(clipped[i])
         if self.uncertainty is not None:
             for i, info in enumerate(infos):
                 info["uncertainty"] = float(self._u[i])

@@ -17,6 +17,7 @@ those belong to the trainers in :mod:`sb3_demer.training`, and loading a world t
 from __future__ import annotations
 
 import os
+import warnings
 from typing import Any
 
 import numpy as np
@@ -51,7 +52,7 @@ def platform_policy_kwargs(config: WorldConfig) -> dict[str, Any]:
             "activation_fn": getattr(nn, ACTIVATIONS[config.activation_fn]), **config.policy_kwargs}
 
 
-def _from_frame(field: str, x: Any, names: dict[str, tuple[str, ...]] | None) -> Any:
+def columns_of(field: str, x: Any, names: dict[str, tuple[str, ...]] | None) -> Any:
     """A pandas DataFrame's columns of ``field`` (by the world's feature names) as ``(n, dim)``; else ``x`` itself."""
     if not (hasattr(x, "columns") and hasattr(x, "to_numpy")):
         return x
@@ -68,7 +69,7 @@ def _from_frame(field: str, x: Any, names: dict[str, tuple[str, ...]] | None) ->
 
 def _observations(x: Any, dim: int, names: dict[str, tuple[str, ...]] | None = None) -> tuple[np.ndarray, bool]:
     """Observations as float32 ``(n, dim)`` and whether one observation ``(dim,)`` was given (as SB3's ``predict``)."""
-    arr = np.asarray(_from_frame("obs", x, names), dtype=np.float32)
+    arr = np.asarray(columns_of("obs", x, names), dtype=np.float32)
     if not ((arr.ndim == 1 and arr.shape[0] == dim) or (arr.ndim == 2 and arr.shape[1] == dim)):
         raise ValueError(f"obs: expected shape ({dim},) or (n, {dim}), found {np.shape(x)}")
     return _finite("obs", arr.reshape(-1, dim)), arr.ndim == 1
@@ -81,7 +82,7 @@ def _companion(name: str, x: Any, dim: int, n: int, single: bool,
     Accepted: ``(n, dim)``; for one observation ``(dim,)``; where ``dim == 1`` a scalar (broadcast to every row) or
     ``(n,)`` (one value per row); a DataFrame with the world's columns of ``name``.
     """
-    arr = np.asarray(_from_frame(name, x, names), dtype=np.float32)
+    arr = np.asarray(columns_of(name, x, names), dtype=np.float32)
     if arr.ndim == 0 and dim == 1:
         arr = np.full((n, 1), arr, np.float32)
     elif arr.ndim == 1 and single and arr.shape[0] == dim:
@@ -101,6 +102,44 @@ def _finite(name: str, arr: np.ndarray) -> np.ndarray:
     if not np.isfinite(arr).all():
         raise ValueError(f"{name}: expected finite values, found NaN/inf")
     return arr
+
+
+class ExtrapolationWarning(UserWarning):
+    """A rebuilt world was asked about platform actions outside the range of the logs it was trained on."""
+
+
+class RangeMonitor:
+    """Counts the rows whose platform action lies outside the logged range; warns the first time, or refuses.
+
+    :param low: smallest logged ``a_A`` per dimension
+    :param high: largest logged ``a_A`` per dimension
+    """
+
+    def __init__(self, low: np.ndarray, high: np.ndarray) -> None:
+        self.low, self.high = np.asarray(low), np.asarray(high)
+        #: refuse (``ValueError``) instead of warning
+        self.strict = False
+        self.rows = self.outside = 0
+        self._warned = False
+
+    def check(self, act_a: np.ndarray) -> None:
+        """Count ``act_a`` ``(n, act_a_dim)``; warn once (``ExtrapolationWarning``) or refuse where ``strict``."""
+        act_a = np.asarray(act_a).reshape(-1, self.low.shape[0])
+        outside = ((act_a < self.low) | (act_a > self.high)).any(axis=1)
+        k = int(outside.sum())
+        self.rows += int(act_a.shape[0])
+        self.outside += k
+        if k == 0:
+            return
+        first = act_a[int(np.flatnonzero(outside)[0])]
+        msg = (f"act_a: {k} of {act_a.shape[0]} rows outside the logged range [{self.low.tolist()}, "
+               f"{self.high.tolist()}] (first {first.tolist()}); the world extrapolates there")
+        if self.strict:
+            raise ValueError(msg + " (act_a_range.strict = True refuses)")
+        if not self._warned:
+            self._warned = True
+            warnings.warn(msg + "; counted in act_a_range.outside, shown once (act_a_range.strict = True refuses)",
+                          ExtrapolationWarning, stacklevel=5)
 
 
 class ReconstructedWorld:
@@ -127,6 +166,8 @@ class ReconstructedWorld:
         self.joint_policy, self.platform_policy = joint_policy, platform_policy
         self.transition = transition
         self.num_timesteps = int(num_timesteps)
+        #: rows asked about and how many had ``a_A`` outside the logged range (``.strict = True``: refuse them)
+        self.act_a_range = RangeMonitor(spec.act_a_low, spec.act_a_high)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -205,6 +246,7 @@ class ReconstructedWorld:
         names = self.spec.feature_names
         obs, single = _observations(obs, self.spec.obs_dim, names)
         act_a = _companion("act_a", act_a, self.spec.act_a_dim, obs.shape[0], single, names)
+        self.act_a_range.check(act_a)
         x = np.concatenate([self.spec.obs_norm.normalize(obs), self.spec.act_a_norm.normalize(act_a)], axis=1)
         return x, single
 
@@ -378,4 +420,4 @@ class ReconstructedWorld:
                 f"act_b_dim={s.act_b_dim}, hidden_dim={self.hidden_dim}, learns_platform={self.learns_platform})")
 
 
-__all__ = ["ReconstructedWorld", "joint_policy_kwargs", "platform_policy_kwargs"]
+__all__ = ["ExtrapolationWarning", "RangeMonitor", "ReconstructedWorld", "columns_of", "joint_policy_kwargs", "platform_policy_kwargs"]

@@ -1,5 +1,7 @@
 """Ensembles, uncertainty scores, penalised worlds (MOPO's penalty, MOReL's halt) and the penalty-weight choice."""
 
+import os
+
 import numpy as np
 import pytest
 import torch as th
@@ -200,3 +202,64 @@ def test_sup_trains_members_in_worker_processes(logs):
     ens = Ensemble(SUP, logs, W.driver_transition, n_members=2, seed=5, net_arch=[8]).learn(2 * logs.n_steps,
                                                                                             workers=2)
     assert len(ens) == 2 and ens.members[0].num_timesteps > 0
+
+
+def test_programs_outside_the_logged_range_are_counted_warned_once_or_refused(sup_ensemble, logs):
+    import warnings
+
+    from sb3_demer.world import ExtrapolationWarning
+
+    world = SUP.load(_saved(sup_ensemble.members[1]), transition=W.driver_transition).world
+    obs = logs.flat()[0][:4]
+    far = np.tile(world.spec.act_a_high * 2, (4, 1))
+    far[0] = world.spec.act_a_low  # one row inside
+    with pytest.warns(ExtrapolationWarning, match="act_a: 3 of 4 rows outside the logged range"):
+        world.predict_action_b(obs, far)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        world.predict_action_b(obs, far)  # counted again, not warned again
+    assert (world.act_a_range.rows, world.act_a_range.outside) == (8, 6)
+    world.act_a_range.strict = True
+    with pytest.raises(ValueError, match="strict = True refuses"):
+        world.log_prob_b(obs, far, logs.flat()[2][:4])
+    # an ensemble checks against the full logs' range; its bootstrap members stay quiet
+    ens = Ensemble.load(_saved(sup_ensemble), transition=W.driver_transition)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ens.member_action_b(*(x for x in logs.flat()[:2]))
+    assert ens.act_a_range.outside == 0 and ens.act_a_range.rows == logs.n_steps
+    with pytest.warns(ExtrapolationWarning):
+        ens.predict_action_b(obs, far)
+
+
+def _saved(model):
+    import tempfile
+
+    path = os.path.join(tempfile.mkdtemp(), "m.zip")
+    model.save(path)
+    return path
+
+
+def test_clipped_env_actions_are_reported_in_info_warning_and_tensorboard(sup_ensemble, tmp_path):
+    from sb3_demer.world import ExtrapolationWarning
+
+    model = sup_ensemble.members[2]
+    env = model.make_env(W.platform_reward)
+    env.reset(seed=0)
+    with pytest.warns(ExtrapolationWarning, match="outside the logged action box .* clipped"):
+        _, _, _, _, info = env.step(env.action_space.high * 3)
+    assert info["action_clipped"] is True
+    assert env.step(env.action_space.low)[4]["action_clipped"] is False
+    venv = model.make_vec_env(3, W.platform_reward, seed=0)
+    venv.reset()
+    actions = np.tile(venv.action_space.low, (3, 1))
+    actions[1] -= 1.0
+    with pytest.warns(ExtrapolationWarning):
+        _, _, _, infos = venv.step(actions)
+    assert [i["action_clipped"] for i in infos] == [False, True, False]
+    train_platform_policy(model.make_vec_env(8, W.platform_reward, seed=0), total_timesteps=256, seed=0,
+                          tensorboard_log=str(tmp_path), algo_kwargs={"n_steps": 32, "batch_size": 64, "n_epochs": 1})
+    ea = EventAccumulator(str(tmp_path / "platform_1"))
+    ea.Reload()
+    assert "world/action_clipped_rate" in ea.Tags()["scalars"]  # the agent acts in [-1, 1]: nothing clipped
+    assert ea.Scalars("world/action_clipped_rate")[0].value == 0.0
