@@ -253,7 +253,8 @@ class Ensemble:
                      halt_penalty: float = 0.0) -> Any:
         """The ensemble as a batched SB3 ``VecEnv``: each step's response from a member drawn per trajectory, the
         reward penalised by ``penalty_coef`` x the members' disagreement (``penalty="ensemble"``, the default),
-        their discriminator score (``"discriminator"``), a callable or nothing (``None``); see
+        their discriminator score (``"discriminator"``), their platform support (``"support"``), a callable or
+        nothing (``None``); see
         :class:`~sb3_demer.reconstructed_env.ReconstructedVecEnv`."""
         from sb3_demer.reconstructed_env import ReconstructedVecEnv
         from sb3_demer.uncertainty import resolve_uncertainty

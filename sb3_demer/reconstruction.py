@@ -169,8 +169,9 @@ class Reconstruction:
                      halt_penalty: float = 0.0) -> Any:
         """The rebuilt world as a batched SB3 ``VecEnv`` (see :meth:`ReconstructedWorld.make_vec_env`).
 
-        :param penalty: ``None``, an uncertainty score ``(obs, act_a) -> (n,)`` or ``"discriminator"``
-            (:meth:`discriminator_score`, DEMER and MAIL): ``reward - penalty_coef * u``
+        :param penalty: ``None``, an uncertainty score ``(obs, act_a) -> (n,)``, ``"discriminator"``
+            (:meth:`discriminator_score`) or ``"support"`` (:class:`~sb3_demer.uncertainty.PlatformSupport`), both
+            DEMER and MAIL only: ``reward - penalty_coef * u``
         """
         if penalty == "discriminator":
             penalty = self.discriminator_score()

@@ -11,7 +11,9 @@ Every score is a batched callable ``(obs, act_a) -> (n,)`` in raw units, higher 
 * :class:`EnsembleDisagreement` -- how much the members of an :class:`~sb3_demer.ensemble.Ensemble` disagree on the
   response ``a_B`` and on the next observation it leads to, in the data's standard deviations;
 * :class:`DiscriminatorScore` -- ``-log D(o_A, a_A, 0)`` of an adversarial world's compatible discriminator (its
-  platform task, paper eq. 15): how little the program looks like a logged one.
+  platform task, paper eq. 15): how little the program looks like a logged one;
+* :class:`PlatformSupport` -- how far the program is from the learned logged policy ``pi_a``'s mean, in its own
+  spread (``log pi_a(mu | o) - log pi_a(a_A | o)``): a support constraint whose width the logs set.
 
 :func:`select_penalty_coef` picks the penalty weight without the true world: each candidate policy is scored by its
 lower-bound return over several validation worlds (by default the ensemble's members), the highest wins.
@@ -30,7 +32,7 @@ from sb3_demer.discriminator import CompatibleDiscriminator
 from wrappers.common import Transition
 
 #: the named uncertainties ``make_vec_env(penalty=...)`` accepts
-PENALTIES = ("ensemble", "discriminator")
+PENALTIES = ("ensemble", "discriminator", "support")
 Uncertainty = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
@@ -102,9 +104,34 @@ class DiscriminatorScore:
         return th.nn.functional.softplus(-self.discriminator(o, a, None)).cpu().numpy().astype(np.float64)
 
 
+class PlatformSupport:
+    """``u(o, a_A) = log pi_a(mu(o) | o) - log pi_a(a_A | o)``: how far a program is from what the logged platform
+    would do, by the learned platform policy ``pi_a`` (DEMER, MAIL), which imitates the logs.
+
+    For ``pi_a``'s diagonal Gaussian this is ``0.5 x ||(a_A - mu(o)) / sigma||^2`` in normalised units: 0 at the
+    logged policy's mean program, growing quadratically away from it, scaled by the logged exploration that ``pi_a``
+    learned.  As a penalty it is behaviour regularisation (a support constraint) whose width the logs set, not the
+    user.
+
+    :param world: a world (or reconstruction) with a learned platform policy
+    """
+
+    def __init__(self, world: Any) -> None:
+        if not getattr(world, "learns_platform", False):
+            raise ValueError(f"penalty: 'support' needs a learned platform policy pi_a (DEMER, MAIL), found "
+                             f"{getattr(world, 'method', type(world).__name__)}")
+        self.world = world
+
+    def __call__(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, np.float32)
+        mode = self.world.predict_action_a(obs, deterministic=True)
+        return np.maximum(self.world.log_prob_a(obs, mode) - self.world.log_prob_a(obs, act_a), 0.0).astype(np.float64)
+
+
 def resolve_uncertainty(model: Any, penalty: str | Uncertainty | None, transition: Transition | None) -> Uncertainty | None:
     """The score ``make_vec_env(penalty=...)`` names: ``None``, a callable ``(obs, act_a) -> (n,)``, ``"ensemble"``
-    (an :class:`~sb3_demer.ensemble.Ensemble`'s disagreement) or ``"discriminator"`` (its discriminator score)."""
+    (an :class:`~sb3_demer.ensemble.Ensemble`'s disagreement), ``"discriminator"`` (the discriminator score) or
+    ``"support"`` (:class:`PlatformSupport`; an ensemble's: the members' mean)."""
     if penalty is None or callable(penalty):
         return penalty
     if penalty == "ensemble":
@@ -112,6 +139,12 @@ def resolve_uncertainty(model: Any, penalty: str | Uncertainty | None, transitio
             raise ValueError(f"penalty: 'ensemble' needs an Ensemble of reconstructions, found {type(model).__name__} "
                              "(build one with sb3_demer.Ensemble, or use penalty='discriminator')")
         return EnsembleDisagreement(model, transition)
+    if penalty == "support":
+        members = getattr(model, "members", None)
+        if members:  # an ensemble: the members' mean
+            scores = [PlatformSupport(m) for m in members]
+            return lambda obs, act_a: np.mean([s(obs, act_a) for s in scores], axis=0)
+        return PlatformSupport(model)
     if penalty == "discriminator":
         if not hasattr(model, "discriminator_score"):
             raise ValueError(f"penalty: 'discriminator' needs the reconstruction that holds the discriminator "
@@ -155,5 +188,5 @@ def select_penalty_coef(policies: Mapping[float, Any], worlds: Sequence[Any], re
     return best, scores
 
 
-__all__ = ["PENALTIES", "DiscriminatorScore", "EnsembleDisagreement", "lower_bound_return", "resolve_uncertainty",
+__all__ = ["PENALTIES", "DiscriminatorScore", "EnsembleDisagreement", "PlatformSupport", "lower_bound_return", "resolve_uncertainty",
            "select_penalty_coef"]

@@ -350,7 +350,8 @@ class ReconstructedWorld:
         Same semantics as :meth:`make_env`, one call of the response model per step for all trajectories.
 
         :param penalty: an uncertainty score ``(obs, act_a) -> (n,)`` whose ``penalty_coef`` multiple is subtracted
-            from every reward (see :class:`~sb3_demer.reconstructed_env.ReconstructedVecEnv`); a world alone has no
+            from every reward (see :class:`~sb3_demer.reconstructed_env.ReconstructedVecEnv`), or ``"support"``
+            (:class:`~sb3_demer.uncertainty.PlatformSupport`, worlds with ``pi_a``); a world alone has no
             discriminator or ensemble: ``"discriminator"`` is offered by the reconstruction (``model.make_vec_env``),
             ``"ensemble"`` by :class:`~sb3_demer.ensemble.Ensemble`
         :param penalty_coef: ``lambda``

@@ -263,3 +263,22 @@ def test_clipped_env_actions_are_reported_in_info_warning_and_tensorboard(sup_en
     ea.Reload()
     assert "world/action_clipped_rate" in ea.Tags()["scalars"]  # the agent acts in [-1, 1]: nothing clipped
     assert ea.Scalars("world/action_clipped_rate")[0].value == 0.0
+
+
+def test_support_is_zero_at_the_logged_policy_mean_and_grows_quadratically(tiny_demer, logs):
+    from sb3_demer.uncertainty import PlatformSupport
+
+    obs = logs.flat()[0][:20]
+    support = PlatformSupport(tiny_demer.world)
+    mode = tiny_demer.predict_action_a(obs)
+    np.testing.assert_allclose(support(obs, mode), 0.0, atol=1e-4)
+    std = tiny_demer.spec.act_a_norm.std
+    sigma = th.exp(tiny_demer.world.platform_policy.log_std).detach().numpy()
+    one, two = mode + sigma * std * np.array([1.0, 0.0]), mode + 2 * sigma * std * np.array([1.0, 0.0])
+    np.testing.assert_allclose(support(obs, one), 0.5, rtol=1e-3)  # 0.5 x (1 sigma)^2
+    np.testing.assert_allclose(support(obs, two), 2.0, rtol=1e-3)
+    with pytest.raises(ValueError, match="'support' needs a learned platform policy"):
+        PlatformSupport(SUP(logs, W.driver_transition, net_arch=[8]).world)
+    venv = tiny_demer.make_vec_env(2, W.platform_reward, penalty="support", penalty_coef=1.0, seed=0)
+    venv.reset()
+    assert np.isfinite(venv.step(np.tile(venv.action_space.low, (2, 1)))[1]).all()

@@ -108,9 +108,10 @@ class DriverConfig(RunSettings):
     penalty_coefs: tuple[float, ...] = ()
     """penalty weights tried for the penalised policies (empty: none); the weight is chosen per method and penalty by
     the lower-bound return over the ensemble's members, with the unpenalised policy as the candidate ``0``"""
-    penalties: tuple[str, ...] = ("ensemble", "discriminator")
+    penalties: tuple[str, ...] = ("ensemble", "discriminator", "support")
     """uncertainties of the penalised policies: ``"ensemble"`` (the members' disagreement, the ensemble as the
-    world) and ``"discriminator"`` (DEMER's and MAIL's discriminator score, the single reconstruction as the world)"""
+    world), ``"discriminator"`` (DEMER's and MAIL's discriminator score) and ``"support"`` (the distance from their
+    learned logged policy ``pi_a``), the last two in the single reconstruction's world"""
     worlds_from: str | None = None
     """a finished run folder whose logs and reconstructions (same world settings) this run reuses: only the
     platform policies are trained (e.g. the other policy space)"""
@@ -253,7 +254,7 @@ def _member_path(run_dir: str, method: str, i: int) -> str:
 
 
 #: short names of the penalties in policy names (``DEMER+ens``, ``DEMER+disc``)
-PENALTY_TAGS = {"ensemble": "ens", "discriminator": "disc"}
+PENALTY_TAGS = {"ensemble": "ens", "discriminator": "disc", "support": "support"}
 
 
 def _penalised_name(method: str, penalty: str, coef: float | None = None) -> str:
@@ -261,7 +262,7 @@ def _penalised_name(method: str, penalty: str, coef: float | None = None) -> str
 
 
 def _penalties_of(cfg: DriverConfig, method: str) -> list[str]:
-    """The penalties that apply to ``method``'s world (the discriminator needs a platform task)."""
+    """The penalties that apply to ``method``'s world (the discriminator and the support need a platform task)."""
     return [p for p in cfg.penalties if p == "ensemble" or method in ("DEMER", "MAIL")]
 
 
@@ -399,7 +400,7 @@ def counterfactual_fidelity(cfg: DriverConfig, models: dict[str, Any], test: Tra
     """Dose-response of every training reconstruction (and ensemble) and the true world (test period) over the
     residual range: the logged heuristic's program at ``dose_states`` test-log states, target and bonus each shifted
     by up to ``residual_scale``, per city; with ensembles, how well each uncertainty ranks the worlds' errors there."""
-    from sb3_demer.uncertainty import EnsembleDisagreement
+    from sb3_demer.uncertainty import EnsembleDisagreement, PlatformSupport
 
     obs = test.flat()[0]
     rng = np.random.default_rng(cfg.seed)
@@ -413,8 +414,9 @@ def counterfactual_fidelity(cfg: DriverConfig, models: dict[str, Any], test: Tra
     scores: dict[str, Any] = {}
     for m, ens in (ensembles or {}).items():
         for penalty in _penalties_of(cfg, m):
-            scores[_penalised_name(m, penalty)] = ((f"{m} ensemble", EnsembleDisagreement(ens, W.driver_transition))
-                                                   if penalty == "ensemble" else (m, models[m].discriminator_score()))
+            scores[_penalised_name(m, penalty)] = (
+                (f"{m} ensemble", EnsembleDisagreement(ens, W.driver_transition)) if penalty == "ensemble" else
+                (m, models[m].discriminator_score()) if penalty == "discriminator" else (m, PlatformSupport(models[m])))
     result["uncertainty_ranking"] = uncertainty_ranking(result, scores, obs, base, offsets, W.clip_program, cities,
                                                         TRUTH)
     return result
