@@ -63,11 +63,12 @@ def run_jobs(fn: Callable[..., Any], jobs: Sequence[tuple], totals: Sequence[int
 
     ctx = mp.get_context("spawn")
     manager = ctx.Manager()
-    pool = ctx.Pool(min(workers, len(jobs)))
+    pool = ctx.Pool(min(workers, len(jobs)), initializer=_worker_init)
     # SIGTERM (kill, timeout, a scheduler) becomes an exception here, so that the workers are stopped with us
     # instead of being re-parented and running on; Ctrl-C already arrives as KeyboardInterrupt.
     previous = signal.signal(signal.SIGTERM, _terminated) if threading.current_thread() is threading.main_thread() \
         else None
+    pending: list[Any] = []
     try:
         queue = manager.Queue()
         done = [0] * len(jobs)
@@ -87,7 +88,7 @@ def run_jobs(fn: Callable[..., Any], jobs: Sequence[tuple], totals: Sequence[int
         pool.close()  # close and join (not terminate): the workers exit cleanly and leak no semaphores
         return results
     except BaseException as err:
-        finished = sum(p.ready() for p in locals().get("pending", []))
+        finished = sum(p.ready() for p in pending)
         pool.terminate()
         print(f"{desc}: stopped ({type(err).__name__}) with {finished} of {len(jobs)} jobs finished; the workers were "
               "stopped; what finished jobs saved is kept", file=sys.stderr)
@@ -97,6 +98,12 @@ def run_jobs(fn: Callable[..., Any], jobs: Sequence[tuple], totals: Sequence[int
         manager.shutdown()
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _worker_init() -> None:
+    """In each worker: SIGTERM (the pool's terminate) exits through the interpreter's shutdown, so that what a job
+    holds (e.g. a progress bar's lock) is released instead of being reported as leaked."""
+    signal.signal(signal.SIGTERM, _terminated)
 
 
 class Terminated(SystemExit):

@@ -50,6 +50,7 @@ def test_sigterm_stops_every_worker(tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
     assert "stopped (Terminated) with 0 of 2 jobs finished" in err
+    assert "leaked semaphore" not in err  # the workers exit through the interpreter's shutdown
     time.sleep(2.0)
     assert not [c for c in children if _alive(c)], "a child outlived the runner"
 
