@@ -282,3 +282,18 @@ def test_support_is_zero_at_the_logged_policy_mean_and_grows_quadratically(tiny_
     venv = tiny_demer.make_vec_env(2, W.platform_reward, penalty="support", penalty_coef=1.0, seed=0)
     venv.reset()
     assert np.isfinite(venv.step(np.tile(venv.action_space.low, (2, 1)))[1]).all()
+
+
+def test_toy_ranking_credits_a_score_that_follows_the_world_error():
+    from sb3_demer.experiments.toy_uncertainty import rank_scores
+    from sb3_demer.worlds import toy
+
+    class Biased:  # the true response, wrong by an amount that grows with the program
+        def predict_action_b(self, obs, act_a, deterministic=True, generator=None):
+            return toy.true_response(obs, act_a)[1] + 0.5 * act_a
+
+    init = toy.generate_toy_data(50, seed=3)[0].obs[:, 0]
+    out = rank_scores({"follows": (Biased(), lambda o, a: a[:, 0]), "blind": (Biased(), lambda o, a: -a[:, 0])},
+                      init)
+    assert len(out["follows"]["programs"]) == 12
+    assert out["follows"]["spearman"] > 0.9 and out["blind"]["spearman"] < -0.9
