@@ -13,7 +13,7 @@ which the discount itself lifts: a hidden confounder.  The script
 5. trains a discount policy with SB3's PPO inside DEMER's world and compares what the world promises with what
    the true shop pays (only possible here because the shop is simulated).
 
-    python examples/shop.py              # about 2 minutes on 2 cores
+    python examples/shop.py              # a few minutes on 2 cores
     python examples/shop.py --quick      # a smoke run (seconds): what CI runs
 """
 
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     os.makedirs(args.out, exist_ok=True)
-    n_customers, iterations, sup_epochs, policy_steps = (60, 2, 5, 2_048) if args.quick else (400, 60, 100, 60_000)
+    n_customers, iterations, sup_epochs, policy_steps = (60, 2, 5, 2_048) if args.quick else (400, 40, 100, 60_000)
 
     # 1-2. logs in, as you would load your own
     logs = os.path.join(args.out, "shop_logs.parquet")
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> dict:
     # 3. two reconstructions through one interface
     sup = SUP(train, shop_transition, seed=0)
     sup.learn(sup_epochs * train.n_steps)
-    demer = DEMER(train, shop_transition, n_envs=100 if not args.quick else 16, seed=0,
+    demer = DEMER(train, shop_transition, n_envs=16 if args.quick else 50, seed=0,
                   tensorboard_log=os.path.join(args.out, "tb"))
     demer.learn(iterations * demer.steps_per_iteration, progress_bar=not args.quick)
     demer.save(os.path.join(args.out, "shop_demer.zip"))
