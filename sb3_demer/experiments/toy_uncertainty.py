@@ -55,7 +55,7 @@ def rank_scores(scores: dict[str, tuple[Any, Callable[[np.ndarray, np.ndarray], 
             platform = _program(name, len(init), horizon, seed)
             seen: list[float] = []
 
-            def scored(o: np.ndarray, platform: Callable = platform, seen: list = seen) -> np.ndarray:
+            def scored(o: np.ndarray, platform: Callable = platform, seen: list = seen, score: Callable = score) -> np.ndarray:
                 a = np.clip(np.asarray(platform(o), np.float32), 0.0, 1.0)
                 seen.append(float(np.mean(score(o, a))))
                 return a
