@@ -256,13 +256,10 @@ class Ensemble:
         their discriminator score (``"discriminator"``), their platform support (``"support"``), a callable or
         nothing (``None``); see
         :class:`~sb3_demer.reconstructed_env.ReconstructedVecEnv`."""
-        from sb3_demer.reconstructed_env import ReconstructedVecEnv
-        from sb3_demer.uncertainty import resolve_uncertainty
+        from sb3_demer.reconstructed_env import penalised_vec_env
 
-        transition = self._require_transition(transition)
-        uncertainty = resolve_uncertainty(self, penalty, transition)
-        return ReconstructedVecEnv(self, transition, reward_fn, n_envs, deterministic_response, seed, uncertainty,
-                                   penalty_coef if uncertainty is not None else 0.0, halt_threshold, halt_penalty)
+        return penalised_vec_env(self, self._require_transition(transition), reward_fn, n_envs, deterministic_response,
+                                 seed, penalty, penalty_coef, halt_threshold, halt_penalty)
 
     # ------------------------------------------------------------------ save / load
     def save(self, path: str | os.PathLike) -> None:

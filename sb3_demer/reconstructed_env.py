@@ -201,3 +201,16 @@ class ReconstructedVecEnv(SimulatedVecEnv):
                 info["uncertainty"] = float(self._u[i])
                 info["penalty"] = float(self.penalty_coef * self._u[i])
         return obs, rewards, dones, infos
+
+
+def penalised_vec_env(model: Any, transition: Transition, reward_fn: PlatformReward, n_envs: int,
+                      deterministic_response: bool = False, seed: int | None = None, penalty: Any = None,
+                      penalty_coef: float = 1.0, halt_threshold: float | None = None,
+                      halt_penalty: float = 0.0) -> ReconstructedVecEnv:
+    """``model.make_vec_env``: a :class:`ReconstructedVecEnv` whose ``penalty`` is resolved by
+    :func:`~sb3_demer.uncertainty.resolve_uncertainty` (no penalty: ``penalty_coef`` is ignored)."""
+    from sb3_demer.uncertainty import resolve_uncertainty
+
+    uncertainty = resolve_uncertainty(model, penalty, transition)
+    return ReconstructedVecEnv(model, transition, reward_fn, n_envs, deterministic_response, seed, uncertainty,
+                               penalty_coef if uncertainty is not None else 0.0, halt_threshold, halt_penalty)

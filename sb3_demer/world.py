@@ -358,13 +358,10 @@ class ReconstructedWorld:
         :param halt_threshold: end a trajectory where the uncertainty exceeds it (MOReL); ``None``: never
         :param halt_penalty: extra reward subtracted at a halting step
         """
-        from sb3_demer.reconstructed_env import ReconstructedVecEnv
-        from sb3_demer.uncertainty import resolve_uncertainty
+        from sb3_demer.reconstructed_env import penalised_vec_env
 
-        transition = self._require_transition(transition)
-        uncertainty = resolve_uncertainty(self, penalty, transition)
-        return ReconstructedVecEnv(self, transition, reward_fn, n_envs, deterministic_response, seed, uncertainty,
-                                   penalty_coef if uncertainty is not None else 0.0, halt_threshold, halt_penalty)
+        return penalised_vec_env(self, self._require_transition(transition), reward_fn, n_envs, deterministic_response,
+                                 seed, penalty, penalty_coef, halt_threshold, halt_penalty)
 
     # ------------------------------------------------------------------ save / load
     def save(self, path: str | os.PathLike, training: dict[str, Any] | None = None,
