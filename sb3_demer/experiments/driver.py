@@ -333,8 +333,8 @@ def _job(cfg: DriverConfig, kind: str, name: str, variant: str, run_dir: str, qu
             "budget": cfg.policy_timesteps}
 
 
-def select_penalised(cfg: DriverConfig, run_dir: str, train: TrajectoryDataset,
-                     plain: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+def select_penalised(cfg: DriverConfig, run_dir: str, train: TrajectoryDataset, plain: dict[str, Any],
+                     ensembles: dict[str, Ensemble]) -> tuple[dict[str, Any], dict[str, Any]]:
     """For every method and penalty, the candidate (the unpenalised policy as weight 0, then ``penalty_coefs``)
     with the highest lower-bound return over the method's ensemble members, from the training logs' start states.
     No true world is used to choose; each candidate's true return is measured afterwards, for the report.
@@ -345,7 +345,7 @@ def select_penalised(cfg: DriverConfig, run_dir: str, train: TrajectoryDataset,
     chosen, records = {}, {}
     true = ab_world(cfg)
     for m in cfg.ensemble_methods if cfg.penalty_coefs else ():
-        members = load_ensemble(cfg, run_dir, m).members
+        members = ensembles[m].members
         for penalty in _penalties_of(cfg, m):
             candidates = {0.0: plain[m]}
             candidates.update({float(c): PlatformPolicy.load(_policy_path(run_dir, _penalised_name(m, penalty, c)),
@@ -532,9 +532,9 @@ def run_driver(cfg: DriverConfig) -> str:
     base = _base_policy(cfg)
     policies: dict[str, Any] = {LOGGED: None, ORACLE: PlatformPolicy.load(_policy_path(run_dir, ORACLE), base_policy=base)}
     policies.update({m: PlatformPolicy.load(_policy_path(run_dir, m), base_policy=base) for m in cfg.methods})
-    penalised, selection = select_penalised(cfg, run_dir, train, policies)
-    policies.update(penalised)
     ensembles = {m: load_ensemble(cfg, run_dir, m) for m in cfg.ensemble_methods} if cfg.ensemble_size else {}
+    penalised, selection = select_penalised(cfg, run_dir, train, policies, ensembles)
+    policies.update(penalised)
     evaluators = {**eval_envs, **{f"{m} (train logs)": models[m] for m in cfg.methods},
                   **{f"{m} ensemble (train logs)": e for m, e in ensembles.items()},
                   "true world (log drivers)": W.TrueResponse(log_world(cfg), test.spec(), "test", seed=cfg.seed)}
