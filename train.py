@@ -125,8 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--penalty-coefs", type=_non_negative, nargs="+", default=None, dest="penalty_coefs",
                    help="penalty weights tried for pessimistic policies (needs --ensemble >= 2); the weight is "
                         "chosen by the lower-bound return over the ensemble's members")
-    g.add_argument("--penalties", nargs="+", default=None, choices=("ensemble", "discriminator", "support"),
-                   help="uncertainties of the pessimistic policies (all three)")
+    g.add_argument("--penalties", nargs="+", default=None,
+                   choices=("ensemble", "discriminator", "support", "behaviour"),
+                   help="uncertainties of the pessimistic policies (all four)")
     g.add_argument("--worlds-from", default=None, dest="worlds_from",
                    help="reuse the logs and reconstructions of this finished run folder (same world settings); "
                         "only the platform policies are trained")

@@ -13,7 +13,9 @@ Every score is a batched callable ``(obs, act_a) -> (n,)`` in raw units, higher 
 * :class:`DiscriminatorScore` -- ``-log D(o_A, a_A, 0)`` of an adversarial world's compatible discriminator (its
   platform task, paper eq. 15): how little the program looks like a logged one;
 * :class:`PlatformSupport` -- how far the program is from the learned logged policy ``pi_a``'s mean, in its own
-  spread (``log pi_a(mu | o) - log pi_a(a_A | o)``): a support constraint whose width the logs set.
+  spread (``log pi_a(mu | o) - log pi_a(a_A | o)``): a support constraint whose width the logs set;
+* :class:`BehaviourSupport` -- the same distance under a model of the logged platform policy fitted to the logs by
+  maximum likelihood (any method; pass ``penalty=BehaviourSupport.fit(data)``).
 
 :func:`select_penalty_coef` picks the penalty weight without the true world: each candidate policy is scored by its
 lower-bound return over several validation worlds (by default the ensemble's members), the highest wins.
@@ -128,6 +130,48 @@ class PlatformSupport:
         return np.maximum(self.world.log_prob_a(obs, mode) - self.world.log_prob_a(obs, act_a), 0.0).astype(np.float64)
 
 
+class BehaviourSupport:
+    """``u(o, a_A) = 0.5 x ||(a_A - mu(o)) / sigma(o)||^2``: how far a program is from the logged platform policy,
+    by a diagonal-Gaussian model of it fitted to the logs by maximum likelihood (:meth:`fit`), in normalised units.
+
+    Unlike :class:`PlatformSupport` it needs no learned ``pi_a`` (any method's world takes it) and it is centred on
+    the logs themselves rather than on an adversarially trained imitation of them.  ``u = log p(mu | o) -
+    log p(a_A | o)`` under the fitted model: behaviour regularisation whose width the logged exploration sets.
+
+    :param spec: the statistics of the logs (normalisers)
+    :param policy: the fitted model, an SB3 ``ActorCriticPolicy`` on normalised observations and actions
+    """
+
+    def __init__(self, spec: Any, policy: Any) -> None:
+        self.spec, self.policy = spec, policy.eval()
+
+    @classmethod
+    def fit(cls, data: Any, net_arch: Sequence[int] = (64, 64), n_epochs: int = 50, batch_size: int = 256,
+            learning_rate: float = 1e-3, seed: int = 0) -> BehaviourSupport:
+        """Fit the logged platform policy ``p(a_A | o_A)`` by maximum likelihood on ``data``'s steps (seconds)."""
+        from stable_baselines3.common.policies import ActorCriticPolicy
+        from stable_baselines3.common.utils import set_random_seed
+
+        from sb3_demer.training.likelihood import fit_actors, normalised_steps
+        from wrappers.common import unbounded_box
+        from wrappers.simulated import platform_action_space
+
+        spec = data.spec()
+        set_random_seed(seed)
+        policy = ActorCriticPolicy(unbounded_box(spec.obs_dim), platform_action_space(spec),
+                                   lambda _: learning_rate, net_arch=list(net_arch), activation_fn=th.nn.Tanh)
+        fit_actors({"platform": ("a", policy)}, normalised_steps(spec, data), 0, n_epochs, batch_size, learning_rate,
+                   th.Generator().manual_seed(seed), th.device("cpu"))
+        return cls(spec, policy)
+
+    @th.no_grad()
+    def __call__(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
+        o = th.as_tensor(self.spec.obs_norm.normalize(np.asarray(obs, np.float32)))
+        a = th.as_tensor(self.spec.act_a_norm.normalize(np.asarray(act_a, np.float32)))
+        dist = self.policy.get_distribution(o).distribution
+        return (0.5 * ((a - dist.mean) / dist.stddev).pow(2).sum(dim=1)).numpy().astype(np.float64)
+
+
 def resolve_uncertainty(model: Any, penalty: str | Uncertainty | None, transition: Transition | None) -> Uncertainty | None:
     """The score ``make_vec_env(penalty=...)`` names: ``None``, a callable ``(obs, act_a) -> (n,)``, ``"ensemble"``
     (an :class:`~sb3_demer.ensemble.Ensemble`'s disagreement), ``"discriminator"`` (the discriminator score) or
@@ -188,5 +232,5 @@ def select_penalty_coef(policies: Mapping[float, Any], worlds: Sequence[Any], re
     return best, scores
 
 
-__all__ = ["PENALTIES", "DiscriminatorScore", "EnsembleDisagreement", "PlatformSupport", "lower_bound_return", "resolve_uncertainty",
+__all__ = ["PENALTIES", "BehaviourSupport", "DiscriminatorScore", "EnsembleDisagreement", "PlatformSupport", "lower_bound_return", "resolve_uncertainty",
            "select_penalty_coef"]

@@ -142,7 +142,8 @@ def test_pessimistic_policies_are_chosen_without_the_true_world_and_reported(tmp
         metrics = json.load(f)
     assert os.path.isfile(os.path.join(run_dir, "models", "demer_train_member1.zip"))
     selection = metrics["penalty_selection"]
-    assert set(selection) == {"SUP+ens", "DEMER+ens", "DEMER+disc", "DEMER+support"}
+    assert set(selection) == {"SUP+ens", "DEMER+ens", "DEMER+disc", "DEMER+support", "SUP+behaviour",
+                              "DEMER+behaviour"}
     for name, rec in selection.items():
         assert set(rec["candidates"]) == {"0", "2"}
         best = max(rec["candidates"], key=lambda c: rec["candidates"][c]["lower_bound"])

@@ -297,3 +297,18 @@ def test_toy_ranking_credits_a_score_that_follows_the_world_error():
                       init)
     assert len(out["follows"]["programs"]) == 12
     assert out["follows"]["spearman"] > 0.9 and out["blind"]["spearman"] < -0.9
+
+
+def test_behaviour_support_is_calibrated_on_the_logged_programs():
+    from sb3_demer.uncertainty import BehaviourSupport
+
+    world = W.DriverWorld(scale=0.1, horizon=14, seed=0)
+    logs = TrajectoryDataset.from_dataframe(world.generate_logs("train"), episode="driver_id", step="day",
+                                            obs=list(W.OBS_NAMES), act_a=list(W.ACT_A_NAMES), act_b=list(W.ACT_B_NAMES))
+    support = BehaviourSupport.fit(logs, n_epochs=30, seed=0)
+    obs, act_a, _ = logs.flat()
+    logged = support(obs, act_a).mean()
+    assert 0.7 < logged < 1.3  # 0.5 x E[z^2] per dimension, two dimensions: 1 for a calibrated Gaussian
+    heuristic = W.logged_program(obs)
+    assert support(obs, heuristic).mean() < 0.3 * logged
+    assert support(obs, W.clip_program(heuristic + 3 * np.array(W.LOGGED_NOISE))).mean() > 4 * logged

@@ -46,7 +46,7 @@ from sb3_demer.evaluation.metrics import fidelity_markdown, fidelity_report, pol
 from sb3_demer.experiments.settings import RunSettings, from_preset, grounding_kwargs, method_kwargs
 from sb3_demer.jobs import ProgressReporter, run_jobs
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
-from sb3_demer.uncertainty import PENALTIES, select_penalty_coef
+from sb3_demer.uncertainty import PENALTIES, BehaviourSupport, select_penalty_coef
 from sb3_demer.worlds import driver as W
 
 #: reconstructions from the test-period logs that serve as evaluators (paper: EvalEnv-MAIL, EvalEnv-DEMER)
@@ -108,10 +108,11 @@ class DriverConfig(RunSettings):
     penalty_coefs: tuple[float, ...] = ()
     """penalty weights tried for the penalised policies (empty: none); the weight is chosen per method and penalty by
     the lower-bound return over the ensemble's members, with the unpenalised policy as the candidate ``0``"""
-    penalties: tuple[str, ...] = ("ensemble", "discriminator", "support")
+    penalties: tuple[str, ...] = ("ensemble", "discriminator", "support", "behaviour")
     """uncertainties of the penalised policies: ``"ensemble"`` (the members' disagreement, the ensemble as the
-    world), ``"discriminator"`` (DEMER's and MAIL's discriminator score) and ``"support"`` (the distance from their
-    learned logged policy ``pi_a``), the last two in the single reconstruction's world"""
+    world), ``"discriminator"`` (DEMER's and MAIL's discriminator score), ``"support"`` (the distance from their
+    learned logged policy ``pi_a``) and ``"behaviour"`` (the distance from a model of the logged policy fitted to the
+    training logs, any method), the last three in the single reconstruction's world"""
     worlds_from: str | None = None
     """a finished run folder whose logs and reconstructions (same world settings) this run reuses: only the
     platform policies are trained (e.g. the other policy space)"""
@@ -150,9 +151,9 @@ def make_config(preset: str = "quick", **overrides: Any) -> DriverConfig:
     bad = [m for m in cfg.ensemble_methods if m not in cfg.methods]
     if cfg.ensemble_size and bad:
         raise ValueError(f"ensemble_methods: expected a subset of methods {list(cfg.methods)}, found {bad}")
-    bad = [p for p in cfg.penalties if p not in PENALTIES]
+    bad = [p for p in cfg.penalties if p not in DRIVER_PENALTIES]
     if bad:
-        raise ValueError(f"penalties: expected a subset of {list(PENALTIES)}, found {bad}")
+        raise ValueError(f"penalties: expected a subset of {list(DRIVER_PENALTIES)}, found {bad}")
     if any(not (np.isfinite(c) and c > 0) for c in cfg.penalty_coefs):
         raise ValueError(f"penalty_coefs: expected finite values > 0, found {list(cfg.penalty_coefs)}")
     if cfg.penalty_coefs and cfg.ensemble_size < 2:
@@ -254,7 +255,9 @@ def _member_path(run_dir: str, method: str, i: int) -> str:
 
 
 #: short names of the penalties in policy names (``DEMER+ens``, ``DEMER+disc``)
-PENALTY_TAGS = {"ensemble": "ens", "discriminator": "disc", "support": "support"}
+PENALTY_TAGS = {"ensemble": "ens", "discriminator": "disc", "support": "support", "behaviour": "behaviour"}
+#: the penalties the experiment tries: the named uncertainties and the fitted logged-policy support
+DRIVER_PENALTIES = (*PENALTIES, "behaviour")
 
 
 def _penalised_name(method: str, penalty: str, coef: float | None = None) -> str:
@@ -263,7 +266,7 @@ def _penalised_name(method: str, penalty: str, coef: float | None = None) -> str
 
 def _penalties_of(cfg: DriverConfig, method: str) -> list[str]:
     """The penalties that apply to ``method``'s world (the discriminator and the support need a platform task)."""
-    return [p for p in cfg.penalties if p == "ensemble" or method in ("DEMER", "MAIL")]
+    return [p for p in cfg.penalties if p in ("ensemble", "behaviour") or method in ("DEMER", "MAIL")]
 
 
 def load_ensemble(cfg: DriverConfig, run_dir: str, method: str) -> Ensemble:
@@ -273,6 +276,11 @@ def load_ensemble(cfg: DriverConfig, run_dir: str, method: str) -> Ensemble:
     members += [cls.load(_member_path(run_dir, method, i), transition=W.driver_transition)
                 for i in range(1, cfg.ensemble_size)]
     return Ensemble.from_members(members, transition=W.driver_transition)
+
+
+def behaviour_support(cfg: DriverConfig, run_dir: str) -> BehaviourSupport:
+    """The logged platform policy fitted to the training logs (seeded: every job fits the same one)."""
+    return BehaviourSupport.fit(read_logs(os.path.join(run_dir, "data", "train.parquet")), seed=cfg.seed)
 
 
 def _job(cfg: DriverConfig, kind: str, name: str, variant: str, run_dir: str, queue: Any = None,
@@ -320,7 +328,8 @@ def _job(cfg: DriverConfig, kind: str, name: str, variant: str, run_dir: str, qu
         policy_name = _penalised_name(name, penalty, float(coef))
         world = (load_ensemble(cfg, run_dir, name) if penalty == "ensemble" else
                  METHODS[name].load(_model_path(run_dir, name, "train"), transition=W.driver_transition))
-        venv = world.make_vec_env(cfg.policy_n_envs, W.platform_reward, seed=cfg.seed, penalty=penalty,
+        score = behaviour_support(cfg, run_dir) if penalty == "behaviour" else penalty
+        venv = world.make_vec_env(cfg.policy_n_envs, W.platform_reward, seed=cfg.seed, penalty=score,
                                   penalty_coef=float(coef))
     else:
         model = METHODS[name].load(_model_path(run_dir, name, "train"), transition=W.driver_transition)
@@ -396,7 +405,8 @@ def evaluate_policies(cfg: DriverConfig, policies: dict[str, Any], evaluators: d
 
 
 def counterfactual_fidelity(cfg: DriverConfig, models: dict[str, Any], test: TrajectoryDataset,
-                            ensembles: dict[str, Ensemble] | None = None) -> dict[str, Any]:
+                            ensembles: dict[str, Ensemble] | None = None,
+                            behaviour: BehaviourSupport | None = None) -> dict[str, Any]:
     """Dose-response of every training reconstruction (and ensemble) and the true world (test period) over the
     residual range: the logged heuristic's program at ``dose_states`` test-log states, target and bonus each shifted
     by up to ``residual_scale``, per city; with ensembles, how well each uncertainty ranks the worlds' errors there."""
@@ -416,7 +426,8 @@ def counterfactual_fidelity(cfg: DriverConfig, models: dict[str, Any], test: Tra
         for penalty in _penalties_of(cfg, m):
             scores[_penalised_name(m, penalty)] = (
                 (f"{m} ensemble", EnsembleDisagreement(ens, W.driver_transition)) if penalty == "ensemble" else
-                (m, models[m].discriminator_score()) if penalty == "discriminator" else (m, PlatformSupport(models[m])))
+                (m, models[m].discriminator_score()) if penalty == "discriminator" else
+                (m, PlatformSupport(models[m])) if penalty == "support" else (m, behaviour))
     result["uncertainty_ranking"] = uncertainty_ranking(result, scores, obs, base, offsets, W.clip_program, cities,
                                                         TRUTH)
     return result
@@ -540,8 +551,9 @@ def run_driver(cfg: DriverConfig) -> str:
                   "true world (log drivers)": W.TrueResponse(log_world(cfg), test.spec(), "test", seed=cfg.seed)}
     evaluation = evaluate_policies(cfg, policies, evaluators, test)
     evaluation["overrating"] = overrating(evaluation, cfg)
+    behaviour = behaviour_support(cfg, run_dir) if ensembles and "behaviour" in cfg.penalties else None
     counterfactual = counterfactual_fidelity(cfg, {**models, **{f"{m} ensemble": e for m, e in ensembles.items()}},
-                                             test, ensembles)
+                                             test, ensembles, behaviour)
     figures = [save_original_distribution(train, test, tdi_indicator, run_dir), save_trend_figure(fidelity, run_dir),
                save_ab_figure(evaluation["ab_test"], run_dir),
                save_dose_response_figure(counterfactual, DIM_NAMES, list(W.ACT_B_NAMES), TRUTH, run_dir)]
