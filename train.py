@@ -25,7 +25,7 @@ PRESETS = {"toy": ("default", "paper", "tiny"), "driver": ("quick", "paper", "ti
 #: settings both tasks take, by their config field names
 SHARED = ("iterations", "n_generator_steps", "n_envs", "out_dir", "run_name", "workers", *GROUNDING)
 TOY_ONLY = ("eval_every", "reward_form", "disc_learning_rate", "sub_sampling_factor", "act_b_margin")
-DRIVER_ONLY = ("policy_timesteps", "policy_space", "ensemble_size", "worlds_from")
+DRIVER_ONLY = ("policy_timesteps", "policy_space", "ensemble_size", "worlds_from", "policy_warm_start")
 
 
 def _integer(low: int):
@@ -117,6 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
     drv.add_argument("--policy-space", default=None, dest="policy_space", choices=("free", "residual"),
                      help="platform policies adjust the logged program by at most twice its exploration noise "
                           "(residual, the default) or act anywhere in the action box (free)")
+    drv.add_argument("--policy-warm-start", action="store_const", const=True, default=None, dest="policy_warm_start",
+                     help="start every platform policy as the logged one (its actor fitted to the training logs)")
     drv.add_argument("--policy-algo", default=None, dest="policy_algo", choices=("ppo", "trpo", "a2c"),
                      help="SB3 algorithm of every platform policy (ppo)")
     g = drv.add_argument_group("pessimism (ensembles and penalised policies; off by default)")

@@ -173,11 +173,39 @@ def _qualname(fn: Any) -> str | None:
     return f"{getattr(fn, '__module__', '?')}:{getattr(fn, '__qualname__', type(fn).__qualname__)}"
 
 
+def behaviour_clone(policy: Any, obs: np.ndarray, actions: np.ndarray, n_epochs: int = 20, batch_size: int = 256,
+                    learning_rate: float = 1e-3, seed: int = 0) -> float:
+    """Maximum-likelihood fit of an SB3 policy's actor (and its action spread) to ``(obs, actions)`` pairs in the
+    agent's own units (normalised observations, actions in ``[-1, 1]``); the critic is left alone.
+
+    :return: the last minibatch's negative log-likelihood
+    """
+    import torch as th
+
+    params = [p for name, p in policy.named_parameters() if "value" not in name]
+    opt = th.optim.Adam(params, lr=learning_rate)
+    x = th.as_tensor(obs, dtype=th.float32, device=policy.device)
+    y = th.as_tensor(np.clip(actions, -1.0, 1.0), dtype=th.float32, device=policy.device)
+    gen = th.Generator().manual_seed(seed)
+    loss = th.tensor(float("nan"))
+    for _ in range(n_epochs):
+        perm = th.randperm(x.shape[0], generator=gen).to(policy.device)
+        for i in range(0, x.shape[0], batch_size):
+            idx = perm[i : i + batch_size]
+            loss = -policy.get_distribution(x[idx]).log_prob(y[idx]).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    return float(loss.item())
+
+
 def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timesteps: int = 200_000,
                           seed: int | None = None, tensorboard_log: str | None = None, tb_log_name: str = "platform",
                           callback: Any = None, progress_bar: bool = False, policy_kwargs: dict[str, Any] | None = None,
                           algo_kwargs: dict[str, Any] | None = None, base_policy: Any = None,
-                          residual_scale: Any = None, verbose: int = 0) -> PlatformPolicy:
+                          residual_scale: Any = None, verbose: int = 0,
+                          warm_start: tuple[np.ndarray, np.ndarray] | None = None,
+                          warm_start_epochs: int = 20) -> PlatformPolicy:
     """Train a platform policy with an SB3 algorithm in a world with a bounded ``Box`` action space.
 
     The agent acts in ``[-1, 1]`` (:class:`~wrappers.rescale.VecRescaleAction`), sees normalised observations and
@@ -192,6 +220,10 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
         ``obs -> actions`` (e.g. the existing policy) by at most ``residual_scale``
         (:class:`~wrappers.rescale.VecResidualAction`), keeping it near the programs the logs contain
     :param residual_scale: largest adjustment per action dimension (required with ``base_policy``)
+    :param warm_start: logged ``(obs, act_a)`` (raw units, ``(n, dim)`` each): before the RL training the agent's
+        observation normaliser is set to the logged states' statistics and its actor is fitted to the logged
+        programs by maximum likelihood (:func:`behaviour_clone`, ``warm_start_epochs`` epochs), so that it starts
+        as the logged policy (a residual agent: as its logged adjustment of ``base_policy``)
     :return: the deployable :class:`PlatformPolicy`
     """
     from sb3_demer.config import resolve_algo
@@ -212,6 +244,18 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
     env = VecNormalize(VecMonitor(rescaled), norm_obs=True, norm_reward=True, gamma=kwargs.get("gamma", 0.99))
     model = algo_class("MlpPolicy", env, seed=seed, tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs,
                        verbose=verbose, **kwargs)
+    if warm_start is not None:
+        obs, act = (np.asarray(x, np.float64) for x in warm_start)
+        if obs.ndim != 2 or act.ndim != 2 or obs.shape[0] != act.shape[0] or act.shape[1] != rescaled.low.shape[0]:
+            raise ValueError(f"warm_start: expected (obs (n, obs_dim), act_a (n, {rescaled.low.shape[0]})), found "
+                             f"shapes {obs.shape}, {act.shape}")
+        env.obs_rms.mean, env.obs_rms.var, env.obs_rms.count = obs.mean(0), obs.var(0), float(obs.shape[0])
+        x = np.clip((obs - env.obs_rms.mean) / np.sqrt(env.obs_rms.var + env.epsilon), -env.clip_obs, env.clip_obs)
+        if base_policy is not None:
+            unit = (act - np.asarray(base_policy(obs), np.float64)) / rescaled.scale
+        else:
+            unit = 2.0 * (act - rescaled.low) / (rescaled.high - rescaled.low) - 1.0
+        behaviour_clone(model.policy, x, unit, warm_start_epochs, seed=seed or 0)
     if isinstance(venv, ReconstructedVecEnv):  # what the world reports per step (clipping, uncertainty) in TensorBoard
         user = [] if callback is None else list(callback) if isinstance(callback, list) else [callback]
         callback = CallbackList([WorldInfoLogger()] + [c if isinstance(c, BaseCallback) else ConvertCallback(c)

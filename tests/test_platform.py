@@ -113,3 +113,21 @@ def test_residual_policy_round_trip_needs_its_base(small_logs, tmp_path):
         PlatformPolicy.load(tmp_path / "r.zip")
     with pytest.raises(ValueError, match="residual_scale"):
         train_platform_policy(venv, "PPO", 10, base_policy=W.logged_program)
+
+
+def test_a_warm_started_free_policy_starts_as_the_logged_one():
+    world = W.DriverWorld(scale=0.1, horizon=7, seed=0)
+    data = TrajectoryDataset.from_dataframe(world.generate_logs("train"), episode="driver_id", step="day",
+                                            obs=list(W.OBS_NAMES), act_a=list(W.ACT_A_NAMES), act_b=list(W.ACT_B_NAMES))
+    obs, act_a, _ = data.flat()
+    venv = ReconstructedVecEnv(W.TrueResponse(world, data.spec()), W.driver_transition, W.platform_reward, 8, seed=0)
+    tiny = {"n_steps": 4, "batch_size": 32, "n_epochs": 1, "learning_rate": 1e-6}  # PPO barely moves it
+    cold = train_platform_policy(venv, "PPO", 32, seed=0, algo_kwargs=tiny)
+    warm = train_platform_policy(venv, "PPO", 32, seed=0, algo_kwargs=tiny, warm_start=(obs, act_a),
+                                 warm_start_epochs=30)
+    heuristic = W.logged_program(obs)
+    err = lambda pol: np.abs(pol(obs) - heuristic).mean(axis=0) / np.array(W.LOGGED_NOISE)  # noqa: E731
+    assert np.all(err(warm) < 0.5), err(warm)  # within half the logged exploration noise of the logged mean
+    assert np.all(err(cold) > 2 * err(warm)), (err(cold), err(warm))
+    with pytest.raises(ValueError, match="warm_start: expected"):
+        train_platform_policy(venv, "PPO", 32, warm_start=(obs, act_a[:, :1]))

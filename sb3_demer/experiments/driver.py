@@ -113,6 +113,9 @@ class DriverConfig(RunSettings):
     world), ``"discriminator"`` (DEMER's and MAIL's discriminator score), ``"support"`` (the distance from their
     learned logged policy ``pi_a``) and ``"behaviour"`` (the distance from a model of the logged policy fitted to the
     training logs, any method), the last three in the single reconstruction's world"""
+    policy_warm_start: bool = False
+    """start every platform policy (the oracle's too) as the logged policy: its actor fitted to the training logs'
+    programs by maximum likelihood before the RL training (``train_platform_policy(warm_start=...)``)"""
     worlds_from: str | None = None
     """a finished run folder whose logs and reconstructions (same world settings) this run reuses: only the
     platform policies are trained (e.g. the other policy space)"""
@@ -334,9 +337,14 @@ def _job(cfg: DriverConfig, kind: str, name: str, variant: str, run_dir: str, qu
     else:
         model = METHODS[name].load(_model_path(run_dir, name, "train"), transition=W.driver_transition)
         venv = model.make_vec_env(cfg.policy_n_envs, W.platform_reward, seed=cfg.seed)
+    warm_start = None
+    if cfg.policy_warm_start:
+        obs, act_a, _ = read_logs(os.path.join(run_dir, "data", "train.parquet")).flat()
+        warm_start = (obs, act_a)
     policy = train_platform_policy(venv, cfg.policy_algo, cfg.policy_timesteps, seed=cfg.seed, tensorboard_log=tb,
                                    tb_log_name=f"policy_{policy_name}", callback=callback, progress_bar=show_bar,
-                                   base_policy=_base_policy(cfg), residual_scale=cfg.residual_scale)
+                                   base_policy=_base_policy(cfg), residual_scale=cfg.residual_scale,
+                                   warm_start=warm_start)
     policy.save(_policy_path(run_dir, policy_name))
     return {"train_seconds": time.perf_counter() - t0, "num_timesteps": int(policy.model.num_timesteps),
             "budget": cfg.policy_timesteps}
