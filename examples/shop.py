@@ -13,7 +13,7 @@ which the discount itself lifts: a hidden confounder.  The script
 5. trains a discount policy with SB3's PPO inside DEMER's world and compares what the world promises with what
    the true shop pays (only possible here because the shop is simulated).
 
-    python examples/shop.py              # a few minutes on 2 cores
+    python examples/shop.py              # under a minute on 2 cores
     python examples/shop.py --quick      # a smoke run (seconds): what CI runs
 """
 
