@@ -176,27 +176,20 @@ def _qualname(fn: Any) -> str | None:
 def behaviour_clone(policy: Any, obs: np.ndarray, actions: np.ndarray, n_epochs: int = 20, batch_size: int = 256,
                     learning_rate: float = 1e-3, seed: int = 0) -> float:
     """Maximum-likelihood fit of an SB3 policy's actor (and its action spread) to ``(obs, actions)`` pairs in the
-    agent's own units (normalised observations, actions in ``[-1, 1]``); the critic is left alone.
+    agent's own units (normalised observations, actions in ``[-1, 1]``); the critic is left alone. The warm start's
+    fit (:func:`~sb3_demer.training.likelihood.fit_actors`) applied to a platform agent.
 
     :return: the last minibatch's negative log-likelihood
     """
     import torch as th
 
-    params = [p for name, p in policy.named_parameters() if "value" not in name]
-    opt = th.optim.Adam(params, lr=learning_rate)
-    x = th.as_tensor(obs, dtype=th.float32, device=policy.device)
-    y = th.as_tensor(np.clip(actions, -1.0, 1.0), dtype=th.float32, device=policy.device)
-    gen = th.Generator().manual_seed(seed)
-    loss = th.tensor(float("nan"))
-    for _ in range(n_epochs):
-        perm = th.randperm(x.shape[0], generator=gen).to(policy.device)
-        for i in range(0, x.shape[0], batch_size):
-            idx = perm[i : i + batch_size]
-            loss = -policy.get_distribution(x[idx]).log_prob(y[idx]).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-    return float(loss.item())
+    from sb3_demer.training.likelihood import fit_actors
+
+    x = np.asarray(obs, np.float32)
+    y = np.clip(np.asarray(actions, np.float32), -1.0, 1.0)
+    losses = fit_actors({"platform": ("a", policy)}, (x, y, np.zeros((x.shape[0], 0), np.float32)), 0, n_epochs,
+                        batch_size, learning_rate, th.Generator().manual_seed(seed), policy.device)
+    return losses["platform"]
 
 
 def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timesteps: int = 200_000,
