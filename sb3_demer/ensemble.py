@@ -31,7 +31,7 @@ import numpy as np
 import torch as th
 
 from sb3_demer.data import DataSpec, TrajectoryDataset
-from sb3_demer.world import ExtrapolationWarning, RangeMonitor, columns_of
+from sb3_demer.world import ExtrapolationWarning, RangeMonitor, columns_of, require_transition
 from wrappers.common import PlatformReward, Transition
 
 ENSEMBLE_FORMAT = 1
@@ -235,10 +235,7 @@ class Ensemble:
         return lambda obs, act_a: np.mean([s(obs, act_a) for s in scores], axis=0)
 
     def _require_transition(self, transition: Transition | None) -> Transition:
-        transition = transition or self.transition
-        if transition is None:
-            raise ValueError("transition: this ensemble was loaded without a transition; pass transition=")
-        return transition
+        return require_transition(transition, self.transition, "ensemble")
 
     def make_env(self, reward_fn: PlatformReward, transition: Transition | None = None,
                  deterministic_response: bool = False) -> Any:

@@ -104,6 +104,14 @@ def _finite(name: str, arr: np.ndarray) -> np.ndarray:
     return arr
 
 
+def require_transition(given: Transition | None, own: Transition | None, what: str) -> Transition:
+    """The transition to simulate with: the one ``given`` to the call, else the object's ``own``; refused if neither."""
+    transition = given or own
+    if transition is None:
+        raise ValueError(f"transition: this {what} was loaded without a transition; pass transition=")
+    return transition
+
+
 class ExtrapolationWarning(UserWarning):
     """A rebuilt world was asked about platform actions outside the range of the logs it was trained on."""
 
@@ -320,10 +328,7 @@ class ReconstructedWorld:
 
     # ------------------------------------------------------------------ hosting a new platform policy
     def _require_transition(self, transition: Transition | None) -> Transition:
-        transition = transition or self.transition
-        if transition is None:
-            raise ValueError("transition: this world was loaded without a transition; pass transition=")
-        return transition
+        return require_transition(transition, self.transition, "world")
 
     def make_env(self, reward_fn: PlatformReward, transition: Transition | None = None,
                  deterministic_response: bool = False) -> Any:
@@ -418,4 +423,5 @@ class ReconstructedWorld:
                 f"act_b_dim={s.act_b_dim}, hidden_dim={self.hidden_dim}, learns_platform={self.learns_platform})")
 
 
-__all__ = ["ExtrapolationWarning", "RangeMonitor", "ReconstructedWorld", "columns_of", "joint_policy_kwargs", "platform_policy_kwargs"]
+__all__ = ["ExtrapolationWarning", "RangeMonitor", "ReconstructedWorld", "columns_of", "joint_policy_kwargs",
+           "platform_policy_kwargs", "require_transition"]
