@@ -231,8 +231,9 @@ class Ensemble:
 
     def discriminator_score(self) -> Any:
         """The members' discriminator scores averaged (DEMER, MAIL; see :meth:`Reconstruction.discriminator_score`)."""
-        scores = [m.discriminator_score() for m in self._require_members()]
-        return lambda obs, act_a: np.mean([s(obs, act_a) for s in scores], axis=0)
+        from sb3_demer.uncertainty import mean_score
+
+        return mean_score([m.discriminator_score() for m in self._require_members()])
 
     def _require_transition(self, transition: Transition | None) -> Transition:
         return require_transition(transition, self.transition, "ensemble")

@@ -172,6 +172,11 @@ class BehaviourSupport:
         return (0.5 * ((a - dist.mean) / dist.stddev).pow(2).sum(dim=1)).numpy().astype(np.float64)
 
 
+def mean_score(scores: Sequence[Uncertainty]) -> Uncertainty:
+    """The mean of several scores (an ensemble's members'), itself a score ``(obs, act_a) -> (n,)``."""
+    return lambda obs, act_a: np.mean([s(obs, act_a) for s in scores], axis=0)
+
+
 def resolve_uncertainty(model: Any, penalty: str | Uncertainty | None, transition: Transition | None) -> Uncertainty | None:
     """The score ``make_vec_env(penalty=...)`` names: ``None``, a callable ``(obs, act_a) -> (n,)``, ``"ensemble"``
     (an :class:`~sb3_demer.ensemble.Ensemble`'s disagreement), ``"discriminator"`` (the discriminator score) or
@@ -186,8 +191,7 @@ def resolve_uncertainty(model: Any, penalty: str | Uncertainty | None, transitio
     if penalty == "support":
         members = getattr(model, "members", None)
         if members:  # an ensemble: the members' mean
-            scores = [PlatformSupport(m) for m in members]
-            return lambda obs, act_a: np.mean([s(obs, act_a) for s in scores], axis=0)
+            return mean_score([PlatformSupport(m) for m in members])
         return PlatformSupport(model)
     if penalty == "discriminator":
         if not hasattr(model, "discriminator_score"):
@@ -232,5 +236,5 @@ def select_penalty_coef(policies: Mapping[float, Any], worlds: Sequence[Any], re
     return best, scores
 
 
-__all__ = ["PENALTIES", "BehaviourSupport", "DiscriminatorScore", "EnsembleDisagreement", "PlatformSupport", "lower_bound_return", "resolve_uncertainty",
-           "select_penalty_coef"]
+__all__ = ["PENALTIES", "BehaviourSupport", "DiscriminatorScore", "EnsembleDisagreement", "PlatformSupport",
+           "lower_bound_return", "mean_score", "resolve_uncertainty", "select_penalty_coef"]

@@ -312,3 +312,13 @@ def test_behaviour_support_is_calibrated_on_the_logged_programs():
     heuristic = W.logged_program(obs)
     assert support(obs, heuristic).mean() < 0.3 * logged
     assert support(obs, W.clip_program(heuristic + 3 * np.array(W.LOGGED_NOISE))).mean() > 4 * logged
+
+
+def test_an_ensembles_discriminator_and_support_scores_are_its_members_means(tiny_demer, logs):
+    from sb3_demer.uncertainty import PlatformSupport, resolve_uncertainty
+
+    ens = Ensemble.from_members([tiny_demer, tiny_demer])
+    obs, act_a, _ = (x[:10] for x in logs.flat())
+    np.testing.assert_allclose(ens.discriminator_score()(obs, act_a), tiny_demer.discriminator_score()(obs, act_a))
+    np.testing.assert_allclose(resolve_uncertainty(ens, "support", None)(obs, act_a),
+                               PlatformSupport(tiny_demer.world)(obs, act_a))
