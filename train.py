@@ -19,8 +19,10 @@ import sys
 import time
 
 TASKS = ("toy", "driver")
-#: the likelihood-grounding flags both tasks take
-GROUNDING = ("likelihood_lr", "likelihood_steps", "val_fraction", "bc_warmstart_epochs", "adversarial_updates")
+#: the training options beyond the paper both tasks take (sb3_demer.experiments.settings.TRAINING_OPTIONS)
+GROUNDING = ("likelihood_lr", "likelihood_steps", "val_fraction", "bc_warmstart_epochs", "adversarial_updates",
+             "platform_min_std", "replay_fraction", "random_starts", "terminal_at_end", "act_a_margin",
+             "gradient_penalty", "disc_all_rollouts")
 PRESETS = {"toy": ("default", "paper", "tiny"), "driver": ("quick", "paper", "tiny")}
 #: settings both tasks take, by their config field names
 SHARED = ("iterations", "n_generator_steps", "n_envs", "out_dir", "run_name", "workers", *GROUNDING)
@@ -73,6 +75,21 @@ def _shared_flags() -> argparse.ArgumentParser:
                    help="epochs of the marginal-likelihood warm start (0)")
     g.add_argument("--likelihood-only", action="store_const", const=False, default=None, dest="adversarial_updates",
                    help="train by the likelihood term alone, no policy-gradient update (an ablation)")
+    g = p.add_argument_group("more training options (adversarial methods; off by default)")
+    g.add_argument("--platform-min-std", type=_non_negative, default=None, dest="platform_min_std",
+                   help="floor on pi_a's standard deviation in normalised units (0: none)")
+    g.add_argument("--replay-fraction", type=float, default=None, dest="replay_fraction",
+                   help="share of the response agent's trajectories that replay the logged programs (0)")
+    g.add_argument("--random-starts", action="store_const", const=True, default=None, dest="random_starts",
+                   help="simulations start at random logged steps, not only at the episodes' first ones")
+    g.add_argument("--terminal-at-end", action="store_const", const=True, default=None, dest="terminal_at_end",
+                   help="the episodes' last step is terminal (no value bootstrap)")
+    g.add_argument("--act-a-margin", type=_non_negative, default=None, dest="act_a_margin",
+                   help="widen pi_a's training box by this fraction of the logged range on each side (0)")
+    g.add_argument("--gradient-penalty", type=_non_negative, default=None, dest="gradient_penalty",
+                   help="weight of the discriminator's gradient penalty (0: none)")
+    g.add_argument("--disc-all-rollouts", action="store_const", const=True, default=None, dest="disc_all_rollouts",
+                   help="the discriminator learns from all K rollouts since its last step, not only the last")
     g = p.add_argument_group("run")
     g.add_argument("--out", default=None, dest="out_dir", help="output folder (default: logs)")
     g.add_argument("--run-name", default=None, dest="run_name", help="run folder name")

@@ -39,6 +39,13 @@ def _integer(name: str, value: Any, minimum: int) -> int:
     return int(value)
 
 
+def _non_negative(name: str, value: Any) -> float:
+    """``value`` as a ``float`` if it is a finite number >= 0, else a clear error naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"{name}: expected a finite value >= 0, found {value!r}")
+    return float(value)
+
+
 def _arch(name: str, arch: Any, allow_none: bool = True) -> tuple[int, ...] | None:
     if arch is None and allow_none:
         return None
@@ -89,6 +96,8 @@ class WorldConfig(_Config):
     :param policy_kwargs: extra ``policy_kwargs`` of both policies (e.g. ``log_std_init``)
     :param learn_platform: the world has a learned platform policy ``pi_a``
     :param act_b_margin: ``a_B``'s action box is the logged range widened by this fraction of it on each side
+    :param act_a_margin: ``pi_a``'s action box while it trains is the logged range of ``a_A`` widened by this
+        fraction of it on each side (its predictions stay clipped to the logged range)
     """
 
     method: str = "DEMER"
@@ -99,6 +108,7 @@ class WorldConfig(_Config):
     policy_kwargs: dict[str, Any] = field(default_factory=dict)
     learn_platform: bool = True
     act_b_margin: float = 0.0
+    act_a_margin: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_dim", _integer("hidden_dim", self.hidden_dim, 0))
@@ -109,10 +119,8 @@ class WorldConfig(_Config):
         if not isinstance(self.policy_kwargs, dict):
             raise TypeError(f"policy_kwargs: expected a dict, found {type(self.policy_kwargs).__name__}")
         object.__setattr__(self, "policy_kwargs", dict(self.policy_kwargs))
-        margin = float(self.act_b_margin)
-        if not (math.isfinite(margin) and margin >= 0):
-            raise ValueError(f"act_b_margin: expected a finite value >= 0, found {self.act_b_margin}")
-        object.__setattr__(self, "act_b_margin", margin)
+        for name in ("act_b_margin", "act_a_margin"):
+            object.__setattr__(self, name, _non_negative(name, getattr(self, name)))
 
     @property
     def joint_arch(self) -> tuple[int, ...]:
@@ -145,6 +153,15 @@ class AdversarialConfig(_Config):
     :param select_every: iterations between model-selection measurements
     :param adversarial_updates: the agents' policy-gradient updates on the discriminator's reward (``False`` with
         ``likelihood_lr > 0``: the likelihood term alone, everything else unchanged; an ablation)
+    :param platform_min_std: a floor on ``pi_a``'s standard deviation (normalised units), put back after every
+        update: the response agent trains on ``pi_a``'s programs, so a collapsing ``pi_a`` narrows the programs it
+        sees below the logged range (``0``: none)
+    :param replay_fraction: share of the response agent's trajectories whose platform actions are replayed from the
+        logged episode they started from instead of drawn from ``pi_a`` (``0``: none; GAIL replays all)
+    :param random_starts: simulated trajectories start at a uniformly drawn step of a logged episode (the rest of
+        it) instead of at its first step
+    :param terminal_at_end: a simulated trajectory's last step is terminal (no value bootstrap), for logs whose
+        episodes really end there; by default the end is a time limit and the value is bootstrapped
     """
 
     algo: str = "TRPO"
@@ -160,6 +177,10 @@ class AdversarialConfig(_Config):
     val_fraction: float = 0.0
     select_every: int = 5
     adversarial_updates: bool = True
+    platform_min_std: float = 0.0
+    replay_fraction: float = 0.0
+    random_starts: bool = False
+    terminal_at_end: bool = False
 
     def __post_init__(self) -> None:
         for name, minimum in (("n_envs", 1), ("n_generator_steps", 1), ("bc_warmstart_epochs", 0),
@@ -177,6 +198,11 @@ class AdversarialConfig(_Config):
         if not isinstance(self.agent_kwargs, dict):
             raise TypeError(f"agent_kwargs: expected a dict, found {type(self.agent_kwargs).__name__}")
         object.__setattr__(self, "agent_kwargs", dict(self.agent_kwargs))
+        object.__setattr__(self, "platform_min_std", _non_negative("platform_min_std", self.platform_min_std))
+        fraction = _non_negative("replay_fraction", self.replay_fraction)
+        if fraction > 1:
+            raise ValueError(f"replay_fraction: expected a share in [0, 1], found {self.replay_fraction!r}")
+        object.__setattr__(self, "replay_fraction", fraction)
 
 
 @dataclass(frozen=True)
@@ -189,6 +215,11 @@ class DiscriminatorConfig(_Config):
     :param learning_rate: Adam learning rate
     :param max_logit: the logit is clamped to ``[-max_logit, max_logit]`` before the reward (bounded rewards)
     :param reward_form: ``"softplus"`` (paper: ``-log(1 - D)``) or ``"logit"`` (``log D - log(1 - D)``)
+    :param gradient_penalty: weight of a gradient penalty, ``(||grad_x D(x)|| - 1)^2`` at random interpolations of
+        real and generated samples (WGAN-GP's form, as DAC, Kostrikov et al. 2019, uses it for adversarial
+        imitation): a Lipschitz control that keeps ``D``'s reward smooth (``0``: none, the paper)
+    :param all_rollouts: draw the generated minibatches from all ``K`` rollouts since the last discriminator step
+        (``False``: the last rollout only, the paper's Algorithm 1)
     """
 
     net_arch: tuple[int, ...] | None = None
@@ -197,9 +228,12 @@ class DiscriminatorConfig(_Config):
     learning_rate: float = 1e-3
     max_logit: float = 20.0
     reward_form: str = "softplus"
+    gradient_penalty: float = 0.0
+    all_rollouts: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "net_arch", _arch("disc_net_arch", self.net_arch))
+        object.__setattr__(self, "gradient_penalty", _non_negative("gradient_penalty", self.gradient_penalty))
         for name in ("n_updates", "batch_size"):
             object.__setattr__(self, name, _integer(name, getattr(self, name), 1))
         for name in ("learning_rate", "max_logit"):

@@ -38,7 +38,7 @@ class AdversarialReconstruction(Reconstruction):
     :param disc_net_arch: hidden layers of the discriminator (paper: as the policies)
     :param activation_fn: activation of all networks (paper: ``"tanh"``)
     :param disc_kwargs: settings of :class:`~sb3_demer.config.DiscriminatorConfig` (``n_updates``, ``batch_size``,
-        ``learning_rate``, ``max_logit``, ``reward_form``)
+        ``learning_rate``, ``max_logit``, ``reward_form``, ``gradient_penalty``, ``all_rollouts``)
     :param agent_kwargs: passed to the SB3 algorithm of every agent (over :data:`~sb3_demer.config.ALGO_DEFAULTS`)
     :param policy_kwargs: extra ``policy_kwargs`` of the policies (e.g. ``log_std_init``)
     :param bc_warmstart_epochs: epochs of behaviour cloning of the agents before adversarial training (0: off)
@@ -64,6 +64,17 @@ class AdversarialReconstruction(Reconstruction):
     :param select_every: iterations between those measurements
     :param adversarial_updates: ``False`` (with ``likelihood_lr > 0``) trains by the likelihood term alone, the
         ablation of the adversarial objective
+    :param platform_min_std: beyond the paper: a floor on ``pi_a``'s standard deviation (normalised units) so that
+        the response agent keeps training on programs as varied as the logged ones (``0``: none)
+    :param replay_fraction: beyond the paper: share of the response agent's trajectories that replay the logged
+        programs instead of ``pi_a``'s (``0``: none)
+    :param random_starts: beyond the paper: simulated trajectories start at random logged steps, not only at the
+        episodes' first ones
+    :param terminal_at_end: the last logged step ends an episode for good (no value bootstrap); by default it is a
+        time limit
+    :param act_a_margin: widen ``pi_a``'s action box while it trains by this fraction of the logged range on each
+        side (a program often logged exactly at an edge, such as a clipped target, sits where its samples are
+        clipped); its predictions stay within the logged range
     """
 
     #: whether the method learns a platform policy (two agents) or replays the logged one (one agent)
@@ -99,6 +110,11 @@ class AdversarialReconstruction(Reconstruction):
         val_fraction: float = 0.0,
         select_every: int = 5,
         adversarial_updates: bool = True,
+        platform_min_std: float = 0.0,
+        replay_fraction: float = 0.0,
+        random_starts: bool = False,
+        terminal_at_end: bool = False,
+        act_a_margin: float = 0.0,
     ) -> None:
         if not isinstance(data, TrajectoryDataset):
             raise TypeError(f"data: expected a TrajectoryDataset, found {type(data).__name__}")
@@ -106,13 +122,15 @@ class AdversarialReconstruction(Reconstruction):
         self.world_config = WorldConfig(
             method=self.method_name, hidden_dim=data.dims[1] if hidden_dim is None else hidden_dim,
             net_arch=(64, 64) if net_arch is None else tuple(net_arch), joint_net_arch=joint_net_arch, activation_fn=activation_fn,
-            policy_kwargs=dict(policy_kwargs or {}), learn_platform=learn_platform, act_b_margin=act_b_margin)
+            policy_kwargs=dict(policy_kwargs or {}), learn_platform=learn_platform, act_b_margin=act_b_margin,
+            act_a_margin=act_a_margin)
         self.config = AdversarialConfig(
             algo=resolve_algo(algo)[0], n_envs=n_envs, n_generator_steps=n_generator_steps,
             agent_kwargs=dict(agent_kwargs or {}), bc_warmstart_epochs=bc_warmstart_epochs, seed=seed,
             likelihood_lr=likelihood_lr, likelihood_steps=likelihood_steps, likelihood_batch_size=likelihood_batch_size,
             likelihood_samples=likelihood_samples, val_fraction=val_fraction, select_every=select_every,
-            adversarial_updates=adversarial_updates)
+            adversarial_updates=adversarial_updates, platform_min_std=platform_min_std,
+            replay_fraction=replay_fraction, random_starts=random_starts, terminal_at_end=terminal_at_end)
         self.disc_config = DiscriminatorConfig.from_dict({"net_arch": disc_net_arch, **(disc_kwargs or {})})
         self._init(data, transition, None, tensorboard_log, device, verbose, n_threads)
         self.world = self.trainer.world

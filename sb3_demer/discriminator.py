@@ -140,13 +140,30 @@ class DiscriminatorCallback:
         loss = F.binary_cross_entropy_with_logits(real_logits, th.ones_like(real_logits)) + \
             F.binary_cross_entropy_with_logits(gen_logits, th.zeros_like(gen_logits))
         reward = reward_from_logits(gen_logits.detach(), self.config.max_logit, self.config.reward_form)
-        stats = {
+        stats = {}
+        if self.config.gradient_penalty > 0:
+            parts = 3 if use_b else 2
+            penalty = self.gradient_penalty([x[ri] for x in self.real[:parts]], [x[gi] for x in gen[:parts]])
+            loss = loss + self.config.gradient_penalty * penalty
+            stats[f"gradient_penalty_{task}"] = penalty.item()
+        stats.update({
             f"loss_{task}": loss.item(),
             f"acc_real_{task}": (real_logits > 0).float().mean().item(),
             f"acc_gen_{task}": (gen_logits < 0).float().mean().item(),
             f"mean_reward_{task}": reward.mean().item(),
-        }
+        })
         return loss, stats
+
+    def gradient_penalty(self, real: list[th.Tensor], gen: list[th.Tensor]) -> th.Tensor:
+        """``mean (||grad_x logit(x)|| - 1)^2`` over random interpolations ``x`` of real and generated samples.
+
+        :param real: ``[obs, act_a]`` (the ``a`` task) or ``[obs, act_a, act_b]`` (``hb``), as many rows as ``gen``
+        """
+        alpha = th.as_tensor(self.rng.random((real[0].shape[0], 1)), dtype=th.float32, device=self.device)
+        mixed = [(alpha * r + (1 - alpha) * g).requires_grad_(True) for r, g in zip(real, gen, strict=True)]
+        logits = self.discriminator(mixed[0], mixed[1], mixed[2] if len(mixed) == 3 else None)
+        grads = th.autograd.grad(logits.sum(), mixed, create_graph=True)
+        return ((th.cat(grads, dim=1).norm(dim=1) - 1) ** 2).mean()
 
     def train(self, samples: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]) -> dict[str, float]:
         """One discriminator step on generated samples: ``n_updates`` gradient steps per task, the tasks in turn.

@@ -196,7 +196,8 @@ class ReconstructedWorld:
         if config.learn_platform:
             if seed is not None:
                 set_random_seed(seed + 1, using_cuda=device.type == "cuda")
-            platform = ActorCriticPolicy(unbounded_box(spec.obs_dim), platform_action_space(spec), schedule,
+            box_a = platform_action_space(spec, config.act_a_margin)  # the training box; predictions: the logged one
+            platform = ActorCriticPolicy(unbounded_box(spec.obs_dim), box_a, schedule,
                                          **platform_policy_kwargs(config)).to(device)
         return cls(spec, config, joint, platform, transition)
 

@@ -124,10 +124,84 @@ def test_checkpoint_state_round_trip_continues_the_same_trajectories(toy_data):
         joint.set_state({**state, "t": np.zeros(3, np.int64)})
 
 
-def test_joint_env_needs_exactly_one_platform_source(toy_data):
+def test_joint_env_platform_sources_are_checked(toy_data):
     model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs())
-    reward = model.trainer.discriminator.reward
-    with pytest.raises(ValueError, match="platform, replay_act_a: expected exactly one source .* found neither"):
-        JointAgentVecEnv(model.spec, toy.toy_transition, 2, reward, 1)
+    reward, spec = model.trainer.discriminator.reward, model.spec
+    platform = PolicySampler(model.world.platform_policy, platform_action_space(spec))
+    logged = np.zeros((120, 8, 1), np.float32)
+    with pytest.raises(ValueError, match="platform, replay_act_a: expected a source of platform actions, found neither"):
+        JointAgentVecEnv(spec, toy.toy_transition, 2, reward, 1)
     with pytest.raises(ValueError, match=r"replay_act_a: expected shape \(120, 8, 1\), found \(3, 8, 1\)"):
-        JointAgentVecEnv(model.spec, toy.toy_transition, 2, reward, 1, replay_act_a=np.zeros((3, 8, 1)))
+        JointAgentVecEnv(spec, toy.toy_transition, 2, reward, 1, replay_act_a=np.zeros((3, 8, 1)))
+    with pytest.raises(ValueError, match=r"replay_fraction: expected a share in \(0, 1\] .* found None"):
+        JointAgentVecEnv(spec, toy.toy_transition, 2, reward, 1, platform=platform, replay_act_a=logged)
+    with pytest.raises(ValueError, match="replay_fraction: needs both platform and replay_act_a, found 0.5 with only "
+                                         "platform"):
+        JointAgentVecEnv(spec, toy.toy_transition, 2, reward, 1, platform=platform, replay_fraction=0.5)
+    with pytest.raises(ValueError, match=r"start_obs: expected shape \(120, 8, 3\) \(episodes, steps, obs_dim\)"):
+        JointAgentVecEnv(spec, toy.toy_transition, 2, reward, 1, platform=platform, start_obs=np.zeros((120, 8, 2)))
+
+
+def _logged_world(n_episodes=12, horizon=6, seed=0):
+    """Logs whose every value names its episode and step: obs = (episode, step), a_A = 10 episode + step."""
+    rng = np.random.default_rng(seed)
+    ep, t = np.meshgrid(np.arange(n_episodes), np.arange(horizon), indexing="ij")
+    obs = np.stack([ep, t], axis=2).astype(np.float32)
+    act_a = (10.0 * ep + t)[..., None].astype(np.float32)
+    data = TrajectoryDataset.from_arrays(obs, act_a, rng.normal(size=(n_episodes, horizon, 1)),
+                                         lengths=rng.integers(2, horizon + 1, size=n_episodes))
+
+    def transition(obs, act_a, act_b):  # the logged rule: the next step of the same episode
+        return obs + np.array([0.0, 1.0], np.float32)
+
+    return data, transition
+
+
+def _raw(spec, obs_n, act_a_n):
+    return spec.obs_norm.denormalize(obs_n), spec.act_a_norm.denormalize(act_a_n)
+
+
+def test_replay_fraction_replays_logged_programs_in_its_share_of_the_slots():
+    data, transition = _logged_world()
+    spec = data.spec()
+    constant = lambda obs, gen: np.full((obs.shape[0], 1), 0.25, np.float32)  # noqa: E731
+    env = JointAgentVecEnv(spec, transition, 8, lambda o, a, b: np.zeros(len(o)), 0, platform=constant,
+                           replay_act_a=spec.act_a_norm.normalize(data.act_a), replay_fraction=0.25, seed=1)
+    assert env.replay_slots.tolist() == [True, True] + [False] * 6
+    obs = env.reset()
+    for _ in range(20):  # through several episode ends
+        o, a = _raw(spec, obs[:, :2], obs[:, 2:3])
+        episode, step = np.rint(o[:, 0]), np.rint(o[:, 1])
+        np.testing.assert_allclose(a[:2, 0], 10 * episode[:2] + step[:2], atol=1e-3)  # the logged program
+        np.testing.assert_allclose(obs[2:, 2], 0.25)  # pi_a's
+        obs, _, _, infos = env.step(np.zeros((8, 1), np.float32))
+
+
+def test_random_starts_begin_at_logged_steps_and_run_to_the_episode_end():
+    data, transition = _logged_world()
+    spec = data.spec()
+    env = JointAgentVecEnv(spec, transition, 64, lambda o, a, b: np.zeros(len(o)), 0,
+                           replay_act_a=spec.act_a_norm.normalize(data.act_a), start_obs=data.obs, seed=2)
+    obs = env.reset()
+    o, a = _raw(spec, obs[:, :2], obs[:, 2:3])
+    episode, step = np.rint(o[:, 0]).astype(int), np.rint(o[:, 1]).astype(int)
+    assert (step > 0).any() and (step == 0).any()  # not only first steps
+    assert (step < data.lengths[episode]).all()
+    np.testing.assert_allclose(a[:, 0], 10 * episode + step, atol=1e-3)  # the program logged at that very step
+    left, first = data.lengths[episode] - step, np.ones(64, bool)  # first: the trajectories started by reset
+    for k in range(1, int(left.max()) + 1):
+        obs, _, dones, infos = env.step(np.zeros((64, 1), np.float32))
+        np.testing.assert_array_equal(dones[first], (left == k)[first])  # it ends where its episode ends
+        assert all(i.get("TimeLimit.truncated") for i, d in zip(infos, dones, strict=True) if d)
+        first &= ~dones
+
+
+def test_terminal_at_end_ends_trajectories_without_a_time_limit(toy_data):
+    model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs(terminal_at_end=True))
+    env = model.trainer.agents[0].env
+    assert env.terminal_at_end
+    env.reset()
+    for _ in range(toy.HORIZON):
+        _, _, dones, infos = env.step(np.zeros((16, 1), np.float32))
+    assert dones.all()
+    assert not any("TimeLimit.truncated" in i for i in infos) and all("terminal_observation" in i for i in infos)

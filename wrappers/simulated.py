@@ -13,9 +13,10 @@ normalisers of the training data); the transition and the reward receive raw uni
   ``r^HB = -log(1 - D(o_A, a_A, a_B))`` (paper eq. 16).
 
 Collaborators (the other agent's sampler, the reward) arrive through the constructor.  A trajectory starts from
-the first observation of a randomly drawn logged episode and lasts as long as that episode; at its end the env
-reports ``terminal_observation`` and ``TimeLimit.truncated = True`` so that SB3 bootstraps the value (SB3 issue
-#633), then starts a new trajectory in that slot.  :meth:`SimulatedVecEnv.get_state` / ``set_state`` carry the
+the first observation of a randomly drawn logged episode (or, with ``start_obs``, from a random logged step of it)
+and lasts as long as what is left of that episode; at its end the env reports ``terminal_observation`` and
+``TimeLimit.truncated = True`` so that SB3 bootstraps the value (SB3 issue #633; with ``terminal_at_end`` the end is
+a true terminal state instead, not bootstrapped), then starts a new trajectory in that slot.  :meth:`SimulatedVecEnv.get_state` / ``set_state`` carry the
 trajectory and random-generator state for checkpoints.
 """
 
@@ -34,9 +35,12 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvS
 from wrappers.common import Sampler, SimReward, Transition, WorldSpec, box, check_transition_output, unbounded_box
 
 
-def platform_action_space(spec: WorldSpec) -> spaces.Box:
-    """``pi_a``'s action space: the logged range of ``a_A`` in normalised units."""
-    return box(spec.act_a_norm.normalize(spec.act_a_low), spec.act_a_norm.normalize(spec.act_a_high))
+def platform_action_space(spec: WorldSpec, margin: float = 0.0) -> spaces.Box:
+    """``pi_a``'s action space: the logged range of ``a_A`` in normalised units, widened by ``margin`` times its
+    width on each side."""
+    low, high = spec.act_a_norm.normalize(spec.act_a_low), spec.act_a_norm.normalize(spec.act_a_high)
+    width = high - low
+    return box(low - margin * width, high + margin * width)
 
 
 def response_action_space(spec: WorldSpec) -> spaces.Box:
@@ -59,6 +63,11 @@ class SimulatedVecEnv(VecEnv):
     :param action_space: the learning agent's action space
     :param hidden_dim: dimension of the hidden confounder's exogenous noise (0: no confounder, as in MAIL)
     :param seed: seed of the env's own random generators
+    :param start_obs: the logged observations ``(n_episodes, T, obs_dim)`` (raw units, episodes as in the spec):
+        a trajectory then starts at a uniformly drawn step of a random logged episode and lasts for the rest of it
+        (``None``: every trajectory starts at an episode's first observation)
+    :param terminal_at_end: a trajectory's end is a terminal state (``done`` without ``TimeLimit.truncated``, so
+        SB3 does not bootstrap the value there), for logs whose episodes really end at their last step
     """
 
     #: ``"a"`` or ``"hb"``: which discriminator task this env's samples and rewards belong to
@@ -73,6 +82,8 @@ class SimulatedVecEnv(VecEnv):
         action_space: spaces.Box,
         hidden_dim: int = 0,
         seed: int | None = None,
+        start_obs: np.ndarray | None = None,
+        terminal_at_end: bool = False,
     ) -> None:
         if n_envs < 1:
             raise ValueError(f"n_envs: expected >= 1, found {n_envs}")
@@ -83,21 +94,31 @@ class SimulatedVecEnv(VecEnv):
         self.data_spec = spec
         self.transition = transition
         self.hidden_dim = hidden_dim
+        if start_obs is not None:
+            expected = (spec.init_obs.shape[0], int(spec.lengths.max()), spec.obs_dim)
+            if np.shape(start_obs) != expected:
+                raise ValueError(f"start_obs: expected shape {expected} (episodes, steps, obs_dim), found "
+                                 f"{np.shape(start_obs)}")
+            start_obs = np.asarray(start_obs, np.float32)
+        self.start_obs, self.terminal_at_end = start_obs, bool(terminal_at_end)
         self._actions: np.ndarray | None = None
         self._obs_raw = np.zeros((n_envs, spec.obs_dim), np.float32)
         self._t = np.zeros(n_envs, np.int64)
         self._length = np.ones(n_envs, np.int64)
         self._episode = np.zeros(n_envs, np.int64)
+        self._offset = np.zeros(n_envs, np.int64)  # logged step each trajectory started from
+        self._slots = np.arange(n_envs)
         self._samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self.record_samples = True
         self.seed(seed)
 
     # ------------------------------------------------------------------ subclass hooks
-    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, t: np.ndarray) -> np.ndarray:
+    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, step: np.ndarray, slots: np.ndarray) -> np.ndarray:
         """Normalised agent observations for raw states ``(m, obs_dim)``; may draw the other agent's action.
 
         :param episode: index of the logged episode each row started from ``(m,)``
-        :param t: time step of each row ``(m,)``
+        :param step: the step of that logged episode each row stands at ``(m,)`` (its start step + time)
+        :param slots: the trajectory slot of each row ``(m,)``
         """
         raise NotImplementedError
 
@@ -121,18 +142,22 @@ class SimulatedVecEnv(VecEnv):
         self._torch_rng.manual_seed(int(self._rng.integers(2**62)))
         return [seed] * self.num_envs
 
-    def _sample_starts(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``n`` random logged episodes: their first observations, lengths and indices."""
+    def _sample_starts(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``n`` random logged episodes: the start observations, the steps left, the episodes and start steps."""
         idx = self._rng.integers(0, self.data_spec.init_obs.shape[0], size=n)
-        return self.data_spec.init_obs[idx].astype(np.float32), self.data_spec.lengths[idx], idx
+        lengths = self.data_spec.lengths[idx]
+        if self.start_obs is None:
+            return self.data_spec.init_obs[idx].astype(np.float32), lengths, idx, np.zeros(n, np.int64)
+        offset = np.minimum((self._rng.random(n) * lengths).astype(np.int64), lengths - 1)
+        return self.start_obs[idx, offset], lengths - offset, idx, offset
 
     def reset(self) -> np.ndarray:
         if self._seeds[0] is not None:
             self.seed(self._seeds[0])
             self._reset_seeds()
-        self._obs_raw, self._length, self._episode = self._sample_starts(self.num_envs)
+        self._obs_raw, self._length, self._episode, self._offset = self._sample_starts(self.num_envs)
         self._t[:] = 0
-        return self._agent_obs(self._obs_raw, self._episode, self._t)
+        return self._agent_obs(self._obs_raw, self._episode, self._offset + self._t, self._slots)
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions, dtype=np.float32).reshape(self.num_envs, -1)
@@ -161,25 +186,28 @@ class SimulatedVecEnv(VecEnv):
             # One batched call of the other agent's policy for both the terminal observations (SB3 bootstraps the
             # value on them) and the new trajectories' first observations.
             done_idx = np.flatnonzero(dones)
-            term_episode, term_t = self._episode[done_idx], self._t[done_idx]
-            start_raw, start_len, start_episode = self._sample_starts(done_idx.size)
+            term_episode, term_step = self._episode[done_idx], self._offset[done_idx] + self._t[done_idx]
+            start_raw, start_len, start_episode, start_offset = self._sample_starts(done_idx.size)
             new_raw = next_raw.copy()
             new_raw[done_idx] = start_raw
             self._length[done_idx] = start_len
             self._episode[done_idx] = start_episode
+            self._offset[done_idx] = start_offset
             self._t[done_idx] = 0
             both = self._agent_obs(np.concatenate([next_raw[done_idx], new_raw]),
-                                   np.concatenate([term_episode, self._episode]), np.concatenate([term_t, self._t]))
+                                   np.concatenate([term_episode, self._episode]),
+                                   np.concatenate([term_step, self._offset + self._t]),
+                                   np.concatenate([done_idx, self._slots]))
             terminal, new_obs = both[: done_idx.size], both[done_idx.size :]
             for j, i in enumerate(done_idx):
                 infos[i]["terminal_observation"] = terminal[j]
                 if halted is not None and halted[i]:
                     infos[i]["halted"] = True
-                else:
+                elif not self.terminal_at_end:
                     infos[i]["TimeLimit.truncated"] = True
         else:
             new_raw = next_raw
-            new_obs = self._agent_obs(new_raw, self._episode, self._t)
+            new_obs = self._agent_obs(new_raw, self._episode, self._offset + self._t, self._slots)
         self._obs_raw = new_raw
         return new_obs, rewards, dones, infos
 
@@ -203,7 +231,7 @@ class SimulatedVecEnv(VecEnv):
     def get_state(self) -> dict[str, Any]:
         """The trajectories in flight and the random generators: ``np.ndarray``, ``torch.Tensor`` and JSON values."""
         return {"obs_raw": self._obs_raw.copy(), "t": self._t.copy(), "length": self._length.copy(),
-                "episode": self._episode.copy(), "rng": self._rng.bit_generator.state,
+                "episode": self._episode.copy(), "offset": self._offset.copy(), "rng": self._rng.bit_generator.state,
                 "torch_rng": self._torch_rng.get_state()}
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -212,6 +240,7 @@ class SimulatedVecEnv(VecEnv):
             raise ValueError(f"state: expected {self.num_envs} trajectories, found {np.shape(state['t'])[0]}")
         self._obs_raw = np.array(state["obs_raw"], np.float32)
         self._t, self._length, self._episode = (np.array(state[k], np.int64) for k in ("t", "length", "episode"))
+        self._offset = np.array(state.get("offset", np.zeros(self.num_envs)), np.int64)  # older checkpoints: none
         self._rng.bit_generator.state = state["rng"]
         self._torch_rng.set_state(state["torch_rng"])
 
@@ -230,22 +259,25 @@ class SimulatedVecEnv(VecEnv):
 class PolicyAgentVecEnv(SimulatedVecEnv):
     """The policy agent ``pi_a``'s world: it emits ``a_A``; the joint policy ``pi_hb`` answers inside.
 
-    Observation: normalised ``o_A`` ``(obs_dim,)``.  Action: normalised ``a_A`` within the logged range.
+    Observation: normalised ``o_A`` ``(obs_dim,)``.  Action: normalised ``a_A`` within the logged range (widened by
+    ``act_a_margin`` times its width on each side).
     Reward: ``r^A = reward_fn(o_A, a_A, None)``, the discriminator's ``-log(1 - D(o_A, a_A, 0))``.
 
     :param respond: ``pi_hb``'s batched sampler ``(<o_A, a_A, eps>_n, generator) -> a_B_n``
     :param reward_fn: the discriminator's reward
+    :param act_a_margin: widening of the action box (see :func:`platform_action_space`)
+    :param options: ``start_obs``, ``terminal_at_end`` (see :class:`SimulatedVecEnv`)
     """
 
     role = "a"
 
     def __init__(self, spec: WorldSpec, transition: Transition, n_envs: int, respond: Sampler, reward_fn: SimReward,
-                 hidden_dim: int = 0, seed: int | None = None) -> None:
-        super().__init__(spec, transition, n_envs, unbounded_box(spec.obs_dim), platform_action_space(spec),
-                         hidden_dim, seed)
+                 hidden_dim: int = 0, seed: int | None = None, act_a_margin: float = 0.0, **options: Any) -> None:
+        super().__init__(spec, transition, n_envs, unbounded_box(spec.obs_dim),
+                         platform_action_space(spec, act_a_margin), hidden_dim, seed, **options)
         self.respond, self.reward_fn = respond, reward_fn
 
-    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, t: np.ndarray) -> np.ndarray:
+    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, step: np.ndarray, slots: np.ndarray) -> np.ndarray:
         return self.data_spec.obs_norm.normalize(obs_raw)
 
     def _joint_actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -262,41 +294,58 @@ class JointAgentVecEnv(SimulatedVecEnv):
     """The joint policy ``pi_hb``'s world: it observes ``<o_A, a_A, eps>`` and emits ``a_B``.
 
     ``a_A`` comes from ``platform`` (the current ``pi_a``) or, with ``replay_act_a``, is replayed from the logged
-    episode whose start state the trajectory uses (GAIL's static platform; the terminal observation, used only for
-    SB3's value bootstrap, repeats the episode's last logged action).
+    episode (and step) the trajectory started from (GAIL's static platform; the terminal observation, used only for
+    SB3's value bootstrap, repeats the episode's last logged action).  With both, the first ``replay_fraction`` of
+    the trajectory slots replay the logged programs and the others follow ``pi_a``: the response agent keeps
+    training on the programs the logs hold however narrow ``pi_a`` becomes.
     Reward: ``r^HB = reward_fn(o_A, a_A, a_B)``, the discriminator's ``-log(1 - D(o_A, a_A, a_B))``.
 
     :param reward_fn: the discriminator's reward
     :param platform: ``pi_a``'s batched sampler ``(o_A_n, generator) -> a_A_n``
     :param replay_act_a: normalised logged ``a_A`` ``(n_episodes, T, act_a_dim)``, episodes as in the spec
+    :param replay_fraction: with both ``platform`` and ``replay_act_a``: the share of slots that replay, in
+        ``(0, 1]`` (``None`` with only one source)
+    :param options: ``start_obs``, ``terminal_at_end`` (see :class:`SimulatedVecEnv`)
     """
 
     role = "hb"
 
     def __init__(self, spec: WorldSpec, transition: Transition, n_envs: int, reward_fn: SimReward,
                  hidden_dim: int = 0, platform: Sampler | None = None, replay_act_a: np.ndarray | None = None,
-                 seed: int | None = None) -> None:
-        if (platform is None) == (replay_act_a is None):
-            raise ValueError("platform, replay_act_a: expected exactly one source of platform actions, found "
-                             f"{'both' if platform is not None else 'neither'}")
+                 seed: int | None = None, replay_fraction: float | None = None, **options: Any) -> None:
+        if platform is None and replay_act_a is None:
+            raise ValueError("platform, replay_act_a: expected a source of platform actions, found neither")
+        if platform is not None and replay_act_a is not None:
+            if replay_fraction is None or not 0.0 < replay_fraction <= 1.0:
+                raise ValueError("replay_fraction: expected a share in (0, 1] of the slots that replay the logged "
+                                 f"programs when both platform and replay_act_a are given, found {replay_fraction!r}")
+        elif replay_fraction is not None:
+            raise ValueError(f"replay_fraction: needs both platform and replay_act_a, found {replay_fraction!r} with "
+                             f"only {'platform' if platform is not None else 'replay_act_a'}")
         super().__init__(spec, transition, n_envs, joint_observation_space(spec, hidden_dim),
-                         response_action_space(spec), hidden_dim, seed)
+                         response_action_space(spec), hidden_dim, seed, **options)
         if replay_act_a is not None:
             expected = (spec.init_obs.shape[0], int(spec.lengths.max()), spec.act_a_dim)
             if np.shape(replay_act_a) != expected:
                 raise ValueError(f"replay_act_a: expected shape {expected}, found {np.shape(replay_act_a)}")
             replay_act_a = np.asarray(replay_act_a, np.float32)
         self.platform, self.replay_act_a, self.reward_fn = platform, replay_act_a, reward_fn
+        n_replay = 0 if replay_act_a is None else n_envs if platform is None else int(round(replay_fraction * n_envs))
+        #: the slots whose platform actions are replayed from the logs
+        self.replay_slots = np.arange(n_envs) < n_replay
         self._act_a_n = np.zeros((n_envs, spec.act_a_dim), np.float32)
 
-    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, t: np.ndarray) -> np.ndarray:
+    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, step: np.ndarray, slots: np.ndarray) -> np.ndarray:
         obs_n = self.data_spec.obs_norm.normalize(obs_raw)
-        if self.replay_act_a is not None:
-            step = np.minimum(t, self.data_spec.lengths[episode] - 1)
-            act_a = self.replay_act_a[episode, step]
-        else:
-            assert self.platform is not None
+        if self.platform is not None:
             act_a = self.platform(obs_n, self._torch_rng)
+        else:
+            act_a = np.zeros((obs_raw.shape[0], self.data_spec.act_a_dim), np.float32)
+        replay = self.replay_slots[slots]
+        if replay.any():
+            assert self.replay_act_a is not None
+            ep = episode[replay]
+            act_a[replay] = self.replay_act_a[ep, np.minimum(step[replay], self.data_spec.lengths[ep] - 1)]
         eps = self._rng.standard_normal((obs_raw.shape[0], self.hidden_dim)).astype(np.float32)
         # The last num_envs rows are the observations the trajectories continue from.
         self._act_a_n = act_a[-self.num_envs :]

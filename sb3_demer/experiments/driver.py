@@ -43,7 +43,15 @@ from sb3_demer.evaluation.counterfactual import (
     uncertainty_ranking,
 )
 from sb3_demer.evaluation.metrics import fidelity_markdown, fidelity_report, policy_return, spearman
-from sb3_demer.experiments.settings import RunSettings, from_preset, grounding_kwargs, method_kwargs
+from sb3_demer.experiments.settings import (
+    TRAINING_OPTIONS,
+    RunSettings,
+    from_preset,
+    grounding_kwargs,
+    merge_kwargs,
+    method_kwargs,
+    training_kwargs,
+)
 from sb3_demer.jobs import ProgressReporter, run_jobs
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
 from sb3_demer.uncertainty import PENALTIES, BehaviourSupport, select_penalty_coef
@@ -149,6 +157,7 @@ def make_config(preset: str = "quick", **overrides: Any) -> DriverConfig:
             raise ValueError(f"{name}: expected an integer >= 1, found {getattr(cfg, name)}")
     AdversarialConfig(n_envs=cfg.n_envs, n_generator_steps=cfg.n_generator_steps,  # the trainer's own checks
                       **grounding_kwargs(cfg))
+    training_kwargs(cfg)
     if cfg.ensemble_size == 1 or cfg.ensemble_size < 0:
         raise ValueError(f"ensemble_size: expected 0 (none) or at least 2 members, found {cfg.ensemble_size}")
     bad = [m for m in cfg.ensemble_methods if m not in cfg.methods]
@@ -169,8 +178,8 @@ def make_config(preset: str = "quick", **overrides: Any) -> DriverConfig:
 
 #: settings that decide the logs and the reconstructions (a run with ``worlds_from`` must share them)
 WORLD_FIELDS = ("methods", "seed", "data_seed", "scale", "horizon", "iterations", "algo", "n_envs",
-                "n_generator_steps", "sup_epochs", "model_kwargs", "likelihood_lr", "likelihood_steps", "val_fraction",
-                "bc_warmstart_epochs", "adversarial_updates", "ensemble_size", "ensemble_methods")
+                "n_generator_steps", "sup_epochs", "model_kwargs", *TRAINING_OPTIONS, "ensemble_size",
+                "ensemble_methods")
 
 
 def _check_reusable(cfg: DriverConfig) -> None:
@@ -311,8 +320,8 @@ def _job(cfg: DriverConfig, kind: str, name: str, variant: str, run_dir: str, qu
             i = int(variant)
             data, seed = bootstrap_episodes(data, cfg.seed + 1000 + i), cfg.seed + i
             path, run = _member_path(run_dir, name, i), f"{name}_member{i}"
-        shared = {"algo": cfg.algo, "n_envs": cfg.n_envs, "n_generator_steps": cfg.n_generator_steps,
-                  **grounding_kwargs(cfg), **cfg.model_kwargs}
+        shared = merge_kwargs({"algo": cfg.algo, "n_envs": cfg.n_envs, "n_generator_steps": cfg.n_generator_steps},
+                              training_kwargs(cfg), cfg.model_kwargs)
         model = METHODS[name](data, W.driver_transition, seed=seed, tensorboard_log=tb,
                               **method_kwargs(name, shared))
         budget = _recon_budget(cfg, name, data.n_steps)

@@ -36,21 +36,76 @@ class RunSettings:
     """adversarial methods: epochs of the marginal-likelihood warm start (0: none)"""
     adversarial_updates: bool = True
     """adversarial methods: ``False`` trains by the likelihood term alone (an ablation)"""
+    platform_min_std: float = 0.0
+    """adversarial methods: floor on ``pi_a``'s standard deviation, normalised units (0: none)"""
+    replay_fraction: float = 0.0
+    """adversarial methods: share of the response agent's trajectories replaying the logged programs (0: none)"""
+    random_starts: bool = False
+    """adversarial methods: simulations start at random logged steps, not only the episodes' first ones"""
+    terminal_at_end: bool = False
+    """adversarial methods: the episodes' last step is terminal (no value bootstrap)"""
+    act_a_margin: float = 0.0
+    """DEMER and MAIL: widen ``pi_a``'s training box by this fraction of the logged range on each side"""
+    gradient_penalty: float = 0.0
+    """adversarial methods: weight of the discriminator's gradient penalty (0: none)"""
+    disc_all_rollouts: bool = False
+    """adversarial methods: the discriminator's generated samples from all K rollouts, not only the last"""
+
+
+#: settings of :class:`~sb3_demer.config.AdversarialConfig` an experiment passes on when they are not the default
+GROUNDING_FIELDS = ("likelihood_lr", "likelihood_steps", "val_fraction", "bc_warmstart_epochs", "adversarial_updates",
+                    "platform_min_std", "replay_fraction", "random_starts", "terminal_at_end")
+#: every training option beyond the paper an experiment takes: those, the world's and the discriminator's
+TRAINING_OPTIONS = (*GROUNDING_FIELDS, "act_a_margin", "gradient_penalty", "disc_all_rollouts")
+#: the discriminator's options, experiment field -> :class:`~sb3_demer.config.DiscriminatorConfig` field
+_DISC_OPTIONS = {"gradient_penalty": "gradient_penalty", "disc_all_rollouts": "all_rollouts"}
+
+
+def _changed(cfg: RunSettings, names: Iterable[str]) -> dict[str, Any]:
+    defaults = {f.name: f.default for f in dataclasses.fields(RunSettings)}
+    return {k: getattr(cfg, k) for k in names if getattr(cfg, k) != defaults[k]}
 
 
 def grounding_kwargs(cfg: RunSettings) -> dict[str, Any]:
-    """The likelihood-grounding settings of an experiment as constructor arguments (only the ones that are on)."""
-    on = {"likelihood_lr": cfg.likelihood_lr, "likelihood_steps": cfg.likelihood_steps,
-          "val_fraction": cfg.val_fraction, "bc_warmstart_epochs": cfg.bc_warmstart_epochs,
-          "adversarial_updates": cfg.adversarial_updates}
-    defaults = {f.name: f.default for f in dataclasses.fields(RunSettings)}
-    return {k: v for k, v in on.items() if v != defaults[k]}
+    """The trainer's settings beyond the paper that are on, as :class:`~sb3_demer.config.AdversarialConfig`
+    arguments (the likelihood grounding, the replay, the starts, the std floor, the terminal end)."""
+    return _changed(cfg, GROUNDING_FIELDS)
+
+
+def training_kwargs(cfg: RunSettings) -> dict[str, Any]:
+    """Every training option beyond the paper that is on, as constructor arguments of the adversarial methods
+    (the discriminator's under ``disc_kwargs``); the configurations refuse bad values here, before training."""
+    from sb3_demer.config import AdversarialConfig, DiscriminatorConfig, WorldConfig
+
+    out = grounding_kwargs(cfg)
+    AdversarialConfig(**out)
+    out.update(_changed(cfg, ("act_a_margin",)))
+    WorldConfig(act_a_margin=cfg.act_a_margin)
+    disc = {_DISC_OPTIONS[k]: v for k, v in _changed(cfg, _DISC_OPTIONS).items()}
+    DiscriminatorConfig(**disc)
+    if disc:
+        out["disc_kwargs"] = disc
+    return out
+
+
+def merge_kwargs(*parts: Mapping[str, Any]) -> dict[str, Any]:
+    """Constructor arguments from several sources, later ones winning; ``disc_kwargs`` and ``agent_kwargs`` are
+    merged key by key."""
+    out: dict[str, Any] = {}
+    for part in parts:
+        for key, value in part.items():
+            if key in ("disc_kwargs", "agent_kwargs") and isinstance(value, Mapping):
+                out[key] = {**out.get(key, {}), **value}
+            else:
+                out[key] = value
+    return out
 
 
 #: constructor arguments only the adversarial methods take (SUP trains by maximum likelihood)
 ADVERSARIAL_ONLY = ("algo", "n_envs", "n_generator_steps", "disc_kwargs", "disc_net_arch", "agent_kwargs",
                     "bc_warmstart_epochs", "likelihood_lr", "likelihood_steps", "likelihood_batch_size",
-                    "likelihood_samples", "val_fraction", "select_every", "adversarial_updates")
+                    "likelihood_samples", "val_fraction", "select_every", "adversarial_updates", "platform_min_std",
+                    "replay_fraction", "random_starts", "terminal_at_end", "act_a_margin")
 
 
 def method_kwargs(method: str, kwargs: Mapping[str, Any]) -> dict[str, Any]:

@@ -23,7 +23,14 @@ from sb3_demer.config import METHOD_NAMES, AdversarialConfig, DiscriminatorConfi
 from sb3_demer.evaluation.metrics import fidelity_report
 from sb3_demer.evaluation.toy import toy_metrics
 from sb3_demer.evaluation.toy_plots import policy_maps, save_learning_curves, save_policy_maps
-from sb3_demer.experiments.settings import RunSettings, from_preset, grounding_kwargs, method_kwargs
+from sb3_demer.experiments.settings import (
+    RunSettings,
+    from_preset,
+    grounding_kwargs,
+    merge_kwargs,
+    method_kwargs,
+    training_kwargs,
+)
 from sb3_demer.jobs import ProgressReporter, run_jobs
 from sb3_demer.worlds import toy
 
@@ -95,6 +102,7 @@ def make_config(preset: str = "default", **overrides: Any) -> ToyConfig:
     # The components' own configurations validate the settings they receive, here in the parent process.
     WorldConfig(act_b_margin=cfg.act_b_margin)
     AdversarialConfig(n_envs=cfg.n_envs, n_generator_steps=cfg.n_generator_steps, **grounding_kwargs(cfg))
+    training_kwargs(cfg)
     DiscriminatorConfig(learning_rate=cfg.disc_learning_rate, reward_form=cfg.reward_form)
     if not cfg.seeds:
         raise ValueError("seeds: expected at least one seed, found none")
@@ -104,10 +112,10 @@ def make_config(preset: str = "default", **overrides: Any) -> ToyConfig:
 def model_kwargs(cfg: ToyConfig, method: str) -> dict[str, Any]:
     """Constructor keyword arguments of ``method`` (but the seed and the TensorBoard folder): the config's training
     settings under ``cfg.model_kwargs``, less those the method does not take (SUP has no agents)."""
-    kwargs = {"algo": cfg.algo, "n_envs": cfg.n_envs, "n_generator_steps": cfg.n_generator_steps,
-              "act_b_margin": cfg.act_b_margin, **grounding_kwargs(cfg), **copy.deepcopy(cfg.model_kwargs)}
-    kwargs["disc_kwargs"] = {"learning_rate": cfg.disc_learning_rate, "reward_form": cfg.reward_form,
-                             **kwargs.get("disc_kwargs", {})}
+    kwargs = merge_kwargs({"algo": cfg.algo, "n_envs": cfg.n_envs, "n_generator_steps": cfg.n_generator_steps,
+                           "act_b_margin": cfg.act_b_margin,
+                           "disc_kwargs": {"learning_rate": cfg.disc_learning_rate, "reward_form": cfg.reward_form}},
+                          training_kwargs(cfg), copy.deepcopy(cfg.model_kwargs))
     if str(cfg.algo).upper() == "TRPO":
         kwargs["agent_kwargs"] = {"sub_sampling_factor": cfg.sub_sampling_factor, **kwargs.get("agent_kwargs", {})}
     return method_kwargs(method, kwargs)

@@ -18,6 +18,7 @@ one agent and the logged platform actions replayed.
 from __future__ import annotations
 
 import inspect
+import math
 import os
 from typing import Any
 
@@ -50,6 +51,31 @@ from wrappers.simulated import JointAgentVecEnv, PolicyAgentVecEnv, platform_act
 
 #: saved names of the training state beyond the world's weights
 _OPTIMIZERS = {"pi_hb": "joint_optimizer", "pi_a": "policy_a_optimizer"}
+
+
+def build_simulators(world: ReconstructedWorld, data: TrajectoryDataset, transition: Transition,
+                     config: AdversarialConfig, reward: Any, sub_seed: Any
+                     ) -> tuple[JointAgentVecEnv, PolicyAgentVecEnv | None]:
+    """The agents' simulators: ``pi_hb``'s (platform actions from ``pi_a``, replayed in part or, for GAIL, all from
+    the logs) and ``pi_a``'s (``None`` without a learned platform), each with the discriminator's ``reward``.
+
+    :param sub_seed: ``k -> seed + k`` (or ``None``); the simulators take ``k = 100`` and ``200``
+    """
+    spec, n, hid, margin = world.spec, config.n_envs, world.hidden_dim, world.config.act_a_margin
+    options = {"terminal_at_end": config.terminal_at_end, "start_obs": data.obs if config.random_starts else None}
+    logged_act_a = spec.act_a_norm.normalize(data.act_a)
+    if world.platform_policy is None:  # GAIL: the logged platform actions are replayed as a static environment
+        return JointAgentVecEnv(spec, transition, n, reward, hid, seed=sub_seed(100), replay_act_a=logged_act_a,
+                                **options), None
+    replay = config.replay_fraction > 0  # part of the trajectories replay the logged programs
+    joint_env = JointAgentVecEnv(spec, transition, n, reward, hid, seed=sub_seed(100),
+                                 platform=PolicySampler(world.platform_policy, platform_action_space(spec, margin)),
+                                 replay_act_a=logged_act_a if replay else None,
+                                 replay_fraction=config.replay_fraction if replay else None, **options)
+    respond = PolicySampler(world.joint_policy, response_action_space(spec))
+    policy_env = PolicyAgentVecEnv(spec, transition, n, respond, reward, hid, seed=sub_seed(200), act_a_margin=margin,
+                                   **options)
+    return joint_env, policy_env
 
 
 class AdversarialTrainer(TrainerBase):
@@ -97,20 +123,13 @@ class AdversarialTrainer(TrainerBase):
                                                    device=self.device)
 
         # The simulators, each with the other agent's sampler and the discriminator's reward, and the agents.
-        w, n, hid, reward = self.world, config.n_envs, world_config.hidden_dim, self.discriminator.reward
-        if w.platform_policy is not None:
-            joint_env = JointAgentVecEnv(spec, transition, n, reward, hid, seed=sub_seed(100),
-                                         platform=PolicySampler(w.platform_policy, platform_action_space(spec)))
-        else:  # GAIL: the logged platform actions are replayed as a static environment
-            joint_env = JointAgentVecEnv(spec, transition, n, reward, hid, seed=sub_seed(100),
-                                         replay_act_a=spec.act_a_norm.normalize(data.act_a))
+        joint_env, policy_env = build_simulators(self.world, data, transition, config, self.discriminator.reward,
+                                                 sub_seed)
         build = lambda name, env, policy, k: Agent.build(name, env, policy, algo_class, algo_kwargs,  # noqa: E731
                                                          sub_seed(k), self.device, self.verbose)
-        self.agents = [build("pi_hb", joint_env, w.joint_policy, 0)]
-        if w.platform_policy is not None:
-            respond = PolicySampler(w.joint_policy, response_action_space(spec))
-            policy_env = PolicyAgentVecEnv(spec, transition, n, respond, reward, hid, seed=sub_seed(200))
-            self.agents.append(build("pi_a", policy_env, w.platform_policy, 1))
+        self.agents = [build("pi_hb", joint_env, self.world.joint_policy, 0)]
+        if policy_env is not None:
+            self.agents.append(build("pi_a", policy_env, self.world.platform_policy, 1))
         # SB3's constructors re-seed torch's global generator; put it back where building the networks left it, so
         # that a run's random stream does not depend on how many agents were constructed after them.
         th.set_rng_state(rng_after_networks)
@@ -118,11 +137,13 @@ class AdversarialTrainer(TrainerBase):
         self.batched_bootstrap = True
         self._fit_steps = fit_steps
         self.likelihood = None if config.likelihood_lr == 0 else LikelihoodTerm(
-            {a.name: (a.role, a.algo.policy) for a in self.agents}, fit_steps, hid, config.likelihood_lr,
+            {a.name: (a.role, a.algo.policy) for a in self.agents}, fit_steps, world_config.hidden_dim, config.likelihood_lr,
             config.likelihood_steps, config.likelihood_batch_size, config.likelihood_samples, sub_seed(400),
             self.device)
         self._val = None if val is None else tuple(th.as_tensor(x, device=self.device)
                                                    for x in normalised_steps(spec, val))
+        #: the generated samples of every rollout since the last discriminator step, per task (``all_rollouts``)
+        self._generated: dict[str, list[tuple[np.ndarray, ...]]] = {a.role: [] for a in self.agents}
         self.iteration = 0  # discriminator steps so far
         self.best_val_nll, self._best_state = float("inf"), None
         if init is not None:
@@ -208,7 +229,7 @@ class AdversarialTrainer(TrainerBase):
         ``last_good.zip`` (in ``checkpoint_dir``, else the log folder or the working directory) and training stops
         with a ``FloatingPointError`` naming the agent and the step.
         """
-        if not agent.rollout():
+        if not self._rollout(agent):
             return False
         if self.config.adversarial_updates and not agent.update(log_interval):
             folder = checkpoint_dir or self.logger.get_dir() or os.getcwd()
@@ -222,7 +243,25 @@ class AdversarialTrainer(TrainerBase):
             if not np.isfinite(nll_value):
                 raise FloatingPointError(f"{agent.name}: non-finite negative log-likelihood {nll_value} in the "
                                          f"likelihood term at num_timesteps {self.num_timesteps}")
+        self._floor_platform_std()
         return True
+
+    def _rollout(self, agent: Agent) -> bool:
+        """One rollout of ``agent``; its generated samples are kept for the discriminator (``all_rollouts``)."""
+        if not agent.rollout():
+            return False
+        if self.disc_config.all_rollouts:
+            self._generated[agent.role].append(agent.env.generated_samples())
+        return True
+
+    def _floor_platform_std(self) -> None:
+        """Put ``pi_a``'s standard deviation back up to ``platform_min_std`` where it fell below (normalised units)."""
+        floor = self.config.platform_min_std
+        if floor > 0 and self.world.platform_policy is not None:
+            log_std = self.world.platform_policy.log_std
+            with th.no_grad():
+                log_std.clamp_(min=math.log(floor))
+            self.logger.record("pi_a/std_floored", float((log_std <= math.log(floor) + 1e-6).float().mean()))
 
     def _select(self) -> None:
         """Model selection: ``pi_hb``'s marginal likelihood on the held-out episodes; remember the best iterate."""
@@ -238,8 +277,15 @@ class AdversarialTrainer(TrainerBase):
         self.logger.dump(self.num_timesteps)
 
     def _discriminator_step(self) -> None:
-        """Algorithm 1, line 18: ``D`` on the generated samples of every agent's last (``K``-th) rollout."""
-        stats = self.discriminator.train({a.role: a.env.generated_samples() for a in self.agents})
+        """Algorithm 1, line 18: ``D`` on the generated samples of every agent's last (``K``-th) rollout (or, with
+        ``all_rollouts``, of every rollout since the last discriminator step)."""
+        if self.disc_config.all_rollouts:
+            samples = {role: tuple(np.concatenate(part) for part in zip(*parts, strict=True))
+                       for role, parts in self._generated.items()}
+            self._generated = {role: [] for role in self._generated}
+        else:
+            samples = {a.role: a.env.generated_samples() for a in self.agents}
+        stats = self.discriminator.train(samples)
         for k, v in stats.items():
             self.logger.record(f"disc/{k}", v)
         if self.likelihood is not None:
@@ -294,6 +340,7 @@ class AdversarialTrainer(TrainerBase):
                          th.Generator().manual_seed(seed), self.device, self.config.likelihood_samples)
         for name, nll in out.items():
             self.logger.record(f"bc/{name}_nll", nll)
+        self._floor_platform_std()
         self.logger.dump(self.num_timesteps)
         return out
 
@@ -301,7 +348,7 @@ class AdversarialTrainer(TrainerBase):
         """After the actors' warm start, so that the first generator updates do not undo it: one rollout per agent
         trains ``D``; a second, rewarded by that ``D``, fits each critic to its returns (no actor update).  The
         rollouts are simulated steps and count towards ``total_timesteps``."""
-        if not all(agent.rollout() for agent in self.agents):
+        if not all(self._rollout(agent) for agent in self.agents):
             return
         self._discriminator_step()
         for agent in self.agents:
