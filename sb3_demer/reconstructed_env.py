@@ -160,6 +160,11 @@ class ReconstructedVecEnv(SimulatedVecEnv):
     def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, step: np.ndarray, slots: np.ndarray) -> np.ndarray:
         return obs_raw.astype(np.float32)
 
+    def _trajectories_started(self, slots: np.ndarray | None) -> None:
+        start = getattr(self.model, "start_episodes", None)  # a response with a state per trajectory (row)
+        if start is not None:
+            start(slots)
+
     def _joint_actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         act_b = self.model.predict_action_b(self._obs_raw, actions, deterministic=self.deterministic_response,
                                             generator=self._torch_rng)

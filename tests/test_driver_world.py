@@ -102,3 +102,61 @@ def test_true_world_env_passes_checkers():
     sb3_check_env(env, warn=False)
     with pytest.raises(ValueError, match="period: expected 'train' or 'test'"):
         W.DriverWorldEnv(W.DriverWorld(scale=0.01), period="later")
+
+
+def _within_autocorr(x):
+    x = x - x.mean(axis=1, keepdims=True)
+    return np.corrcoef(x[:, :-1].ravel(), x[:, 1:].ravel())[0, 1]
+
+
+def test_persistent_variant_carries_the_hidden_state_and_keeps_the_daily_world_unchanged():
+    daily = W.DriverWorld(scale=0.05, seed=1)
+    same = W.DriverWorld(scale=0.05, seed=1, hidden="daily")
+    np.testing.assert_array_equal(daily.rollout(None, "train", 0)["act_b"], same.rollout(None, "train", 0)["act_b"])
+    persistent = W.DriverWorld(scale=0.05, seed=1, hidden="persistent")
+    runs = {w.hidden: w.rollout(None, "train", 0) for w in (daily, persistent)}
+    h = {k: r["h"][..., 0] for k, r in runs.items()}
+    # a driver's pressure carries over from day to day only in the persistent world; so do their hours
+    assert _within_autocorr(h["persistent"]) > 0.4 > 0.0 > _within_autocorr(h["daily"])
+    hours = {k: r["act_b"][..., 1] for k, r in runs.items()}
+    assert _within_autocorr(hours["persistent"]) > _within_autocorr(hours["daily"]) + 0.2
+    assert abs(h["persistent"].mean() - h["daily"].mean()) < 0.1  # the same level of pressure
+    with pytest.raises(ValueError, match=r"hidden: expected one of \('daily', 'persistent'\), found 'weekly'"):
+        W.DriverWorld(hidden="weekly")
+    with pytest.raises(ValueError, match="state: the persistent world needs each row's hidden state"):
+        persistent.step(persistent.initial_obs()[:3], np.full((3, 2), 10.0), np.random.default_rng(0))
+
+
+def test_promotions_last_days_and_cover_the_event_rate_of_days():
+    rng = np.random.default_rng(0)
+    n, days = 20000, 60
+    obs = W.DriverWorld(scale=4.0, seed=0).initial_obs()[:n]
+    _, events = W.DriverWorld().city_params(np.argmax(obs[:, 5:8], axis=1), "train")
+    state = W.initial_hidden_state(obs, rng, events)
+    on = np.zeros((n, days), bool)
+    for t in range(days):
+        W.persistent_confounder(obs, np.full((n, 2), 10.0), rng, events, np.ones(n), state)
+        on[:, t] = state["promo"]
+    assert on.mean() == pytest.approx(events.mean(), abs=0.01)  # stationary share = the event rate
+    stays = (on[:, 1:] & on[:, :-1]).sum() / on[:, :-1].sum()
+    assert stays == pytest.approx(W.PROMO_STAY, abs=0.01)  # 5 days on average
+
+
+def test_true_response_keeps_one_state_per_row_until_its_episode_restarts():
+    world = W.DriverWorld(scale=0.02, seed=0, hidden="persistent")
+    logs = TrajectoryDataset.from_dataframe(world.generate_logs(), episode="driver_id", step="day",
+                                            obs=list(W.OBS_NAMES), act_a=list(W.ACT_A_NAMES),
+                                            act_b=list(W.ACT_B_NAMES))
+    truth = W.TrueResponse(world, logs.spec(), "train", seed=0)
+    obs = world.initial_obs()
+    act = np.full((obs.shape[0], 2), 10.0)
+    truth.predict_action_b(obs, act)
+    before = {k: v.copy() for k, v in truth.state.items()}
+    truth.start_episodes(np.array([0, 2]))
+    truth.predict_action_b(obs, act)
+    moved = truth.state["pressure"] != before["pressure"]
+    assert moved.all()  # every row's state went on one day...
+    fresh = world.initial_state(obs[[0, 2]], np.random.default_rng(5))["pressure"]
+    np.testing.assert_allclose(truth.state["pressure"][[0, 2]], fresh, atol=0.2)  # ...rows 0, 2 from the start
+    truth.reset(0)
+    assert truth.state is None

@@ -177,3 +177,22 @@ def test_fidelity_report_writes_tables_and_figures(toy_data, tmp_path):
     assert "| SUP |" in text and "trend Pearson a_d" in text
     for name in ("distribution_a_d.png", "distribution_error_a_d.png", "fidelity.json"):
         assert (tmp_path / name).stat().st_size > 100
+
+
+def test_autocorrelation_episode_totals_and_dynamics_by_hand():
+    # two episodes, one response dimension: x = (1, 2, 3, 4) and (4, 3, 2, 1), episode 2 one step short
+    act_b = np.array([[1.0, 2.0, 3.0, 4.0], [4.0, 3.0, 2.0, 1.0]])[..., None]
+    data = TrajectoryDataset.from_arrays(np.zeros((2, 4, 1)), np.zeros((2, 4, 1)), act_b, lengths=[4, 3])
+    # within-episode: (-1.5, -0.5, 0.5, 1.5) and (1, 0, -1); the pairs of both episodes are pooled
+    lag1 = np.corrcoef([-1.5, -0.5, 0.5, 1.0, 0.0], [-0.5, 0.5, 1.5, 0.0, -1.0])[0, 1]
+    assert M.autocorrelation(data, 0, lags=(1,)) == [pytest.approx(lag1)]
+    assert M.autocorrelation(data, 0, lags=(1,), within=False)[0] == pytest.approx(
+        np.corrcoef([1, 2, 3, 4, 3], [2, 3, 4, 3, 2])[0, 1])
+    lag2 = M.autocorrelation(data, 0, lags=(2,))[0]  # pairs (-1.5, .5), (-.5, 1.5), (1, -1)
+    assert lag2 == pytest.approx(np.corrcoef([-1.5, -0.5, 1.0], [0.5, 1.5, -1.0])[0, 1])
+    np.testing.assert_allclose(M.episode_totals(data, 0), [10.0, 9.0])
+    flat = TrajectoryDataset.from_arrays(np.zeros((2, 4, 1)), np.zeros((2, 4, 1)), np.ones((2, 4, 1)) * 2,
+                                         lengths=[4, 3])
+    dyn = M.dynamics_fidelity(flat, data, 0, lags=(1,))
+    assert dyn["autocorr_sim"] == [0.0] and dyn["autocorr_real"] == [pytest.approx(lag1)]  # constant: 0
+    assert dyn["totals"]["wasserstein1"] == pytest.approx(np.mean(np.abs(np.sort([8.0, 6.0]) - [9.0, 10.0])))

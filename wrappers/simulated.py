@@ -129,6 +129,10 @@ class SimulatedVecEnv(VecEnv):
     def _reward(self, obs_n: np.ndarray, act_a_n: np.ndarray, act_b_n: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
+    def _trajectories_started(self, slots: np.ndarray | None) -> None:
+        """Trajectory slots ``slots`` (``None``: all) start anew from the next step on (a hook for simulators whose
+        response carries a state per trajectory)."""
+
     def _halted(self) -> np.ndarray | None:
         """Trajectories that end at this step before their time limit (``(n_envs,)`` bool, after ``_reward``):
         they end *terminated* (SB3 does not bootstrap them) and ``info["halted"]`` is set; ``None``: none."""
@@ -157,6 +161,7 @@ class SimulatedVecEnv(VecEnv):
             self._reset_seeds()
         self._obs_raw, self._length, self._episode, self._offset = self._sample_starts(self.num_envs)
         self._t[:] = 0
+        self._trajectories_started(None)
         return self._agent_obs(self._obs_raw, self._episode, self._offset + self._t, self._slots)
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -194,6 +199,7 @@ class SimulatedVecEnv(VecEnv):
             self._episode[done_idx] = start_episode
             self._offset[done_idx] = start_offset
             self._t[done_idx] = 0
+            self._trajectories_started(done_idx)
             both = self._agent_obs(np.concatenate([next_raw[done_idx], new_raw]),
                                    np.concatenate([term_episode, self._episode]),
                                    np.concatenate([term_step, self._offset + self._t]),

@@ -107,6 +107,19 @@ def log_likelihood(model: Any, data: TrajectoryDataset, n_samples: int = 64, see
     return out
 
 
+def _batched_response(response: Response | Any, deterministic: bool, seed: int) -> Response:
+    """``(obs, act_a) -> act_b`` of a reconstruction (``predict_action_b``, seeded) or of a batched callable; a
+    response with a state per row (``start_episodes``) starts every row anew: the rows are new episodes."""
+    start = getattr(response, "start_episodes", None)
+    if start is not None:
+        start(None)
+    if not hasattr(response, "predict_action_b"):
+        return response
+    gen = th.Generator().manual_seed(seed)
+    model = response
+    return lambda o, a: model.predict_action_b(o, a, deterministic=deterministic, generator=gen)  # noqa: E731
+
+
 def simulate_open_loop(response: Response | Any, data: TrajectoryDataset,
                        transition: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
                        deterministic: bool = False, seed: int = 0) -> TrajectoryDataset:
@@ -115,10 +128,7 @@ def simulate_open_loop(response: Response | Any, data: TrajectoryDataset,
     :param response: a reconstruction (its ``predict_action_b`` is used) or a batched ``(obs, act_a) -> act_b``
     :return: the simulated episodes (same lengths as ``data``; ``act_a`` is the logged one)
     """
-    gen = th.Generator().manual_seed(seed)
-    if hasattr(response, "predict_action_b"):
-        model = response
-        response = lambda o, a: model.predict_action_b(o, a, deterministic=deterministic, generator=gen)  # noqa: E731
+    response = _batched_response(response, deterministic, seed)
     n, horizon = data.n_episodes, data.horizon
     obs = np.zeros_like(data.obs)
     act_b = np.zeros_like(data.act_b)
@@ -152,6 +162,40 @@ def trend_correlation(sim: TrajectoryDataset, real: TrajectoryDataset, indicator
     return {"pearson": pearson(sim_line, real_line), "sim_trend": sim_line.tolist(), "real_trend": real_line.tolist()}
 
 
+def autocorrelation(data: TrajectoryDataset, indicator: Indicator, lags: tuple[int, ...] = (1, 2, 3),
+                    within: bool = True) -> list[float]:
+    """Pooled autocorrelation of an indicator at each lag: Pearson of ``(x_t, x_{t+k})`` over every episode's valid
+    steps.
+
+    :param within: subtract each episode's mean first, so that the value measures how a day carries over to the
+        next days of the same episode (a persistent hidden state) rather than how episodes differ
+    """
+    x = indicator_values(data, indicator)
+    if within:
+        x = x - np.nanmean(x, axis=1, keepdims=True)
+    out = []
+    for k in lags:
+        a, b = x[:, :-k].ravel(), x[:, k:].ravel()
+        ok = np.isfinite(a) & np.isfinite(b)
+        out.append(pearson(a[ok], b[ok]) if ok.sum() > 2 else float("nan"))
+    return out
+
+
+def episode_totals(data: TrajectoryDataset, indicator: Indicator) -> np.ndarray:
+    """The indicator summed over each episode's steps ``(n_episodes,)`` (e.g. a driver's 14-day orders)."""
+    return np.nansum(indicator_values(data, indicator), axis=1)
+
+
+def dynamics_fidelity(sim: TrajectoryDataset, real: TrajectoryDataset, indicator: Indicator,
+                      lags: tuple[int, ...] = (1, 2, 3)) -> dict[str, Any]:
+    """What a one-step metric misses: the within-episode autocorrelation at ``lags`` (simulated, real, error) and
+    the distribution error of the per-episode totals."""
+    sim_ac, real_ac = autocorrelation(sim, indicator, lags), autocorrelation(real, indicator, lags)
+    return {"lags": list(lags), "autocorr_sim": sim_ac, "autocorr_real": real_ac,
+            "autocorr_error": [s - r for s, r in zip(sim_ac, real_ac, strict=True)],
+            "totals": distribution_error(episode_totals(sim, indicator), episode_totals(real, indicator))}
+
+
 def policy_return(response: Response | Any, policy: Callable[[np.ndarray], np.ndarray],
                   reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
                   init_obs: np.ndarray, lengths: np.ndarray,
@@ -163,10 +207,7 @@ def policy_return(response: Response | Any, policy: Callable[[np.ndarray], np.nd
     (e.g. a ground-truth world); every episode ``i`` starts at ``init_obs[i]`` and lasts ``lengths[i]`` steps.
     This is the paper's EvalEnv-MAIL / EvalEnv-DEMER evaluation.
     """
-    gen = th.Generator().manual_seed(seed)
-    if hasattr(response, "predict_action_b"):
-        model = response
-        response = lambda o, a: model.predict_action_b(o, a, deterministic=deterministic, generator=gen)  # noqa: E731
+    response = _batched_response(response, deterministic, seed)
     o = np.asarray(init_obs, np.float32).copy()
     total = np.zeros(o.shape[0])
     for t in range(int(np.max(lengths))):
@@ -195,6 +236,7 @@ def fidelity_report(models: Mapping[str, Any], train: TrajectoryDataset, test: T
         res: dict[str, Any] = {"log_likelihood": {"train": log_likelihood(model, train, n_samples, seed),
                                                   "test": log_likelihood(model, test, n_samples, seed)}}
         res["trend"] = {k: trend_correlation(sims[name], test, ind) for k, ind in indicators.items()}
+        res["dynamics"] = {k: dynamics_fidelity(sims[name], test, ind) for k, ind in indicators.items()}
         res["distribution"] = {}
         for k, ind in indicators.items():
             real_v = indicator_values(test, ind)[test.mask]
@@ -229,6 +271,18 @@ def fidelity_markdown(results: Mapping[str, Any], indicators: list[str]) -> str:
             d = r["distribution"][k]
             cells.append(f"{r['trend'][k]['pearson']:.3f} | {d['total_abs_error']:.3f} | {d['wasserstein1']:.4f}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if all("dynamics" in r for r in results.values()):
+        lines += ["", "### Multi-step fidelity on test episodes: within-episode autocorrelation at lags 1 / 2 / 3 "
+                  "(simulated - real) and the W1 error of the episode totals", "",
+                  "| method | " + " | ".join(f"autocorr. {k} error | W1 totals {k}" for k in indicators) + " |",
+                  "|---|" + "---|---|" * len(indicators)]
+        real = next(iter(results.values()))["dynamics"]
+        lines.append("| (real) | " + " | ".join(
+            f"{' / '.join(f'{v:.3f}' for v in real[k]['autocorr_real'])} | —" for k in indicators) + " |")
+        for name, r in results.items():
+            cells = [f"{' / '.join(f'{v:+.3f}' for v in r['dynamics'][k]['autocorr_error'])} | "
+                     f"{r['dynamics'][k]['totals']['wasserstein1']:.3f}" for k in indicators]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

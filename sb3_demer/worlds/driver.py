@@ -27,6 +27,20 @@ it), and it is stochastic (city events, noise)::
             appeal > 0.2 push to it
     income (TDIs) = fare (1 + 0.3 premium) fos + bonus * [fos >= target]
 
+**Persistent variant** (``DriverWorld(hidden="persistent")``; the default ``"daily"`` world above is unchanged):
+the hidden pressure is a per-driver state carried from day to day, which a one-day model of ``(o, a_P) -> a_D``
+cannot see.  A competitor promotion is a two-state Markov chain per driver that lasts
+``1 / (1 - PROMO_STAY) = 5`` days on average (its strength ``U(0.2, 0.6)`` drawn at its start, its daily start
+probability set so that the share of driver-days under a promotion equals the city's event rate), and the pressure
+is an AR(1) process that reacts to the programs with a lag::
+
+    level = 0.3 activity + 0.4 (1 - 2 appeal)
+    p_t   = PERSISTENCE p_{t-1} + (1 - PERSISTENCE) level + N(0, 0.1 sqrt(1 - PERSISTENCE^2))
+    h_t   = clip(p_t + promotion_t, 0, 1)
+
+so a bonus today lowers the pressure of the next days too, and a promotion depresses hours for several days in a
+row.  An episode starts from ``p = 0.3 activity + 0.4`` (no program yet) and the chain's stationary state.
+
 **Observation** ``o_P`` = static features, city one-hot, day of week, last day's ``fos`` and ``hours``; the next
 observation follows from the response by :func:`driver_transition` (the known rule handed to a reconstruction).
 
@@ -111,6 +125,33 @@ def hidden_confounder(obs: np.ndarray, act_a: np.ndarray, rng: np.random.Generat
     return np.clip(h, 0.0, 1.0)
 
 
+#: the persistent variant: AR(1) coefficient of the pressure and the daily probability that a promotion goes on
+PERSISTENCE, PROMO_STAY = 0.7, 0.8
+HIDDEN_PROCESSES = ("daily", "persistent")
+
+
+def initial_hidden_state(obs: np.ndarray, rng: np.random.Generator, event_rate: np.ndarray) -> dict[str, np.ndarray]:
+    """The persistent variant's per-driver state at an episode's start: pressure, promotion on, its strength."""
+    n = obs.shape[0]
+    return {"pressure": 0.3 * obs[:, 3] + 0.4, "promo": rng.random(n) < event_rate,
+            "strength": rng.uniform(0.2, 0.6, n)}
+
+
+def persistent_confounder(obs: np.ndarray, act_a: np.ndarray, rng: np.random.Generator, event_rate: np.ndarray,
+                          demand: np.ndarray, state: dict[str, np.ndarray]) -> np.ndarray:
+    """The persistent variant's hidden ``h`` ``(n,)``; ``state`` (see :func:`initial_hidden_state`) moves one day."""
+    n = obs.shape[0]
+    start = event_rate * (1.0 - PROMO_STAY) / (1.0 - event_rate)  # stationary share of promotion days = event_rate
+    u = rng.random(n)
+    onset = ~state["promo"] & (u < start)
+    state["promo"] = np.where(state["promo"], u < PROMO_STAY, onset)
+    state["strength"] = np.where(onset, rng.uniform(0.2, 0.6, n), state["strength"])
+    level = 0.3 * obs[:, 3] + 0.4 * (1.0 - 2.0 * appeal(obs, act_a, demand))
+    noise = rng.normal(0.0, 0.1 * np.sqrt(1.0 - PERSISTENCE**2), n)
+    state["pressure"] = PERSISTENCE * state["pressure"] + (1.0 - PERSISTENCE) * level + noise
+    return np.clip(state["pressure"] + state["promo"] * state["strength"], 0.0, 1.0)
+
+
 def response(obs: np.ndarray, act_a: np.ndarray, h: np.ndarray, rng: np.random.Generator | None,
              demand: np.ndarray) -> np.ndarray:
     """The driver's ``(fos, hours)`` ``(n, 2)``; ``rng=None`` gives the noise-free response."""
@@ -179,13 +220,18 @@ class DriverWorld:
     :param scale: multiplies every city's driver count (``1e-2`` for tests, ``~170`` for 10^6 drivers)
     :param horizon: days per episode
     :param seed: seed of the drivers and of every simulated day
+    :param hidden: ``"daily"`` (the hidden pressure drawn afresh every day, the default) or ``"persistent"`` (a
+        per-driver state carried from day to day: multi-day promotions and a lagged reaction to the programs)
     """
 
     scale: float = 1.0
     horizon: int = 14
     seed: int = 0
+    hidden: str = "daily"
 
     def __post_init__(self) -> None:
+        if self.hidden not in HIDDEN_PROCESSES:
+            raise ValueError(f"hidden: expected one of {HIDDEN_PROCESSES}, found {self.hidden!r}")
         rng = np.random.default_rng(self.seed)
         counts = tuple(max(1, int(round(c.n_drivers * self.scale))) for c in CITIES)
         self.static, self.city = sample_drivers(counts, rng)
@@ -211,12 +257,33 @@ class DriverWorld:
         obs[:, I_LAST_HOURS] = 10.0 * obs[:, 3]
         return obs
 
-    def step(self, obs: np.ndarray, act_a: np.ndarray, rng: np.random.Generator,
-             period: str = "train") -> tuple[np.ndarray, np.ndarray]:
-        """One day for every row: ``(hidden h (n,), response (n, 2))`` under programs ``act_a`` ``(n, 2)``."""
+    @property
+    def persistent(self) -> bool:
+        """Whether the hidden pressure carries over from day to day (``hidden="persistent"``)."""
+        return self.hidden == "persistent"
+
+    def initial_state(self, obs: np.ndarray, rng: np.random.Generator,
+                      period: str = "train") -> dict[str, np.ndarray] | None:
+        """The hidden state of drivers starting an episode in states ``obs`` (``None`` in the daily world)."""
+        if not self.persistent:
+            return None
+        _, events = self.city_params(_city_index(obs), period)
+        return initial_hidden_state(obs, rng, events)
+
+    def step(self, obs: np.ndarray, act_a: np.ndarray, rng: np.random.Generator, period: str = "train",
+             state: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """One day for every row: ``(hidden h (n,), response (n, 2))`` under programs ``act_a`` ``(n, 2)``.
+
+        :param state: the persistent variant's per-row hidden state (:meth:`initial_state`), moved one day in place
+        """
         act_a = clip_program(act_a)
         demand, events = self.city_params(_city_index(obs), period)
-        h = hidden_confounder(obs, act_a, rng, events, demand)
+        if self.persistent:
+            if state is None:
+                raise ValueError("state: the persistent world needs each row's hidden state (initial_state(...))")
+            h = persistent_confounder(obs, act_a, rng, events, demand, state)
+        else:
+            h = hidden_confounder(obs, act_a, rng, events, demand)
         return h, response(obs, act_a, h, rng, demand)
 
     def rollout(self, policy: Any = None, period: str = "train", seed: int = 0,
@@ -226,10 +293,11 @@ class DriverWorld:
         obs = self.initial_obs(period, drivers)
         n, T = obs.shape[0], self.horizon
         out = {k: np.zeros((n, T, d), np.float32) for k, d in (("obs", 11), ("act_a", 2), ("act_b", 2), ("h", 1))}
+        state = self.initial_state(obs, rng, period)
         for t in range(T):
             a = logged_policy(obs, rng) if policy is None else np.asarray(policy(obs), np.float64)
             a = clip_program(a)
-            h, b = self.step(obs, a, rng, period)
+            h, b = self.step(obs, a, rng, period, state)
             out["obs"][:, t], out["act_a"][:, t], out["act_b"][:, t], out["h"][:, t, 0] = obs, a, b, h
             obs = driver_transition(obs, a, b)
         return out
@@ -275,12 +343,14 @@ class DriverWorldEnv(gym.Env):
         self.action_space = spaces.Box(np.array([TARGET_RANGE[0], BONUS_RANGE[0]], np.float32),
                                        np.array([TARGET_RANGE[1], BONUS_RANGE[1]], np.float32), dtype=np.float32)
         self._obs = np.zeros(len(OBS_NAMES), np.float32)
+        self._state: dict[str, np.ndarray] | None = None
         self._t = 0
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
         driver = int(self.np_random.integers(self.world.n_drivers))
         self._obs = self.world.initial_obs(self.period, np.array([driver]))[0]
+        self._state = self.world.initial_state(self._obs[None], self.np_random, self.period)
         self._t = 0
         return self._obs.copy(), {"driver": driver}
 
@@ -288,7 +358,7 @@ class DriverWorldEnv(gym.Env):
         obs = self._obs[None]
         a = np.asarray(action, np.float64).reshape(1, 2)
         a = clip_program(a)
-        h, b = self.world.step(obs, a, self.np_random, self.period)
+        h, b = self.world.step(obs, a, self.np_random, self.period, self._state)
         reward = float(platform_reward(obs, a, b)[0])
         info = {"h": float(h[0]), "fos": float(b[0, 0]), "hours": float(b[0, 1]), "tdi": float(income(obs, a, b)[0])}
         self._obs = driver_transition(obs, a, b)[0]
@@ -317,14 +387,37 @@ class TrueResponse:
         self.reset(seed)
 
     def reset(self, seed: int) -> None:
-        """Restart the world's randomness from ``seed`` (e.g. to evaluate policies on common random numbers)."""
+        """Restart the world's randomness from ``seed`` (e.g. to evaluate policies on common random numbers) and
+        forget the drivers' hidden states."""
         self.rng = np.random.default_rng(seed)
+        self.state: dict[str, np.ndarray] | None = None
+
+    def start_episodes(self, rows: np.ndarray | None = None) -> None:
+        """The persistent world: rows ``rows`` (``None``: every row) start a new driver-episode at their next call,
+        from a fresh hidden state (the daily world keeps none).  Simulators call it when trajectories restart."""
+        if rows is None:
+            self.state = None
+        else:
+            self._restart = np.union1d(getattr(self, "_restart", np.zeros(0, np.int64)), np.asarray(rows, np.int64))
 
     def predict_action_b(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = False,
                          generator: Any = None) -> np.ndarray:
-        """The drivers' responses ``(n, 2)`` to programs ``act_a`` ``(n, 2)`` in states ``obs`` ``(n, 11)``."""
-        return self.world.step(np.asarray(obs, np.float64), np.asarray(act_a, np.float64), self.rng,
-                               self.period)[1].astype(np.float32)
+        """The drivers' responses ``(n, 2)`` to programs ``act_a`` ``(n, 2)`` in states ``obs`` ``(n, 11)``.
+
+        In the persistent world row ``i`` is one driver from call to call (its hidden state carries over) until
+        :meth:`start_episodes` restarts it; the first call, or a call with another number of rows, starts all.
+        """
+        obs = np.asarray(obs, np.float64)
+        if self.world.persistent:
+            if self.state is None or self.state["pressure"].shape[0] != obs.shape[0]:
+                self.state, self._restart = self.world.initial_state(obs, self.rng, self.period), np.zeros(0, np.int64)
+            elif getattr(self, "_restart", np.zeros(0)).size:
+                fresh = self.world.initial_state(obs[self._restart], self.rng, self.period)
+                for k, v in fresh.items():
+                    self.state[k][self._restart] = v
+                self._restart = np.zeros(0, np.int64)
+        return self.world.step(obs, np.asarray(act_a, np.float64), self.rng, self.period,
+                               self.state)[1].astype(np.float32)
 
     def __call__(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
         return self.predict_action_b(obs, act_a)
