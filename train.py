@@ -5,9 +5,10 @@
     python train.py toy --method demer --algo ppo --iterations 50 --seed 3
     python train.py driver                   # ride-hailing world: reconstructions, policies, true A/B test
     python train.py driver --preset paper    # larger logs, longer training
+    python train.py sweep --method demer --seeds 0 1 2 --param likelihood_lr=0,1e-3   # Ray Tune trials ([ray])
 
 Every run writes <out>/<run>/ with metrics.json, figures, TensorBoard runs (tb/) and models (models/).
-"python train.py toy --help" and "python train.py driver --help" list each task's flags.
+"python train.py <task> --help" lists each task's flags.
 """
 
 from __future__ import annotations
@@ -18,16 +19,17 @@ import os
 import sys
 import time
 
-TASKS = ("toy", "driver")
+TASKS = ("toy", "driver", "sweep")
 #: the training options beyond the paper both tasks take (sb3_demer.experiments.settings.TRAINING_OPTIONS)
 GROUNDING = ("likelihood_lr", "likelihood_steps", "val_fraction", "bc_warmstart_epochs", "adversarial_updates",
              "platform_min_std", "replay_fraction", "random_starts", "terminal_at_end", "act_a_margin",
              "gradient_penalty", "disc_all_rollouts")
 PRESETS = {"toy": ("default", "paper", "tiny"), "driver": ("quick", "paper", "tiny")}
 #: settings both tasks take, by their config field names
-SHARED = ("iterations", "n_generator_steps", "n_envs", "out_dir", "run_name", "workers", *GROUNDING)
+SHARED = ("iterations", "n_generator_steps", "n_envs", "out_dir", "run_name", "workers", "engine", "address",
+          *GROUNDING)
 TOY_ONLY = ("eval_every", "reward_form", "disc_learning_rate", "sub_sampling_factor", "act_b_margin")
-DRIVER_ONLY = ("policy_timesteps", "policy_space", "ensemble_size", "worlds_from", "policy_warm_start")
+DRIVER_ONLY = ("policy_timesteps", "policy_space", "ensemble_size", "worlds_from", "policy_warm_start", "hidden")
 
 
 def _integer(low: int):
@@ -94,6 +96,9 @@ def _shared_flags() -> argparse.ArgumentParser:
     g.add_argument("--out", default=None, dest="out_dir", help="output folder (default: logs)")
     g.add_argument("--run-name", default=None, dest="run_name", help="run folder name")
     g.add_argument("--workers", type=_integer(1), default=None, help="trainings at once in separate processes (2)")
+    g.add_argument("--engine", default=None, choices=("process", "ray"),
+                   help="where the trainings run: worker processes (the default) or Ray tasks (the [ray] extra)")
+    g.add_argument("--address", default=None, help="with --engine ray: an existing Ray cluster (default: local)")
     g.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     return p
 
@@ -129,6 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
     drv.add_argument("--preset", default="quick", choices=PRESETS["driver"],
                      help="quick (the default, under 20 min), paper (larger logs, longer training), tiny")
     drv.add_argument("--seed", type=int, default=None, help="seed of the reconstructions, policies and evaluations")
+    drv.add_argument("--hidden", default=None, choices=("daily", "persistent"),
+                     help="the true world's hidden pressure: drawn afresh every day (daily, the default world) or "
+                          "carried from day to day (persistent: multi-day promotions, a lagged reaction)")
     drv.add_argument("--policy-timesteps", type=_integer(1), default=None, dest="policy_timesteps",
                      help="steps of every platform policy")
     drv.add_argument("--policy-space", default=None, dest="policy_space", choices=("free", "residual"),
@@ -150,8 +158,63 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--worlds-from", default=None, dest="worlds_from",
                    help="reuse the logs and reconstructions of this finished run folder (same world settings); "
                         "only the platform policies are trained")
-    p.task_parsers = {"toy": toy, "driver": drv}  # type: ignore[attr-defined]
+    p.task_parsers = {"toy": toy, "driver": drv, "sweep": _sweep_parser(sub)}  # type: ignore[attr-defined]
     return p
+
+
+def _param(text: str) -> tuple[str, object]:
+    """``KEY=V1,V2,...`` (a grid or choice) or ``KEY=loguniform:LOW:HIGH`` / ``uniform:`` / ``randint:`` (sampled)."""
+    key, sep, values = text.partition("=")
+    if not sep or not key or not values:
+        raise argparse.ArgumentTypeError(f"expected KEY=V1,V2,... or KEY=loguniform:LOW:HIGH, found {text!r}")
+    kind, _, bounds = values.partition(":")
+    if kind in ("loguniform", "uniform", "randint"):
+        try:
+            low, high = (float(b) for b in bounds.split(":"))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {key}={kind}:LOW:HIGH, found {text!r}") from None
+        return key, (kind, low, high)
+
+    def parse(v: str) -> object:
+        try:
+            return json.loads(v)
+        except json.JSONDecodeError:
+            return v
+
+    return key, [parse(v) for v in values.split(",")]
+
+
+def _sweep_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    sw = sub.add_parser("sweep", help="many trainings as Ray Tune trials: seeds, ensembles, searches ([ray] extra)",
+                        description="Train one method many times as Ray Tune trials, over seeds, ensemble members "
+                                    "and a search space, on this machine or a Ray cluster; every trial reports a "
+                                    "held-out fidelity score (val_nll) and checkpoints. Needs the [ray] extra.")
+    sw.add_argument("--world", default="toy", choices=("toy", "driver"), help="whose logs to train on (toy)")
+    sw.add_argument("--method", default="demer", choices=("demer", "mail", "gail", "sup"), help="method (demer)")
+    sw.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds of every configuration (0)")
+    sw.add_argument("--iterations", type=_integer(1), default=10, help="iterations (SUP: epochs) per trial (10)")
+    sw.add_argument("--N", type=_integer(1), default=100, dest="n_envs", help="trajectories per generator step (100)")
+    sw.add_argument("--K", type=_integer(1), default=3, dest="n_generator_steps", help="K (3)")
+    sw.add_argument("--param", type=_param, action="append", default=[], metavar="KEY=VALUES",
+                    help="a searched constructor argument: KEY=V1,V2 (grid) or KEY=loguniform:LOW:HIGH, "
+                         "uniform:LOW:HIGH, randint:LOW:HIGH (with --search optuna); repeatable")
+    sw.add_argument("--search", default="grid", choices=("grid", "optuna"), help="grid (default) or optuna")
+    sw.add_argument("--num-samples", type=_integer(1), default=1, dest="num_samples",
+                    help="configurations Optuna tries (grid: repeats of the grid) (1)")
+    sw.add_argument("--scheduler", default="none", choices=("none", "asha", "median"),
+                    help="early stopping on val_nll (none)")
+    sw.add_argument("--report-every", type=_integer(1), default=2, dest="report_every",
+                    help="iterations between reports and checkpoints (2)")
+    sw.add_argument("--ensemble", type=_integer(0), default=0, help="members per configuration and seed (0: none)")
+    sw.add_argument("--max-concurrent", type=_integer(1), default=None, dest="max_concurrent_trials",
+                    help="trials at once (default: as the CPUs allow)")
+    sw.add_argument("--cpus-per-trial", type=float, default=1, dest="cpus_per_trial", help="CPUs per trial (1)")
+    sw.add_argument("--address", default=None, help="an existing Ray cluster (default: Ray starts locally)")
+    sw.add_argument("--max-failures", type=_integer(0), default=1, dest="max_failures",
+                    help="retries of a trial whose worker died, from its last checkpoint (1)")
+    sw.add_argument("--out", default="logs", dest="out_dir", help="output folder (logs)")
+    sw.add_argument("--run-name", default=None, dest="run_name", help="run folder name")
+    return sw
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -166,8 +229,9 @@ def main(argv: list[str] | None = None) -> int:
                  if task != args.task and flag.split("=")[0] in tp._option_string_actions]
         subparser.error(f"unrecognized arguments: {' '.join(extra)}" + (f" ({'; '.join(hints)})" if hints else ""))
     try:
-        return run_driver_task(args) if args.task == "driver" else run_toy_task(args)
-    except ValueError as err:  # a setting refused before any training: a usage error, not a traceback
+        run = {"driver": run_driver_task, "sweep": run_sweep_task}.get(args.task, run_toy_task)
+        return run(args)
+    except (ValueError, ImportError) as err:  # refused before any training: a usage error, not a traceback
         if getattr(err, "during_training", False):
             raise
         subparser.error(str(err))
@@ -229,6 +293,60 @@ def run_driver_task(args: argparse.Namespace) -> int:
     print(f"\nrun folder : {run_dir}  ({time.perf_counter() - t0:.0f} s)")
     print(f"report     : {os.path.join(run_dir, 'report.md')}")
     print(f"tensorboard: tensorboard --logdir {os.path.join(run_dir, 'tb')}")
+    return 0
+
+
+def sweep_data(world: str) -> tuple[object, object]:
+    """The training logs and transition of a world, as its experiment generates them (default settings)."""
+    if world == "toy":
+        from sb3_demer.worlds import toy as toy_world
+
+        return toy_world.generate_toy_data(1000, seed=0)[0], toy_world.toy_transition
+    from sb3_demer import TrajectoryDataset
+    from sb3_demer.experiments import driver as driver_exp
+    from sb3_demer.worlds import driver as W
+
+    cfg = driver_exp.make_config("quick")
+    logs = driver_exp.log_world(cfg).generate_logs("train", seed=cfg.data_seed)
+    data = TrajectoryDataset.from_dataframe(logs, episode="driver_id", step="day", obs=list(W.OBS_NAMES),
+                                            act_a=list(W.ACT_A_NAMES), act_b=list(W.ACT_B_NAMES))
+    return data, W.driver_transition
+
+
+def run_sweep_task(args: argparse.Namespace) -> int:
+    from sb3_demer import METHODS
+    from sb3_demer.tune import require_ray, run_sweep
+
+    require_ray()
+    from ray import tune as ray_tune
+
+    space = {}
+    for key, value in args.param:
+        if isinstance(value, tuple):
+            kind, low, high = value
+            space[key] = getattr(ray_tune, kind)(int(low), int(high)) if kind == "randint" else \
+                getattr(ray_tune, kind)(low, high)
+        else:
+            space[key] = value
+    method = args.method.upper()
+    data, transition = sweep_data(args.world)
+    cls = METHODS[method]
+    kwargs = {} if method == "SUP" else {"n_envs": args.n_envs, "n_generator_steps": args.n_generator_steps}
+    per_iteration = data.n_steps if method == "SUP" else cls.iteration_steps(args.n_generator_steps, args.n_envs,
+                                                                            data.horizon)
+    t0 = time.perf_counter()
+    # settings are checked before any trial starts; a trial's own failure is reported in the results, not raised
+    result = run_sweep(method, data, transition, args.iterations * per_iteration, param_space=space,
+                       seeds=tuple(args.seeds), ensemble=args.ensemble, method_kwargs=kwargs,
+                       report_every=args.report_every, search=args.search, num_samples=args.num_samples,
+                       scheduler=None if args.scheduler == "none" else args.scheduler,
+                       max_concurrent_trials=args.max_concurrent_trials, cpus_per_trial=args.cpus_per_trial,
+                       address=args.address, max_failures=args.max_failures, out_dir=args.out_dir,
+                       run_name=args.run_name)
+    print(result.markdown())
+    print(f"\nrun folder : {result.run_dir}  ({time.perf_counter() - t0:.0f} s)")
+    print(f"tables     : {os.path.join(result.run_dir, 'summary.md')}, trials.csv, results.json")
+    print(f"tensorboard: tensorboard --logdir {result.run_dir}")
     return 0
 
 

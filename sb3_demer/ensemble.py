@@ -130,18 +130,21 @@ class Ensemble:
         return bootstrap_episodes(self.data, self.seed + 1000 + i) if self.bootstrap else self.data
 
     def learn(self, total_timesteps: int, workers: int = 1, progress_bar: bool = False,
-              tb_log_name: str | None = None, save_dir: str | None = None) -> Ensemble:
+              tb_log_name: str | None = None, save_dir: str | None = None, engine: str = "process",
+              address: str | None = None) -> Ensemble:
         """Train every member with the budget ``total_timesteps`` (as the method's ``learn``).
 
         :param workers: worker processes training members at once (one torch thread each); 1: one after another
             in this process
         :param save_dir: where the members' files are written (default: a temporary folder, removed afterwards)
+        :param engine: ``"ray"``: the members are Ray tasks (on a cluster with ``address``), the ``[ray]`` extra;
+            :func:`sb3_demer.tune.run_sweep` with ``ensemble=`` trains them as Tune trials with retries
         """
         from sb3_demer.jobs import run_jobs
 
         if not isinstance(workers, int) or workers < 1:
             raise ValueError(f"workers: expected an integer >= 1, found {workers!r}")
-        if workers > 1:
+        if workers > 1 or engine != "process":
             try:
                 pickle.dumps(self.transition)
             except Exception as err:
@@ -155,7 +158,7 @@ class Ensemble:
                      total_timesteps, os.path.join(folder, f"member{i}.zip"), self.tensorboard_log,
                      f"{name}_member{i}", progress_bar and workers <= 1) for i in range(self.n_members)]
             paths = run_jobs(_train_member, jobs, [total_timesteps] * self.n_members, workers, progress_bar,
-                             f"{self.method} ensemble")
+                             f"{self.method} ensemble", engine, address)
             self.members = [self._load_member(p, self.transition) for p in paths]
         return self
 

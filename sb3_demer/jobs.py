@@ -1,8 +1,10 @@
 """Run an experiment's training jobs, several at a time in separate processes, under one progress bar.
 
 Each job is ``fn(*args, queue=..., job=i)``; it reports its step count through :class:`ProgressReporter`
-(at most one message per half second, and at the end of every rollout).  Worker processes are spawned (no forked torch state) and each
-should set one torch thread: two processes with several threads each on a 2-core machine run many times slower.
+(at most one message per half second, and at the end of every rollout).  Worker processes are spawned (no forked
+torch state) and each should set one torch thread: two processes with several threads each on a 2-core machine run
+many times slower.  ``engine="ray"`` runs the same jobs as Ray tasks of one CPU each instead, on this machine or on
+a cluster (the ``[ray]`` extra; :mod:`sb3_demer.tune` for searches).
 """
 
 from __future__ import annotations
@@ -50,13 +52,24 @@ class ProgressReporter(BaseCallback):
             self.queue.put((self.job, self.last))
 
 
+#: where :func:`run_jobs` runs jobs
+ENGINES = ("process", "ray")
+
+
 def run_jobs(fn: Callable[..., Any], jobs: Sequence[tuple], totals: Sequence[int], workers: int,
-             progress_bar: bool, desc: str) -> list[Any]:
+             progress_bar: bool, desc: str, engine: str = "process", address: str | None = None) -> list[Any]:
     """``[fn(*args, queue=q, job=i) for i, args in enumerate(jobs)]``, ``workers`` at a time.
 
     :param totals: steps of each job, for the progress bar
-    :param workers: processes (1: run in this process, without a queue: each job shows its own bar)
+    :param workers: processes (1: run in this process, without a queue: each job shows its own bar); with Ray: at
+        most this many jobs at once on this machine (a cluster runs as many as its CPUs allow)
+    :param engine: ``"process"`` (worker processes of this machine) or ``"ray"`` (Ray tasks of one CPU each)
+    :param address: with Ray, an existing cluster (``None``: Ray starts in-process on this machine)
     """
+    if engine not in ENGINES:
+        raise ValueError(f"engine: expected one of {ENGINES}, found {engine!r}")
+    if engine == "ray":
+        return _run_ray(fn, jobs, totals, workers, progress_bar, desc, address)
     if workers <= 1:
         return [fn(*args) for args in jobs]
     import multiprocessing as mp
@@ -98,6 +111,49 @@ def run_jobs(fn: Callable[..., Any], jobs: Sequence[tuple], totals: Sequence[int
         manager.shutdown()
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _run_ray(fn: Callable[..., Any], jobs: Sequence[tuple], totals: Sequence[int], workers: int,
+             progress_bar: bool, desc: str, address: str | None) -> list[Any]:
+    """The jobs as Ray tasks of one CPU each (one torch thread), their progress through a Ray queue."""
+    from sb3_demer.tune import require_ray
+
+    ray = require_ray()
+    from ray.util.queue import Queue
+
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, num_cpus=None if address else max(1, workers), include_dashboard=False,
+                 logging_level="ERROR")
+    refs: list[Any] = []
+    try:
+        queue = Queue()
+        task = ray.remote(num_cpus=1, max_retries=1)(fn)
+        refs = [task.remote(*args, queue=queue, job=i) for i, args in enumerate(jobs)]
+        done, finished = [0] * len(jobs), set()
+        with progress_bar_for(sum(totals), progress_bar, "step", desc) as bar:
+            while len(finished) < len(refs):
+                ready, _ = ray.wait(refs, num_returns=len(refs), timeout=0.5)
+                while not queue.empty():
+                    job, steps = queue.get()
+                    bar.update(max(0, steps - done[job]))
+                    done[job] = max(done[job], steps)
+                for ref in ready:
+                    i = refs.index(ref)
+                    if i not in finished:
+                        finished.add(i)
+                        bar.update(max(0, totals[i] - done[i]))  # a job that stopped early counts as complete
+                        done[i] = max(done[i], totals[i])
+        return ray.get(refs)
+    except BaseException as err:
+        for ref in refs:
+            ray.cancel(ref, force=True)
+        print(f"{desc}: stopped ({type(err).__name__}); the Ray tasks were cancelled; what finished jobs saved is "
+              "kept", file=sys.stderr)
+        raise
+    finally:
+        if started:
+            ray.shutdown()
 
 
 def _worker_init() -> None:

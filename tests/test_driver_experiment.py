@@ -59,6 +59,9 @@ def test_tiny_run_writes_models_policies_figures_and_tensorboard(tiny_run):
     assert any(r.startswith("DEMER_train") for r in tb_runs) and any(r.startswith("policy_oracle") for r in tb_runs)
     report = open(os.path.join(run_dir, "report.md")).read()
     assert "ΔFOs %" in report and "| Total |" in report and "Spearman vs true" in report
+    assert "### Multi-step fidelity" in report
+    dyn = metrics["fidelity"]["DEMER"]["dynamics"]
+    assert set(dyn) == {"fos", "hours", "tdi"} and len(dyn["hours"]["autocorr_error"]) == 3
 
 
 def test_tiny_run_measures_every_policy_in_every_world(tiny_run):
@@ -136,10 +139,13 @@ def test_cli_help_is_per_task(capsys):
 
 
 def test_pessimistic_policies_are_chosen_without_the_true_world_and_reported(tmp_path):
-    cfg = D.make_config("tiny", out_dir=str(tmp_path), run_name="pess", ensemble_size=2, penalty_coefs=(2.0,))
+    # on the persistent variant of the world (its hidden pressure carries over from day to day)
+    cfg = D.make_config("tiny", out_dir=str(tmp_path), run_name="pess", ensemble_size=2, penalty_coefs=(2.0,),
+                        hidden="persistent")
     run_dir = D.run_driver(cfg)
     with open(os.path.join(run_dir, "metrics.json")) as f:
         metrics = json.load(f)
+    assert metrics["config"]["hidden"] == "persistent"
     assert os.path.isfile(os.path.join(run_dir, "models", "demer_train_member1.zip"))
     selection = metrics["penalty_selection"]
     assert set(selection) == {"SUP+ens", "DEMER+ens", "DEMER+disc", "DEMER+support", "SUP+behaviour",
@@ -155,12 +161,14 @@ def test_pessimistic_policies_are_chosen_without_the_true_world_and_reported(tmp
 
     # the other policy space on the same worlds: no reconstruction is trained again
     free = D.make_config("tiny", out_dir=str(tmp_path), run_name="free", ensemble_size=2, penalty_coefs=(2.0,),
-                         policy_space="free", worlds_from=run_dir)
+                         policy_space="free", worlds_from=run_dir, hidden="persistent")
     with open(os.path.join(D.run_driver(free), "metrics.json")) as f:
         timings = json.load(f)["timings"]
     assert not any(k.startswith(("recon", "member")) for k in timings) and "policy:oracle:test" in timings
     with pytest.raises(ValueError, match="worlds_from: .* other world settings: ensemble_size 2 \\(this run 3\\)"):
-        D.make_config("tiny", ensemble_size=3, worlds_from=run_dir)
+        D.make_config("tiny", ensemble_size=3, worlds_from=run_dir, hidden="persistent")
+    with pytest.raises(ValueError, match="other world settings: hidden 'persistent' \\(this run 'daily'\\)"):
+        D.make_config("tiny", ensemble_size=2, worlds_from=run_dir)
 
 
 def test_pessimism_settings_are_checked_up_front():

@@ -76,6 +76,9 @@ class DriverConfig(RunSettings):
     """seed of the reconstructions, the platform policies and the evaluations"""
     data_seed: int = 2019
     """seed of the true world's drivers and of the logs"""
+    hidden: str = "daily"
+    """the true world's hidden pressure: ``"daily"`` (drawn afresh every day, the default world) or ``"persistent"``
+    (a per-driver state carried from day to day; :class:`~sb3_demer.worlds.driver.DriverWorld`)"""
     scale: float = 0.2
     """logged drivers per city x ``scale`` (cities of 3000/2000/1000 drivers at 1.0)"""
     horizon: int = 14
@@ -146,6 +149,8 @@ def make_config(preset: str = "quick", **overrides: Any) -> DriverConfig:
         if m not in cfg.methods:
             raise ValueError(f"methods: expected {list(EVAL_METHODS)} among them (the evaluators), found "
                              f"{list(cfg.methods)}")
+    if cfg.hidden not in W.HIDDEN_PROCESSES:
+        raise ValueError(f"hidden: expected one of {W.HIDDEN_PROCESSES}, found {cfg.hidden!r}")
     if cfg.policy_space not in ("free", "residual"):
         raise ValueError(f"policy_space: expected 'free' or 'residual', found {cfg.policy_space!r}")
     for name in ("scale", "ab_scale"):
@@ -177,7 +182,7 @@ def make_config(preset: str = "quick", **overrides: Any) -> DriverConfig:
 
 
 #: settings that decide the logs and the reconstructions (a run with ``worlds_from`` must share them)
-WORLD_FIELDS = ("methods", "seed", "data_seed", "scale", "horizon", "iterations", "algo", "n_envs",
+WORLD_FIELDS = ("methods", "seed", "data_seed", "hidden", "scale", "horizon", "iterations", "algo", "n_envs",
                 "n_generator_steps", "sup_epochs", "model_kwargs", *TRAINING_OPTIONS, "ensemble_size",
                 "ensemble_methods")
 
@@ -200,12 +205,12 @@ def _check_reusable(cfg: DriverConfig) -> None:
 # ---------------------------------------------------------------------------------------------------- data
 def log_world(cfg: DriverConfig) -> W.DriverWorld:
     """The true world whose drivers are logged."""
-    return W.DriverWorld(scale=cfg.scale, horizon=cfg.horizon, seed=cfg.data_seed)
+    return W.DriverWorld(scale=cfg.scale, horizon=cfg.horizon, seed=cfg.data_seed, hidden=cfg.hidden)
 
 
 def ab_world(cfg: DriverConfig) -> W.DriverWorld:
     """The true world of the A/B test: the same cities, a full-size population drawn afresh."""
-    return W.DriverWorld(scale=cfg.ab_scale, horizon=cfg.horizon, seed=cfg.data_seed + 1)
+    return W.DriverWorld(scale=cfg.ab_scale, horizon=cfg.horizon, seed=cfg.data_seed + 1, hidden=cfg.hidden)
 
 
 def write_logs(cfg: DriverConfig, run_dir: str) -> dict[str, str]:
@@ -546,7 +551,8 @@ def run_driver(cfg: DriverConfig) -> str:
     for phase, desc in ((phase1, "driver: worlds"), (phase2, "driver: policies")):
         totals = [_recon_budget(cfg, n, train.n_steps) if k in ("recon", "member") else cfg.policy_timesteps
                   for k, n, _ in phase]
-        outs = run_jobs(_job, [(cfg, *j, run_dir) for j in phase], totals, cfg.workers, cfg.progress_bar, desc)
+        outs = run_jobs(_job, [(cfg, *j, run_dir) for j in phase], totals, cfg.workers, cfg.progress_bar, desc,
+                        cfg.engine, cfg.address)
         for (kind, name, period), out in zip(phase, outs, strict=True):
             timings[f"{kind}:{name}:{period}"] = out
 
@@ -554,7 +560,7 @@ def run_driver(cfg: DriverConfig) -> str:
               for m in cfg.methods}
     eval_envs = {f"EvalEnv-{m}": METHODS[m].load(_model_path(run_dir, m, "test"),
                                                         transition=W.driver_transition) for m in EVAL_METHODS}
-    indicators = {"fos": 0, "tdi": tdi_indicator}
+    indicators = {"fos": 0, "hours": 1, "tdi": tdi_indicator}
     fidelity = fidelity_report(models, train, test, W.driver_transition, indicators, os.path.join(run_dir, "fidelity"),
                                n_samples=cfg.ll_samples, seed=cfg.seed)
     base = _base_policy(cfg)
@@ -622,7 +628,7 @@ def report_markdown(metrics: dict[str, Any]) -> str:
              f"{cfg['policy_space']} actions. "
              f"Wall time {metrics['wall_seconds'] / 60:.1f} min.", "",
              "## Fidelity of the reconstructions (training logs -> test logs)", "",
-             fidelity_markdown(metrics["fidelity"], ["fos", "tdi"]),
+             fidelity_markdown(metrics["fidelity"], ["fos", "hours", "tdi"]),
              "## Platform policies: mean 14-day platform return (FOs - 0.1 x bonus paid) per driver", "",
              returns_markdown(ev),
              "Mean absolute relative error of each world's predicted returns (the six policies): "

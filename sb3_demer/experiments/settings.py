@@ -22,6 +22,10 @@ class RunSettings:
     """show a progress bar"""
     workers: int = 2
     """training jobs run at once in separate processes (1: in this process)"""
+    engine: str = "process"
+    """where the jobs run: ``"process"`` (worker processes of this machine) or ``"ray"`` (Ray tasks; the extra)"""
+    address: str | None = None
+    """with ``engine="ray"``: an existing Ray cluster (``None``: Ray starts in-process on this machine)"""
     torch_threads: int = 1
     """torch threads per job (0: torch's default); one per process avoids thread oversubscription"""
     model_kwargs: dict[str, Any] = field(default_factory=dict)
@@ -131,6 +135,16 @@ def from_preset(cls: type[C], presets: Mapping[str, Mapping[str, Any]], preset: 
     if unknown:
         raise ValueError(f"unknown {experiment} setting(s) {sorted(unknown)}")
     cfg = cls(preset=preset, **values)  # type: ignore[call-arg]
+    from sb3_demer.jobs import ENGINES
+
+    if cfg.engine not in ENGINES:
+        raise ValueError(f"engine: expected one of {ENGINES}, found {cfg.engine!r}")
+    if cfg.engine == "ray":
+        from sb3_demer.tune import require_ray
+
+        require_ray()  # a clear message naming the extra, before any training
+    elif cfg.address is not None:
+        raise ValueError(f"address: a Ray cluster needs engine 'ray', found engine {cfg.engine!r}")
     allowed = sorted(methods)
     bad = [m for m in cfg.methods if m not in allowed]  # type: ignore[attr-defined]
     if bad:

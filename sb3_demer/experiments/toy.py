@@ -248,7 +248,7 @@ def run_toy(cfg: ToyConfig) -> str:
     t_start = time.perf_counter()
     jobs = [(m, s) for m in cfg.methods for s in cfg.seeds]
     outputs = run_jobs(_train_one, [(cfg, m, s, run_dir) for m, s in jobs], [_budget(cfg, m)[0] for m, _ in jobs],
-                       cfg.workers, cfg.progress_bar, "toy")
+                       cfg.workers, cfg.progress_bar, "toy", cfg.engine, cfg.address)
 
     results: dict[str, dict[str, Any]] = {m: {} for m in cfg.methods}
     curves: dict[str, list[list[dict[str, float]]]] = {m: [] for m in cfg.methods}
