@@ -130,20 +130,19 @@ def _run_ray(fn: Callable[..., Any], jobs: Sequence[tuple], totals: Sequence[int
         queue = Queue()
         task = ray.remote(num_cpus=1, max_retries=1)(fn)
         refs = [task.remote(*args, queue=queue, job=i) for i, args in enumerate(jobs)]
-        done, finished = [0] * len(jobs), set()
+        index = {ref: i for i, ref in enumerate(refs)}
+        done, pending = [0] * len(jobs), list(refs)
         with progress_bar_for(sum(totals), progress_bar, "step", desc) as bar:
-            while len(finished) < len(refs):
-                ready, _ = ray.wait(refs, num_returns=len(refs), timeout=0.5)
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=len(pending), timeout=0.5)
                 while not queue.empty():
                     job, steps = queue.get()
                     bar.update(max(0, steps - done[job]))
                     done[job] = max(done[job], steps)
-                for ref in ready:
-                    i = refs.index(ref)
-                    if i not in finished:
-                        finished.add(i)
-                        bar.update(max(0, totals[i] - done[i]))  # a job that stopped early counts as complete
-                        done[i] = max(done[i], totals[i])
+                for ref in ready:  # a job that stopped early (SUP) counts as complete
+                    i = index[ref]
+                    bar.update(max(0, totals[i] - done[i]))
+                    done[i] = max(done[i], totals[i])
         return ray.get(refs)
     except BaseException as err:
         for ref in refs:

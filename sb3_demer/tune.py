@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_demer.data import TrajectoryDataset
 from wrappers.common import Transition
@@ -81,35 +82,39 @@ def held_out_nll(model: Any, val: TrajectoryDataset, n_samples: int = 16) -> flo
     return float(-np.mean(model.log_prob_b(obs, act_a, act_b, n_samples=n_samples)))
 
 
-def _reporter(report_every: int, val: TrajectoryDataset, checkpoint_dir: str, start_unit: int, t0: float) -> Any:
-    """An SB3 callback that reports the score and the latest checkpoint to Tune at every ``report_every``-th unit."""
-    import ray
-    from ray import tune
-    from stable_baselines3.common.callbacks import BaseCallback
+class TuneReporter(BaseCallback):
+    """An SB3 callback that reports the held-out score and the latest checkpoint to Tune at every
+    ``report_every``-th iteration (epoch for SUP), inside a trial.
 
-    class TuneReporter(BaseCallback):
-        def __init__(self) -> None:
-            super().__init__()
-            self.last = start_unit
+    It reports at the first step after an iteration ends: the weights are then those the trainer's checkpoint of
+    that iteration holds.
+    """
 
-        def _on_step(self) -> bool:
-            unit = _progress_unit(self.model, self.locals)
-            if unit >= self.last + report_every and unit % report_every == 0:
-                self.report(unit, checkpoint=True)
-            return True
+    def __init__(self, report_every: int, val: TrajectoryDataset, checkpoint_dir: str, start_unit: int,
+                 t0: float) -> None:
+        super().__init__()
+        self.report_every, self.val, self.checkpoint_dir, self.t0 = report_every, val, checkpoint_dir, t0
+        self.start_unit = self.last = start_unit
 
-        def report(self, unit: int, checkpoint: bool, **extra: Any) -> None:
-            self.last = unit
-            metrics = {"val_nll": held_out_nll(self.model, val), "num_timesteps": int(self.model.num_timesteps),
-                       "unit": unit, "start_unit": start_unit, "node_id": ray.get_runtime_context().get_node_id(),
-                       "pid": os.getpid(), "seconds": time.perf_counter() - t0, **extra}
-            latest = os.path.join(checkpoint_dir, "latest.zip")
-            if checkpoint and os.path.exists(latest):
-                tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(checkpoint_dir))
-            else:
-                tune.report(metrics)
+    def _on_step(self) -> bool:
+        unit = _progress_unit(self.model, self.locals)
+        if unit >= self.last + self.report_every and unit % self.report_every == 0:
+            self.report(unit, checkpoint=True)
+        return True
 
-    return TuneReporter()
+    def report(self, unit: int, checkpoint: bool, **extra: Any) -> None:
+        """Send the score (and, with ``checkpoint``, the checkpoint folder) for ``unit`` iterations done."""
+        import ray
+        from ray import tune
+
+        self.last = unit
+        metrics = {"val_nll": held_out_nll(self.model, self.val), "num_timesteps": int(self.model.num_timesteps),
+                   "unit": unit, "start_unit": self.start_unit, "node_id": ray.get_runtime_context().get_node_id(),
+                   "pid": os.getpid(), "seconds": time.perf_counter() - self.t0, **extra}
+        if checkpoint and os.path.exists(os.path.join(self.checkpoint_dir, "latest.zip")):
+            tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(self.checkpoint_dir))
+        else:
+            tune.report(metrics)
 
 
 def _nested(config: Mapping[str, Any]) -> dict[str, Any]:
@@ -157,7 +162,7 @@ def _trial(config: dict[str, Any], *, method: str, data: TrajectoryDataset, val:
 
             state = read_file(resume, method=method).train_json or {}
             start_unit = int(state.get("iteration", state.get("epoch", 0)))  # adversarial / SUP
-        reporter = _reporter(report_every, val, checkpoint_dir, start_unit, t0)
+        reporter = TuneReporter(report_every, val, checkpoint_dir, start_unit, t0)
         model.learn(total_timesteps, callback=reporter, checkpoint_dir=checkpoint_dir, checkpoint_every=report_every,
                     resume_from=resume)
         model.save(os.path.join(trial_dir, "model.zip"))

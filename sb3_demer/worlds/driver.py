@@ -391,6 +391,7 @@ class TrueResponse:
         forget the drivers' hidden states."""
         self.rng = np.random.default_rng(seed)
         self.state: dict[str, np.ndarray] | None = None
+        self._restart = np.zeros(0, np.int64)  # rows whose episode restarts at the next call
 
     def start_episodes(self, rows: np.ndarray | None = None) -> None:
         """The persistent world: rows ``rows`` (``None``: every row) start a new driver-episode at their next call,
@@ -398,7 +399,7 @@ class TrueResponse:
         if rows is None:
             self.state = None
         else:
-            self._restart = np.union1d(getattr(self, "_restart", np.zeros(0, np.int64)), np.asarray(rows, np.int64))
+            self._restart = np.union1d(self._restart, np.asarray(rows, np.int64))
 
     def predict_action_b(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = False,
                          generator: Any = None) -> np.ndarray:
@@ -411,7 +412,7 @@ class TrueResponse:
         if self.world.persistent:
             if self.state is None or self.state["pressure"].shape[0] != obs.shape[0]:
                 self.state, self._restart = self.world.initial_state(obs, self.rng, self.period), np.zeros(0, np.int64)
-            elif getattr(self, "_restart", np.zeros(0)).size:
+            elif self._restart.size:
                 fresh = self.world.initial_state(obs[self._restart], self.rng, self.period)
                 for k, v in fresh.items():
                     self.state[k][self._restart] = v
