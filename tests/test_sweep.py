@@ -194,3 +194,18 @@ def test_experiments_and_ensembles_run_their_jobs_as_ray_tasks(cluster, tmp_path
                        "--address", address, "--out", str(tmp_path), "--run-name", "t", "--no-progress"]) == 0
     metrics = json.loads((tmp_path / "t" / "metrics.json").read_text())
     assert set(metrics["runs"]) == {"SUP", "MAIL"} and metrics["config"]["engine"] == "ray"
+
+
+def test_the_sweep_command_line_runs_a_grid_on_the_cluster(cluster, tmp_path, capsys):
+    import train
+
+    address, _ = cluster
+    assert train.main(["sweep", "--method", "sup", "--iterations", "2", "--report-every", "1", "--seeds", "0", "1",
+                       "--param", "learning_rate=0.001,0.003", "--address", address, "--out", str(tmp_path),
+                       "--run-name", "cli"]) == 0
+    out = capsys.readouterr().out
+    assert "| learning_rate=0.001 | 2 |" in out and "| learning_rate=0.003 | 2 |" in out
+    results = json.loads((tmp_path / "cli" / "results.json").read_text())
+    assert len(results["trials"]) == 4 and {t["status"] for t in results["trials"]} == {"TERMINATED"}
+    with pytest.raises(SystemExit):
+        train.main(["sweep", "--param", "learning_rate"])  # not KEY=VALUES: a usage error
