@@ -96,10 +96,15 @@ def test_bonus_for_everyone_is_not_optimal():
     assert ret["max_bonus"] < ret["logged"]
 
 
-def test_true_world_env_passes_checkers():
-    env = W.DriverWorldEnv(W.DriverWorld(scale=0.01, horizon=4))
+@pytest.mark.parametrize("hidden", W.HIDDEN_PROCESSES)
+def test_true_world_env_passes_checkers(hidden):
+    env = W.DriverWorldEnv(W.DriverWorld(scale=0.01, horizon=4, hidden=hidden))
     gym_check_env(env, skip_render_check=True)
     sb3_check_env(env, warn=False)
+    env.reset(seed=0)
+    hs = [env.step(np.array([10.0, 20.0], np.float32))[4]["h"] for _ in range(4)]
+    assert all(0.0 <= h <= 1.0 for h in hs)
+    assert (env._state is None) == (hidden == "daily")  # the persistent env carries its driver's state
     with pytest.raises(ValueError, match="period: expected 'train' or 'test'"):
         W.DriverWorldEnv(W.DriverWorld(scale=0.01), period="later")
 
