@@ -378,8 +378,9 @@ def run_sweep(method: str, data: TrajectoryDataset, transition: Transition, tota
     :param scheduler: ``None``, ``"asha"`` (``ASHAScheduler``) or ``"median"`` (``MedianStoppingRule``) on ``val_nll``
     :param max_concurrent_trials: at most this many trials at once (default: as many as the CPUs allow)
     :param cpus_per_trial: CPUs (and torch threads) per trial
-    :param address: an existing Ray cluster (``"auto"``, ``"ray://host:10001"``, ``"host:6379"``); ``None``: an
-        existing connection of this process, else Ray starts in-process on this machine (shut down afterwards)
+    :param address: an existing Ray cluster (``"auto"``, ``"ray://host:10001"``, ``"host:6379"``); ``None``: the
+        connection this process already has (left open), else Ray starts in-process on this machine (shut down
+        afterwards)
     :param max_failures: retries of a trial whose worker died (each resumes from the trial's last checkpoint)
     :param out_dir: the folder of ``<run_name>/`` (default ``sweep__<method>__<time>``)
     :param verbose: Tune's console output (0 silent, 1 status tables)
@@ -393,13 +394,13 @@ def run_sweep(method: str, data: TrajectoryDataset, transition: Transition, tota
     run_name = run_name or f"sweep__{method.lower()}__{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = os.path.abspath(os.path.join(out_dir, run_name))
     os.makedirs(run_dir, exist_ok=True)
+    if address is not None and ray.is_initialized():
+        raise ValueError(f"address: this process is already connected to Ray (ray.init was called), found address "
+                         f"{address!r}; pass address=None to use that connection, or call ray.shutdown() first")
     train, val = data.split(val_fraction, seed=0)
-    started = False
-    if address is not None or not ray.is_initialized():
-        if ray.is_initialized():
-            ray.shutdown()
+    started = not ray.is_initialized()  # a connection the caller made stays open; one made here is closed
+    if started:
         ray.init(address=address, include_dashboard=False, logging_level="ERROR", log_to_driver=bool(verbose))
-        started = True
     try:
         space = _param_space(tune, param_space, search, seeds, ensemble)
         space["_threads"] = max(1, int(cpus_per_trial))

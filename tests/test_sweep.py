@@ -181,6 +181,23 @@ def test_optuna_search_with_asha_and_ensemble_members_as_trials(cluster, tmp_pat
     assert not np.allclose(a, b)  # bootstrap resamples: different members
 
 
+def test_a_connection_the_caller_made_is_used_and_left_open(cluster, tmp_path):
+    import ray
+
+    from sb3_demer.tune import run_sweep
+
+    address, _ = cluster
+    data = toy.generate_toy_data(60, seed=0)[0]
+    ray.init(address=address, logging_level="ERROR")
+    try:
+        with pytest.raises(ValueError, match="address: this process is already connected to Ray"):
+            run_sweep("SUP", data, toy.toy_transition, 100, address=address)
+        result = run_sweep("SUP", data, toy.toy_transition, 2 * data.n_steps, out_dir=str(tmp_path), run_name="c")
+        assert result.trials[0]["status"] == "TERMINATED" and ray.is_initialized()
+    finally:
+        ray.shutdown()
+
+
 def test_experiments_and_ensembles_run_their_jobs_as_ray_tasks(cluster, tmp_path):
     import train
     from sb3_demer.ensemble import Ensemble
