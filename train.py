@@ -20,7 +20,8 @@ import sys
 import time
 
 TASKS = ("toy", "driver", "sweep")
-#: the training options beyond the paper both tasks take (sb3_demer.experiments.settings.TRAINING_OPTIONS)
+#: the training options beyond the paper both tasks take: sb3_demer.experiments.settings.TRAINING_OPTIONS, copied so
+#: that --help imports nothing heavy (tests/test_driver_experiment.py checks the two agree)
 GROUNDING = ("likelihood_lr", "likelihood_steps", "val_fraction", "bc_warmstart_epochs", "adversarial_updates",
              "platform_min_std", "replay_fraction", "random_starts", "terminal_at_end", "act_a_margin",
              "gradient_penalty", "disc_all_rollouts")

@@ -136,6 +136,9 @@ def test_cli_help_is_per_task(capsys):
             train.main([task, "--help"])
         out = capsys.readouterr().out
         assert has in out and lacks not in out and "``" not in out
+    from sb3_demer.experiments.settings import TRAINING_OPTIONS
+
+    assert train.GROUNDING == TRAINING_OPTIONS  # the CLI's copy (kept import-free for a fast --help) stays in step
 
 
 def test_pessimistic_policies_are_chosen_without_the_true_world_and_reported(tmp_path):
