@@ -113,24 +113,37 @@ def test_trials_run_on_both_nodes_and_a_failing_trial_is_reported(cluster, tmp_p
     assert any((run_dir / r["trial"] / "tb").iterdir() for r in result.trials if r["status"] == "TERMINATED")
 
 
-def _kill_first_trial_after(run_dir, unit, killed):
-    """Background: when a trial has reported ``unit`` iterations, SIGKILL its worker process (once)."""
+def _trial_workers(trial: str) -> list[int]:
+    """The pids of the Ray worker processes training ``trial`` (Tune runs each in a working folder of its name)."""
+    pids = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            cwd, cmd = os.readlink(f"/proc/{pid}/cwd"), open(f"/proc/{pid}/cmdline").read()
+        except OSError:
+            continue
+        if os.path.basename(cwd) == trial and cmd.startswith("ray::ImplicitFunc.train"):
+            pids.append(int(pid))
+    return pids
+
+
+def _kill_first_trial_after(run_dir, n_checkpoints, killed):
+    """Background: when a trial's ``n_checkpoints``-th checkpoint reaches the run folder, SIGKILL its worker (once).
+
+    Tune copies each reported checkpoint to the run folder at once (its progress files only at the end), and runs
+    each trial in a working folder named like the trial's folder, which is how its worker is found.
+    """
     deadline = time.time() + 300
     while time.time() < deadline and not killed:
-        for progress in sorted(run_dir.glob("*/progress.csv")):
-            lines = progress.read_text().splitlines()
-            if len(lines) < 2:
-                continue
-            header, last = lines[0].split(","), lines[-1].split(",")
-            row = dict(zip(header, last, strict=False))
-            if row.get("unit") and int(float(row["unit"])) >= unit and row.get("done") != "True":
+        for checkpoint in sorted(run_dir.glob(f"*/checkpoint_{n_checkpoints - 1:06d}")):
+            trial = checkpoint.parent.name
+            for pid in _trial_workers(trial):
                 try:
-                    os.kill(int(row["pid"]), signal.SIGKILL)
+                    os.kill(pid, signal.SIGKILL)
                 except ProcessLookupError:  # it has just finished: try the other trial
                     continue
-                killed.append(progress.parent.name)
+                killed.append(trial)
                 return
-        time.sleep(0.2)
+        time.sleep(0.05)
 
 
 def test_a_killed_trial_resumes_from_its_checkpoint_and_ends_where_an_unkilled_one_does(cluster, tmp_path):
@@ -139,7 +152,7 @@ def test_a_killed_trial_resumes_from_its_checkpoint_and_ends_where_an_unkilled_o
     address, _ = cluster
     data = toy.generate_toy_data(100, seed=0)[0]
     killed = []
-    killer = threading.Thread(target=_kill_first_trial_after, args=(tmp_path / "k", 4, killed), daemon=True)
+    killer = threading.Thread(target=_kill_first_trial_after, args=(tmp_path / "k", 2, killed), daemon=True)
     killer.start()
     # two trials of the same configuration and seed: one is killed mid-way, the other is not
     result = run_sweep("DEMER", data, toy.toy_transition, 20 * 512, seeds=(3,), num_samples=2, address=address,
