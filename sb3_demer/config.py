@@ -98,6 +98,8 @@ class WorldConfig(_Config):
     :param act_b_margin: ``a_B``'s action box is the logged range widened by this fraction of it on each side
     :param act_a_margin: ``pi_a``'s action box while it trains is the logged range of ``a_A`` widened by this
         fraction of it on each side (its predictions stay clipped to the logged range)
+    :param hidden_memory: ``pi_h`` also observes its own previous hidden action (``a_H`` at ``t - 1``, zero at an
+        episode's first step), so the world carries a latent state through time (needs ``hidden_dim > 0``)
     """
 
     method: str = "DEMER"
@@ -109,9 +111,14 @@ class WorldConfig(_Config):
     learn_platform: bool = True
     act_b_margin: float = 0.0
     act_a_margin: float = 0.0
+    hidden_memory: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_dim", _integer("hidden_dim", self.hidden_dim, 0))
+        if not isinstance(self.hidden_memory, bool):
+            raise ValueError(f"hidden_memory: expected True or False, found {self.hidden_memory!r}")
+        if self.hidden_memory and self.hidden_dim == 0:
+            raise ValueError("hidden_memory: a hidden memory needs a hidden confounder, found hidden_dim = 0")
         object.__setattr__(self, "net_arch", _arch("net_arch", self.net_arch, allow_none=False))
         object.__setattr__(self, "joint_net_arch", _arch("joint_net_arch", self.joint_net_arch))
         if self.activation_fn not in ACTIVATIONS:
@@ -121,6 +128,12 @@ class WorldConfig(_Config):
         object.__setattr__(self, "policy_kwargs", dict(self.policy_kwargs))
         for name in ("act_b_margin", "act_a_margin"):
             object.__setattr__(self, name, _non_negative(name, getattr(self, name)))
+
+    @property
+    def memory_dim(self) -> int:
+        """Width of the hidden memory in ``pi_hb``'s observation: ``a_H`` at ``t - 1`` and a flag that is 0 at an
+        episode's first step (0 without memory)."""
+        return self.hidden_dim + 1 if self.hidden_memory else 0
 
     @property
     def joint_arch(self) -> tuple[int, ...]:

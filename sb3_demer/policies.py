@@ -18,6 +18,14 @@ SB3's ``log_prob``, ``entropy`` and TRPO's KL are exact, and the gradient still 
 
 With ``hidden_dim = 0`` there is no confounder and no noise input: the joint policy is ``pi_b(o_A, a_A)``,
 which is MAIL's response agent.
+
+**Hidden memory** (``memory_dim = hidden_dim + 1``, beyond the paper): ``pi_h`` also observes its own previous
+hidden action, ``a_H = mu_h(o_A, a_A, m) + sigma_h(o_A, a_A, m) * eps`` with the memory ``m = <a_H of the step
+before, 1>`` (``m = 0`` at an episode's first step, so the flag tells the first step from the others), and the
+observation is ``<o_A, a_A, m, eps>``.  Its spread depends on the state too: a persistent process has small daily
+innovations around a wide first-day spread.  The simulator keeps ``m`` per trajectory (an exogenous part of the
+state, as ``eps`` is), so log-probabilities, entropy and KL stay exact given the observation; ``pi_b`` still sees
+``<o_A, a_A, a_H>``.  The rebuilt world then carries a latent state through time.
 """
 
 from __future__ import annotations
@@ -31,26 +39,38 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import create_mlp
 from torch import nn
 
+#: bounds of a state-dependent ``log sigma_h`` (hidden memory), around its learned offset
+LOG_STD_RANGE = (-5.0, 2.0)
+
 
 class HiddenConfounder(nn.Module):
     """``pi_h``: a Gaussian hidden policy ``a_H = mu_h(o_A, a_A) + exp(log_std) * eps``.
 
-    :param input_dim: ``obs_dim + act_a_dim``
+    :param input_dim: ``obs_dim + act_a_dim`` (``+ memory_dim`` with a hidden memory)
     :param hidden_dim: dimension of ``a_H``
-    :param net_arch: hidden layer sizes of ``mu_h``
+    :param net_arch: hidden layers of ``mu_h``
     :param activation_fn: activation of the hidden layers
     :param log_std_init: initial ``log sigma_h``
+    :param state_dependent_std: ``log sigma_h = log_std + g(input)``, ``g`` a second head of the mean network
+        (clamped to :data:`LOG_STD_RANGE`); otherwise one learned ``log sigma_h`` per dimension
     """
 
     def __init__(self, input_dim: int, hidden_dim: int, net_arch: list[int], activation_fn: type[nn.Module],
-                 log_std_init: float = 0.0) -> None:
+                 log_std_init: float = 0.0, state_dependent_std: bool = False) -> None:
         super().__init__()
-        self.mean_net = nn.Sequential(*create_mlp(input_dim, hidden_dim, list(net_arch), activation_fn))
+        self.hidden_dim, self.state_dependent_std = hidden_dim, state_dependent_std
+        out = 2 * hidden_dim if state_dependent_std else hidden_dim
+        self.mean_net = nn.Sequential(*create_mlp(input_dim, out, list(net_arch), activation_fn))
         self.log_std = nn.Parameter(th.full((hidden_dim,), float(log_std_init)))
 
     def forward(self, obs_act: th.Tensor, eps: th.Tensor) -> th.Tensor:
-        """:param obs_act: ``(n, input_dim)``; :param eps: ``(n, hidden_dim)`` -> ``a_H`` ``(n, hidden_dim)``"""
-        return self.mean_net(obs_act) + self.log_std.exp() * eps
+        """:param obs_act: ``(n, input_dim)`` (``<o_A, a_A>`` or ``<o_A, a_A, m>``); :param eps: ``(n, hidden_dim)``
+        -> ``a_H`` ``(n, hidden_dim)``"""
+        out = self.mean_net(obs_act)
+        if not self.state_dependent_std:
+            return out + self.log_std.exp() * eps
+        mean, log_std = out[:, : self.hidden_dim], (self.log_std + out[:, self.hidden_dim :]).clamp(*LOG_STD_RANGE)
+        return mean + log_std.exp() * eps
 
 
 class ConfounderExtractor(nn.Module):
@@ -59,20 +79,28 @@ class ConfounderExtractor(nn.Module):
     Critic modules are named ``value_*``: sb3-contrib's TRPO treats every parameter whose name lacks "value"
     as an actor parameter.
 
-    :param feature_dim: ``obs_dim + act_a_dim + hidden_dim`` (the flattened observation)
+    :param feature_dim: ``obs_dim + act_a_dim + memory_dim + hidden_dim`` (the flattened observation)
+    :param memory_dim: ``hidden_dim + 1`` with a hidden memory (the previous ``a_H`` and a flag), else 0
     """
 
     def __init__(self, feature_dim: int, obs_act_dim: int, hidden_dim: int, hidden_net_arch: list[int],
                  pi_net_arch: list[int], vf_net_arch: list[int], activation_fn: type[nn.Module],
-                 hidden_log_std_init: float) -> None:
+                 hidden_log_std_init: float, memory_dim: int = 0) -> None:
         super().__init__()
-        if feature_dim != obs_act_dim + hidden_dim:
-            raise ValueError(f"observation: expected dim obs_dim + act_a_dim + hidden_dim = "
-                             f"{obs_act_dim + hidden_dim}, found {feature_dim}")
-        self.obs_act_dim = obs_act_dim
+        if memory_dim not in (0, hidden_dim + 1) or (memory_dim and not hidden_dim):
+            raise ValueError(f"memory_dim: expected 0 or hidden_dim + 1 = {hidden_dim + 1} (hidden_dim > 0), found "
+                             f"{memory_dim}")
+        expected = obs_act_dim + memory_dim + hidden_dim
+        if feature_dim != expected:
+            raise ValueError(f"observation: expected dim obs_dim + act_a_dim + memory_dim + hidden_dim = {expected}, "
+                             f"found {feature_dim}")
+        self.obs_act_dim, self.memory_dim = obs_act_dim, memory_dim
         self.hidden_dim = hidden_dim
+        #: width of ``pi_h``'s input: ``<o_A, a_A>`` or, with a memory, ``<o_A, a_A, m>``
+        self.context_dim = obs_act_dim + memory_dim
         self.confounder = (
-            HiddenConfounder(obs_act_dim, hidden_dim, hidden_net_arch, activation_fn, hidden_log_std_init)
+            HiddenConfounder(self.context_dim, hidden_dim, hidden_net_arch, activation_fn, hidden_log_std_init,
+                             state_dependent_std=memory_dim > 0)
             if hidden_dim > 0 else None
         )
         self.policy_net = nn.Sequential(*create_mlp(obs_act_dim + hidden_dim, -1, list(pi_net_arch), activation_fn))
@@ -81,10 +109,10 @@ class ConfounderExtractor(nn.Module):
         self.latent_dim_vf = vf_net_arch[-1] if vf_net_arch else feature_dim
 
     def hidden_action(self, features: th.Tensor) -> th.Tensor:
-        """``a_H`` ``(n, hidden_dim)`` for features ``<o_A, a_A, eps>`` ``(n, feature_dim)``."""
+        """``a_H`` ``(n, hidden_dim)`` for features ``<o_A, a_A, [m,] eps>`` ``(n, feature_dim)``."""
         if self.confounder is None:
             raise ValueError("hidden_dim: this policy has no hidden confounder (hidden_dim = 0)")
-        return self.confounder(features[:, : self.obs_act_dim], features[:, self.obs_act_dim :])
+        return self.confounder(features[:, : self.context_dim], features[:, self.context_dim :])
 
     def forward_actor(self, features: th.Tensor) -> th.Tensor:
         x = features[:, : self.obs_act_dim]
@@ -102,7 +130,8 @@ class ConfounderExtractor(nn.Module):
 class ConfounderPolicy(ActorCriticPolicy):
     """Actor-critic policy whose actor is ``pi_b(o_A, a_A, pi_h(o_A, a_A))`` (DEMER's joint policy ``pi_hb``).
 
-    Observation: ``<o_A, a_A, eps>`` of size ``obs_dim + act_a_dim + hidden_dim``; action: ``a_B``.
+    Observation: ``<o_A, a_A, eps>`` of size ``obs_dim + act_a_dim + hidden_dim`` (with a hidden memory
+    ``<o_A, a_A, m, eps>``, ``m = <previous a_H, 1>`` or 0 at an episode's first step); action: ``a_B``.
 
     :param observation_space: see above
     :param action_space: ``a_B``'s box
@@ -113,6 +142,7 @@ class ConfounderPolicy(ActorCriticPolicy):
     :param net_arch: SB3 ``net_arch`` of ``pi_b`` (``pi``) and of the critic (``vf``)
     :param activation_fn: activation of every hidden layer (paper: tanh)
     :param hidden_log_std_init: initial ``log sigma_h``
+    :param memory_dim: ``hidden_dim + 1``: ``pi_h`` observes the previous hidden action (a hidden memory); 0: not
     :param kwargs: passed to ``ActorCriticPolicy``
     """
 
@@ -127,10 +157,12 @@ class ConfounderPolicy(ActorCriticPolicy):
         net_arch: list[int] | dict[str, list[int]] | None = None,
         activation_fn: type[nn.Module] = nn.Tanh,
         hidden_log_std_init: float = 0.0,
+        memory_dim: int = 0,
         **kwargs: Any,
     ) -> None:
         self.obs_act_dim = obs_act_dim
         self.hidden_dim = hidden_dim
+        self.memory_dim = memory_dim
         self.hidden_net_arch = list(hidden_net_arch) if hidden_net_arch is not None else [64, 64]
         self.hidden_log_std_init = hidden_log_std_init
         super().__init__(observation_space, action_space, lr_schedule, net_arch=net_arch, activation_fn=activation_fn,
@@ -141,13 +173,13 @@ class ConfounderPolicy(ActorCriticPolicy):
         pi_arch, vf_arch = (arch.get("pi", []), arch.get("vf", [])) if isinstance(arch, dict) else (arch, arch)
         self.mlp_extractor = ConfounderExtractor(
             self.features_dim, self.obs_act_dim, self.hidden_dim, self.hidden_net_arch, list(pi_arch), list(vf_arch),
-            self.activation_fn, self.hidden_log_std_init,
+            self.activation_fn, self.hidden_log_std_init, self.memory_dim,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(obs_act_dim=self.obs_act_dim, hidden_dim=self.hidden_dim, hidden_net_arch=self.hidden_net_arch,
-                    hidden_log_std_init=self.hidden_log_std_init)
+                    hidden_log_std_init=self.hidden_log_std_init, memory_dim=self.memory_dim)
         return data
 
     @property
@@ -157,15 +189,40 @@ class ConfounderPolicy(ActorCriticPolicy):
 
     @th.no_grad()
     def hidden_action(self, obs_act: np.ndarray | th.Tensor, deterministic: bool = True,
-                      generator: th.Generator | None = None) -> np.ndarray:
+                      generator: th.Generator | None = None, memory: np.ndarray | None = None) -> np.ndarray:
         """Hidden actions ``a_H`` ``(n, hidden_dim)`` for normalised ``<o_A, a_A>`` ``(n, obs_act_dim)``.
 
         :param deterministic: ``eps = 0`` (the hidden action at its mean); otherwise ``eps ~ N(0, I)``
+        :param memory: with a hidden memory, the memory rows ``(n, memory_dim)`` (:meth:`memory_of`; ``None``:
+            zero, an episode's first step)
         """
         x = th.as_tensor(np.asarray(obs_act, dtype=np.float32), device=self.device)
         if x.ndim != 2 or x.shape[1] != self.obs_act_dim:
             raise ValueError(f"obs_act: expected shape (n, {self.obs_act_dim}), found {tuple(x.shape)}")
+        parts = [x]
+        if self.memory_dim:
+            m = np.zeros((x.shape[0], self.memory_dim), np.float32) if memory is None else memory
+            if np.shape(m) != (x.shape[0], self.memory_dim):
+                raise ValueError(f"memory: expected shape {(x.shape[0], self.memory_dim)}, found {np.shape(m)}")
+            parts.append(th.as_tensor(np.asarray(m, np.float32), device=self.device))
+        elif memory is not None:
+            raise ValueError("memory: this policy has no hidden memory (memory_dim = 0)")
         eps = th.zeros(x.shape[0], self.hidden_dim)
         if not deterministic:
             eps = th.randn(eps.shape, generator=generator)
-        return self.mlp_extractor.hidden_action(th.cat([x, eps.to(self.device)], dim=1)).cpu().numpy()
+        return self.mlp_extractor.hidden_action(th.cat([*parts, eps.to(self.device)], dim=1)).cpu().numpy()
+
+    @staticmethod
+    def memory_of(hidden: np.ndarray | th.Tensor) -> np.ndarray | th.Tensor:
+        """The memory rows ``<a_H, 1>`` ``(n, hidden_dim + 1)`` that follow hidden actions ``a_H`` ``(n, hidden_dim)``."""
+        if isinstance(hidden, th.Tensor):
+            return th.cat([hidden, th.ones_like(hidden[..., :1])], dim=-1)
+        hidden = np.asarray(hidden, np.float32)
+        return np.concatenate([hidden, np.ones_like(hidden[..., :1])], axis=-1)
+
+    @th.no_grad()
+    def next_memory(self, obs: np.ndarray) -> np.ndarray:
+        """The memory rows ``(n, memory_dim)`` that follow this policy's (normalised) observations
+        ``<o_A, a_A, m, eps>`` ``(n, feature_dim)``: what a simulator with a hidden memory carries to the next step."""
+        x = th.as_tensor(np.asarray(obs, np.float32), device=self.device)
+        return self.memory_of(self.mlp_extractor.hidden_action(x).cpu().numpy())  # type: ignore[return-value]
