@@ -157,7 +157,8 @@ class ReconstructedVecEnv(SimulatedVecEnv):
         self._halt: np.ndarray | None = None
         self._warned_clip = False
 
-    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, step: np.ndarray, slots: np.ndarray) -> np.ndarray:
+    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, step: np.ndarray, slots: np.ndarray,
+                   memory: np.ndarray) -> np.ndarray:
         return obs_raw.astype(np.float32)
 
     def _trajectories_started(self, slots: np.ndarray | None) -> None:

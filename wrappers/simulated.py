@@ -18,11 +18,16 @@ and lasts as long as what is left of that episode; at its end the env reports ``
 ``TimeLimit.truncated = True`` so that SB3 bootstraps the value (SB3 issue #633; with ``terminal_at_end`` the end is
 a true terminal state instead, not bootstrapped), then starts a new trajectory in that slot.  :meth:`SimulatedVecEnv.get_state` / ``set_state`` carry the
 trajectory and random-generator state for checkpoints.
+
+**Hidden memory**: with ``memory_dim > 0`` (DEMER's ``hidden_memory``) the joint policy's observation is
+``<o_A, a_A, m, eps>``, ``m`` the memory the hidden action ``a_H`` of the trajectory's previous step left (zero at
+its first): the env asks ``hidden`` (the current ``pi_h``) for each step's next memory and carries it per slot (the
+terminal observation of an ending trajectory carries its own, the new trajectory in that slot starts from zero).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -48,9 +53,9 @@ def response_action_space(spec: WorldSpec) -> spaces.Box:
     return box(spec.act_b_norm.normalize(spec.act_b_low), spec.act_b_norm.normalize(spec.act_b_high))
 
 
-def joint_observation_space(spec: WorldSpec, hidden_dim: int) -> spaces.Box:
-    """``pi_hb``'s observation ``<o_A, a_A, eps>``."""
-    return unbounded_box(spec.obs_dim + spec.act_a_dim + hidden_dim)
+def joint_observation_space(spec: WorldSpec, hidden_dim: int, memory_dim: int = 0) -> spaces.Box:
+    """``pi_hb``'s observation ``<o_A, a_A, eps>`` (with a hidden memory ``<o_A, a_A, m, eps>``)."""
+    return unbounded_box(spec.obs_dim + spec.act_a_dim + memory_dim + hidden_dim)
 
 
 class SimulatedVecEnv(VecEnv):
@@ -68,6 +73,9 @@ class SimulatedVecEnv(VecEnv):
         (``None``: every trajectory starts at an episode's first observation)
     :param terminal_at_end: a trajectory's end is a terminal state (``done`` without ``TimeLimit.truncated``, so
         SB3 does not bootstrap the value there), for logs whose episodes really end at their last step
+    :param memory_dim: dimension of the hidden memory ``m`` (0: none)
+    :param hidden: with a memory, ``pi_h``'s batched map from joint observations ``<o_A, a_A, m, eps>`` to the next
+        step's memory rows (``ConfounderPolicy.next_memory``)
     """
 
     #: ``"a"`` or ``"hb"``: which discriminator task this env's samples and rewards belong to
@@ -84,6 +92,8 @@ class SimulatedVecEnv(VecEnv):
         seed: int | None = None,
         start_obs: np.ndarray | None = None,
         terminal_at_end: bool = False,
+        memory_dim: int = 0,
+        hidden: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         if n_envs < 1:
             raise ValueError(f"n_envs: expected >= 1, found {n_envs}")
@@ -101,6 +111,12 @@ class SimulatedVecEnv(VecEnv):
                                  f"{np.shape(start_obs)}")
             start_obs = np.asarray(start_obs, np.float32)
         self.start_obs, self.terminal_at_end = start_obs, bool(terminal_at_end)
+        if memory_dim and (hidden_dim == 0 or hidden is None):
+            raise ValueError(f"memory_dim: a hidden memory needs a hidden confounder and pi_h's sampler hidden=, found "
+                             f"hidden_dim {hidden_dim} and hidden={hidden!r}")
+        self.memory_dim, self.hidden = int(memory_dim), hidden
+        self._memory = np.zeros((n_envs, self.memory_dim), np.float32)  # a_H of each slot's previous step
+        self._next_memory = self._memory
         self._actions: np.ndarray | None = None
         self._obs_raw = np.zeros((n_envs, spec.obs_dim), np.float32)
         self._t = np.zeros(n_envs, np.int64)
@@ -113,17 +129,20 @@ class SimulatedVecEnv(VecEnv):
         self.seed(seed)
 
     # ------------------------------------------------------------------ subclass hooks
-    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, step: np.ndarray, slots: np.ndarray) -> np.ndarray:
+    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, step: np.ndarray, slots: np.ndarray,
+                   memory: np.ndarray) -> np.ndarray:
         """Normalised agent observations for raw states ``(m, obs_dim)``; may draw the other agent's action.
 
         :param episode: index of the logged episode each row started from ``(m,)``
         :param step: the step of that logged episode each row stands at ``(m,)`` (its start step + time)
         :param slots: the trajectory slot of each row ``(m,)``
+        :param memory: each row's hidden memory ``(m, memory_dim)`` (width 0 without one)
         """
         raise NotImplementedError
 
     def _joint_actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(act_a_n, act_b_n)`` of the current step given the learning agent's (clipped) ``actions``."""
+        """``(act_a_n, act_b_n)`` of the current step given the learning agent's (clipped) ``actions``; with a hidden
+        memory it also sets ``self._next_memory``, the step's hidden actions ``(n_envs, memory_dim)``."""
         raise NotImplementedError
 
     def _reward(self, obs_n: np.ndarray, act_a_n: np.ndarray, act_b_n: np.ndarray) -> np.ndarray:
@@ -161,8 +180,9 @@ class SimulatedVecEnv(VecEnv):
             self._reset_seeds()
         self._obs_raw, self._length, self._episode, self._offset = self._sample_starts(self.num_envs)
         self._t[:] = 0
+        self._memory = np.zeros((self.num_envs, self.memory_dim), np.float32)
         self._trajectories_started(None)
-        return self._agent_obs(self._obs_raw, self._episode, self._offset + self._t, self._slots)
+        return self._agent_obs(self._obs_raw, self._episode, self._offset + self._t, self._slots, self._memory)
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions, dtype=np.float32).reshape(self.num_envs, -1)
@@ -183,6 +203,7 @@ class SimulatedVecEnv(VecEnv):
             s.obs_dim,
         )
         self._t += 1
+        self._memory = self._next_memory
         halted = self._halted()
         timed_out = self._t >= self._length
         dones = timed_out if halted is None else timed_out | halted
@@ -199,11 +220,15 @@ class SimulatedVecEnv(VecEnv):
             self._episode[done_idx] = start_episode
             self._offset[done_idx] = start_offset
             self._t[done_idx] = 0
+            term_memory = self._memory[done_idx]
+            self._memory = self._memory.copy()
+            self._memory[done_idx] = 0.0  # a new trajectory's memory starts from zero
             self._trajectories_started(done_idx)
             both = self._agent_obs(np.concatenate([next_raw[done_idx], new_raw]),
                                    np.concatenate([term_episode, self._episode]),
                                    np.concatenate([term_step, self._offset + self._t]),
-                                   np.concatenate([done_idx, self._slots]))
+                                   np.concatenate([done_idx, self._slots]),
+                                   np.concatenate([term_memory, self._memory]))
             terminal, new_obs = both[: done_idx.size], both[done_idx.size :]
             for j, i in enumerate(done_idx):
                 infos[i]["terminal_observation"] = terminal[j]
@@ -213,7 +238,7 @@ class SimulatedVecEnv(VecEnv):
                     infos[i]["TimeLimit.truncated"] = True
         else:
             new_raw = next_raw
-            new_obs = self._agent_obs(new_raw, self._episode, self._offset + self._t, self._slots)
+            new_obs = self._agent_obs(new_raw, self._episode, self._offset + self._t, self._slots, self._memory)
         self._obs_raw = new_raw
         return new_obs, rewards, dones, infos
 
@@ -238,7 +263,7 @@ class SimulatedVecEnv(VecEnv):
         """The trajectories in flight and the random generators: ``np.ndarray``, ``torch.Tensor`` and JSON values."""
         return {"obs_raw": self._obs_raw.copy(), "t": self._t.copy(), "length": self._length.copy(),
                 "episode": self._episode.copy(), "offset": self._offset.copy(), "rng": self._rng.bit_generator.state,
-                "torch_rng": self._torch_rng.get_state()}
+                "torch_rng": self._torch_rng.get_state(), "memory": self._memory.copy()}
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Continue exactly where :meth:`get_state` was taken (same spec and ``n_envs``)."""
@@ -247,6 +272,7 @@ class SimulatedVecEnv(VecEnv):
         self._obs_raw = np.array(state["obs_raw"], np.float32)
         self._t, self._length, self._episode = (np.array(state[k], np.int64) for k in ("t", "length", "episode"))
         self._offset = np.array(state.get("offset", np.zeros(self.num_envs)), np.int64)  # older checkpoints: none
+        self._memory = np.array(state.get("memory", np.zeros((self.num_envs, self.memory_dim))), np.float32)
         self._rng.bit_generator.state = state["rng"]
         self._torch_rng.set_state(state["torch_rng"])
 
@@ -272,7 +298,7 @@ class PolicyAgentVecEnv(SimulatedVecEnv):
     :param respond: ``pi_hb``'s batched sampler ``(<o_A, a_A, eps>_n, generator) -> a_B_n``
     :param reward_fn: the discriminator's reward
     :param act_a_margin: widening of the action box (see :func:`platform_action_space`)
-    :param options: ``start_obs``, ``terminal_at_end`` (see :class:`SimulatedVecEnv`)
+    :param options: ``start_obs``, ``terminal_at_end``, ``memory_dim``, ``hidden`` (see :class:`SimulatedVecEnv`)
     """
 
     role = "a"
@@ -283,13 +309,18 @@ class PolicyAgentVecEnv(SimulatedVecEnv):
                          platform_action_space(spec, act_a_margin), hidden_dim, seed, **options)
         self.respond, self.reward_fn = respond, reward_fn
 
-    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, step: np.ndarray, slots: np.ndarray) -> np.ndarray:
+    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, step: np.ndarray, slots: np.ndarray,
+                   memory: np.ndarray) -> np.ndarray:
         return self.data_spec.obs_norm.normalize(obs_raw)
 
     def _joint_actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         obs_n = self.data_spec.obs_norm.normalize(self._obs_raw)
         eps = self._rng.standard_normal((self.num_envs, self.hidden_dim)).astype(np.float32)
-        act_b = self.respond(np.concatenate([obs_n, actions, eps], axis=1), self._torch_rng)
+        joint_obs = np.concatenate([obs_n, actions, self._memory, eps], axis=1)
+        act_b = self.respond(joint_obs, self._torch_rng)
+        if self.memory_dim:
+            assert self.hidden is not None
+            self._next_memory = np.asarray(self.hidden(joint_obs), np.float32)
         return actions, act_b
 
     def _reward(self, obs_n: np.ndarray, act_a_n: np.ndarray, act_b_n: np.ndarray) -> np.ndarray:
@@ -311,7 +342,7 @@ class JointAgentVecEnv(SimulatedVecEnv):
     :param replay_act_a: normalised logged ``a_A`` ``(n_episodes, T, act_a_dim)``, episodes as in the spec
     :param replay_fraction: with both ``platform`` and ``replay_act_a``: the share of slots that replay, in
         ``(0, 1]`` (``None`` with only one source)
-    :param options: ``start_obs``, ``terminal_at_end`` (see :class:`SimulatedVecEnv`)
+    :param options: ``start_obs``, ``terminal_at_end``, ``memory_dim``, ``hidden`` (see :class:`SimulatedVecEnv`)
     """
 
     role = "hb"
@@ -328,7 +359,8 @@ class JointAgentVecEnv(SimulatedVecEnv):
         elif replay_fraction is not None:
             raise ValueError(f"replay_fraction: needs both platform and replay_act_a, found {replay_fraction!r} with "
                              f"only {'platform' if platform is not None else 'replay_act_a'}")
-        super().__init__(spec, transition, n_envs, joint_observation_space(spec, hidden_dim),
+        super().__init__(spec, transition, n_envs,
+                         joint_observation_space(spec, hidden_dim, options.get("memory_dim", 0)),
                          response_action_space(spec), hidden_dim, seed, **options)
         if replay_act_a is not None:
             expected = (spec.init_obs.shape[0], int(spec.lengths.max()), spec.act_a_dim)
@@ -340,8 +372,10 @@ class JointAgentVecEnv(SimulatedVecEnv):
         #: the slots whose platform actions are replayed from the logs
         self.replay_slots = np.arange(n_envs) < n_replay
         self._act_a_n = np.zeros((n_envs, spec.act_a_dim), np.float32)
+        self._joint_obs = np.zeros((n_envs, self.observation_space.shape[0]), np.float32)
 
-    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, step: np.ndarray, slots: np.ndarray) -> np.ndarray:
+    def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, step: np.ndarray, slots: np.ndarray,
+                   memory: np.ndarray) -> np.ndarray:
         obs_n = self.data_spec.obs_norm.normalize(obs_raw)
         if self.platform is not None:
             act_a = self.platform(obs_n, self._torch_rng)
@@ -353,19 +387,25 @@ class JointAgentVecEnv(SimulatedVecEnv):
             ep = episode[replay]
             act_a[replay] = self.replay_act_a[ep, np.minimum(step[replay], self.data_spec.lengths[ep] - 1)]
         eps = self._rng.standard_normal((obs_raw.shape[0], self.hidden_dim)).astype(np.float32)
+        out = np.concatenate([obs_n, act_a, memory, eps], axis=1)
         # The last num_envs rows are the observations the trajectories continue from.
-        self._act_a_n = act_a[-self.num_envs :]
-        return np.concatenate([obs_n, act_a, eps], axis=1)
+        self._act_a_n, self._joint_obs = act_a[-self.num_envs :], out[-self.num_envs :]
+        return out
 
     def _joint_actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.memory_dim:
+            assert self.hidden is not None
+            self._next_memory = np.asarray(self.hidden(self._joint_obs), np.float32)
         return self._act_a_n, actions
 
     def _reward(self, obs_n: np.ndarray, act_a_n: np.ndarray, act_b_n: np.ndarray) -> np.ndarray:
         return self.reward_fn(obs_n, act_a_n, act_b_n)
 
     def get_state(self) -> dict[str, Any]:
-        return {**super().get_state(), "act_a_n": self._act_a_n.copy()}
+        return {**super().get_state(), "act_a_n": self._act_a_n.copy(), "joint_obs": self._joint_obs.copy()}
 
     def set_state(self, state: dict[str, Any]) -> None:
         super().set_state(state)
         self._act_a_n = np.array(state["act_a_n"], np.float32)
+        if "joint_obs" in state:  # older checkpoints: none (no memory)
+            self._joint_obs = np.array(state["joint_obs"], np.float32)
