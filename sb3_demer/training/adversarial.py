@@ -44,7 +44,13 @@ from sb3_demer.serialization import SavedFile
 from sb3_demer.training import checkpoint
 from sb3_demer.training.agents import Agent, ForwardCallback
 from sb3_demer.training.base import TrainerBase, check_transition, torch_threads
-from sb3_demer.training.likelihood import LikelihoodTerm, fit_actors, normalised_steps, validation_nll
+from sb3_demer.training.likelihood import (
+    LikelihoodTerm,
+    fit_actors,
+    normalised_episodes,
+    normalised_steps,
+    validation_nll,
+)
 from sb3_demer.world import ReconstructedWorld
 from wrappers.common import PolicySampler, Transition
 from wrappers.simulated import JointAgentVecEnv, PolicyAgentVecEnv, platform_action_space, response_action_space
@@ -63,6 +69,8 @@ def build_simulators(world: ReconstructedWorld, data: TrajectoryDataset, transit
     """
     spec, n, hid, margin = world.spec, config.n_envs, world.hidden_dim, world.config.act_a_margin
     options = {"terminal_at_end": config.terminal_at_end, "start_obs": data.obs if config.random_starts else None}
+    if world.config.hidden_memory:  # the simulators carry pi_h's last hidden action per trajectory
+        options.update(memory_dim=world.config.memory_dim, hidden=world.joint_policy.next_memory)
     logged_act_a = spec.act_a_norm.normalize(data.act_a)
     if world.platform_policy is None:  # GAIL: the logged platform actions are replayed as a static environment
         return JointAgentVecEnv(spec, transition, n, reward, hid, seed=sub_seed(100), replay_act_a=logged_act_a,
@@ -136,12 +144,17 @@ class AdversarialTrainer(TrainerBase):
         #: bootstrap truncated trajectories with one batched value call (see :mod:`sb3_demer.bootstrap`)
         self.batched_bootstrap = True
         self._fit_steps = fit_steps
+        # with a hidden memory pi_hb's likelihood is that of whole episodes (a particle filter)
+        memory = world_config.hidden_memory
+        self._fit_episodes = normalised_episodes(spec, fit, self.device) if memory else None
         self.likelihood = None if config.likelihood_lr == 0 else LikelihoodTerm(
             {a.name: (a.role, a.algo.policy) for a in self.agents}, fit_steps, world_config.hidden_dim, config.likelihood_lr,
             config.likelihood_steps, config.likelihood_batch_size, config.likelihood_samples, sub_seed(400),
-            self.device)
-        self._val = None if val is None else tuple(th.as_tensor(x, device=self.device)
-                                                   for x in normalised_steps(spec, val))
+            self.device, episodes=self._fit_episodes)
+        self._val: Any = None
+        if val is not None:
+            self._val = (normalised_episodes(spec, val, self.device) if memory else
+                         tuple(th.as_tensor(x, device=self.device) for x in normalised_steps(spec, val)))
         #: the generated samples of every rollout since the last discriminator step, per task (``all_rollouts``)
         self._generated: dict[str, list[tuple[np.ndarray, ...]]] = {a.role: [] for a in self.agents}
         self.iteration = 0  # discriminator steps so far
@@ -332,12 +345,15 @@ class AdversarialTrainer(TrainerBase):
 
         ``pi_a`` maximises ``log pi_a(a_A | o_A)``; ``pi_hb`` the marginal ``log pi_hb(a_B | o_A, a_A)``, the hidden
         action integrated out with ``likelihood_samples`` draws (:func:`~sb3_demer.training.likelihood.marginal_nll`).
+        With a hidden memory ``pi_hb`` maximises the episodes' likelihood (a particle filter with
+        ``likelihood_samples`` particles, :func:`~sb3_demer.training.likelihood.sequence_nll`).
         Returns the final negative log-likelihoods per agent.
         """
         seed = 0 if self.config.seed is None else self.config.seed
         roles = {a.name: (a.role, a.algo.policy) for a in self.agents}
         out = fit_actors(roles, self._fit_steps, self.world.hidden_dim, n_epochs, batch_size, learning_rate,
-                         th.Generator().manual_seed(seed), self.device, self.config.likelihood_samples)
+                         th.Generator().manual_seed(seed), self.device, self.config.likelihood_samples,
+                         episodes=self._fit_episodes)
         for name, nll in out.items():
             self.logger.record(f"bc/{name}_nll", nll)
         self._floor_platform_std()

@@ -17,12 +17,19 @@ not the likelihood under one draw of ``eps`` per sample, which is highest when `
   log-likelihood after every policy update of an agent (its actor parameters only), whatever the algorithm
   (TRPO's natural-gradient step has no place for an extra loss term, so the term is its own proximal step).
 * :func:`validation_nll` scores a world on held-out logged episodes, for keeping the best iterate.
+
+**With a hidden memory** (``pi_h`` observes its previous hidden action) the hidden actions of an episode form a
+chain and the likelihood is the episode's, ``log p(a_B_1..T | o, a_A) = sum_t log p(a_B_t | a_B_<t, o, a_A)``,
+estimated by a particle filter (:func:`filtered_log_likelihood`): ``S`` particles of the hidden chain per episode,
+moved by ``pi_h``, weighted by ``pi_b``'s density of the logged response and resampled every step; each step's term
+is ``log (1/S) sum_s w_t^s``.  As a training objective this is the filtering variational objective (FIVO, Maddison et
+al. 2017): gradients flow through the weights and the reparameterised hidden actions, not through the resampling.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -41,6 +48,70 @@ def normalised_steps(spec: DataSpec, data: TrajectoryDataset) -> tuple[np.ndarra
     """The valid logged steps of ``data`` in the agents' normalised units: ``(obs, act_a, act_b)``, each ``(n, dim)``."""
     obs, act_a, act_b = data.flat()
     return spec.obs_norm.normalize(obs), spec.act_a_norm.normalize(act_a), spec.act_b_norm.normalize(act_b)
+
+
+class LoggedEpisodes(NamedTuple):
+    """Logged episodes as normalised tensors: ``obs``, ``act_a``, ``act_b`` ``(n_episodes, T, dim)`` and ``mask``
+    ``(n_episodes, T)`` (1 at valid steps, 0 at padding)."""
+
+    obs: th.Tensor
+    act_a: th.Tensor
+    act_b: th.Tensor
+    mask: th.Tensor
+
+    def subset(self, idx: th.Tensor) -> LoggedEpisodes:
+        return LoggedEpisodes(*(x[idx] for x in self))
+
+
+def normalised_episodes(spec: DataSpec, data: TrajectoryDataset, device: th.device | str = "cpu") -> LoggedEpisodes:
+    """``data``'s episodes in the agents' normalised units (padding normalised too, and masked)."""
+    parts = (spec.obs_norm.normalize(data.obs), spec.act_a_norm.normalize(data.act_a),
+             spec.act_b_norm.normalize(data.act_b), data.mask.astype(np.float32))
+    return LoggedEpisodes(*(th.as_tensor(np.asarray(x, np.float32), device=device) for x in parts))
+
+
+def memory_dim(policy: nn.Module) -> int:
+    """The hidden memory's width of a joint policy (0 for a platform policy or a policy without one)."""
+    return int(getattr(policy, "memory_dim", 0))
+
+
+def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes, n_particles: int,
+                            generator: th.Generator | None = None) -> th.Tensor:
+    """Per-step ``log p(a_B_t | a_B_<t, o, a_A)`` ``(n_episodes, T)`` (0 at padding) of a joint policy with a hidden
+    memory, by a particle filter with ``n_particles`` particles per episode (one batched forward pass per step).
+
+    Particles start from the memory's initial value (zero), are moved by ``pi_h``, weighted by ``pi_b``'s density
+    of the logged ``a_B_t`` and resampled (multinomial, not differentiated) after every valid step.
+    """
+    n_ep, horizon, _ = episodes.obs.shape
+    hid, s, dev = policy.hidden_dim, n_particles, episodes.obs.device
+    memory = th.zeros(s, n_ep, memory_dim(policy), device=dev)
+    out = []
+    for t in range(horizon):
+        x = th.cat([episodes.obs[:, t], episodes.act_a[:, t]], dim=1).expand(s, n_ep, -1)
+        eps = th.randn(s, n_ep, hid, generator=generator).to(dev)
+        feats = th.cat([x, memory, eps], dim=2).reshape(s * n_ep, -1)
+        log_w = policy.get_distribution(feats).log_prob(episodes.act_b[:, t].repeat(s, 1)).reshape(s, n_ep)
+        out.append(th.logsumexp(log_w, dim=0) - math.log(s))
+        if t + 1 < horizon:
+            hidden = policy.mlp_extractor.hidden_action(feats).reshape(s, n_ep, hid)
+            with th.no_grad():
+                ancestors = th.multinomial(th.softmax(log_w, dim=0).T.cpu(), s, replacement=True,
+                                           generator=generator).T.to(dev)
+            moved = policy.memory_of(th.gather(hidden, 0, ancestors[..., None].expand(s, n_ep, hid)))
+            memory = th.where(episodes.mask[:, t].bool()[None, :, None], moved, memory)
+    return th.stack(out, dim=1) * episodes.mask
+
+
+def sequence_nll(policy: ActorCriticPolicy, episodes: LoggedEpisodes, n_particles: int,
+                 generator: th.Generator | None = None) -> th.Tensor:
+    """Mean negative log-likelihood per valid step of logged episodes under a joint policy with a hidden memory."""
+    return -filtered_log_likelihood(policy, episodes, n_particles, generator).sum() / episodes.mask.sum().clamp(min=1)
+
+
+def episode_batch(episodes: LoggedEpisodes, batch_size: int) -> int:
+    """Episodes per minibatch holding about ``batch_size`` steps."""
+    return max(1, min(episodes.obs.shape[0], batch_size // max(1, episodes.obs.shape[1])))
 
 
 def nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th.Tensor, act_b: th.Tensor, hidden_dim: int,
@@ -62,20 +133,29 @@ def nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th.Tensor, 
 
 def fit_actors(policies: dict[str, tuple[str, ActorCriticPolicy]], samples: tuple[np.ndarray, ...], hidden_dim: int,
                n_epochs: int, batch_size: int, learning_rate: float, generator: th.Generator,
-               device: th.device, n_samples: int = 16) -> dict[str, float]:
+               device: th.device, n_samples: int = 16, episodes: LoggedEpisodes | None = None) -> dict[str, float]:
     """``n_epochs`` of minibatch Adam on :func:`marginal_nll` for each ``{name: (role, policy)}`` (the warm start);
-    the last loss per name."""
+    the last loss per name.  A joint policy with a hidden memory fits :func:`sequence_nll` on ``episodes`` instead
+    (minibatches of whole episodes holding about ``batch_size`` steps)."""
     data = tuple(th.as_tensor(x, device=device) for x in samples)
-    n = data[0].shape[0]
     out = {}
     for name, (role, policy) in policies.items():
         opt = th.optim.Adam(actor_parameters(policy), lr=learning_rate)
         last = float("nan")
+        sequential = role == "hb" and memory_dim(policy) > 0
+        if sequential and episodes is None:
+            raise ValueError(f"episodes: {name} has a hidden memory, whose likelihood needs the logged episodes")
+        n = episodes.obs.shape[0] if sequential else data[0].shape[0]  # type: ignore[union-attr]
+        step = episode_batch(episodes, batch_size) if sequential else batch_size  # type: ignore[arg-type]
         for _ in range(n_epochs):
             perm = th.randperm(n, generator=generator).to(device)
-            for i in range(0, n, batch_size):
-                loss = marginal_nll(policy, role, *(x[perm[i : i + batch_size]] for x in data), hidden_dim,
-                                    n_samples, generator)
+            for i in range(0, n, step):
+                if sequential:
+                    loss = sequence_nll(policy, episodes.subset(perm[i : i + step]), n_samples,  # type: ignore[union-attr]
+                                        generator)
+                else:
+                    loss = marginal_nll(policy, role, *(x[perm[i : i + step]] for x in data), hidden_dim,
+                                        n_samples, generator)
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
@@ -91,6 +171,9 @@ def marginal_nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th
     :param role: ``"a"`` (``pi_a``, exact) or ``"hb"`` (``pi_hb``; exact without a confounder, otherwise the
         log-mean-exp over ``n_samples`` draws of ``eps`` per row, one batched forward pass of ``n_samples * n`` rows)
     """
+    if role == "hb" and memory_dim(policy):
+        raise ValueError("hidden_memory: this joint policy's likelihood depends on each episode's past; use "
+                         "sequence_nll on whole episodes")
     if role == "a" or hidden_dim == 0:
         return nll(policy, role, obs, act_a, act_b, hidden_dim, generator)
     m, s = obs.shape[0], n_samples
@@ -101,10 +184,17 @@ def marginal_nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th
 
 
 @th.no_grad()
-def validation_nll(policy: ActorCriticPolicy, samples: tuple[th.Tensor, ...], hidden_dim: int, n_samples: int,
-                   seed: int = 0, chunk: int = 4096) -> float:
-    """``pi_hb``'s mean marginal negative log-likelihood on held-out samples, with a fixed noise seed."""
+def validation_nll(policy: ActorCriticPolicy, samples: tuple[th.Tensor, ...] | LoggedEpisodes, hidden_dim: int,
+                   n_samples: int, seed: int = 0, chunk: int = 4096) -> float:
+    """``pi_hb``'s mean marginal negative log-likelihood on held-out samples, with a fixed noise seed (on held-out
+    :class:`LoggedEpisodes` for a policy with a hidden memory: :func:`sequence_nll`, ``chunk`` steps at a time)."""
     gen = th.Generator().manual_seed(seed)
+    if isinstance(samples, LoggedEpisodes):
+        size, total = episode_batch(samples, chunk), 0.0
+        for i in range(0, samples.obs.shape[0], size):
+            part = samples.subset(th.arange(i, min(i + size, samples.obs.shape[0])))
+            total += float(filtered_log_likelihood(policy, part, n_samples, gen).sum())
+        return -total / max(float(samples.mask.sum()), 1.0)
     n = samples[0].shape[0]
     total = 0.0
     for i in range(0, n, chunk):
@@ -125,12 +215,17 @@ class LikelihoodTerm:
     :param n_samples: Monte-Carlo draws of the hidden noise per sample
     :param seed: seed of the minibatches and the noise
     :param device: torch device of the samples
+    :param episodes: the logged training episodes, for a joint policy with a hidden memory (its term is
+        :func:`sequence_nll` on minibatches of whole episodes holding about ``batch_size`` steps)
     """
 
     def __init__(self, policies: dict[str, tuple[str, ActorCriticPolicy]], samples: tuple[np.ndarray, ...],
                  hidden_dim: int, learning_rate: float, steps: int, batch_size: int, n_samples: int,
-                 seed: int | None, device: th.device) -> None:
-        self.policies, self.hidden_dim = policies, hidden_dim
+                 seed: int | None, device: th.device, episodes: LoggedEpisodes | None = None) -> None:
+        self.policies, self.hidden_dim, self.episodes = policies, hidden_dim, episodes
+        for name, (role, policy) in policies.items():
+            if role == "hb" and memory_dim(policy) and episodes is None:
+                raise ValueError(f"episodes: {name} has a hidden memory, whose likelihood needs the logged episodes")
         self.steps, self.batch_size, self.n_samples = steps, batch_size, n_samples
         self.samples = tuple(th.as_tensor(x, device=device) for x in samples)
         self.optimizers = {name: th.optim.Adam(actor_parameters(policy), lr=learning_rate)
@@ -141,11 +236,19 @@ class LikelihoodTerm:
     def step(self, name: str) -> float:
         """``steps`` Adam steps on agent ``name``'s negative log-likelihood; returns the last minibatch's value."""
         role, policy = self.policies[name]
-        n = self.samples[0].shape[0]
+        sequential = role == "hb" and memory_dim(policy) > 0
         for _ in range(self.steps):
-            idx = th.randint(0, n, (min(self.batch_size, n),), generator=self.generator).to(self.samples[0].device)
-            loss = marginal_nll(policy, role, *(x[idx] for x in self.samples), self.hidden_dim, self.n_samples,
-                                self.generator)
+            if sequential:
+                eps = self.episodes
+                assert eps is not None
+                n_ep = eps.obs.shape[0]
+                idx = th.randint(0, n_ep, (episode_batch(eps, self.batch_size),), generator=self.generator)
+                loss = sequence_nll(policy, eps.subset(idx.to(eps.obs.device)), self.n_samples, self.generator)
+            else:
+                n = self.samples[0].shape[0]
+                idx = th.randint(0, n, (min(self.batch_size, n),), generator=self.generator).to(self.samples[0].device)
+                loss = marginal_nll(policy, role, *(x[idx] for x in self.samples), self.hidden_dim, self.n_samples,
+                                    self.generator)
             self.optimizers[name].zero_grad()
             loss.backward()
             self.optimizers[name].step()
