@@ -22,6 +22,8 @@ from wrappers.common import Transition
 def _response_only(kwargs: dict[str, Any], method: str) -> dict[str, Any]:
     if kwargs.pop("hidden_dim", 0):
         raise ValueError(f"hidden_dim: {method} has no hidden confounder; use DEMER for hidden_dim > 0")
+    if kwargs.pop("hidden_memory", False):
+        raise ValueError(f"hidden_memory: {method} has no hidden confounder to keep a memory; use DEMER")
     if kwargs.pop("learn_platform", False) is not False:
         raise ValueError(f"learn_platform: {method} learns no platform policy")
     net_arch = kwargs.get("net_arch") or [64, 64]

@@ -75,6 +75,11 @@ class AdversarialReconstruction(Reconstruction):
     :param act_a_margin: widen ``pi_a``'s action box while it trains by this fraction of the logged range on each
         side (a program often logged exactly at an edge, such as a clipped target, sits where its samples are
         clipped); its predictions stay within the logged range
+    :param hidden_memory: beyond the paper: ``pi_h`` also observes its own previous hidden action (``a_H`` at
+        ``t - 1``, zero at an episode's first step), so the rebuilt world carries a latent state through time (a
+        promotion that lasts days, boredom that builds up).  The simulators keep it per trajectory; the likelihood
+        term, the warm start and model selection then use the episodes' likelihood (a particle filter with
+        ``likelihood_samples`` particles); predictions keep it per row (:meth:`start_episodes`).  DEMER only
     """
 
     #: whether the method learns a platform policy (two agents) or replays the logged one (one agent)
@@ -115,6 +120,7 @@ class AdversarialReconstruction(Reconstruction):
         random_starts: bool = False,
         terminal_at_end: bool = False,
         act_a_margin: float = 0.0,
+        hidden_memory: bool = False,
     ) -> None:
         if not isinstance(data, TrajectoryDataset):
             raise TypeError(f"data: expected a TrajectoryDataset, found {type(data).__name__}")
@@ -123,7 +129,7 @@ class AdversarialReconstruction(Reconstruction):
             method=self.method_name, hidden_dim=data.dims[1] if hidden_dim is None else hidden_dim,
             net_arch=(64, 64) if net_arch is None else tuple(net_arch), joint_net_arch=joint_net_arch, activation_fn=activation_fn,
             policy_kwargs=dict(policy_kwargs or {}), learn_platform=learn_platform, act_b_margin=act_b_margin,
-            act_a_margin=act_a_margin)
+            act_a_margin=act_a_margin, hidden_memory=hidden_memory)
         self.config = AdversarialConfig(
             algo=resolve_algo(algo)[0], n_envs=n_envs, n_generator_steps=n_generator_steps,
             agent_kwargs=dict(agent_kwargs or {}), bc_warmstart_epochs=bc_warmstart_epochs, seed=seed,
@@ -185,9 +191,9 @@ class DEMER(AdversarialReconstruction):
     method_name = "DEMER"
 
     def predict_hidden(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = True,
-                       generator: th.Generator | None = None) -> np.ndarray:
+                       generator: th.Generator | None = None, memory: np.ndarray | None = None) -> np.ndarray:
         """Hidden actions of the learned ``pi_h`` (see :meth:`~sb3_demer.world.ReconstructedWorld.predict_hidden`)."""
-        return self.world.predict_hidden(obs, act_a, deterministic, generator)
+        return self.world.predict_hidden(obs, act_a, deterministic, generator, memory)
 
     @property
     def pi_h(self) -> th.nn.Module:
@@ -209,6 +215,8 @@ class MAIL(AdversarialReconstruction):
     def __init__(self, data: TrajectoryDataset, transition: Transition, **kwargs: Any) -> None:
         if kwargs.pop("hidden_dim", 0):
             raise ValueError("hidden_dim: MAIL has no hidden confounder; use DEMER for hidden_dim > 0")
+        if kwargs.pop("hidden_memory", False):
+            raise ValueError("hidden_memory: MAIL has no hidden confounder to keep a memory; use DEMER")
         net_arch = kwargs.get("net_arch") or [64, 64]
         kwargs.setdefault("joint_net_arch", list(net_arch) * 2)
         super().__init__(data, transition, hidden_dim=0, **kwargs)

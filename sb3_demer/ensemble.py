@@ -37,6 +37,11 @@ from wrappers.common import PlatformReward, Transition
 ENSEMBLE_FORMAT = 1
 
 
+#: why members with a hidden memory are refused
+MEMORY_REFUSED = ("hidden_memory: an ensemble scores its members' disagreement row by row, which a world with a "
+                  "hidden memory (a state per trajectory) cannot answer; ensembles of such worlds are not supported")
+
+
 def _method_name(method: str | type) -> str:
     from sb3_demer import METHODS
 
@@ -89,6 +94,8 @@ class Ensemble:
             raise ValueError(f"n_members: expected an integer >= 2, found {n_members!r}")
         if not callable(transition):
             raise TypeError(f"transition: expected a callable (obs, act_a, act_b) -> next_obs, found {transition!r}")
+        if method_kwargs.get("hidden_memory"):
+            raise ValueError(MEMORY_REFUSED)
         self.method = _method_name(method)
         self.data, self.transition = data, transition
         self.n_members, self.bootstrap, self.seed = n_members, bool(bootstrap), int(seed)
@@ -106,6 +113,8 @@ class Ensemble:
         """
         if len(members) < 2:
             raise ValueError(f"members: expected at least 2 reconstructions, found {len(members)}")
+        if any(getattr(m, "hidden_memory", False) for m in members):
+            raise ValueError(MEMORY_REFUSED)
         methods = {m.world.method for m in members}
         if len(methods) != 1:
             raise ValueError(f"members: expected reconstructions of one method, found {sorted(methods)}")

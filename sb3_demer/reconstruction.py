@@ -127,6 +127,10 @@ class Reconstruction:
         return self.world.hidden_dim
 
     @property
+    def hidden_memory(self) -> bool:
+        return self.world.hidden_memory
+
+    @property
     def learns_platform(self) -> bool:
         return self.world.learns_platform
 
@@ -148,6 +152,20 @@ class Reconstruction:
                          generator: th.Generator | None = None) -> np.ndarray:
         """Responses of the learned ``pi_hb``: ``(n, obs_dim), (n, act_a_dim)`` -> ``(n, act_b_dim)``."""
         return self.world.predict_action_b(obs, act_a, deterministic, generator)
+
+    def start_episodes(self, rows: np.ndarray | None = None) -> None:
+        """Rows ``rows`` (``None``: all) start new episodes (see :meth:`ReconstructedWorld.start_episodes`)."""
+        self.world.start_episodes(rows)
+
+    def predict_episodes(self, episodes: TrajectoryDataset, deterministic: bool = True,
+                         generator: th.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Responses and hidden actions along logged episodes (see :meth:`ReconstructedWorld.predict_episodes`)."""
+        return self.world.predict_episodes(episodes, deterministic, generator)
+
+    def sequence_log_prob_b(self, episodes: TrajectoryDataset, n_samples: int = 64, seed: int = 0,
+                            chunk: int = 8192) -> np.ndarray:
+        """Per-step log-likelihood of logged episodes (see :meth:`ReconstructedWorld.sequence_log_prob_b`)."""
+        return self.world.sequence_log_prob_b(episodes, n_samples, seed, chunk)
 
     def log_prob_a(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
         """``log pi_a(a_A | o_A)`` per row, raw units (see :meth:`ReconstructedWorld.log_prob_a`)."""

@@ -27,7 +27,7 @@ from stable_baselines3.common.utils import get_device, set_random_seed
 from torch import nn
 
 from sb3_demer.config import ACTIVATIONS, WorldConfig
-from sb3_demer.data import DataSpec
+from sb3_demer.data import DataSpec, TrajectoryDataset
 from sb3_demer.policies import ConfounderPolicy
 from sb3_demer.serialization import SavedFile, read_file, write_file
 from wrappers.common import PlatformReward, PolicySampler, Transition, unbounded_box
@@ -39,6 +39,7 @@ def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
     return {
         "obs_act_dim": spec.obs_dim + spec.act_a_dim,
         "hidden_dim": config.hidden_dim,
+        "memory_dim": config.memory_dim,
         "hidden_net_arch": list(config.net_arch),
         "net_arch": {"pi": list(config.joint_arch), "vf": list(config.net_arch)},
         "activation_fn": getattr(nn, ACTIVATIONS[config.activation_fn]),
@@ -176,6 +177,7 @@ class ReconstructedWorld:
         self.num_timesteps = int(num_timesteps)
         #: rows asked about and how many had ``a_A`` outside the logged range (``.strict = True``: refuse them)
         self.act_a_range = RangeMonitor(spec.act_a_low, spec.act_a_high)
+        self._memory: np.ndarray | None = None  # with a hidden memory: each row's last hidden action
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -190,7 +192,8 @@ class ReconstructedWorld:
         schedule = learning_rate if callable(learning_rate) else (lambda _progress: float(learning_rate))
         if seed is not None:
             set_random_seed(seed, using_cuda=device.type == "cuda")
-        joint = ConfounderPolicy(joint_observation_space(spec, config.hidden_dim), response_action_space(spec),
+        joint = ConfounderPolicy(joint_observation_space(spec, config.hidden_dim, config.memory_dim),
+                                 response_action_space(spec),
                                  schedule, **joint_policy_kwargs(spec, config)).to(device)
         platform = None
         if config.learn_platform:
@@ -208,6 +211,11 @@ class ReconstructedWorld:
     @property
     def hidden_dim(self) -> int:
         return self.config.hidden_dim
+
+    @property
+    def hidden_memory(self) -> bool:
+        """Whether ``pi_h`` observes its previous hidden action (the world keeps a latent state per trajectory)."""
+        return self.config.hidden_memory
 
     @property
     def learns_platform(self) -> bool:
@@ -259,32 +267,69 @@ class ReconstructedWorld:
         x = np.concatenate([self.spec.obs_norm.normalize(obs), self.spec.act_a_norm.normalize(act_a)], axis=1)
         return x, single
 
+    def start_episodes(self, rows: np.ndarray | None = None) -> None:
+        """With a hidden memory: rows ``rows`` (``None``: every row) start a new episode at their next
+        :meth:`predict_action_b` (their memory back to zero).  Without one it does nothing.  Simulators call it when
+        trajectories restart; :func:`~sb3_demer.evaluation.metrics.simulate_open_loop` before it starts."""
+        if rows is None or self._memory is None:
+            self._memory = None
+        else:
+            self._memory[np.asarray(rows, np.int64)] = 0.0
+
     def predict_action_b(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = True,
                          generator: th.Generator | None = None) -> np.ndarray:
         """Responses of the learned joint policy ``pi_hb``: ``(n, obs_dim), (n, act_a_dim)`` -> ``(n, act_b_dim)``.
+
+        With a hidden memory row ``i`` is one trajectory from call to call (each call is its next step; its hidden
+        action is kept for the next) until :meth:`start_episodes` restarts it; the first call, or a call with
+        another number of rows, starts every row.
 
         :param deterministic: the hidden action at its mean (``eps = 0``) and ``a_B`` at its mean; otherwise
             both are sampled
         """
         x, single = self._joint_input(obs, act_a)
-        eps = np.zeros((x.shape[0], self.hidden_dim), np.float32)
+        n = x.shape[0]
+        eps = np.zeros((n, self.hidden_dim), np.float32)
         if not deterministic:
             eps = th.randn(eps.shape, generator=generator).numpy()
+        parts = [x]
+        if self.hidden_memory:
+            if self._memory is None or self._memory.shape[0] != n:
+                self._memory = np.zeros((n, self.config.memory_dim), np.float32)
+            parts.append(self._memory)
+        joint_obs = np.concatenate([*parts, eps], axis=1)
         sampler = PolicySampler(self.joint_policy, response_action_space(self.spec))
-        out = self.spec.act_b_norm.denormalize(sampler(np.concatenate([x, eps], axis=1), generator, deterministic))
+        out = self.spec.act_b_norm.denormalize(sampler(joint_obs, generator, deterministic))
+        if self.hidden_memory:
+            self._memory = self.joint_policy.next_memory(joint_obs)
         return out[0] if single else out
 
+    def predict_episodes(self, episodes: TrajectoryDataset, deterministic: bool = True,
+                         generator: th.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Responses and hidden actions along logged episodes, the hidden memory carried from step to step:
+        ``(act_b (n_episodes, T, act_b_dim), a_H (n_episodes, T, hidden_dim))``, NaN at padding (see
+        :func:`sb3_demer.episodes.predict_episodes`)."""
+        from sb3_demer.episodes import predict_episodes
+
+        return predict_episodes(self, episodes, deterministic, generator)
+
     def predict_hidden(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = True,
-                       generator: th.Generator | None = None) -> np.ndarray:
+                       generator: th.Generator | None = None, memory: np.ndarray | None = None) -> np.ndarray:
         """Hidden actions of the learned ``pi_h``: ``(n, obs_dim), (n, act_a_dim)`` -> ``a_H`` ``(n, hidden_dim)``.
 
         ``a_H`` has no logged units: it lives in the space the joint policy learned, identified only up to an
         invertible map (compare it with a true confounder after e.g. the best affine fit).
 
         :param deterministic: the mean hidden action (``eps = 0``); otherwise a sample
+        :param memory: with a hidden memory, the previous hidden actions ``(n, hidden_dim)`` (``None``: zero, as at an
+            episode's first step); it keeps no state
         """
         x, single = self._joint_input(obs, act_a)
-        out = self.joint_policy.hidden_action(x, deterministic, generator)
+        if memory is not None:
+            if not self.hidden_memory:
+                raise ValueError("memory: this world has no hidden memory (hidden_memory = False)")
+            memory = self.joint_policy.memory_of(np.asarray(memory, np.float32).reshape(x.shape[0], self.hidden_dim))
+        out = self.joint_policy.hidden_action(x, deterministic, generator, memory)
         return out[0] if single else out
 
     @th.no_grad()
@@ -296,6 +341,9 @@ class ReconstructedWorld:
         ``log (1/S) sum_s p(a_B | o_A, a_A, eps_s)`` with ``S = n_samples`` draws of ``eps`` (log-mean-exp); without
         one (MAIL, GAIL, SUP) the Gaussian is exact and ``n_samples`` is ignored.
         """
+        if self.hidden_memory:
+            raise ValueError("hidden_memory: this world's response depends on each episode's past, so a row alone has "
+                             "no likelihood; use sequence_log_prob_b(episodes)")
         x, single = self._joint_input(obs, act_a)
         y = self.spec.act_b_norm.normalize(_companion("act_b", act_b, self.spec.act_b_dim, x.shape[0], single,
                                                       self.spec.feature_names))
@@ -313,6 +361,15 @@ class ReconstructedWorld:
         # normalised -> raw units: p_raw(y) = p_norm((y - mean) / std) / prod(std)
         lp = np.concatenate(out) - float(np.log(self.spec.act_b_norm.std).sum())
         return lp[0] if single else lp
+
+    def sequence_log_prob_b(self, episodes: TrajectoryDataset, n_samples: int = 64, seed: int = 0,
+                            chunk: int = 8192) -> np.ndarray:
+        """Per-step ``log p(a_B_t | o_A, a_A, a_B before t)`` ``(n_episodes, T)`` of logged episodes, raw units, NaN at
+        padding (a particle filter of ``n_samples`` particles with a hidden memory; see
+        :func:`sb3_demer.episodes.sequence_log_prob_b`)."""
+        from sb3_demer.episodes import sequence_log_prob_b
+
+        return sequence_log_prob_b(self, episodes, n_samples, seed, chunk)
 
     @th.no_grad()
     def log_prob_a(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:

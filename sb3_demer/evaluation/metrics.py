@@ -92,11 +92,17 @@ def log_likelihood(model: Any, data: TrajectoryDataset, n_samples: int = 64, see
     """Mean log-likelihood per state-action pair of the logged responses (and platform actions) in ``data``.
 
     ``response``: ``mean log p(a_B | o_A, a_A)`` (hidden action marginalised with ``n_samples`` Monte-Carlo
-    draws for DEMER); ``platform``: ``mean log pi_a(a_A | o_A)`` where a platform policy is learned, else ``None``.
+    draws for DEMER; with a hidden memory ``mean log p(a_B_t | o_A, a_A, a_B before t)``, the episodes'
+    log-likelihood per step, by a particle filter of ``n_samples`` particles); ``platform``:
+    ``mean log pi_a(a_A | o_A)`` where a platform policy is learned, else ``None``.
     """
     obs, act_a, act_b = data.flat()
+    if getattr(model, "hidden_memory", False):
+        response = float(np.nanmean(model.sequence_log_prob_b(data, n_samples=n_samples, seed=seed)))
+    else:
+        response = float(np.mean(model.log_prob_b(obs, act_a, act_b, n_samples=n_samples, seed=seed)))
     out: dict[str, Any] = {
-        "response": float(np.mean(model.log_prob_b(obs, act_a, act_b, n_samples=n_samples, seed=seed))),
+        "response": response,
         "n_samples": int(n_samples) if getattr(model, "hidden_dim", 0) > 0 else 1,
         "n_pairs": int(obs.shape[0]),
     }

@@ -45,6 +45,9 @@ def _platform(name: str, model: Any, rng: np.random.Generator, n: int, horizon: 
 
 def rollout_learned_world(model: Any, init: np.ndarray, platform: Callable, horizon: int = toy.HORIZON) -> np.ndarray:
     """``v`` trajectories ``(n, T + 1)`` of the reconstruction (mean responses) driven by ``platform``."""
+    start = getattr(model, "start_episodes", None)  # a world with a hidden memory: every row a new episode
+    if start is not None:
+        start(None)
     o = init.astype(np.float32)
     vs = [o[:, 2].copy()]
     for _ in range(horizon):
@@ -73,13 +76,16 @@ def toy_metrics(model: Any, test: TrajectoryDataset, test_hidden: np.ndarray, se
     """
     obs, act_a, act_b = test.flat()
     learns_platform = getattr(model, "learns_platform", False)
-    out: dict[str, Any] = {"pi_d_error": float(np.mean(np.abs(model.predict_action_b(obs, act_a)[:, 0] - act_b[:, 0])))}
+    memory = getattr(model, "hidden_memory", False)  # then predictions follow each episode, its memory carried
+    along = model.world.predict_episodes(test) if memory else None
+    predicted = along[0][test.mask] if along is not None else model.predict_action_b(obs, act_a)
+    out: dict[str, Any] = {"pi_d_error": float(np.mean(np.abs(predicted[:, 0] - act_b[:, 0])))}
     if learns_platform:
         true_p = toy.pi_p(obs[:, 0], obs[:, 1], obs[:, 2])
         out["pi_p_error"] = float(np.mean(np.abs(model.predict_action_a(obs)[:, 0] - true_p)))
     if getattr(model, "hidden_dim", 0) > 0:
         a_h = test_hidden[test.mask][:, 0]
-        hidden = model.predict_hidden(obs, act_a)
+        hidden = along[1][test.mask] if along is not None else model.predict_hidden(obs, act_a)
         _, r, mae = affine_fit(hidden, a_h)
         out["hidden_r"] = r
         out["hidden_affine_mae"] = mae
