@@ -59,8 +59,9 @@ def _non_negative(text: str) -> float:
 def _shared_flags() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
     g = p.add_argument_group("reconstruction")
-    g.add_argument("--method", default=["all"], nargs="+", choices=("all", "demer", "mail", "gail", "sup"),
-                   help="reconstruction method(s); all = DEMER, MAIL, GAIL and SUP (default: all)")
+    g.add_argument("--method", default=["all"], nargs="+", choices=("all", "demer", "mail", "gail", "sup", "demer-mem"),
+                   help="reconstruction method(s); all = DEMER, MAIL, GAIL and SUP (default: all); demer-mem = DEMER "
+                        "whose hidden confounder observes its previous hidden action (hidden_memory)")
     g.add_argument("--algo", default=None, choices=("trpo", "ppo", "a2c"), help="SB3 algorithm of the agents (trpo)")
     g.add_argument("--iterations", type=_integer(1), default=None,
                    help="iterations per reconstruction (K generator steps of every agent + 1 discriminator step)")
@@ -241,7 +242,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _overrides(args: argparse.Namespace, names: tuple[str, ...]) -> dict:
     out = {k: getattr(args, k) for k in names}
-    out["methods"] = None if "all" in args.method else tuple(m.upper() for m in args.method)
+    out["methods"] = None if "all" in args.method else tuple("DEMER-mem" if m == "demer-mem" else m.upper()
+                                                             for m in args.method)
     out["algo"] = args.algo.upper() if args.algo else None
     if args.no_progress:
         out["progress_bar"] = False

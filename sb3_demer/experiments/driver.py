@@ -30,10 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from sb3_demer import METHODS
-from sb3_demer.config import METHOD_NAMES, AdversarialConfig
+from sb3_demer.config import AdversarialConfig
 from sb3_demer.data import TrajectoryDataset
-from sb3_demer.ensemble import Ensemble, bootstrap_episodes
+from sb3_demer.ensemble import MEMORY_REFUSED, Ensemble, bootstrap_episodes
 from sb3_demer.evaluation.ab_test import ab_markdown, ab_test, driver_totals
 from sb3_demer.evaluation.counterfactual import (
     dose_response,
@@ -46,9 +45,11 @@ from sb3_demer.evaluation.metrics import fidelity_markdown, fidelity_report, pol
 from sb3_demer.experiments.settings import (
     TRAINING_OPTIONS,
     RunSettings,
+    experiment_methods,
     from_preset,
     grounding_kwargs,
     merge_kwargs,
+    method_class,
     method_kwargs,
     training_kwargs,
 )
@@ -144,7 +145,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 def make_config(preset: str = "quick", **overrides: Any) -> DriverConfig:
     """A :class:`DriverConfig` from a preset name and field overrides (``None`` overrides are ignored)."""
-    cfg = from_preset(DriverConfig, PRESETS, preset, overrides, "driver", METHOD_NAMES)
+    cfg = from_preset(DriverConfig, PRESETS, preset, overrides, "driver", experiment_methods())
     for m in EVAL_METHODS:
         if m not in cfg.methods:
             raise ValueError(f"methods: expected {list(EVAL_METHODS)} among them (the evaluators), found "
@@ -168,6 +169,8 @@ def make_config(preset: str = "quick", **overrides: Any) -> DriverConfig:
     bad = [m for m in cfg.ensemble_methods if m not in cfg.methods]
     if cfg.ensemble_size and bad:
         raise ValueError(f"ensemble_methods: expected a subset of methods {list(cfg.methods)}, found {bad}")
+    if cfg.ensemble_size and "DEMER-mem" in cfg.ensemble_methods:
+        raise ValueError("ensemble_methods: DEMER-mem cannot have an ensemble (" + MEMORY_REFUSED + ")")
     bad = [p for p in cfg.penalties if p not in DRIVER_PENALTIES]
     if bad:
         raise ValueError(f"penalties: expected a subset of {list(DRIVER_PENALTIES)}, found {bad}")
@@ -263,7 +266,7 @@ def _recon_budget(cfg: DriverConfig, method: str, n_steps: int) -> int:
     """Steps of one reconstruction: SUP counts logged samples, the others simulated steps (both agents)."""
     if method == "SUP":
         return cfg.sup_epochs * n_steps
-    return cfg.iterations * METHODS[method].iteration_steps(  # type: ignore[attr-defined]
+    return cfg.iterations * method_class(method).iteration_steps(  # type: ignore[attr-defined]
         cfg.n_generator_steps, cfg.n_envs, cfg.horizon)
 
 
@@ -283,12 +286,12 @@ def _penalised_name(method: str, penalty: str, coef: float | None = None) -> str
 
 def _penalties_of(cfg: DriverConfig, method: str) -> list[str]:
     """The penalties that apply to ``method``'s world (the discriminator and the support need a platform task)."""
-    return [p for p in cfg.penalties if p in ("ensemble", "behaviour") or method in ("DEMER", "MAIL")]
+    return [p for p in cfg.penalties if p in ("ensemble", "behaviour") or method in ("DEMER", "MAIL", "DEMER-mem")]
 
 
 def load_ensemble(cfg: DriverConfig, run_dir: str, method: str) -> Ensemble:
     """Member 0 (the reconstruction from all training logs) and the bootstrap members."""
-    cls = METHODS[method]
+    cls = method_class(method)
     members = [cls.load(_model_path(run_dir, method, "train"), transition=W.driver_transition)]
     members += [cls.load(_member_path(run_dir, method, i), transition=W.driver_transition)
                 for i in range(1, cfg.ensemble_size)]
@@ -327,7 +330,7 @@ def _job(cfg: DriverConfig, kind: str, name: str, variant: str, run_dir: str, qu
             path, run = _member_path(run_dir, name, i), f"{name}_member{i}"
         shared = merge_kwargs({"algo": cfg.algo, "n_envs": cfg.n_envs, "n_generator_steps": cfg.n_generator_steps},
                               training_kwargs(cfg), cfg.model_kwargs)
-        model = METHODS[name](data, W.driver_transition, seed=seed, tensorboard_log=tb,
+        model = method_class(name)(data, W.driver_transition, seed=seed, tensorboard_log=tb,
                               **method_kwargs(name, shared))
         budget = _recon_budget(cfg, name, data.n_steps)
         model.learn(budget, callback=callback, tb_log_name=run, progress_bar=show_bar)
@@ -344,12 +347,12 @@ def _job(cfg: DriverConfig, kind: str, name: str, variant: str, run_dir: str, qu
         penalty, coef = variant.split("@")
         policy_name = _penalised_name(name, penalty, float(coef))
         world = (load_ensemble(cfg, run_dir, name) if penalty == "ensemble" else
-                 METHODS[name].load(_model_path(run_dir, name, "train"), transition=W.driver_transition))
+                 method_class(name).load(_model_path(run_dir, name, "train"), transition=W.driver_transition))
         score = behaviour_support(cfg, run_dir) if penalty == "behaviour" else penalty
         venv = world.make_vec_env(cfg.policy_n_envs, W.platform_reward, seed=cfg.seed, penalty=score,
                                   penalty_coef=float(coef))
     else:
-        model = METHODS[name].load(_model_path(run_dir, name, "train"), transition=W.driver_transition)
+        model = method_class(name).load(_model_path(run_dir, name, "train"), transition=W.driver_transition)
         venv = model.make_vec_env(cfg.policy_n_envs, W.platform_reward, seed=cfg.seed)
     warm_start = None
     if cfg.policy_warm_start:
@@ -556,9 +559,9 @@ def run_driver(cfg: DriverConfig) -> str:
         for (kind, name, period), out in zip(phase, outs, strict=True):
             timings[f"{kind}:{name}:{period}"] = out
 
-    models = {m: METHODS[m].load(_model_path(run_dir, m, "train"), transition=W.driver_transition)
+    models = {m: method_class(m).load(_model_path(run_dir, m, "train"), transition=W.driver_transition)
               for m in cfg.methods}
-    eval_envs = {f"EvalEnv-{m}": METHODS[m].load(_model_path(run_dir, m, "test"),
+    eval_envs = {f"EvalEnv-{m}": method_class(m).load(_model_path(run_dir, m, "test"),
                                                         transition=W.driver_transition) for m in EVAL_METHODS}
     indicators = {"fos": 0, "hours": 1, "tdi": tdi_indicator}
     fidelity = fidelity_report(models, train, test, W.driver_transition, indicators, os.path.join(run_dir, "fidelity"),

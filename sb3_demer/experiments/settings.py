@@ -112,13 +112,32 @@ ADVERSARIAL_ONLY = ("algo", "n_envs", "n_generator_steps", "disc_kwargs", "disc_
                     "replay_fraction", "random_starts", "terminal_at_end", "act_a_margin")
 
 
-def method_kwargs(method: str, kwargs: Mapping[str, Any]) -> dict[str, Any]:
-    """An experiment's shared constructor arguments, less those ``METHODS[method]`` does not take."""
+#: variants the experiments compare beside the four methods: name -> (method, its constructor arguments)
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {"DEMER-mem": ("DEMER", {"hidden_memory": True})}
+
+
+def experiment_methods() -> tuple[str, ...]:
+    """The names an experiment's ``methods`` may hold: the four methods, then the :data:`VARIANTS`."""
+    from sb3_demer.config import METHOD_NAMES
+
+    return (*METHOD_NAMES, *VARIANTS)
+
+
+def method_class(name: str) -> Any:
+    """The reconstruction class behind a method or variant name (``"DEMER-mem"`` -> :class:`~sb3_demer.DEMER`)."""
     from sb3_demer import METHODS
+
+    return METHODS[VARIANTS[name][0] if name in VARIANTS else name]
+
+
+def method_kwargs(method: str, kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """An experiment's shared constructor arguments for a method or variant: less those its class does not take,
+    plus the variant's own."""
     from sb3_demer.demer import AdversarialReconstruction
 
-    if issubclass(METHODS[method], AdversarialReconstruction):
-        return dict(kwargs)
+    own = VARIANTS[method][1] if method in VARIANTS else {}
+    if issubclass(method_class(method), AdversarialReconstruction):
+        return {**kwargs, **own}
     return {k: v for k, v in kwargs.items() if k not in ADVERSARIAL_ONLY}
 
 

@@ -18,16 +18,17 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_demer import METHODS
-from sb3_demer.config import METHOD_NAMES, AdversarialConfig, DiscriminatorConfig, WorldConfig
+from sb3_demer.config import AdversarialConfig, DiscriminatorConfig, WorldConfig
 from sb3_demer.evaluation.metrics import fidelity_report
 from sb3_demer.evaluation.toy import toy_metrics
 from sb3_demer.evaluation.toy_plots import policy_maps, save_learning_curves, save_policy_maps
 from sb3_demer.experiments.settings import (
     RunSettings,
+    experiment_methods,
     from_preset,
     grounding_kwargs,
     merge_kwargs,
+    method_class,
     method_kwargs,
     training_kwargs,
 )
@@ -92,7 +93,7 @@ def make_config(preset: str = "default", **overrides: Any) -> ToyConfig:
 
     Bad values are refused here, before any training starts.
     """
-    cfg = from_preset(ToyConfig, PRESETS, preset, overrides, "toy", METHOD_NAMES)
+    cfg = from_preset(ToyConfig, PRESETS, preset, overrides, "toy", experiment_methods())
     for name in ("iterations", "n_train_episodes", "n_test_episodes", "sup_epochs", "eval_every",
                  "sub_sampling_factor"):
         if getattr(cfg, name) < 1:
@@ -206,7 +207,7 @@ def _budget(cfg: ToyConfig, method: str) -> tuple[int, int]:
         n_steps = cfg.n_train_episodes * toy.HORIZON
         n_evals = max(1, cfg.iterations // cfg.eval_every)
         return cfg.sup_epochs * n_steps, max(1, cfg.sup_epochs // n_evals) * n_steps
-    per_iter = METHODS[method].iteration_steps(cfg.n_generator_steps, cfg.n_envs, toy.HORIZON)  # type: ignore[attr-defined]
+    per_iter = method_class(method).iteration_steps(cfg.n_generator_steps, cfg.n_envs, toy.HORIZON)  # type: ignore[attr-defined]
     return cfg.iterations * per_iter, cfg.eval_every * per_iter
 
 
@@ -218,7 +219,7 @@ def _train_one(cfg: ToyConfig, method: str, seed: int, run_dir: str, queue: Any 
     if cfg.torch_threads:
         th.set_num_threads(cfg.torch_threads)
     train, test, test_hidden = _toy_data(cfg)
-    model = METHODS[method](train, toy.toy_transition, seed=seed, tensorboard_log=os.path.join(run_dir, "tb"),
+    model = method_class(method)(train, toy.toy_transition, seed=seed, tensorboard_log=os.path.join(run_dir, "tb"),
                             **model_kwargs(cfg, method))
     budget, every = _budget(cfg, method)
     if method != "SUP":
@@ -256,7 +257,7 @@ def run_toy(cfg: ToyConfig) -> str:
         results[method][str(seed)] = out
         curves[method].append(out["curve"])
     # Figures and the fidelity suite use each method's last seed, loaded back from its saved file.
-    last_models = {m: METHODS[m].load(os.path.join(run_dir, "models", f"{m.lower()}_seed{cfg.seeds[-1]}.zip"),
+    last_models = {m: method_class(m).load(os.path.join(run_dir, "models", f"{m.lower()}_seed{cfg.seeds[-1]}.zip"),
                                              transition=toy.toy_transition) for m in cfg.methods}
     aggregate = {m: _aggregate(r) for m, r in results.items()}
     obs, act_a, _ = test.flat()
