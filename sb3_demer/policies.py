@@ -114,11 +114,16 @@ class ConfounderExtractor(nn.Module):
             raise ValueError("hidden_dim: this policy has no hidden confounder (hidden_dim = 0)")
         return self.confounder(features[:, : self.context_dim], features[:, self.context_dim :])
 
-    def forward_actor(self, features: th.Tensor) -> th.Tensor:
+    def actor_and_hidden(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
+        """``pi_b``'s latent and the hidden action ``a_H`` behind it (``None`` without a confounder), one pass."""
         x = features[:, : self.obs_act_dim]
-        if self.confounder is not None:
-            x = th.cat([x, self.hidden_action(features)], dim=1)
-        return self.policy_net(x)
+        if self.confounder is None:
+            return self.policy_net(x), None
+        hidden = self.hidden_action(features)
+        return self.policy_net(th.cat([x, hidden], dim=1)), hidden
+
+    def forward_actor(self, features: th.Tensor) -> th.Tensor:
+        return self.actor_and_hidden(features)[0]
 
     def forward_critic(self, features: th.Tensor) -> th.Tensor:
         return self.value_net(features)

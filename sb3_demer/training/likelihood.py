@@ -91,10 +91,12 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         x = th.cat([episodes.obs[:, t], episodes.act_a[:, t]], dim=1).expand(s, n_ep, -1)
         eps = th.randn(s, n_ep, hid, generator=generator).to(dev)
         feats = th.cat([x, memory, eps], dim=2).reshape(s * n_ep, -1)
-        log_w = policy.get_distribution(feats).log_prob(episodes.act_b[:, t].repeat(s, 1)).reshape(s, n_ep)
+        latent, hidden = policy.mlp_extractor.actor_and_hidden(feats)  # one pass of pi_h for the weights and the move
+        dist = policy._get_action_dist_from_latent(latent)
+        log_w = dist.log_prob(episodes.act_b[:, t].repeat(s, 1)).reshape(s, n_ep)
         out.append(th.logsumexp(log_w, dim=0) - math.log(s))
         if t + 1 < horizon:
-            hidden = policy.mlp_extractor.hidden_action(feats).reshape(s, n_ep, hid)
+            hidden = hidden.reshape(s, n_ep, hid)
             with th.no_grad():
                 ancestors = th.multinomial(th.softmax(log_w, dim=0).T.cpu(), s, replacement=True,
                                            generator=generator).T.to(dev)
