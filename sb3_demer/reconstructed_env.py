@@ -20,6 +20,14 @@ _CLIP_MESSAGE = ("action: {} is outside the logged action box [{}, {}] and is cl
                  "action_clipped; this warning is shown once per env)")
 
 
+def own_memory(model: Any) -> Any:
+    """The response an env predicts with: for a world with a hidden memory a view with a memory of its own
+    (:meth:`~sb3_demer.world.ReconstructedWorld.memory_view`), else ``model`` itself."""
+    if getattr(model, "hidden_memory", False):
+        return getattr(model, "world", model).memory_view()
+    return model
+
+
 class ReconstructedEnv(gym.Env):
     """A reconstruction hosting a new platform policy (raw units in and out).
 
@@ -46,7 +54,7 @@ class ReconstructedEnv(gym.Env):
                  deterministic_response: bool = False) -> None:
         if not callable(reward_fn):
             raise TypeError(f"reward_fn: expected a callable (obs, act_a, act_b) -> reward, found {reward_fn!r}")
-        self.model = model
+        self.model = own_memory(model)
         self.spec_data = model.spec
         self.transition = transition
         self.reward_fn = reward_fn
@@ -63,6 +71,9 @@ class ReconstructedEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
         self._generator.manual_seed(int(self.np_random.integers(2**62)))
+        start = getattr(self.model, "start_episodes", None)  # a response with a state per trajectory: a new one
+        if start is not None:
+            start(None)
         i = int(self.np_random.integers(self.spec_data.init_obs.shape[0]))
         self._obs = self.spec_data.init_obs[i].astype(np.float32)
         self._length = int(self.spec_data.lengths[i])
@@ -148,7 +159,7 @@ class ReconstructedVecEnv(SimulatedVecEnv):
         s = model.spec
         super().__init__(s, transition, n_envs, spaces.Box(-np.inf, np.inf, shape=(s.obs_dim,), dtype=np.float32),
                          box(s.act_a_low, s.act_a_high), seed=seed)
-        self.model, self.platform_reward = model, reward_fn
+        self.model, self.platform_reward = own_memory(model), reward_fn
         self.deterministic_response = deterministic_response
         self.record_samples = False
         self.uncertainty, self.penalty_coef = uncertainty, float(penalty_coef)

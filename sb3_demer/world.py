@@ -16,6 +16,7 @@ those belong to the trainers in :mod:`sb3_demer.training`, and loading a world t
 
 from __future__ import annotations
 
+import copy
 import os
 import warnings
 from typing import Any
@@ -266,6 +267,13 @@ class ReconstructedWorld:
         self.act_a_range.check(act_a)
         x = np.concatenate([self.spec.obs_norm.normalize(obs), self.spec.act_a_norm.normalize(act_a)], axis=1)
         return x, single
+
+    def memory_view(self) -> ReconstructedWorld:
+        """This world with a per-row memory of its own (the networks shared): what each simulator predicts with, so
+        that two envs of one world (a training env and an evaluation env) never restart each other's rows."""
+        view = copy.copy(self)
+        view._memory = None
+        return view
 
     def start_episodes(self, rows: np.ndarray | None = None) -> None:
         """With a hidden memory: rows ``rows`` (``None``: every row) start a new episode at their next

@@ -207,15 +207,20 @@ def test_a_platform_policy_trains_in_a_memory_world_whose_rows_restart_with_thei
     from stable_baselines3 import PPO
 
     model = DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs(**MEMORY))
-    venv = model.make_vec_env(4, reward_fn=lambda o, a, b: -np.abs(b[:, 0]), seed=0)
+    reward = lambda o, a, b: -np.abs(b[:, 0])  # noqa: E731
+    venv, env = model.make_vec_env(4, reward_fn=reward, seed=0), model.make_env(reward_fn=reward)
+    own = venv.model  # each env predicts with a memory of its own
+    assert own is not model.world and own.joint_policy is model.world.joint_policy
     venv.reset()
     horizon = int(model.spec.lengths.max())
     for _ in range(horizon - 1):
         _, _, dones, _ = venv.step(np.full((4, 1), 0.5, np.float32))
-        assert not dones.any() and model.world._memory.shape == (4, 2) and np.all(model.world._memory[:, 1] == 1)
+        env.reset(seed=0)  # another env of the same world, one row, restarting at every step
+        env.step(np.array([0.5], np.float32))
+        assert not dones.any() and own._memory.shape == (4, 2) and np.all(own._memory[:, 1] == 1)
     # every toy episode has the same length: all four end at once and their memories restart
     _, _, dones, _ = venv.step(np.full((4, 1), 0.5, np.float32))
-    assert dones.all() and np.all(model.world._memory == 0)
+    assert dones.all() and np.all(own._memory == 0)
     venv.step(np.full((4, 1), 0.5, np.float32))
-    assert np.all(model.world._memory[:, 1] == 1)
+    assert np.all(own._memory[:, 1] == 1) and model.world._memory is None
     PPO("MlpPolicy", venv, n_steps=16, batch_size=32, seed=0).learn(64)
