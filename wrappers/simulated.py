@@ -21,7 +21,7 @@ trajectory and random-generator state for checkpoints.
 
 **Hidden memory**: with ``memory_dim > 0`` (DEMER's ``hidden_memory``) the joint policy's observation is
 ``<o_A, a_A, m, eps>``, ``m`` the memory the hidden action ``a_H`` of the trajectory's previous step left (zero at
-its first): the env asks ``hidden`` (the current ``pi_h``) for each step's next memory and carries it per slot (the
+its first): the env asks ``next_memory`` (the current ``pi_h``) for each step's next memory and carries it per slot (the
 terminal observation of an ending trajectory carries its own, the new trajectory in that slot starts from zero).
 """
 
@@ -74,8 +74,8 @@ class SimulatedVecEnv(VecEnv):
     :param terminal_at_end: a trajectory's end is a terminal state (``done`` without ``TimeLimit.truncated``, so
         SB3 does not bootstrap the value there), for logs whose episodes really end at their last step
     :param memory_dim: dimension of the hidden memory ``m`` (0: none)
-    :param hidden: with a memory, ``pi_h``'s batched map from joint observations ``<o_A, a_A, m, eps>`` to the next
-        step's memory rows (``ConfounderPolicy.next_memory``)
+    :param next_memory: with a memory, ``pi_h``'s batched map from joint observations ``<o_A, a_A, m, eps>`` to the
+        next step's memory rows (``ConfounderPolicy.next_memory``)
     """
 
     #: ``"a"`` or ``"hb"``: which discriminator task this env's samples and rewards belong to
@@ -93,7 +93,7 @@ class SimulatedVecEnv(VecEnv):
         start_obs: np.ndarray | None = None,
         terminal_at_end: bool = False,
         memory_dim: int = 0,
-        hidden: Callable[[np.ndarray], np.ndarray] | None = None,
+        next_memory: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         if n_envs < 1:
             raise ValueError(f"n_envs: expected >= 1, found {n_envs}")
@@ -111,11 +111,11 @@ class SimulatedVecEnv(VecEnv):
                                  f"{np.shape(start_obs)}")
             start_obs = np.asarray(start_obs, np.float32)
         self.start_obs, self.terminal_at_end = start_obs, bool(terminal_at_end)
-        if memory_dim and (hidden_dim == 0 or hidden is None):
-            raise ValueError(f"memory_dim: a hidden memory needs a hidden confounder and pi_h's sampler hidden=, found "
-                             f"hidden_dim {hidden_dim} and hidden={hidden!r}")
-        self.memory_dim, self.hidden = int(memory_dim), hidden
-        self._memory = np.zeros((n_envs, self.memory_dim), np.float32)  # a_H of each slot's previous step
+        if memory_dim and (hidden_dim == 0 or next_memory is None):
+            raise ValueError(f"memory_dim: a hidden memory needs a hidden confounder and pi_h's next_memory=, found "
+                             f"hidden_dim {hidden_dim} and next_memory={next_memory!r}")
+        self.memory_dim, self.next_memory = int(memory_dim), next_memory
+        self._memory = np.zeros((n_envs, self.memory_dim), np.float32)  # what each slot's previous step left
         self._next_memory = self._memory
         self._actions: np.ndarray | None = None
         self._obs_raw = np.zeros((n_envs, spec.obs_dim), np.float32)
@@ -142,7 +142,8 @@ class SimulatedVecEnv(VecEnv):
 
     def _joint_actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(act_a_n, act_b_n)`` of the current step given the learning agent's (clipped) ``actions``; with a hidden
-        memory it also sets ``self._next_memory``, the step's hidden actions ``(n_envs, memory_dim)``."""
+        memory it also sets ``self._next_memory``, the memory rows this step's hidden actions leave
+        ``(n_envs, memory_dim)``."""
         raise NotImplementedError
 
     def _reward(self, obs_n: np.ndarray, act_a_n: np.ndarray, act_b_n: np.ndarray) -> np.ndarray:
@@ -298,7 +299,7 @@ class PolicyAgentVecEnv(SimulatedVecEnv):
     :param respond: ``pi_hb``'s batched sampler ``(<o_A, a_A, eps>_n, generator) -> a_B_n``
     :param reward_fn: the discriminator's reward
     :param act_a_margin: widening of the action box (see :func:`platform_action_space`)
-    :param options: ``start_obs``, ``terminal_at_end``, ``memory_dim``, ``hidden`` (see :class:`SimulatedVecEnv`)
+    :param options: ``start_obs``, ``terminal_at_end``, ``memory_dim``, ``next_memory`` (see :class:`SimulatedVecEnv`)
     """
 
     role = "a"
@@ -319,8 +320,8 @@ class PolicyAgentVecEnv(SimulatedVecEnv):
         joint_obs = np.concatenate([obs_n, actions, self._memory, eps], axis=1)
         act_b = self.respond(joint_obs, self._torch_rng)
         if self.memory_dim:
-            assert self.hidden is not None
-            self._next_memory = np.asarray(self.hidden(joint_obs), np.float32)
+            assert self.next_memory is not None
+            self._next_memory = np.asarray(self.next_memory(joint_obs), np.float32)
         return actions, act_b
 
     def _reward(self, obs_n: np.ndarray, act_a_n: np.ndarray, act_b_n: np.ndarray) -> np.ndarray:
@@ -342,7 +343,7 @@ class JointAgentVecEnv(SimulatedVecEnv):
     :param replay_act_a: normalised logged ``a_A`` ``(n_episodes, T, act_a_dim)``, episodes as in the spec
     :param replay_fraction: with both ``platform`` and ``replay_act_a``: the share of slots that replay, in
         ``(0, 1]`` (``None`` with only one source)
-    :param options: ``start_obs``, ``terminal_at_end``, ``memory_dim``, ``hidden`` (see :class:`SimulatedVecEnv`)
+    :param options: ``start_obs``, ``terminal_at_end``, ``memory_dim``, ``next_memory`` (see :class:`SimulatedVecEnv`)
     """
 
     role = "hb"
@@ -394,8 +395,8 @@ class JointAgentVecEnv(SimulatedVecEnv):
 
     def _joint_actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.memory_dim:
-            assert self.hidden is not None
-            self._next_memory = np.asarray(self.hidden(self._joint_obs), np.float32)
+            assert self.next_memory is not None
+            self._next_memory = np.asarray(self.next_memory(self._joint_obs), np.float32)
         return self._act_a_n, actions
 
     def _reward(self, obs_n: np.ndarray, act_a_n: np.ndarray, act_b_n: np.ndarray) -> np.ndarray:

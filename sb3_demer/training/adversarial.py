@@ -70,7 +70,7 @@ def build_simulators(world: ReconstructedWorld, data: TrajectoryDataset, transit
     spec, n, hid, margin = world.spec, config.n_envs, world.hidden_dim, world.config.act_a_margin
     options = {"terminal_at_end": config.terminal_at_end, "start_obs": data.obs if config.random_starts else None}
     if world.config.hidden_memory:  # the simulators carry pi_h's last hidden action per trajectory
-        options.update(memory_dim=world.config.memory_dim, hidden=world.joint_policy.next_memory)
+        options.update(memory_dim=world.config.memory_dim, next_memory=world.joint_policy.next_memory)
     logged_act_a = spec.act_a_norm.normalize(data.act_a)
     if world.platform_policy is None:  # GAIL: the logged platform actions are replayed as a static environment
         return JointAgentVecEnv(spec, transition, n, reward, hid, seed=sub_seed(100), replay_act_a=logged_act_a,
