@@ -133,6 +133,22 @@ def nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th.Tensor, 
     return -log_prob.mean()
 
 
+def minibatches(name: str, role: str, policy: ActorCriticPolicy, samples: tuple[th.Tensor, ...],
+                episodes: LoggedEpisodes | None, batch_size: int, hidden_dim: int, n_samples: int,
+                generator: th.Generator) -> tuple[int, int, Any]:
+    """How agent ``name``'s likelihood is taken on minibatches: ``(units, units per minibatch, nll(index))``, a unit
+    being a logged step (:func:`marginal_nll`) or, for a joint policy with a hidden memory, a whole logged episode
+    (:func:`sequence_nll`, about ``batch_size`` steps per minibatch)."""
+    if role == "hb" and memory_dim(policy):
+        if episodes is None:
+            raise ValueError(f"episodes: {name} has a hidden memory, whose likelihood needs the logged episodes")
+        return (episodes.obs.shape[0], episode_batch(episodes, batch_size),
+                lambda idx: sequence_nll(policy, episodes.subset(idx), n_samples, generator))
+    n = samples[0].shape[0]
+    return (n, min(batch_size, n),
+            lambda idx: marginal_nll(policy, role, *(x[idx] for x in samples), hidden_dim, n_samples, generator))
+
+
 def fit_actors(policies: dict[str, tuple[str, ActorCriticPolicy]], samples: tuple[np.ndarray, ...], hidden_dim: int,
                n_epochs: int, batch_size: int, learning_rate: float, generator: th.Generator,
                device: th.device, n_samples: int = 16, episodes: LoggedEpisodes | None = None) -> dict[str, float]:
@@ -144,20 +160,12 @@ def fit_actors(policies: dict[str, tuple[str, ActorCriticPolicy]], samples: tupl
     for name, (role, policy) in policies.items():
         opt = th.optim.Adam(actor_parameters(policy), lr=learning_rate)
         last = float("nan")
-        sequential = role == "hb" and memory_dim(policy) > 0
-        if sequential and episodes is None:
-            raise ValueError(f"episodes: {name} has a hidden memory, whose likelihood needs the logged episodes")
-        n = episodes.obs.shape[0] if sequential else data[0].shape[0]  # type: ignore[union-attr]
-        step = episode_batch(episodes, batch_size) if sequential else batch_size  # type: ignore[arg-type]
+        n, step, batch_nll = minibatches(name, role, policy, data, episodes, batch_size, hidden_dim, n_samples,
+                                         generator)
         for _ in range(n_epochs):
             perm = th.randperm(n, generator=generator).to(device)
             for i in range(0, n, step):
-                if sequential:
-                    loss = sequence_nll(policy, episodes.subset(perm[i : i + step]), n_samples,  # type: ignore[union-attr]
-                                        generator)
-                else:
-                    loss = marginal_nll(policy, role, *(x[perm[i : i + step]] for x in data), hidden_dim,
-                                        n_samples, generator)
+                loss = batch_nll(perm[i : i + step])
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
@@ -224,33 +232,22 @@ class LikelihoodTerm:
     def __init__(self, policies: dict[str, tuple[str, ActorCriticPolicy]], samples: tuple[np.ndarray, ...],
                  hidden_dim: int, learning_rate: float, steps: int, batch_size: int, n_samples: int,
                  seed: int | None, device: th.device, episodes: LoggedEpisodes | None = None) -> None:
-        self.policies, self.hidden_dim, self.episodes = policies, hidden_dim, episodes
-        for name, (role, policy) in policies.items():
-            if role == "hb" and memory_dim(policy) and episodes is None:
-                raise ValueError(f"episodes: {name} has a hidden memory, whose likelihood needs the logged episodes")
+        self.policies, self.hidden_dim = policies, hidden_dim
         self.steps, self.batch_size, self.n_samples = steps, batch_size, n_samples
         self.samples = tuple(th.as_tensor(x, device=device) for x in samples)
         self.optimizers = {name: th.optim.Adam(actor_parameters(policy), lr=learning_rate)
                            for name, (_, policy) in policies.items()}
         self.generator = th.Generator().manual_seed(0 if seed is None else seed)
+        self._batches = {name: minibatches(name, role, policy, self.samples, episodes, batch_size, hidden_dim,
+                                           n_samples, self.generator) for name, (role, policy) in policies.items()}
         self.last: dict[str, float] = {}
 
     def step(self, name: str) -> float:
         """``steps`` Adam steps on agent ``name``'s negative log-likelihood; returns the last minibatch's value."""
-        role, policy = self.policies[name]
-        sequential = role == "hb" and memory_dim(policy) > 0
+        n, size, batch_nll = self._batches[name]
         for _ in range(self.steps):
-            if sequential:
-                eps = self.episodes
-                assert eps is not None
-                n_ep = eps.obs.shape[0]
-                idx = th.randint(0, n_ep, (episode_batch(eps, self.batch_size),), generator=self.generator)
-                loss = sequence_nll(policy, eps.subset(idx.to(eps.obs.device)), self.n_samples, self.generator)
-            else:
-                n = self.samples[0].shape[0]
-                idx = th.randint(0, n, (min(self.batch_size, n),), generator=self.generator).to(self.samples[0].device)
-                loss = marginal_nll(policy, role, *(x[idx] for x in self.samples), self.hidden_dim, self.n_samples,
-                                    self.generator)
+            idx = th.randint(0, n, (size,), generator=self.generator).to(self.samples[0].device)
+            loss = batch_nll(idx)
             self.optimizers[name].zero_grad()
             loss.backward()
             self.optimizers[name].step()
