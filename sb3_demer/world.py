@@ -178,7 +178,7 @@ class ReconstructedWorld:
         self.num_timesteps = int(num_timesteps)
         #: rows asked about and how many had ``a_A`` outside the logged range (``.strict = True``: refuse them)
         self.act_a_range = RangeMonitor(spec.act_a_low, spec.act_a_high)
-        self._memory: np.ndarray | None = None  # with a hidden memory: each row's last hidden action
+        self._memory: np.ndarray | None = None  # with a hidden memory: each row's memory <last a_H, 1>
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -336,7 +336,12 @@ class ReconstructedWorld:
         if memory is not None:
             if not self.hidden_memory:
                 raise ValueError("memory: this world has no hidden memory (hidden_memory = False)")
-            memory = self.joint_policy.memory_of(np.asarray(memory, np.float32).reshape(x.shape[0], self.hidden_dim))
+            memory = np.asarray(memory, np.float32)
+            memory = memory[None] if single and memory.ndim == 1 else memory
+            if np.shape(memory) != (x.shape[0], self.hidden_dim):
+                raise ValueError(f"memory: expected the previous hidden actions, shape {(x.shape[0], self.hidden_dim)}, "
+                                 f"found {np.shape(memory)}")
+            memory = self.joint_policy.memory_of(memory)
         out = self.joint_policy.hidden_action(x, deterministic, generator, memory)
         return out[0] if single else out
 

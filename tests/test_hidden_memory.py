@@ -155,6 +155,8 @@ def test_a_memory_world_predicts_statefully_saves_loads_and_refuses_row_likeliho
     h1 = model.predict_hidden(o, a)  # at an episode's first step; the memory it leaves is <h1, 1>
     np.testing.assert_allclose(model.world._memory, np.c_[h1, np.ones(6)], rtol=1e-5)
     assert not np.allclose(model.predict_hidden(o, a, memory=h1), h1)
+    with pytest.raises(ValueError, match=r"memory: expected the previous hidden actions, shape \(6, 1\), found \(6, 2\)"):
+        model.predict_hidden(o, a, memory=np.zeros((6, 2)))
     with pytest.raises(ValueError, match="hidden_memory: this world's response depends on each episode's past"):
         model.log_prob_b(obs, act_a, act_b)
     per_step = model.sequence_log_prob_b(test, seed=3)
