@@ -76,10 +76,11 @@ def write_file(path: str | os.PathLike, meta: dict[str, Any], arrays: dict[str, 
     os.replace(tmp, path)
 
 
-def read_file(path: str | os.PathLike, method: str | None = None) -> SavedFile:
+def read_file(path: str | os.PathLike, method: str | None = None, required: tuple[str, ...] = ("joint",)) -> SavedFile:
     """Parse a saved file without building anything; refuse unsafe, incomplete or foreign files.
 
     :param method: the method the caller expects (``None``: any)
+    :param required: the weights a complete file of that kind holds besides ``spec.npz`` (a world: ``joint``)
     """
     path = os.fspath(path)
     if not os.path.exists(path):
@@ -102,8 +103,9 @@ def read_file(path: str | os.PathLike, method: str | None = None) -> SavedFile:
     except (zipfile.BadZipFile, KeyError, EOFError, json.JSONDecodeError, RuntimeError, OSError,
             pickle.UnpicklingError) as err:
         raise ValueError(f"{path}: not a complete, safe sb3_demer file ({type(err).__name__}: {err})") from err
-    if "spec" not in arrays or "joint" not in tensors:
-        raise ValueError(f"{path}: not a complete, safe sb3_demer file (no spec.npz or joint.pt)")
+    missing = [f"{n}.pt" for n in required if n not in tensors] + ([] if "spec" in arrays else ["spec.npz"])
+    if missing:
+        raise ValueError(f"{path}: not a complete, safe sb3_demer file (no {' or '.join(missing)})")
     return SavedFile(path, meta, arrays, tensors, train_json)
 
 

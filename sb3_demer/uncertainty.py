@@ -142,26 +142,56 @@ class BehaviourSupport:
     :param policy: the fitted model, an SB3 ``ActorCriticPolicy`` on normalised observations and actions
     """
 
+    #: the ``method`` its saved file records
+    FILE_KIND = "BehaviourSupport"
+
     def __init__(self, spec: Any, policy: Any) -> None:
         self.spec, self.policy = spec, policy.eval()
+
+    @staticmethod
+    def _network(spec: Any, net_arch: Sequence[int], learning_rate: float = 1e-3) -> Any:
+        from stable_baselines3.common.policies import ActorCriticPolicy
+
+        from wrappers.common import unbounded_box
+        from wrappers.simulated import platform_action_space
+
+        return ActorCriticPolicy(unbounded_box(spec.obs_dim), platform_action_space(spec), lambda _: learning_rate,
+                                 net_arch=list(net_arch), activation_fn=th.nn.Tanh)
 
     @classmethod
     def fit(cls, data: Any, net_arch: Sequence[int] = (64, 64), n_epochs: int = 50, batch_size: int = 256,
             learning_rate: float = 1e-3, seed: int = 0) -> BehaviourSupport:
         """Fit the logged platform policy ``p(a_A | o_A)`` by maximum likelihood on ``data``'s steps (seconds)."""
-        from stable_baselines3.common.policies import ActorCriticPolicy
         from stable_baselines3.common.utils import set_random_seed
 
         from sb3_demer.training.likelihood import fit_actors, normalised_steps
-        from wrappers.common import unbounded_box
-        from wrappers.simulated import platform_action_space
 
         spec = data.spec()
         set_random_seed(seed)
-        policy = ActorCriticPolicy(unbounded_box(spec.obs_dim), platform_action_space(spec),
-                                   lambda _: learning_rate, net_arch=list(net_arch), activation_fn=th.nn.Tanh)
+        policy = cls._network(spec, net_arch, learning_rate)
         fit_actors({"platform": ("a", policy)}, normalised_steps(spec, data), 0, n_epochs, batch_size, learning_rate,
                    th.Generator().manual_seed(seed), th.device("cpu"))
+        return cls(spec, policy)
+
+    def save(self, path: Any) -> None:
+        """Write the fitted model to one zip in the project's file format (JSON, ``.npz``, weights; no pickle)."""
+        from sb3_demer.serialization import write_file
+
+        arch = self.policy.net_arch
+        pi = list(arch.get("pi", []) if isinstance(arch, dict) else arch)
+        write_file(path, {"method": self.FILE_KIND, "net_arch": pi}, {"spec": self.spec.to_arrays()},
+                   {"policy": self.policy.state_dict()})
+
+    @classmethod
+    def load(cls, path: Any) -> BehaviourSupport:
+        """Read a model :meth:`save` wrote (a reconstruction's file is refused, naming what it holds)."""
+        from sb3_demer.data import DataSpec
+        from sb3_demer.serialization import read_file
+
+        saved = read_file(path, method=cls.FILE_KIND, required=("policy",))
+        spec = DataSpec.from_arrays(saved.arrays["spec"])
+        policy = cls._network(spec, saved.meta["net_arch"])
+        policy.load_state_dict(saved.tensors["policy"])
         return cls(spec, policy)
 
     @th.no_grad()

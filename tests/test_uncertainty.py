@@ -314,6 +314,22 @@ def test_behaviour_support_is_calibrated_on_the_logged_programs():
     assert support(obs, W.clip_program(heuristic + 3 * np.array(W.LOGGED_NOISE))).mean() > 4 * logged
 
 
+def test_a_behaviour_support_saves_and_loads_and_is_not_read_as_a_world(tmp_path, logs, tiny_demer):
+    from sb3_demer import DEMER
+    from sb3_demer.uncertainty import BehaviourSupport
+
+    support = BehaviourSupport.fit(logs, net_arch=(8,), n_epochs=2, seed=0)
+    support.save(tmp_path / "support.zip")
+    loaded = BehaviourSupport.load(tmp_path / "support.zip")
+    obs, act_a, _ = (x[:50] for x in logs.flat())
+    np.testing.assert_array_equal(loaded(obs, act_a), support(obs, act_a))
+    with pytest.raises(ValueError, match="holds a BehaviourSupport model, not DEMER"):
+        DEMER.load(tmp_path / "support.zip")
+    tiny_demer.save(tmp_path / "world.zip")
+    with pytest.raises(ValueError, match="holds a DEMER model, not BehaviourSupport"):
+        BehaviourSupport.load(tmp_path / "world.zip")
+
+
 def test_an_ensembles_discriminator_and_support_scores_are_its_members_means(tiny_demer, logs):
     from sb3_demer.uncertainty import PlatformSupport, resolve_uncertainty
 
