@@ -150,6 +150,7 @@ def test_pessimistic_policies_are_chosen_without_the_true_world_and_reported(tmp
         metrics = json.load(f)
     assert metrics["config"]["hidden"] == "persistent"
     assert os.path.isfile(os.path.join(run_dir, "models", "demer_train_member1.zip"))
+    assert os.path.isfile(os.path.join(run_dir, "models", "behaviour_support.zip"))  # fitted once, read by each job
     selection = metrics["penalty_selection"]
     assert set(selection) == {"SUP+ens", "DEMER+ens", "DEMER+disc", "DEMER+support", "SUP+behaviour",
                               "DEMER+behaviour"}

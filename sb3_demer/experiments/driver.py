@@ -298,9 +298,19 @@ def load_ensemble(cfg: DriverConfig, run_dir: str, method: str) -> Ensemble:
     return Ensemble.from_members(members, transition=W.driver_transition)
 
 
+def _support_path(run_dir: str) -> str:
+    return os.path.join(run_dir, "models", "behaviour_support.zip")
+
+
+def fit_behaviour_support(cfg: DriverConfig, run_dir: str) -> None:
+    """Fit the logged platform policy to the training logs once per run and save it for the jobs that use it."""
+    BehaviourSupport.fit(read_logs(os.path.join(run_dir, "data", "train.parquet")), seed=cfg.seed).save(
+        _support_path(run_dir))
+
+
 def behaviour_support(cfg: DriverConfig, run_dir: str) -> BehaviourSupport:
-    """The logged platform policy fitted to the training logs (seeded: every job fits the same one)."""
-    return BehaviourSupport.fit(read_logs(os.path.join(run_dir, "data", "train.parquet")), seed=cfg.seed)
+    """The logged platform policy fitted to the training logs (:func:`fit_behaviour_support`'s file)."""
+    return BehaviourSupport.load(_support_path(run_dir))
 
 
 def _job(cfg: DriverConfig, kind: str, name: str, variant: str, run_dir: str, queue: Any = None,
@@ -551,6 +561,8 @@ def run_driver(cfg: DriverConfig) -> str:
     phase2 += [("penalised", m, f"{p}@{c:g}") for m in cfg.ensemble_methods if cfg.penalty_coefs
                for p in _penalties_of(cfg, m) for c in cfg.penalty_coefs]
     timings: dict[str, Any] = {}
+    if cfg.ensemble_size and "behaviour" in cfg.penalties and not os.path.exists(_support_path(run_dir)):
+        fit_behaviour_support(cfg, run_dir)  # once, for every job and the report that use it
     for phase, desc in ((phase1, "driver: worlds"), (phase2, "driver: policies")):
         totals = [_recon_budget(cfg, n, train.n_steps) if k in ("recon", "member") else cfg.policy_timesteps
                   for k, n, _ in phase]
