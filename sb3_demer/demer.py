@@ -79,7 +79,8 @@ class AdversarialReconstruction(Reconstruction):
         ``t - 1``, zero at an episode's first step), so the rebuilt world carries a latent state through time (a
         promotion that lasts days, boredom that builds up).  The simulators keep it per trajectory; the likelihood
         term, the warm start and model selection then use the episodes' likelihood (a particle filter with
-        ``likelihood_samples`` particles); predictions keep it per row (:meth:`start_episodes`).  DEMER only
+        ``likelihood_samples`` particles); predictions keep it per row (:meth:`start_episodes`).  A trajectory that
+        starts at a later logged step (``random_starts``) starts from an empty memory too.  DEMER only
     """
 
     #: whether the method learns a platform policy (two agents) or replays the logged one (one agent)
