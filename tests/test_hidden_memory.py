@@ -1,5 +1,5 @@
 """DEMER with a hidden memory: pi_h observes its previous hidden action; the simulators, the likelihood (a particle
-filter), predictions, save/load and checkpoints carry it."""
+filter), predictions and save/load carry it (its bit-identical resume: tests/test_likelihood.py)."""
 
 import math
 import warnings
@@ -7,7 +7,7 @@ import warnings
 import numpy as np
 import pytest
 import torch as th
-from conftest import all_params, small_model_kwargs
+from conftest import small_model_kwargs
 from gymnasium import spaces
 
 from sb3_demer import DEMER, GAIL, MAIL, TrajectoryDataset, WorldConfig
@@ -184,25 +184,6 @@ def test_memory_needs_demer_and_a_hidden_confounder(toy_data):
         DEMER(toy_data[0], toy.toy_transition, hidden_memory="yes")
     with pytest.raises(ValueError, match="ensembles of such worlds are not supported"):
         Ensemble("DEMER", toy_data[0], toy.toy_transition, n_members=2, hidden_memory=True)
-
-
-def test_a_memory_run_resumes_bit_identically(toy_data, tmp_path):
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    class StopAt(BaseCallback):
-        def _on_step(self):
-            return self.model.num_timesteps < 2 * self.model.steps_per_iteration + 40
-
-    kwargs = small_model_kwargs(**MEMORY, likelihood_lr=1e-3, val_fraction=0.2, select_every=1, bc_warmstart_epochs=1)
-    full = DEMER(toy_data[0], toy.toy_transition, **kwargs)
-    total = 3 * full.steps_per_iteration
-    full.learn(total)
-    cut = DEMER(toy_data[0], toy.toy_transition, **kwargs)
-    cut.learn(total, checkpoint_dir=str(tmp_path), checkpoint_every=1, callback=StopAt())
-    resumed = DEMER(toy_data[0], toy.toy_transition, **kwargs)
-    resumed.learn(total, resume_from=str(tmp_path / "latest.zip"))
-    assert resumed.num_timesteps == full.num_timesteps
-    th.testing.assert_close(all_params(resumed), all_params(full), rtol=0, atol=0)
 
 
 def test_a_platform_policy_trains_in_a_memory_world_whose_rows_restart_with_their_trajectories(toy_data):

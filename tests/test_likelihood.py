@@ -74,14 +74,16 @@ def test_warm_start_fits_actors_then_critics_and_discriminator_before_the_first_
     assert fresh.num_timesteps == 2 * 2 * 16 * 8 + fresh.steps_per_iteration
 
 
-def test_grounded_run_resumes_bit_identically(toy_data, tmp_path):
+@pytest.mark.parametrize("hidden_memory", [False, True])
+def test_grounded_run_resumes_bit_identically(toy_data, tmp_path, hidden_memory):
+    # with a hidden memory the simulators' memories and the particle filter's generator are in the checkpoint too
     from stable_baselines3.common.callbacks import BaseCallback
 
     class StopAt(BaseCallback):
         def _on_step(self):
             return self.model.num_timesteps < 2 * self.model.steps_per_iteration + 40
 
-    kwargs = small_model_kwargs(**GROUNDED, bc_warmstart_epochs=1)
+    kwargs = small_model_kwargs(**GROUNDED, bc_warmstart_epochs=1, hidden_memory=hidden_memory)
     full = DEMER(toy_data[0], toy.toy_transition, **kwargs)
     total = 4 * full.steps_per_iteration
     full.learn(total)
