@@ -286,7 +286,7 @@ def _penalised_name(method: str, penalty: str, coef: float | None = None) -> str
 
 def _penalties_of(cfg: DriverConfig, method: str) -> list[str]:
     """The penalties that apply to ``method``'s world (the discriminator and the support need a platform task)."""
-    return [p for p in cfg.penalties if p in ("ensemble", "behaviour") or method in ("DEMER", "MAIL", "DEMER-mem")]
+    return [p for p in cfg.penalties if p in ("ensemble", "behaviour") or method in ("DEMER", "MAIL")]
 
 
 def load_ensemble(cfg: DriverConfig, run_dir: str, method: str) -> Ensemble:
