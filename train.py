@@ -279,6 +279,7 @@ def run_toy_task(args: argparse.Namespace) -> int:
 
 
 def run_driver_task(args: argparse.Namespace) -> int:
+    from sb3_demer.evaluation.driver_report import returns_markdown
     from sb3_demer.experiments import driver as driver_exp
 
     overrides = _overrides(args, (*SHARED, *DRIVER_ONLY))
@@ -290,7 +291,7 @@ def run_driver_task(args: argparse.Namespace) -> int:
     run_dir = _train(driver_exp.run_driver, cfg)
     with open(os.path.join(run_dir, "metrics.json")) as f:
         metrics = json.load(f)
-    print(driver_exp.returns_markdown(metrics["evaluation"]))
+    print(returns_markdown(metrics["evaluation"]))
     for key, t in {**metrics["targets"], **metrics.get("penalty_targets", {})}.items():
         print(f"target {key} ({t['target']}): {'met' if t['met'] else 'NOT met'} -> {t['value']}")
     print(f"\nrun folder : {run_dir}  ({time.perf_counter() - t0:.0f} s)")
