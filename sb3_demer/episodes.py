@@ -29,27 +29,23 @@ def predict_episodes(world: Any, episodes: TrajectoryDataset, deterministic: boo
     memory carried from the episode's previous steps.
 
     :return: ``act_b (n_episodes, T, act_b_dim)`` and ``a_H (n_episodes, T, hidden_dim)`` (at its mean given the
-        memory), NaN at padding; one batched call per step for all episodes
+        memory), NaN at padding; one batched call per step for all episodes (each row checked once); the world's own
+        per-row memory (:meth:`~sb3_demer.world.ReconstructedWorld.predict_action_b`'s) is left as it was
     """
     episodes = _check(episodes)
     n, horizon = episodes.n_episodes, episodes.horizon
     act_b = np.full((n, horizon, world.spec.act_b_dim), np.nan, np.float32)
     hidden = np.full((n, horizon, world.hidden_dim), np.nan, np.float32)
-    memory = np.zeros((n, world.config.memory_dim), np.float32)
-    world.start_episodes(None)
+    memory = np.zeros((n, world.config.memory_dim), np.float32) if world.hidden_memory else None
     for t in range(horizon):
-        alive = episodes.mask[:, t]
-        o, a = episodes.obs[alive, t], episodes.act_a[alive, t]
+        alive = episodes.mask[:, t]  # the rows alive at this step continue from their own memories
+        x, _ = world._joint_input(episodes.obs[alive, t], episodes.act_a[alive, t])
+        mem = None if memory is None else memory[alive]
         if world.hidden_dim:
-            x, _ = world._joint_input(o, a)
-            hidden[alive, t] = world.joint_policy.hidden_action(x, True, None,
-                                                                memory[alive] if world.hidden_memory else None)
-        if world.hidden_memory:  # the rows alive at this step continue from their own memories
-            world._memory = memory[alive].copy()
-        act_b[alive, t] = world.predict_action_b(o, a, deterministic, generator)
-        if world.hidden_memory:
-            memory[alive] = world._memory
-    world.start_episodes(None)
+            hidden[alive, t] = world.joint_policy.hidden_action(x, True, None, mem)
+        act_b[alive, t], after = world._respond(x, mem, deterministic, generator)
+        if memory is not None:
+            memory[alive] = after
     return act_b, hidden
 
 

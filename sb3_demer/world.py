@@ -297,20 +297,24 @@ class ReconstructedWorld:
         """
         x, single = self._joint_input(obs, act_a)
         n = x.shape[0]
-        eps = np.zeros((n, self.hidden_dim), np.float32)
+        if self.hidden_memory and (self._memory is None or self._memory.shape[0] != n):
+            self._memory = np.zeros((n, self.config.memory_dim), np.float32)
+        out, memory = self._respond(x, self._memory, deterministic, generator)
+        if self.hidden_memory:
+            self._memory = memory
+        return out[0] if single else out
+
+    def _respond(self, x: np.ndarray, memory: np.ndarray | None, deterministic: bool,
+                 generator: th.Generator | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """One step of ``pi_hb`` for checked, normalised ``<o_A, a_A>`` rows and their memories (``None`` without a
+        hidden memory): the raw responses and the memories the step leaves."""
+        eps = np.zeros((x.shape[0], self.hidden_dim), np.float32)
         if not deterministic:
             eps = th.randn(eps.shape, generator=generator).numpy()
-        parts = [x]
-        if self.hidden_memory:
-            if self._memory is None or self._memory.shape[0] != n:
-                self._memory = np.zeros((n, self.config.memory_dim), np.float32)
-            parts.append(self._memory)
-        joint_obs = np.concatenate([*parts, eps], axis=1)
+        joint_obs = np.concatenate([x, eps] if memory is None else [x, memory, eps], axis=1)
         sampler = PolicySampler(self.joint_policy, response_action_space(self.spec))
         out = self.spec.act_b_norm.denormalize(sampler(joint_obs, generator, deterministic))
-        if self.hidden_memory:
-            self._memory = self.joint_policy.next_memory(joint_obs)
-        return out[0] if single else out
+        return out, None if memory is None else self.joint_policy.next_memory(joint_obs)
 
     def predict_episodes(self, episodes: TrajectoryDataset, deterministic: bool = True,
                          generator: th.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
