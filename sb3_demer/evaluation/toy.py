@@ -77,7 +77,7 @@ def toy_metrics(model: Any, test: TrajectoryDataset, test_hidden: np.ndarray, se
     obs, act_a, act_b = test.flat()
     learns_platform = getattr(model, "learns_platform", False)
     memory = getattr(model, "hidden_memory", False)  # then predictions follow each episode, its memory carried
-    along = model.world.predict_episodes(test) if memory else None
+    along = model.predict_episodes(test) if memory else None
     predicted = along[0][test.mask] if along is not None else model.predict_action_b(obs, act_a)
     out: dict[str, Any] = {"pi_d_error": float(np.mean(np.abs(predicted[:, 0] - act_b[:, 0])))}
     if learns_platform:
