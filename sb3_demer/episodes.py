@@ -74,6 +74,6 @@ def sequence_log_prob_b(world: Any, episodes: TrajectoryDataset, n_samples: int 
     parts = [filtered_log_likelihood(world.joint_policy, steps.subset(th.arange(i, min(i + size, len(out)))),
                                      n_samples, gen).cpu().numpy() for i in range(0, len(out), size)]
     # normalised -> raw units, as log_prob_b
-    lp = np.concatenate(parts) - float(np.log(world.spec.act_b_norm.std).sum())
+    lp = np.concatenate(parts) - world.spec.act_b_norm.log_scale()
     out[episodes.mask] = lp[episodes.mask]
     return out

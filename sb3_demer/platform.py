@@ -23,6 +23,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize
 
+from wrappers.common import category_counts, is_discrete, to_features
 from wrappers.rescale import VecRescaleAction, VecResidualAction, around_base, from_unit
 
 #: PPO settings for short-horizon platform problems, over SB3's defaults (``algo_kwargs`` overrides them).
@@ -76,13 +77,15 @@ class PlatformPolicy:
     """A trained platform policy: raw observations ``(n, obs_dim)`` -> raw platform actions ``(n, act_a_dim)``.
 
     It applies the observation normalisation the agent was trained with, acts deterministically (the mean action)
-    and maps the agent's ``[-1, 1]`` actions onto the world's action box.
+    and maps the agent's ``[-1, 1]`` actions onto the world's action box (a discrete agent's actions are the
+    world's categories as they are).
 
     :param model: the SB3 agent
     :param obs_mean: observation mean of the training ``VecNormalize``
     :param obs_var: its variance
-    :param low: lower bounds of the action box (raw units)
-    :param high: upper bounds
+    :param low: lower bounds of the action box (raw units); ``None`` for a discrete action space (the agent's
+        actions are the categories)
+    :param high: upper bounds (``None`` likewise)
     :param clip_obs: ``VecNormalize.clip_obs``
     :param epsilon: ``VecNormalize.epsilon``
     :param base_policy: for a residual policy, the base ``obs -> actions`` it adjusts (``None``: the agent's
@@ -97,7 +100,8 @@ class PlatformPolicy:
         self.base_policy = base_policy
         self.residual_scale = None if residual_scale is None else np.asarray(residual_scale, np.float64)
         self.obs_mean, self.obs_var = np.asarray(obs_mean, np.float64), np.asarray(obs_var, np.float64)
-        self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+        self.low = None if low is None else np.asarray(low, np.float64)
+        self.high = None if high is None else np.asarray(high, np.float64)
         self.clip_obs, self.epsilon = float(clip_obs), float(epsilon)
 
     def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
@@ -109,6 +113,8 @@ class PlatformPolicy:
         action, _ = self.model.predict(x.astype(np.float32), deterministic=deterministic)
         if self.base_policy is not None:
             return around_base(action, self.base_policy(obs), self.residual_scale, self.low, self.high)
+        if self.low is None:  # discrete: the categories, one row per observation
+            return np.asarray(action, np.float32).reshape(obs.shape[0], -1)
         return from_unit(action, self.low, self.high)
 
     def predict(self, observation: np.ndarray, state: Any = None, episode_start: np.ndarray | None = None,
@@ -130,7 +136,8 @@ class PlatformPolicy:
         agent = path + ".agent.zip"
         self.model.save(agent)
         meta = {"algo": type(self.model).__name__, "obs_mean": self.obs_mean.tolist(), "obs_var": self.obs_var.tolist(),
-                "low": self.low.tolist(), "high": self.high.tolist(), "clip_obs": self.clip_obs, "epsilon": self.epsilon,
+                "low": None if self.low is None else self.low.tolist(),
+                "high": None if self.high is None else self.high.tolist(), "clip_obs": self.clip_obs, "epsilon": self.epsilon,
                 "base_policy": _qualname(self.base_policy),
                 "residual_scale": None if self.residual_scale is None else self.residual_scale.tolist()}
         with zipfile.ZipFile(path, "w") as zf:
@@ -186,7 +193,10 @@ def behaviour_clone(policy: Any, obs: np.ndarray, actions: np.ndarray, n_epochs:
     from sb3_demer.training.likelihood import fit_actors
 
     x = np.asarray(obs, np.float32)
-    y = np.clip(np.asarray(actions, np.float32), -1.0, 1.0)
+    if is_discrete(policy.action_space):  # categories, scored one-hot
+        y = to_features(policy.action_space, actions)
+    else:
+        y = np.clip(np.asarray(actions, np.float32), -1.0, 1.0)
     losses = fit_actors({"platform": ("a", policy)}, (x, y, np.zeros((x.shape[0], 0), np.float32)), 0, n_epochs,
                         batch_size, learning_rate, th.Generator().manual_seed(seed), policy.device)
     return losses["platform"]
@@ -199,9 +209,10 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
                           residual_scale: Any = None, verbose: int = 0,
                           warm_start: tuple[np.ndarray, np.ndarray] | None = None,
                           warm_start_epochs: int = 20) -> PlatformPolicy:
-    """Train a platform policy with an SB3 algorithm in a world with a bounded ``Box`` action space.
+    """Train a platform policy with an SB3 algorithm in a world with a bounded ``Box`` or a discrete action space.
 
-    The agent acts in ``[-1, 1]`` (:class:`~wrappers.rescale.VecRescaleAction`), sees normalised observations and
+    The agent acts in ``[-1, 1]`` (:class:`~wrappers.rescale.VecRescaleAction`; in a discrete space (``Discrete``,
+    ``MultiDiscrete``, ``MultiBinary``) it picks the categories itself), sees normalised observations and
     rewards (``VecNormalize``); episode returns are logged in raw units (``VecMonitor``: ``rollout/ep_rew_mean``).
 
     :param venv: the world, e.g. ``model.make_vec_env(...)`` (its clipped actions and, with a ``penalty``, its
@@ -228,24 +239,31 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
     kwargs = {**PLATFORM_DEFAULTS.get(name, {}), **(algo_kwargs or {})}
     if "batch_size" in kwargs:
         kwargs["batch_size"] = min(kwargs["batch_size"], kwargs.get("n_steps", 2048) * venv.num_envs)
+    discrete = is_discrete(venv.action_space)
     if base_policy is not None:
+        if discrete:
+            raise ValueError(f"base_policy: a residual policy adjusts continuous programs; this world's platform "
+                             f"actions are {venv.action_space}")
         if residual_scale is None:
             raise ValueError("residual_scale: expected the largest adjustment per action dimension, found None")
-        rescaled: VecRescaleAction | VecResidualAction = VecResidualAction(venv, base_policy, residual_scale)
+        rescaled: Any = VecResidualAction(venv, base_policy, residual_scale)
     else:
-        rescaled = VecRescaleAction(venv)
+        rescaled = venv if discrete else VecRescaleAction(venv)  # a discrete agent acts in the world's own space
     env = VecNormalize(VecMonitor(rescaled), norm_obs=True, norm_reward=True, gamma=kwargs.get("gamma", 0.99))
     model = algo_class("MlpPolicy", env, seed=seed, tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs,
                        verbose=verbose, **kwargs)
     if warm_start is not None:
         obs, act = (np.asarray(x, np.float64) for x in warm_start)
-        if obs.ndim != 2 or act.ndim != 2 or obs.shape[0] != act.shape[0] or act.shape[1] != rescaled.low.shape[0]:
-            raise ValueError(f"warm_start: expected (obs (n, obs_dim), act_a (n, {rescaled.low.shape[0]})), found "
+        act_dim = category_counts(venv.action_space).size if discrete else rescaled.low.shape[0]
+        if obs.ndim != 2 or act.ndim != 2 or obs.shape[0] != act.shape[0] or act.shape[1] != act_dim:
+            raise ValueError(f"warm_start: expected (obs (n, obs_dim), act_a (n, {act_dim})), found "
                              f"shapes {obs.shape}, {act.shape}")
         env.obs_rms.mean, env.obs_rms.var, env.obs_rms.count = obs.mean(0), obs.var(0), float(obs.shape[0])
         x = np.clip((obs - env.obs_rms.mean) / np.sqrt(env.obs_rms.var + env.epsilon), -env.clip_obs, env.clip_obs)
         if base_policy is not None:
             unit = (act - np.asarray(base_policy(obs), np.float64)) / rescaled.scale
+        elif discrete:
+            unit = act
         else:
             unit = 2.0 * (act - rescaled.low) / (rescaled.high - rescaled.low) - 1.0
         behaviour_clone(model.policy, x, unit, warm_start_epochs, seed=seed or 0)
@@ -254,5 +272,6 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
         callback = CallbackList([WorldInfoLogger()] + [c if isinstance(c, BaseCallback) else ConvertCallback(c)
                                                          for c in user])
     model.learn(total_timesteps, callback=callback, tb_log_name=tb_log_name, progress_bar=progress_bar)
-    return PlatformPolicy(model, env.obs_rms.mean, env.obs_rms.var, rescaled.low, rescaled.high, env.clip_obs,
-                          env.epsilon, base_policy, None if base_policy is None else rescaled.scale)
+    low, high = (None, None) if discrete else (rescaled.low, rescaled.high)
+    return PlatformPolicy(model, env.obs_rms.mean, env.obs_rms.var, low, high, env.clip_obs, env.epsilon, base_policy,
+                          None if base_policy is None else rescaled.scale)

@@ -13,11 +13,25 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_demer.world import ExtrapolationWarning
-from wrappers.common import PlatformReward, Transition, box, check_reward_output, check_transition_output
+from wrappers.common import (
+    PlatformReward,
+    Transition,
+    box,
+    check_categories_of,
+    check_reward_output,
+    check_transition_output,
+    is_discrete,
+)
 from wrappers.simulated import SimulatedVecEnv
 
 _CLIP_MESSAGE = ("action: {} is outside the logged action box [{}, {}] and is clipped to it (every step's info says "
                  "action_clipped; this warning is shown once per env)")
+
+
+def platform_space(spec: Any) -> spaces.Space:
+    """The platform's action space in raw units: the logged box of ``a_A``, or its discrete space (raw categories
+    are the agent's actions)."""
+    return spec.act_a_space if spec.act_a_space is not None else box(spec.act_a_low, spec.act_a_high)
 
 
 def own_memory(model: Any) -> Any:
@@ -33,7 +47,8 @@ class ReconstructedEnv(gym.Env):
 
     Each episode starts from the first observation of a randomly drawn logged episode and lasts as long as that
     episode (the end is a time limit: ``truncated=True``).  A step: the platform acts ``a_A`` (clipped to the
-    logged range; ``info["action_clipped"]`` says so, and the first time an ``ExtrapolationWarning``), the learned
+    logged range; ``info["action_clipped"]`` says so, and the first time an ``ExtrapolationWarning``; a discrete
+    ``a_A`` acts in its ``Discrete`` / ``MultiDiscrete`` / ``MultiBinary`` space, never clipped), the learned
     joint policy responds ``a_B``, ``reward_fn(obs, a_A, a_B)`` scores it and the transition gives the next
     observation.  ``info`` holds ``act_b``.
 
@@ -61,7 +76,7 @@ class ReconstructedEnv(gym.Env):
         self.deterministic_response = deterministic_response
         s = self.spec_data
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(s.obs_dim,), dtype=np.float32)
-        self.action_space: spaces.Box = box(s.act_a_low, s.act_a_high)
+        self.action_space: spaces.Space = platform_space(s)
         self._generator = th.Generator()
         self._obs = np.zeros(s.obs_dim, np.float32)
         self._t = 0
@@ -81,8 +96,11 @@ class ReconstructedEnv(gym.Env):
         return self._obs.copy(), {}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
-        raw = np.asarray(action, np.float32).reshape(1, -1)
-        act_a = np.clip(raw, self.action_space.low, self.action_space.high)
+        if is_discrete(self.action_space):
+            raw = act_a = check_categories_of(self.action_space, action, 1)
+        else:
+            raw = np.asarray(action, np.float32).reshape(1, -1)
+            act_a = np.clip(raw, self.action_space.low, self.action_space.high)
         clipped = bool((act_a != raw).any())
         if clipped and not self._warned_clip:
             self._warned_clip = True
@@ -158,7 +176,7 @@ class ReconstructedVecEnv(SimulatedVecEnv):
             raise ValueError("uncertainty: penalty_coef > 0 or a halt_threshold needs an uncertainty score, found None")
         s = model.spec
         super().__init__(s, transition, n_envs, spaces.Box(-np.inf, np.inf, shape=(s.obs_dim,), dtype=np.float32),
-                         box(s.act_a_low, s.act_a_high), seed=seed)
+                         platform_space(s), seed=seed)
         self.model, self.platform_reward = own_memory(model), reward_fn
         self.deterministic_response = deterministic_response
         self.record_samples = False
@@ -176,6 +194,11 @@ class ReconstructedVecEnv(SimulatedVecEnv):
         start = getattr(self.model, "start_episodes", None)  # a response with a state per trajectory (row)
         if start is not None:
             start(slots)
+
+    def _prepare_actions(self, actions: np.ndarray) -> np.ndarray:
+        if is_discrete(self.action_space):  # raw categories, checked
+            return check_categories_of(self.action_space, actions, self.num_envs)
+        return super()._prepare_actions(actions)
 
     def _joint_actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         act_b = self.model.predict_action_b(self._obs_raw, actions, deterministic=self.deterministic_response,
@@ -203,8 +226,11 @@ class ReconstructedVecEnv(SimulatedVecEnv):
 
     def step_wait(self) -> Any:
         assert self._actions is not None, "step_async must be called before step_wait"
-        low, high = self.action_space.low, self.action_space.high
-        clipped = ((self._actions < low) | (self._actions > high)).any(axis=1)
+        if is_discrete(self.action_space):
+            clipped = np.zeros(self.num_envs, bool)
+        else:
+            low, high = self.action_space.low, self.action_space.high
+            clipped = ((self._actions < low) | (self._actions > high)).any(axis=1)
         if clipped.any() and not self._warned_clip:
             self._warned_clip = True
             first = self._actions[int(np.flatnonzero(clipped)[0])]

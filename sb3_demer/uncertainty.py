@@ -60,7 +60,8 @@ class EnsembleDisagreement:
         obs, act_a = np.asarray(obs, np.float32), np.asarray(act_a, np.float32)
         spec = self.ensemble.spec
         means = self.ensemble.member_action_b(obs, act_a, deterministic=True)  # (E, n, act_b_dim)
-        var = (means.var(axis=0) / spec.act_b_norm.std**2).sum(axis=1)
+        # standardised units: (a_B - mean) / std, or a discrete a_B's one-hot rows (its members' modes)
+        var = spec.act_b_norm.normalize(means).var(axis=0).sum(axis=1)
         if self.transition is not None:
             nxt = np.stack([np.asarray(self.transition(obs.copy(), act_a.copy(), m), np.float64) for m in means])
             var = var + (nxt.var(axis=0) / spec.obs_norm.std**2).sum(axis=1)
@@ -92,7 +93,7 @@ class DiscriminatorScore:
         if not world.get("learn_platform", False):
             raise ValueError(f"penalty: 'discriminator' needs a discriminator with a platform task (DEMER, MAIL); "
                              f"{saved.meta.get('method')}'s platform is replayed from the logs")
-        disc = CompatibleDiscriminator(spec.obs_dim, spec.act_a_dim, spec.act_b_dim,
+        disc = CompatibleDiscriminator(spec.obs_dim, spec.act_a_width, spec.act_b_width,
                                        net_arch=list(training["disc"].get("net_arch") or world["net_arch"]),
                                        activation_fn=getattr(th.nn, ACTIVATIONS[world["activation_fn"]]))
         disc.load_state_dict(saved.tensors["disc_discriminator"])
@@ -198,6 +199,12 @@ class BehaviourSupport:
     def __call__(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
         o = th.as_tensor(self.spec.obs_norm.normalize(np.asarray(obs, np.float32)))
         a = th.as_tensor(self.spec.act_a_norm.normalize(np.asarray(act_a, np.float32)))
+        if self.spec.act_a_space is not None:  # a categorical model: log p(mode | o) - log p(a_A | o)
+            from wrappers.common import agent_actions
+
+            dist = self.policy.get_distribution(o)
+            lp = dist.log_prob(agent_actions(self.policy.action_space, a))
+            return (dist.log_prob(dist.mode()) - lp).clamp(min=0).numpy().astype(np.float64)
         dist = self.policy.get_distribution(o).distribution
         return (0.5 * ((a - dist.mean) / dist.stddev).pow(2).sum(dim=1)).numpy().astype(np.float64)
 

@@ -31,14 +31,21 @@ from sb3_demer.config import ACTIVATIONS, WorldConfig
 from sb3_demer.data import DataSpec, TrajectoryDataset
 from sb3_demer.policies import ConfounderPolicy
 from sb3_demer.serialization import SavedFile, read_file, write_file
-from wrappers.common import PlatformReward, PolicySampler, Transition, unbounded_box
+from wrappers.common import (
+    PlatformReward,
+    PolicySampler,
+    Transition,
+    agent_actions,
+    check_categories_of,
+    unbounded_box,
+)
 from wrappers.simulated import joint_observation_space, platform_action_space, response_action_space
 
 
 def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
     """Constructor arguments of the joint policy ``pi_hb`` beyond its spaces and learning-rate schedule."""
     return {
-        "obs_act_dim": spec.obs_dim + spec.act_a_dim,
+        "obs_act_dim": spec.obs_dim + spec.act_a_width,
         "hidden_dim": config.hidden_dim,
         "memory_dim": config.memory_dim,
         "hidden_net_arch": list(config.net_arch),
@@ -98,6 +105,11 @@ def _companion(name: str, x: Any, dim: int, n: int, single: bool,
         raise ValueError(f"{name}: expected shape {expected}{' (or a scalar)' if dim == 1 else ''}, "
                          f"found {np.shape(x)}")
     return _finite(name, arr)
+
+
+def _categories(space: Any, arr: np.ndarray) -> np.ndarray:
+    """A discrete field's rows refused unless each is a category of ``space`` (a continuous field: as it is)."""
+    return arr if space is None else check_categories_of(space, arr, arr.shape[0])
 
 
 def _finite(name: str, arr: np.ndarray) -> np.ndarray:
@@ -263,7 +275,8 @@ class ReconstructedWorld:
         """Normalised ``<o_A, a_A>`` ``(n, obs_dim + act_a_dim)`` and whether one observation was given."""
         names = self.spec.feature_names
         obs, single = _observations(obs, self.spec.obs_dim, names)
-        act_a = _companion("act_a", act_a, self.spec.act_a_dim, obs.shape[0], single, names)
+        act_a = _categories(self.spec.act_a_space, _companion("act_a", act_a, self.spec.act_a_dim, obs.shape[0],
+                                                             single, names))
         self.act_a_range.check(act_a)
         x = np.concatenate([self.spec.obs_norm.normalize(obs), self.spec.act_a_norm.normalize(act_a)], axis=1)
         return x, single
@@ -352,7 +365,8 @@ class ReconstructedWorld:
     @th.no_grad()
     def log_prob_b(self, obs: np.ndarray, act_a: np.ndarray, act_b: np.ndarray, n_samples: int = 64,
                    seed: int = 0, chunk: int = 8192) -> np.ndarray:
-        """``log p(a_B | o_A, a_A)`` per row ``(n,)``, in raw units (densities of the unclipped Gaussians).
+        """``log p(a_B | o_A, a_A)`` per row ``(n,)``, in raw units (densities of the unclipped Gaussians; for a
+        discrete ``a_B`` the log-probability of the logged categories).
 
         With a hidden confounder the hidden action is marginalised by Monte Carlo:
         ``log (1/S) sum_s p(a_B | o_A, a_A, eps_s)`` with ``S = n_samples`` draws of ``eps`` (log-mean-exp); without
@@ -362,8 +376,9 @@ class ReconstructedWorld:
             raise ValueError("hidden_memory: this world's response depends on each episode's past, so a row alone has "
                              "no likelihood; use sequence_log_prob_b(episodes)")
         x, single = self._joint_input(obs, act_a)
-        y = self.spec.act_b_norm.normalize(_companion("act_b", act_b, self.spec.act_b_dim, x.shape[0], single,
-                                                      self.spec.feature_names))
+        y = self.spec.act_b_norm.normalize(_categories(self.spec.act_b_space, _companion(
+            "act_b", act_b, self.spec.act_b_dim, x.shape[0], single, self.spec.feature_names)))
+        space = self.joint_policy.action_space
         hid = self.hidden_dim
         s = n_samples if hid > 0 else 1
         gen = th.Generator().manual_seed(seed)
@@ -373,10 +388,11 @@ class ReconstructedWorld:
             m = xb.shape[0]
             eps = th.randn(s, m, hid, generator=gen)
             inp = th.cat([xb.expand(s, m, -1), eps], dim=2).reshape(s * m, -1).to(self.device)
-            lp = self.joint_policy.get_distribution(inp).log_prob(yb.repeat(s, 1).to(self.device)).reshape(s, m)
+            yb = agent_actions(space, yb.repeat(s, 1).to(self.device))
+            lp = self.joint_policy.get_distribution(inp).log_prob(yb).reshape(s, m)
             out.append((th.logsumexp(lp, dim=0) - np.log(s)).cpu().numpy())
-        # normalised -> raw units: p_raw(y) = p_norm((y - mean) / std) / prod(std)
-        lp = np.concatenate(out) - float(np.log(self.spec.act_b_norm.std).sum())
+        # normalised -> raw units: p_raw(y) = p_norm((y - mean) / std) / prod(std) (categories: unchanged)
+        lp = np.concatenate(out) - self.spec.act_b_norm.log_scale()
         return lp[0] if single else lp
 
     def sequence_log_prob_b(self, episodes: TrajectoryDataset, n_samples: int = 64, seed: int = 0,
@@ -396,9 +412,9 @@ class ReconstructedWorld:
         obs, single = _observations(obs, self.spec.obs_dim, names)
         act_a = _companion("act_a", act_a, self.spec.act_a_dim, obs.shape[0], single, names)
         x = th.as_tensor(self.spec.obs_norm.normalize(obs))
-        y = th.as_tensor(self.spec.act_a_norm.normalize(act_a))
+        y = agent_actions(policy.action_space, th.as_tensor(self.spec.act_a_norm.normalize(act_a)))
         lp = policy.get_distribution(x.to(self.device)).log_prob(y.to(self.device)).cpu().numpy()
-        lp = lp - float(np.log(self.spec.act_a_norm.std).sum())
+        lp = lp - self.spec.act_a_norm.log_scale()
         return lp[0] if single else lp
 
     # ------------------------------------------------------------------ hosting a new platform policy

@@ -5,7 +5,14 @@
 * :data:`Transition` -- the user's predefined transition ``transition(obs, act_a, act_b) -> next_obs``;
 * :data:`SimReward` -- the reward of an agent's simulator (the discriminator's, in normalised units);
 * :data:`PlatformReward` -- the user's platform reward ``reward_fn(obs, act_a, act_b) -> (n,)``;
-* :class:`WorldSpec` -- what a simulator needs to know of the logged data (``sb3_demer.data.DataSpec`` is one).
+* :class:`WorldSpec` -- what a simulator needs to know of the logged data (``sb3_demer.data.DataSpec`` is one);
+* :func:`to_features` / :func:`to_actions` -- an agent's actions in a discrete space (``Discrete``,
+  ``MultiDiscrete``, ``MultiBinary``) as the one-hot rows the other networks read, and back.
+
+**Discrete fields.**  A discrete ``a_A`` or ``a_B`` is, in raw units, one integer category per column (``0 ..
+n - 1``); the agent whose action it is acts in the matching Gymnasium space (so SB3 gives it a categorical or
+Bernoulli distribution), and everything else (the other agent, the discriminator, the hidden confounder) reads it
+one-hot: a column with ``n`` categories becomes ``n`` features.  These are the "normalised units" of a discrete field.
 """
 
 from __future__ import annotations
@@ -17,6 +24,9 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
+
+#: the discrete Gymnasium spaces a field may have
+DISCRETE_SPACES = (spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary)
 
 #: ``transition(obs, act_a, act_b) -> next_obs``, batched numpy arrays in raw units
 #: (``(n, obs_dim)``, ``(n, act_a_dim)``, ``(n, act_b_dim)`` -> ``(n, obs_dim)``).
@@ -30,6 +40,11 @@ Sampler = Callable[[np.ndarray, "th.Generator | None"], np.ndarray]
 
 
 class _Norm(Protocol):
+    #: number of normalised features (``dim`` for a continuous field, the categories' total for a discrete one)
+    width: int
+    #: the field's Gymnasium space for a discrete field, ``None`` for a continuous one
+    space: spaces.Space | None
+
     def normalize(self, x: np.ndarray) -> np.ndarray: ...
 
     def denormalize(self, x: np.ndarray) -> np.ndarray: ...
@@ -50,6 +65,71 @@ class WorldSpec(Protocol):
     act_a_high: np.ndarray
     act_b_low: np.ndarray
     act_b_high: np.ndarray
+
+
+def is_discrete(space: spaces.Space | None) -> bool:
+    """Whether ``space`` is one of :data:`DISCRETE_SPACES`."""
+    return isinstance(space, DISCRETE_SPACES)
+
+
+def category_counts(space: spaces.Space) -> np.ndarray:
+    """Categories per column of a discrete space: ``Discrete(n)`` -> ``[n]``, ``MultiDiscrete(nvec)`` -> ``nvec``,
+    ``MultiBinary(d)`` -> ``[2] * d``."""
+    if isinstance(space, spaces.Discrete):
+        return np.array([int(space.n)], np.int64)
+    if isinstance(space, spaces.MultiDiscrete):
+        return np.asarray(space.nvec, np.int64).reshape(-1)
+    if isinstance(space, spaces.MultiBinary):
+        return np.full(int(np.prod(space.shape)), 2, np.int64)
+    raise TypeError(f"space: expected one of {[c.__name__ for c in DISCRETE_SPACES]}, found {space}")
+
+
+def to_features(space: spaces.Space, actions: Any) -> np.ndarray:
+    """An agent's batched actions in a discrete ``space`` as one-hot rows ``(n, sum of categories)`` (float32)."""
+    counts = category_counts(space)
+    idx = np.asarray(actions).reshape(-1, counts.size).astype(np.int64)
+    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    out = np.zeros((idx.shape[0], int(counts.sum())), np.float32)
+    out[np.arange(idx.shape[0])[:, None], offsets + idx] = 1.0
+    return out
+
+
+def to_actions(space: spaces.Space, features: Any) -> Any:
+    """One-hot (or any score) rows ``(n, sum of categories)`` as an agent's actions in a discrete ``space``: the
+    largest score per column; ``(n,)`` for ``Discrete``, ``(n, d)`` otherwise (a numpy array or a torch tensor, as
+    given)."""
+    counts = category_counts(space)
+    if isinstance(features, th.Tensor):
+        parts = [blk.argmax(dim=1) for blk in th.split(features, counts.tolist(), dim=1)]
+        out = th.stack(parts, dim=1)
+        if isinstance(space, spaces.MultiBinary):
+            out = out.float()
+        return out[:, 0] if isinstance(space, spaces.Discrete) else out
+    features = np.asarray(features)
+    bounds = np.cumsum(counts)[:-1]
+    out = np.stack([blk.argmax(axis=1) for blk in np.split(features, bounds, axis=1)], axis=1)
+    return out[:, 0] if isinstance(space, spaces.Discrete) else out
+
+
+def agent_actions(space: spaces.Space, features: Any) -> Any:
+    """Normalised features as the actions an SB3 policy with ``action_space = space`` scores (``log_prob``): a
+    ``Box``'s as they are, a discrete space's by :func:`to_actions`."""
+    return to_actions(space, features) if is_discrete(space) else features
+
+
+def check_categories_of(space: spaces.Space, actions: Any, n: int) -> np.ndarray:
+    """A platform's discrete actions for ``n`` rows as raw codes ``(n, dim)`` float32, refused unless every one is a
+    category of ``space``."""
+    counts = category_counts(space)
+    arr = np.asarray(actions)
+    if arr.size != n * counts.size:
+        raise ValueError(f"action: expected {n} action(s) of {space}, found shape {arr.shape}")
+    arr = arr.reshape(n, counts.size)
+    bad = ~np.isfinite(arr.astype(np.float64)) | (arr != np.round(arr)) | (arr < 0) | (arr >= counts)
+    if bad.any():
+        i = int(np.flatnonzero(bad.any(axis=1))[0])
+        raise ValueError(f"action: expected categories of {space} (0 .. n - 1 per column), found {arr[i].tolist()}")
+    return arr.astype(np.float32)
 
 
 def box(low: np.ndarray, high: np.ndarray) -> spaces.Box:
@@ -88,26 +168,47 @@ def check_reward_output(reward: Any, n: int, where: str = "", name: str = "rewar
     return arr
 
 
+def _sample_categorical(probs: th.Tensor, generator: th.Generator | None, deterministic: bool) -> th.Tensor:
+    if deterministic:
+        return probs.argmax(dim=1)
+    return th.multinomial(probs.cpu(), 1, generator=generator)[:, 0]
+
+
 class PolicySampler:
     """Batched actions of an SB3 actor-critic policy, drawn with the caller's own torch generator.
 
     Sampling with an explicit generator keeps a seeded env reproducible whatever else uses torch's global RNG
     (``generator=None`` uses the global one).  An instance is a :data:`Sampler`.
 
-    :param policy: an SB3 policy with a diagonal Gaussian action distribution
-    :param action_space: actions are clipped to it, as SB3 does before ``env.step``
+    :param policy: an SB3 policy with a diagonal Gaussian action distribution (a ``Box`` ``action_space``) or
+        a categorical / Bernoulli one (a discrete ``action_space``)
+    :param action_space: a ``Box``: actions are clipped to it, as SB3 does before ``env.step``; a discrete space:
+        actions are returned one-hot (:func:`to_features`), the mode where ``deterministic``
     """
 
-    def __init__(self, policy: BasePolicy, action_space: spaces.Box) -> None:
-        self.policy = policy
-        self.low = th.as_tensor(action_space.low)
-        self.high = th.as_tensor(action_space.high)
+    def __init__(self, policy: BasePolicy, action_space: spaces.Space) -> None:
+        self.policy, self.space = policy, action_space
+        if not is_discrete(action_space):
+            self.low = th.as_tensor(action_space.low)
+            self.high = th.as_tensor(action_space.high)
 
     @th.no_grad()
     def __call__(self, obs: np.ndarray, generator: th.Generator | None, deterministic: bool = False) -> np.ndarray:
-        """:param obs: normalised observations ``(n, obs_dim)`` -> actions ``(n, act_dim)``"""
+        """:param obs: normalised observations ``(n, obs_dim)`` -> actions ``(n, act_dim)`` (one-hot ``(n, width)``
+        for a discrete space)"""
         dist = self.policy.get_distribution(th.as_tensor(obs, device=self.policy.device)).distribution
+        if is_discrete(self.space):
+            return to_features(self.space, self._discrete(dist, generator, deterministic).numpy())
         action = dist.mean.cpu()
         if not deterministic:
             action = action + dist.stddev.cpu() * th.randn(action.shape, generator=generator)
         return th.clamp(action, self.low, self.high).numpy()
+
+    def _discrete(self, dist: Any, generator: th.Generator | None, deterministic: bool) -> th.Tensor:
+        if isinstance(self.space, spaces.MultiBinary):  # independent Bernoullis
+            probs = dist.probs.cpu()
+            if deterministic:
+                return (probs > 0.5).long()
+            return (th.rand(probs.shape, generator=generator) < probs).long()
+        parts = dist if isinstance(dist, list) else [dist]  # MultiDiscrete: one Categorical per column
+        return th.stack([_sample_categorical(d.probs, generator, deterministic) for d in parts], dim=1)

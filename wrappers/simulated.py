@@ -37,25 +37,52 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 
-from wrappers.common import Sampler, SimReward, Transition, WorldSpec, box, check_transition_output, unbounded_box
+from wrappers.common import (
+    Sampler,
+    SimReward,
+    Transition,
+    WorldSpec,
+    box,
+    check_transition_output,
+    is_discrete,
+    to_features,
+    unbounded_box,
+)
 
 
-def platform_action_space(spec: WorldSpec, margin: float = 0.0) -> spaces.Box:
+def platform_action_space(spec: WorldSpec, margin: float = 0.0) -> spaces.Space:
     """``pi_a``'s action space: the logged range of ``a_A`` in normalised units, widened by ``margin`` times its
-    width on each side."""
+    width on each side (a discrete ``a_A``: its own space, every category)."""
+    if spec.act_a_norm.space is not None:
+        if margin:
+            raise ValueError(f"act_a_margin: a discrete a_A ({spec.act_a_norm.space}) has no range to widen, found "
+                             f"{margin}")
+        return spec.act_a_norm.space
     low, high = spec.act_a_norm.normalize(spec.act_a_low), spec.act_a_norm.normalize(spec.act_a_high)
     width = high - low
     return box(low - margin * width, high + margin * width)
 
 
-def response_action_space(spec: WorldSpec) -> spaces.Box:
-    """``pi_hb``'s action space: the (possibly widened) logged range of ``a_B`` in normalised units."""
+def response_action_space(spec: WorldSpec) -> spaces.Space:
+    """``pi_hb``'s action space: the (possibly widened) logged range of ``a_B`` in normalised units (a discrete
+    ``a_B``: its own space, so that SB3 gives ``pi_b`` a categorical or Bernoulli head)."""
+    if spec.act_b_norm.space is not None:
+        return spec.act_b_norm.space
     return box(spec.act_b_norm.normalize(spec.act_b_low), spec.act_b_norm.normalize(spec.act_b_high))
 
 
 def joint_observation_space(spec: WorldSpec, hidden_dim: int, memory_dim: int = 0) -> spaces.Box:
-    """``pi_hb``'s observation ``<o_A, a_A, eps>`` (with a hidden memory ``<o_A, a_A, m, eps>``)."""
-    return unbounded_box(spec.obs_dim + spec.act_a_dim + memory_dim + hidden_dim)
+    """``pi_hb``'s observation ``<o_A, a_A, eps>`` (with a hidden memory ``<o_A, a_A, m, eps>``; a discrete ``a_A``
+    one-hot)."""
+    return unbounded_box(spec.obs_dim + spec.act_a_norm.width + memory_dim + hidden_dim)
+
+
+def as_features(space: spaces.Space, actions: np.ndarray) -> np.ndarray:
+    """A learning agent's batched actions as the normalised features the others read: a ``Box`` action clipped to
+    the box (as SB3 does before ``env.step``), a discrete one one-hot."""
+    if is_discrete(space):
+        return to_features(space, actions)
+    return np.clip(np.asarray(actions, np.float32).reshape(-1, space.shape[0]), space.low, space.high)
 
 
 class SimulatedVecEnv(VecEnv):
@@ -87,7 +114,7 @@ class SimulatedVecEnv(VecEnv):
         transition: Transition,
         n_envs: int,
         observation_space: spaces.Box,
-        action_space: spaces.Box,
+        action_space: spaces.Space,
         hidden_dim: int = 0,
         seed: int | None = None,
         start_obs: np.ndarray | None = None,
@@ -140,8 +167,12 @@ class SimulatedVecEnv(VecEnv):
         """
         raise NotImplementedError
 
+    def _prepare_actions(self, actions: np.ndarray) -> np.ndarray:
+        """The learning agent's actions as :meth:`_joint_actions` takes them (:func:`as_features`)."""
+        return as_features(self.action_space, actions)
+
     def _joint_actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(act_a_n, act_b_n)`` of the current step given the learning agent's (clipped) ``actions``; with a hidden
+        """``(act_a_n, act_b_n)`` of the current step given the learning agent's (clipped, or one-hot) ``actions``; with a hidden
         memory it also sets ``self._next_memory``, the memory rows this step's hidden actions leave
         ``(n_envs, memory_dim)``."""
         raise NotImplementedError
@@ -186,11 +217,11 @@ class SimulatedVecEnv(VecEnv):
         return self._agent_obs(self._obs_raw, self._episode, self._offset + self._t, self._slots, self._memory)
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions, dtype=np.float32).reshape(self.num_envs, -1)
+        self._actions = np.asarray(actions).reshape(self.num_envs, -1)
 
     def step_wait(self) -> VecEnvStepReturn:
         assert self._actions is not None, "step_async must be called before step_wait"
-        actions = np.clip(self._actions, self.action_space.low, self.action_space.high)
+        actions = self._prepare_actions(self._actions)
         obs_n = self.data_spec.obs_norm.normalize(self._obs_raw)
         act_a_n, act_b_n = self._joint_actions(actions)
         rewards = self._reward(obs_n, act_a_n, act_b_n).astype(np.float32)
@@ -340,7 +371,7 @@ class JointAgentVecEnv(SimulatedVecEnv):
 
     :param reward_fn: the discriminator's reward
     :param platform: ``pi_a``'s batched sampler ``(o_A_n, generator) -> a_A_n``
-    :param replay_act_a: normalised logged ``a_A`` ``(n_episodes, T, act_a_dim)``, episodes as in the spec
+    :param replay_act_a: normalised logged ``a_A`` ``(n_episodes, T, act_a_width)``, episodes as in the spec
     :param replay_fraction: with both ``platform`` and ``replay_act_a``: the share of slots that replay, in
         ``(0, 1]`` (``None`` with only one source)
     :param options: ``start_obs``, ``terminal_at_end``, ``memory_dim``, ``next_memory`` (see :class:`SimulatedVecEnv`)
@@ -364,7 +395,7 @@ class JointAgentVecEnv(SimulatedVecEnv):
                          joint_observation_space(spec, hidden_dim, options.get("memory_dim", 0)),
                          response_action_space(spec), hidden_dim, seed, **options)
         if replay_act_a is not None:
-            expected = (spec.init_obs.shape[0], int(spec.lengths.max()), spec.act_a_dim)
+            expected = (spec.init_obs.shape[0], int(spec.lengths.max()), spec.act_a_norm.width)
             if np.shape(replay_act_a) != expected:
                 raise ValueError(f"replay_act_a: expected shape {expected}, found {np.shape(replay_act_a)}")
             replay_act_a = np.asarray(replay_act_a, np.float32)
@@ -372,7 +403,7 @@ class JointAgentVecEnv(SimulatedVecEnv):
         n_replay = 0 if replay_act_a is None else n_envs if platform is None else int(round(replay_fraction * n_envs))
         #: the slots whose platform actions are replayed from the logs
         self.replay_slots = np.arange(n_envs) < n_replay
-        self._act_a_n = np.zeros((n_envs, spec.act_a_dim), np.float32)
+        self._act_a_n = np.zeros((n_envs, spec.act_a_norm.width), np.float32)
         self._joint_obs = np.zeros((n_envs, self.observation_space.shape[0]), np.float32)
 
     def _agent_obs(self, obs_raw: np.ndarray, episode: np.ndarray, step: np.ndarray, slots: np.ndarray,
@@ -381,7 +412,7 @@ class JointAgentVecEnv(SimulatedVecEnv):
         if self.platform is not None:
             act_a = self.platform(obs_n, self._torch_rng)
         else:
-            act_a = np.zeros((obs_raw.shape[0], self.data_spec.act_a_dim), np.float32)
+            act_a = np.zeros((obs_raw.shape[0], self.data_spec.act_a_norm.width), np.float32)
         replay = self.replay_slots[slots]
         if replay.any():
             assert self.replay_act_a is not None

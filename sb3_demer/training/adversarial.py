@@ -68,6 +68,9 @@ def build_simulators(world: ReconstructedWorld, data: TrajectoryDataset, transit
     :param sub_seed: ``k -> seed + k`` (or ``None``); the simulators take ``k = 100`` and ``200``
     """
     spec, n, hid, margin = world.spec, config.n_envs, world.hidden_dim, world.config.act_a_margin
+    if spec.act_a_space is not None and config.platform_min_std > 0:
+        raise ValueError(f"platform_min_std: a discrete a_A ({spec.act_a_space}) has a categorical pi_a with no "
+                         f"standard deviation to floor, found {config.platform_min_std} (use 0)")
     options = {"terminal_at_end": config.terminal_at_end, "start_obs": data.obs if config.random_starts else None}
     if world.config.hidden_memory:  # the simulators carry pi_h's last hidden action per trajectory
         options.update(memory_dim=world.config.memory_dim, next_memory=world.joint_policy.next_memory)
@@ -119,7 +122,7 @@ class AdversarialTrainer(TrainerBase):
         # The networks, seeded as SB3 seeds its algorithms' policies (pi_hb: seed, pi_a: seed + 1), then D.
         lr = algo_kwargs.get("learning_rate", params["learning_rate"].default)
         self.world = ReconstructedWorld.build(spec, world_config, transition, lr, seed, self.device)
-        disc = CompatibleDiscriminator(spec.obs_dim, spec.act_a_dim, spec.act_b_dim,
+        disc = CompatibleDiscriminator(spec.obs_dim, spec.act_a_width, spec.act_b_width,
                                        net_arch=list(disc_config.net_arch or world_config.net_arch),
                                        activation_fn=getattr(th.nn, ACTIVATIONS[world_config.activation_fn]))
         rng_after_networks = th.get_rng_state()

@@ -37,6 +37,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 
 from sb3_demer.data import DataSpec, TrajectoryDataset
+from wrappers.common import agent_actions
 
 
 def actor_parameters(policy: nn.Module) -> list[nn.Parameter]:
@@ -93,7 +94,7 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         feats = th.cat([x, memory, eps], dim=2).reshape(s * n_ep, -1)
         latent, hidden = policy.mlp_extractor.actor_and_hidden(feats)  # one pass of pi_h for the weights and the move
         dist = policy._get_action_dist_from_latent(latent)
-        log_w = dist.log_prob(episodes.act_b[:, t].repeat(s, 1)).reshape(s, n_ep)
+        log_w = dist.log_prob(agent_actions(policy.action_space, episodes.act_b[:, t].repeat(s, 1))).reshape(s, n_ep)
         out.append(th.logsumexp(log_w, dim=0) - math.log(s))
         if t + 1 < horizon:
             hidden = hidden.reshape(s, n_ep, hid)
@@ -129,7 +130,7 @@ def nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th.Tensor, 
     else:
         eps = th.randn(obs.shape[0], hidden_dim, generator=generator).to(obs.device)
         x, y = th.cat([obs, act_a, eps], dim=1), act_b
-    _, log_prob, _ = policy.evaluate_actions(x, y)
+    _, log_prob, _ = policy.evaluate_actions(x, agent_actions(policy.action_space, y))
     return -log_prob.mean()
 
 
@@ -189,7 +190,7 @@ def marginal_nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th
     m, s = obs.shape[0], n_samples
     eps = th.randn(s, m, hidden_dim, generator=generator).to(obs.device)
     x = th.cat([th.cat([obs, act_a], dim=1).expand(s, m, -1), eps], dim=2).reshape(s * m, -1)
-    log_prob = policy.get_distribution(x).log_prob(act_b.repeat(s, 1)).reshape(s, m)
+    log_prob = policy.get_distribution(x).log_prob(agent_actions(policy.action_space, act_b.repeat(s, 1))).reshape(s, m)
     return -(th.logsumexp(log_prob, dim=0) - math.log(s)).mean()
 
 
