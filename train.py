@@ -5,6 +5,7 @@
     python train.py toy --method demer --algo ppo --iterations 50 --seed 3
     python train.py driver                   # ride-hailing world: reconstructions, policies, true A/B test
     python train.py driver --preset paper    # larger logs, longer training
+    python train.py sessions                 # click logs, discrete actions, sessions that end when users leave
     python train.py sweep --method demer --seeds 0 1 2 --param likelihood_lr=0,1e-3   # Ray Tune trials ([ray])
 
 Every run writes <out>/<run>/ with metrics.json, figures, TensorBoard runs (tb/) and models (models/).
@@ -19,18 +20,19 @@ import os
 import sys
 import time
 
-TASKS = ("toy", "driver", "sweep")
+TASKS = ("toy", "driver", "sessions", "sweep")
 #: the training options beyond the paper both tasks take: sb3_demer.experiments.settings.TRAINING_OPTIONS, copied so
 #: that --help imports nothing heavy (tests/test_driver_experiment.py checks the two agree)
 GROUNDING = ("likelihood_lr", "likelihood_steps", "val_fraction", "bc_warmstart_epochs", "adversarial_updates",
              "platform_min_std", "replay_fraction", "random_starts", "terminal_at_end", "act_a_margin",
              "gradient_penalty", "disc_all_rollouts")
-PRESETS = {"toy": ("default", "paper", "tiny"), "driver": ("quick", "paper", "tiny")}
+PRESETS = {"toy": ("default", "paper", "tiny"), "driver": ("quick", "paper", "tiny"), "sessions": ("quick", "tiny")}
 #: settings both tasks take, by their config field names
 SHARED = ("iterations", "n_generator_steps", "n_envs", "out_dir", "run_name", "workers", "engine", "address",
           *GROUNDING)
 TOY_ONLY = ("eval_every", "reward_form", "disc_learning_rate", "sub_sampling_factor", "act_b_margin")
 DRIVER_ONLY = ("policy_timesteps", "policy_space", "ensemble_size", "worlds_from", "policy_warm_start", "hidden")
+SESSIONS_ONLY = ("policy_timesteps", "n_users")
 
 
 def _integer(low: int):
@@ -108,7 +110,7 @@ def _shared_flags() -> argparse.ArgumentParser:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="train.py", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="task", metavar="{toy,driver}", required=True)
+    sub = p.add_subparsers(dest="task", metavar="{toy,driver,sessions,sweep}", required=True)
     shared = _shared_flags()
 
     toy = sub.add_parser("toy", parents=[shared], help="the paper's artificial world (the default task)",
@@ -160,7 +162,19 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--worlds-from", default=None, dest="worlds_from",
                    help="reuse the logs and reconstructions of this finished run folder (same world settings); "
                         "only the platform policies are trained")
-    p.task_parsers = {"toy": toy, "driver": drv, "sweep": _sweep_parser(sub)}  # type: ignore[attr-defined]
+    ses = sub.add_parser("sessions", parents=[shared], help="click logs with discrete actions: worlds, policies, A/B test",
+                         description="Reconstruct a ground-truth recommendation world from click logs (an item out "
+                                     "of five, clicked and left as booleans; sessions end when the user leaves), "
+                                     "train a recommender in every reconstruction and A/B-test them in the true world.")
+    ses.add_argument("--preset", default="quick", choices=PRESETS["sessions"], help="quick (the default), tiny")
+    ses.add_argument("--seed", type=int, default=None, help="seed of the reconstructions, policies and evaluations")
+    ses.add_argument("--users", type=_integer(4), default=None, dest="n_users", help="logged users (3000)")
+    ses.add_argument("--policy-timesteps", type=_integer(1), default=None, dest="policy_timesteps",
+                     help="steps of every platform policy")
+    ses.add_argument("--policy-algo", default=None, dest="policy_algo", choices=("ppo", "trpo", "a2c"),
+                     help="SB3 algorithm of every platform policy (ppo)")
+    p.task_parsers = {"toy": toy, "driver": drv, "sessions": ses,  # type: ignore[attr-defined]
+                      "sweep": _sweep_parser(sub)}
     return p
 
 
@@ -231,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
                  if task != args.task and flag.split("=")[0] in tp._option_string_actions]
         subparser.error(f"unrecognized arguments: {' '.join(extra)}" + (f" ({'; '.join(hints)})" if hints else ""))
     try:
-        run = {"driver": run_driver_task, "sweep": run_sweep_task}.get(args.task, run_toy_task)
+        run = {"driver": run_driver_task, "sessions": run_sessions_task,
+               "sweep": run_sweep_task}.get(args.task, run_toy_task)
         return run(args)
     except (ValueError, ImportError) as err:  # refused before any training: a usage error, not a traceback
         if getattr(err, "during_training", False):
@@ -351,6 +366,21 @@ def run_sweep_task(args: argparse.Namespace) -> int:
     print(f"\nrun folder : {result.run_dir}  ({time.perf_counter() - t0:.0f} s)")
     print(f"tables     : {os.path.join(result.run_dir, 'summary.md')}, trials.csv, results.json")
     print(f"tensorboard: tensorboard --logdir {result.run_dir}")
+    return 0
+
+
+def run_sessions_task(args: argparse.Namespace) -> int:
+    from sb3_demer.experiments import sessions as sessions_exp
+
+    overrides = _overrides(args, (*SHARED, *SESSIONS_ONLY))
+    overrides.update(policy_algo=args.policy_algo.upper() if args.policy_algo else None, seed=args.seed)
+    cfg = sessions_exp.make_config(args.preset, **overrides)
+    t0 = time.perf_counter()
+    run_dir = _train(sessions_exp.run_sessions, cfg)
+    with open(os.path.join(run_dir, "report.md")) as f:
+        print(f.read())
+    print(f"run folder : {run_dir}  ({time.perf_counter() - t0:.0f} s)")
+    print(f"tensorboard: tensorboard --logdir {os.path.join(run_dir, 'tb')}")
     return 0
 
 

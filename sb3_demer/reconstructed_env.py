@@ -19,8 +19,10 @@ from wrappers.common import (
     box,
     check_categories_of,
     check_reward_output,
+    check_terminal_output,
     check_transition_output,
     is_discrete,
+    terminal_of,
 )
 from wrappers.simulated import SimulatedVecEnv
 
@@ -46,7 +48,8 @@ class ReconstructedEnv(gym.Env):
     """A reconstruction hosting a new platform policy (raw units in and out).
 
     Each episode starts from the first observation of a randomly drawn logged episode and lasts as long as that
-    episode (the end is a time limit: ``truncated=True``).  A step: the platform acts ``a_A`` (clipped to the
+    episode (the end is a time limit: ``truncated=True``; with a transition that knows where episodes end,
+    ``transition.terminal``, until that rule says so, ``terminated=True``, or else the longest logged length).  A step: the platform acts ``a_A`` (clipped to the
     logged range; ``info["action_clipped"]`` says so, and the first time an ``ExtrapolationWarning``; a discrete
     ``a_A`` acts in its ``Discrete`` / ``MultiDiscrete`` / ``MultiBinary`` space, never clipped), the learned
     joint policy responds ``a_B``, ``reward_fn(obs, a_A, a_B)`` scores it and the transition gives the next
@@ -82,6 +85,7 @@ class ReconstructedEnv(gym.Env):
         self._t = 0
         self._length = 1
         self._warned_clip = False
+        self._terminal = terminal_of(transition)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
@@ -91,7 +95,7 @@ class ReconstructedEnv(gym.Env):
             start(None)
         i = int(self.np_random.integers(self.spec_data.init_obs.shape[0]))
         self._obs = self.spec_data.init_obs[i].astype(np.float32)
-        self._length = int(self.spec_data.lengths[i])
+        self._length = int(self.spec_data.lengths[i] if self._terminal is None else self.spec_data.lengths.max())
         self._t = 0
         return self._obs.copy(), {}
 
@@ -111,9 +115,12 @@ class ReconstructedEnv(gym.Env):
                                             generator=self._generator)
         reward = check_reward_output(self.reward_fn(obs.copy(), act_a.copy(), act_b.copy()), 1)
         self._obs = check_transition_output(self.transition(obs.copy(), act_a, act_b), 1, obs.shape[1])[0]
+        terminated = self._terminal is not None and bool(check_terminal_output(
+            self._terminal(obs.copy(), act_a.copy(), act_b.copy()), 1)[0])
         self._t += 1
-        truncated = self._t >= self._length
-        return self._obs.copy(), float(reward[0]), False, truncated, {"act_b": act_b[0], "action_clipped": clipped}
+        truncated = not terminated and self._t >= self._length
+        return (self._obs.copy(), float(reward[0]), terminated, truncated,
+                {"act_b": act_b[0], "action_clipped": clipped})
 
 
 def make_reconstructed_env(path: str | os.PathLike, transition: Transition, reward_fn: PlatformReward,

@@ -2,7 +2,9 @@
 
 ``sb3_demer`` imports from here (never the other way), so the rebuilt worlds' central types live in one place:
 
-* :data:`Transition` -- the user's predefined transition ``transition(obs, act_a, act_b) -> next_obs``;
+* :data:`Transition` -- the user's predefined transition ``transition(obs, act_a, act_b) -> next_obs``; a
+  transition object may also know where an episode ends (a user who leaves), its ``terminal(obs, act_a, act_b) ->
+  (n,) bool`` (:func:`terminal_of`);
 * :data:`SimReward` -- the reward of an agent's simulator (the discriminator's, in normalised units);
 * :data:`PlatformReward` -- the user's platform reward ``reward_fn(obs, act_a, act_b) -> (n,)``;
 * :class:`WorldSpec` -- what a simulator needs to know of the logged data (``sb3_demer.data.DataSpec`` is one);
@@ -151,6 +153,28 @@ def check_transition_output(next_obs: Any, n: int, obs_dim: int) -> np.ndarray:
     if not np.isfinite(arr).all():
         raise ValueError("transition: expected finite next_obs, found NaN/inf")
     return arr.astype(np.float32, copy=False)
+
+
+def terminal_of(transition: Any) -> Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None:
+    """The transition's known end of an episode, ``transition.terminal(obs, act_a, act_b) -> (n,) bool`` in raw units
+    (``None``: episodes end at their time limit only).
+
+    A world whose episodes end by an action (a user leaves the session) states the rule with its transition, as
+    the transition itself is known: the simulators then end a trajectory there (*terminated*, no value bootstrap)
+    and otherwise at the longest logged episode's length (*truncated*)."""
+    terminal = getattr(transition, "terminal", None)
+    if terminal is not None and not callable(terminal):
+        raise TypeError(f"transition.terminal: expected a callable (obs, act_a, act_b) -> (n,) bool, found {terminal!r}")
+    return terminal
+
+
+def check_terminal_output(ended: Any, n: int) -> np.ndarray:
+    """Validate what ``transition.terminal`` returned for ``n`` rows: one boolean (or 0/1) per row."""
+    arr = np.asarray(ended).reshape(-1)
+    if arr.shape != (n,) or not (arr.dtype == np.bool_ or np.isin(arr, (0, 1)).all()):
+        raise ValueError(f"transition.terminal: expected {n} booleans (one per row), found shape {arr.shape}, dtype "
+                         f"{arr.dtype}")
+    return arr.astype(bool)
 
 
 def check_reward_output(reward: Any, n: int, where: str = "", name: str = "reward_fn") -> np.ndarray:

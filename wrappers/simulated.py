@@ -14,7 +14,8 @@ normalisers of the training data); the transition and the reward receive raw uni
 
 Collaborators (the other agent's sampler, the reward) arrive through the constructor.  A trajectory starts from
 the first observation of a randomly drawn logged episode (or, with ``start_obs``, from a random logged step of it)
-and lasts as long as what is left of that episode; at its end the env reports ``terminal_observation`` and
+and lasts as long as what is left of that episode (with a transition that knows where episodes end,
+``transition.terminal``, until that rule says so, *terminated*, or else the longest logged length); at its end the env reports ``terminal_observation`` and
 ``TimeLimit.truncated = True`` so that SB3 bootstraps the value (SB3 issue #633; with ``terminal_at_end`` the end is
 a true terminal state instead, not bootstrapped), then starts a new trajectory in that slot.  :meth:`SimulatedVecEnv.get_state` / ``set_state`` carry the
 trajectory and random-generator state for checkpoints.
@@ -43,8 +44,10 @@ from wrappers.common import (
     Transition,
     WorldSpec,
     box,
+    check_terminal_output,
     check_transition_output,
     is_discrete,
+    terminal_of,
     to_features,
     unbounded_box,
 )
@@ -130,6 +133,7 @@ class SimulatedVecEnv(VecEnv):
         super().__init__(n_envs, observation_space, action_space)
         self.data_spec = spec
         self.transition = transition
+        self.terminal = terminal_of(transition)
         self.hidden_dim = hidden_dim
         if start_obs is not None:
             expected = (spec.init_obs.shape[0], int(spec.lengths.max()), spec.obs_dim)
@@ -201,6 +205,8 @@ class SimulatedVecEnv(VecEnv):
         """``n`` random logged episodes: the start observations, the steps left, the episodes and start steps."""
         idx = self._rng.integers(0, self.data_spec.init_obs.shape[0], size=n)
         lengths = self.data_spec.lengths[idx]
+        if self.terminal is not None:  # the rule ends a trajectory; the longest logged episode caps it
+            lengths = np.full(n, int(self.data_spec.lengths.max()), np.int64)
         if self.start_obs is None:
             return self.data_spec.init_obs[idx].astype(np.float32), lengths, idx, np.zeros(n, np.int64)
         offset = np.minimum((self._rng.random(n) * lengths).astype(np.int64), lengths - 1)
@@ -229,16 +235,16 @@ class SimulatedVecEnv(VecEnv):
             self._samples.append((obs_n, act_a_n, act_b_n))
 
         s = self.data_spec
-        next_raw = check_transition_output(
-            self.transition(self._obs_raw.copy(), s.act_a_norm.denormalize(act_a_n), s.act_b_norm.denormalize(act_b_n)),
-            self.num_envs,
-            s.obs_dim,
-        )
+        raw_a, raw_b = s.act_a_norm.denormalize(act_a_n), s.act_b_norm.denormalize(act_b_n)
+        next_raw = check_transition_output(self.transition(self._obs_raw.copy(), raw_a, raw_b), self.num_envs,
+                                           s.obs_dim)
+        ended = None if self.terminal is None else check_terminal_output(
+            self.terminal(self._obs_raw.copy(), raw_a.copy(), raw_b.copy()), self.num_envs)
         self._t += 1
         self._memory = self._next_memory
         halted = self._halted()
         timed_out = self._t >= self._length
-        dones = timed_out if halted is None else timed_out | halted
+        dones = timed_out | (False if halted is None else halted) | (False if ended is None else ended)
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         if dones.any():
             # One batched call of the other agent's policy for both the terminal observations (SB3 bootstraps the
@@ -266,7 +272,7 @@ class SimulatedVecEnv(VecEnv):
                 infos[i]["terminal_observation"] = terminal[j]
                 if halted is not None and halted[i]:
                     infos[i]["halted"] = True
-                elif not self.terminal_at_end:
+                elif not (self.terminal_at_end or (ended is not None and ended[i])):
                     infos[i]["TimeLimit.truncated"] = True
         else:
             new_raw = next_raw

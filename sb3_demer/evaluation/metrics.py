@@ -3,7 +3,9 @@
 * :func:`log_likelihood` -- mean log-likelihood of real ``a_B`` (and ``a_A``) per state-action pair;
 * :func:`simulate_open_loop` + :func:`trend_correlation` -- the reconstruction driven by the logged platform
   actions from the episodes' start states; Pearson correlation of per-step mean indicator lines;
-* :func:`distribution_error` -- per-bin absolute histogram error and Wasserstein-1 distance;
+* :func:`distribution_error` -- per-bin absolute histogram error, total variation and Wasserstein-1 distance (a
+  discrete response column: one bin per category); :func:`rate_trend_correlation` -- for a discrete column, the
+  per-step rate of every category;
 * :func:`policy_return` + :func:`spearman` -- a platform policy's mean return inside a world, and whether a
   reconstruction ranks policies as the true world does;
 * :func:`fidelity_report` -- all of them for several reconstructions side by side (``report.md``,
@@ -75,7 +77,8 @@ def distribution_error(sim: np.ndarray, real: np.ndarray, bins: int | np.ndarray
     Both histograms use the same bins (from the real values' range unless ``bins`` gives edges) and are shares
     of their sample (summing to 1 over the bins; values outside the edges fall into the end bins).
 
-    :return: ``bin_edges``, ``sim_share``, ``real_share``, ``abs_error`` per bin, ``total_abs_error`` and
+    :return: ``bin_edges``, ``sim_share``, ``real_share``, ``abs_error`` per bin, ``total_abs_error``,
+        ``total_variation`` (half of it: the largest difference in probability of any set of bins) and
         ``wasserstein1``
     """
     sim, real = np.asarray(sim, np.float64).ravel(), np.asarray(real, np.float64).ravel()
@@ -85,7 +88,38 @@ def distribution_error(sim: np.ndarray, real: np.ndarray, bins: int | np.ndarray
     real_h = np.histogram(clip(real), bins=edges)[0] / real.size
     err = np.abs(sim_h - real_h)
     return {"bin_edges": edges.tolist(), "sim_share": sim_h.tolist(), "real_share": real_h.tolist(),
-            "abs_error": err.tolist(), "total_abs_error": float(err.sum()), "wasserstein1": wasserstein1(sim, real)}
+            "abs_error": err.tolist(), "total_abs_error": float(err.sum()), "total_variation": 0.5 * float(err.sum()),
+            "wasserstein1": wasserstein1(sim, real)}
+
+
+def category_bins(n_categories: int) -> np.ndarray:
+    """Histogram edges with one bin per category ``0 .. n - 1``."""
+    return np.arange(n_categories + 1, dtype=np.float64) - 0.5
+
+
+def discrete_columns(data: TrajectoryDataset) -> dict[int, int]:
+    """``{column of a_B: its number of categories}`` for a discrete ``a_B`` (empty for a continuous one)."""
+    from wrappers.common import category_counts
+
+    space = data.act_b_space
+    return {} if space is None else {j: int(n) for j, n in enumerate(category_counts(space))}
+
+
+def rate_trend_correlation(sim: TrajectoryDataset, real: TrajectoryDataset, column: int,
+                           n_categories: int) -> dict[str, Any]:
+    """The trend of a discrete response column: for each category the Pearson correlation of its per-step rate
+    (share of the episodes still running) in simulated and real episodes; ``pearson`` is their mean over the
+    categories whose real rate varies (for a binary column: the rate of 1 and of 0 alike, the same value)."""
+    per, sim_rates, real_rates = [], [], []
+    for c in range(n_categories):
+        ind = lambda o, a, b, c=c: (b[:, column] == c).astype(np.float64)  # noqa: E731
+        t = trend_correlation(sim, real, ind)
+        sim_rates.append(t["sim_trend"])
+        real_rates.append(t["real_trend"])
+        per.append(t["pearson"] if np.nanstd(t["real_trend"]) > 0 else float("nan"))
+    ok = [p for p in per if np.isfinite(p)]
+    return {"pearson": float(np.mean(ok)) if ok else 0.0, "per_category": per, "sim_rates": sim_rates,
+            "real_rates": real_rates}
 
 
 def log_likelihood(model: Any, data: TrajectoryDataset, n_samples: int = 64, seed: int = 0) -> dict[str, Any]:
@@ -147,7 +181,8 @@ def simulate_open_loop(response: Response | Any, data: TrajectoryDataset,
         if t + 1 < horizon:
             o = np.asarray(transition(o.copy(), a.copy(), b.copy()), np.float32)
     return TrajectoryDataset(obs, data.act_a, act_b, lengths=data.lengths, episode_ids=data.episode_ids,
-                             feature_names=data.feature_names)
+                             feature_names=data.feature_names, act_a_space=data.act_a_space,
+                             act_b_space=data.act_b_space)
 
 
 def indicator_values(data: TrajectoryDataset, indicator: Indicator) -> np.ndarray:
@@ -210,20 +245,39 @@ def policy_return(response: Response | Any, policy: Callable[[np.ndarray], np.nd
     """Mean undiscounted return of a platform ``policy`` (batched ``obs -> act_a``) inside a world.
 
     The world is a reconstruction (its ``predict_action_b``) or any batched response ``(obs, act_a) -> act_b``
-    (e.g. a ground-truth world); every episode ``i`` starts at ``init_obs[i]`` and lasts ``lengths[i]`` steps.
+    (e.g. a ground-truth world); every episode ``i`` starts at ``init_obs[i]`` and lasts ``lengths[i]`` steps, or
+    less where the transition's ``terminal`` rule ends it (a user who leaves).
     This is the paper's EvalEnv-MAIL / EvalEnv-DEMER evaluation.
     """
+    return float(episode_outcomes(response, policy, reward_fn, init_obs, lengths, transition, deterministic,
+                                  seed)["returns"].mean())
+
+
+def episode_outcomes(response: Response | Any, policy: Callable[[np.ndarray], np.ndarray],
+                     reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+                     init_obs: np.ndarray, lengths: np.ndarray,
+                     transition: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+                     deterministic: bool = False, seed: int = 0) -> dict[str, np.ndarray]:
+    """Each episode's undiscounted return and length ``(n,)`` under ``policy`` inside a world (see
+    :func:`policy_return`): ``{"returns", "lengths"}``."""
+    from wrappers.common import check_terminal_output, terminal_of
+
     response = _batched_response(response, deterministic, seed)
+    terminal = terminal_of(transition)
     o = np.asarray(init_obs, np.float32).copy()
-    total = np.zeros(o.shape[0])
+    total, steps = np.zeros(o.shape[0]), np.zeros(o.shape[0], np.int64)
+    running = np.ones(o.shape[0], bool)
     for t in range(int(np.max(lengths))):
-        alive = t < lengths
+        alive = running & (t < lengths)
         a = np.asarray(policy(o), np.float32).reshape(o.shape[0], -1)
         b = np.asarray(response(o, a), np.float32).reshape(o.shape[0], -1)
         r = check_reward_output(reward_fn(o, a, b), o.shape[0], f" at step {t}")
         total += np.where(alive, r, 0.0)
+        steps += alive
+        if terminal is not None:
+            running &= ~check_terminal_output(terminal(o.copy(), a.copy(), b.copy()), o.shape[0])
         o = np.asarray(transition(o, a, b), np.float32)
-    return float(total.mean())
+    return {"returns": total, "lengths": steps}
 
 
 def fidelity_report(models: Mapping[str, Any], train: TrajectoryDataset, test: TrajectoryDataset,
@@ -231,23 +285,30 @@ def fidelity_report(models: Mapping[str, Any], train: TrajectoryDataset, test: T
                     n_samples: int = 64, bins: int = 20, seed: int = 0) -> dict[str, Any]:
     """Log-likelihoods, trend correlations and distribution errors of several reconstructions, side by side.
 
+    An indicator that is a column of a discrete ``a_B`` is judged as categories: its distribution error has one
+    bin per category (``total_variation`` is the TV distance of the category shares) and its trend is
+    :func:`rate_trend_correlation` (the per-step rate of each category).
+
     Writes ``report.md``, ``fidelity.json`` and ``distribution_<indicator>.png`` / ``distribution_error_<indicator>.png``
     to ``out_dir`` and returns the numbers.
     """
     os.makedirs(out_dir, exist_ok=True)
     results: dict[str, Any] = {}
     sims = {}
+    categories = discrete_columns(test)
     for name, model in models.items():
         sims[name] = simulate_open_loop(model, test, transition, seed=seed)
         res: dict[str, Any] = {"log_likelihood": {"train": log_likelihood(model, train, n_samples, seed),
                                                   "test": log_likelihood(model, test, n_samples, seed)}}
-        res["trend"] = {k: trend_correlation(sims[name], test, ind) for k, ind in indicators.items()}
+        res["trend"] = {k: rate_trend_correlation(sims[name], test, ind, categories[ind]) if _is_cat(ind, categories)
+                        else trend_correlation(sims[name], test, ind) for k, ind in indicators.items()}
         res["dynamics"] = {k: dynamics_fidelity(sims[name], test, ind) for k, ind in indicators.items()}
         res["distribution"] = {}
         for k, ind in indicators.items():
             real_v = indicator_values(test, ind)[test.mask]
             sim_v = indicator_values(sims[name], ind)[test.mask]
-            res["distribution"][k] = distribution_error(sim_v, real_v, bins=bins)
+            edges = category_bins(categories[ind]) if _is_cat(ind, categories) else bins
+            res["distribution"][k] = distribution_error(sim_v, real_v, bins=edges)
         results[name] = res
     figures = _distribution_figures(results, out_dir, list(indicators))
     with open(os.path.join(out_dir, "fidelity.json"), "w") as f:
@@ -256,6 +317,10 @@ def fidelity_report(models: Mapping[str, Any], train: TrajectoryDataset, test: T
         f.write(fidelity_markdown(results, list(indicators)))
         f.write("\n" + "\n".join(f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figures) + "\n")
     return results
+
+
+def _is_cat(indicator: Indicator, categories: dict[int, int]) -> bool:
+    return isinstance(indicator, int | np.integer) and int(indicator) in categories
 
 
 def fidelity_markdown(results: Mapping[str, Any], indicators: list[str]) -> str:
@@ -269,13 +334,15 @@ def fidelity_markdown(results: Mapping[str, Any], indicators: list[str]) -> str:
         lines.append(f"| {name} | {fmt(ll['train']['response'])} | {fmt(ll['test']['response'])} | "
                      f"{fmt(ll['train']['platform'])} | {fmt(ll['test']['platform'])} | {ll['test']['n_samples']} |")
     lines += ["", "### Open-loop fidelity on test episodes (logged platform actions replayed)", "",
-              "| method | " + " | ".join(f"trend Pearson {k} | hist. abs. error {k} | W1 {k}" for k in indicators) + " |",
-              "|---|" + "---|---|---|" * len(indicators)]
+              "| method | " + " | ".join(f"trend Pearson {k} | hist. abs. error {k} | TV {k} | W1 {k}"
+                                       for k in indicators) + " |",
+              "|---|" + "---|---|---|---|" * len(indicators)]
     for name, r in results.items():
         cells = []
         for k in indicators:
             d = r["distribution"][k]
-            cells.append(f"{r['trend'][k]['pearson']:.3f} | {d['total_abs_error']:.3f} | {d['wasserstein1']:.4f}")
+            cells.append(f"{r['trend'][k]['pearson']:.3f} | {d['total_abs_error']:.3f} | "
+                         f"{d.get('total_variation', 0.5 * d['total_abs_error']):.3f} | {d['wasserstein1']:.4f}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     if all("dynamics" in r for r in results.values()):
         lines += ["", "### Multi-step fidelity on test episodes: within-episode autocorrelation at lags 1 / 2 / 3 "
