@@ -11,7 +11,10 @@ Prints a table and writes ``benchmarks/results.json``.  Everything runs on the p
 5. ``time_to_quality``: wall-clock seconds until ``pi_p`` error <= 0.02, ``pi_d`` error <= 0.02 and
    ``|corr(a_H, a_h)| >= 0.9`` (evaluation time excluded);
 6. ``threads_under_load``: a TRPO iteration while another process keeps every core busy with torch (as a second
-   training would), with the library's default thread setting, one thread, and torch's default.
+   training would), with the library's default thread setting, one thread, and torch's default;
+7. ``discrete``: a TRPO iteration on the toy world's discrete twin (``a_A`` and ``a_B`` quantised into
+   ``Discrete(5)``: categorical heads, one-hot inputs) against the continuous world, at the same ``N``, ``T``, ``K``,
+   networks and log size, the two timed in turn.
 
 Sections 1-5 train with the process's torch threads (``--threads``, else torch's default), not the library's
 one-thread default, so that they measure the code rather than the setting; section 6 measures the setting.
@@ -72,6 +75,57 @@ def bench_iteration(algo: str, repeats: int, n_envs: int = 200, n_episodes: int 
 
     sec = _time(one, repeats)
     return {"seconds_per_iteration": sec, "env_steps_per_second": per / sec, "steps_per_iteration": per}
+
+
+class QuantisedToyTransition:
+    """The toy transition on category codes: a code stands for its bin's centre."""
+
+    def __init__(self, centres_a: Any, centres_b: Any) -> None:
+        self.centres_a, self.centres_b = centres_a, centres_b
+
+    def __call__(self, obs: Any, act_a: Any, act_b: Any) -> Any:
+        a = self.centres_a[act_a.astype(int)]
+        b = self.centres_b[act_b.astype(int)]
+        return toy.toy_transition(obs, a, b)
+
+
+def discrete_toy(n_episodes: int = 1000, n_bins: int = 5) -> tuple[Any, QuantisedToyTransition]:
+    """The toy logs with ``a_A`` and ``a_B`` quantised into ``n_bins`` categories by their quantiles, and the
+    transition that reads the codes."""
+    import numpy as np
+
+    from sb3_demer import TrajectoryDataset
+
+    data, _ = toy.generate_toy_data(n_episodes, seed=1234)
+    codes, centres = [], []
+    for x in (data.act_a, data.act_b):
+        edges = np.quantile(x[data.mask], np.linspace(0, 1, n_bins + 1))
+        code = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, n_bins - 1)
+        codes.append(code.astype(np.int64))
+        centres.append(0.5 * (edges[1:] + edges[:-1]))
+    return (TrajectoryDataset.from_arrays(data.obs, codes[0], codes[1], lengths=data.lengths),
+            QuantisedToyTransition(*centres))
+
+
+def bench_discrete(repeats: int, n_envs: int = 200) -> dict[str, Any]:
+    """Seconds per TRPO iteration, continuous toy world and its discrete twin, alternately (median of
+    ``repeats`` each, after one warm-up)."""
+    import statistics
+
+    data, transition = discrete_toy()
+    models = {"continuous": _world(n_envs), "discrete": DEMER(data, transition, n_envs=n_envs, seed=0,
+                                                              n_threads=PROCESS_THREADS)}
+    times: dict[str, list[float]] = {k: [] for k in models}
+    for i in range(repeats + 1):
+        for k, m in models.items():
+            t0 = time.perf_counter()
+            m.learn(m.steps_per_iteration, reset_num_timesteps=i == 0)
+            if i:
+                times[k].append(time.perf_counter() - t0)
+    out: dict[str, Any] = {k: statistics.median(v) for k, v in times.items()}
+    out["ratio"] = out["discrete"] / out["continuous"]
+    out["spaces"] = f"{data.act_a_space} / {data.act_b_space}"
+    return out
 
 
 def bench_naive(repeats: int) -> dict[str, float]:
@@ -173,10 +227,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--out", default=os.path.join(HERE, "results.json"), help="where to write the JSON")
+    p.add_argument("--only", choices=("discrete",), default=None,
+                   help="run this section alone and update its entry of the JSON (the others are kept)")
     args = p.parse_args(argv)
     if args.threads:
         th.set_num_threads(args.threads)
     q = args.quick
+    if args.only == "discrete":
+        old = json.load(open(args.out)) if os.path.exists(args.out) else {}
+        old["discrete"] = bench_discrete(1 if q else 5)
+        with open(args.out, "w") as f:
+            json.dump(old, f, indent=2)
+        print(discrete_row(old["discrete"]))
+        return old
     res: dict[str, Any] = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
                                        "cpus": os.cpu_count(), "torch": th.__version__,
                                        "torch_threads": th.get_num_threads()},
@@ -201,10 +264,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     res["parquet"] = bench_parquet(10**4 if q else 10**6)
     res["time_to_quality"] = bench_time_to_quality(5 if q else 120)
     res["threads_under_load"] = bench_threads_under_load(1 if q else 2)
+    res["discrete"] = bench_discrete(1 if q else 5)
     with open(args.out, "w") as f:
         json.dump(res, f, indent=2)
     print(table(res))
     return res
+
+
+def discrete_row(d: dict[str, Any]) -> str:
+    return (f"| TRPO iteration, discrete {d['spaces']} vs continuous toy world | {d['discrete']:.2f} s vs "
+            f"{d['continuous']:.2f} s -> {d['ratio']:.2f}x |")
 
 
 def table(res: dict[str, Any]) -> str:
@@ -240,6 +309,8 @@ def table(res: dict[str, Any]) -> str:
                      f"{tl['library default']:.2f} s / {tl['1 thread']:.2f} s / {tl['torch default']:.2f} s -> the "
                      f"default runs at {tl['default_speed_over_one_thread']:.2f}x one thread's speed; torch's default "
                      f"is {tl['torch_default_slowdown']:.1f}x slower |")
+    if "discrete" in res:
+        lines.append(discrete_row(res["discrete"]))
     return "\n".join(lines)
 
 

@@ -71,6 +71,14 @@ def _train_member(method: str, data: TrajectoryDataset, transition: Transition, 
     return path
 
 
+def _consensus(answers: np.ndarray, coding: Any) -> np.ndarray:
+    """The members' answers ``(E, ..., dim)`` combined: their mean for a continuous field, the most frequent category
+    per column for a discrete one (ties to the lowest; the one-hot rows summed over members)."""
+    if coding.space is None:
+        return answers.mean(axis=0)
+    return coding.denormalize(coding.normalize(answers).sum(axis=0))
+
+
 class Ensemble:
     """``E`` reconstructions of one method, trained on bootstrap resamples of the episodes with different seeds.
 
@@ -210,11 +218,12 @@ class Ensemble:
 
     def predict_action_b(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = True,
                          generator: th.Generator | None = None) -> np.ndarray:
-        """The ensemble's response: the members' mean (``deterministic``), or each row's response sampled from a
-        member drawn at random for that row (MOPO's model rollouts)."""
+        """The ensemble's response: the members' mean (``deterministic``; a discrete ``a_B``: the category most
+        members answer, per column), or each row's response sampled from a member drawn at random for that row
+        (MOPO's model rollouts)."""
         out = self.member_action_b(obs, act_a, deterministic, generator)
         if deterministic:
-            return out.mean(axis=0)
+            return _consensus(out, self.spec.act_b_norm)
         if out.ndim == 2:  # one observation
             return out[int(th.randint(len(out), (1,), generator=generator))]
         pick = th.randint(out.shape[0], (out.shape[1],), generator=generator).numpy()
@@ -230,10 +239,11 @@ class Ensemble:
 
     def predict_action_a(self, obs: np.ndarray, deterministic: bool = True,
                          generator: th.Generator | None = None) -> np.ndarray:
-        """The members' learned platform policies: their mean action (``deterministic``), else one member's sample."""
+        """The members' learned platform policies: their mean action (``deterministic``; a discrete ``a_A``: the
+        category most members choose), else one member's sample."""
         acts = np.stack([m.predict_action_a(obs, deterministic, generator) for m in self._require_members()])
         if deterministic:
-            return acts.mean(axis=0)
+            return _consensus(acts, self.spec.act_a_norm)
         return acts[int(th.randint(len(acts), (1,), generator=generator))]
 
     def predict(self, observation: np.ndarray, state: Any = None, episode_start: np.ndarray | None = None,

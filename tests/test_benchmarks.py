@@ -28,3 +28,20 @@ def test_naive_and_floor_iterations_update_every_part(toy_data):
     assert floor.samples["hb"][0].shape == (16 * 8, 3)
     assert any(not th.equal(a, b) for a, b in zip(before, floor.pb.parameters(), strict=True))
     assert all(np.isfinite(p.detach().numpy()).all() for p in floor.pa.parameters())
+
+
+def test_discrete_twin_of_the_toy_world_quantises_both_actions_and_trains():
+    from gymnasium import spaces
+
+    from benchmarks.run import discrete_toy
+
+    data, transition = discrete_toy(n_episodes=60)
+    assert data.act_a_space == data.act_b_space == spaces.Discrete(5)
+    shares = np.bincount(data.act_b[data.mask][:, 0].astype(int), minlength=5) / data.n_steps
+    assert np.allclose(shares, 0.2, atol=0.06)  # quantile bins
+    obs = data.obs[:4, 0]
+    nxt = transition(obs, data.act_a[:4, 0], np.full((4, 1), 4.0))
+    assert np.allclose(nxt[:, 2] - obs[:, 2], transition.centres_b[4])  # v += the top bin's centre
+    model = DEMER(data, transition, **small_model_kwargs())
+    model.learn(model.steps_per_iteration)
+    assert model.world.joint_policy.action_space == spaces.Discrete(5)

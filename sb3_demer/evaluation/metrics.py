@@ -105,6 +105,31 @@ def discrete_columns(data: TrajectoryDataset) -> dict[int, int]:
     return {} if space is None else {j: int(n) for j, n in enumerate(category_counts(space))}
 
 
+def joint_distribution_error(model: Any, data: TrajectoryDataset, seed: int = 0) -> dict[str, Any] | None:
+    """How a world ties a discrete response's columns together: the shares of every joint outcome of ``a_B`` (e.g.
+    clicked and left) sampled once at each logged ``(o_A, a_A)`` of ``data``, against the logged outcomes, and their
+    total-variation distance.  Independent outputs given ``(o_A, a_A)`` get the marginals right and the joint wrong
+    where a hidden state drives several columns at once.  ``None`` unless ``a_B`` is discrete with >= 2 columns.
+
+    :return: ``{"outcomes": [codes, ...], "sim_share", "real_share", "total_variation"}``
+    """
+    counts = list(discrete_columns(data).values())
+    if len(counts) < 2:
+        return None
+    obs, act_a, act_b = data.flat()
+    start = getattr(model, "start_episodes", None)
+    if start is not None:
+        start(None)
+    sim = np.asarray(model.predict_action_b(obs, act_a, deterministic=False,
+                                            generator=th.Generator().manual_seed(seed)))
+    code = lambda b: np.ravel_multi_index(np.round(b).astype(np.int64).T, counts)  # noqa: E731
+    n = int(np.prod(counts))
+    sim_h = np.bincount(code(sim), minlength=n) / sim.shape[0]
+    real_h = np.bincount(code(act_b), minlength=n) / act_b.shape[0]
+    return {"outcomes": [list(map(int, np.unravel_index(i, counts))) for i in range(n)], "sim_share": sim_h.tolist(),
+            "real_share": real_h.tolist(), "total_variation": 0.5 * float(np.abs(sim_h - real_h).sum())}
+
+
 def rate_trend_correlation(sim: TrajectoryDataset, real: TrajectoryDataset, column: int,
                            n_categories: int) -> dict[str, Any]:
     """The trend of a discrete response column: for each category the Pearson correlation of its per-step rate
@@ -287,7 +312,9 @@ def fidelity_report(models: Mapping[str, Any], train: TrajectoryDataset, test: T
 
     An indicator that is a column of a discrete ``a_B`` is judged as categories: its distribution error has one
     bin per category (``total_variation`` is the TV distance of the category shares) and its trend is
-    :func:`rate_trend_correlation` (the per-step rate of each category).
+    :func:`rate_trend_correlation` (the per-step rate of each category); a discrete ``a_B`` of several columns also
+    gets :func:`joint_distribution_error` (``"joint"``; not for a world with a hidden memory, whose rows are not
+    independent steps).
 
     Writes ``report.md``, ``fidelity.json`` and ``distribution_<indicator>.png`` / ``distribution_error_<indicator>.png``
     to ``out_dir`` and returns the numbers.
@@ -303,6 +330,9 @@ def fidelity_report(models: Mapping[str, Any], train: TrajectoryDataset, test: T
         res["trend"] = {k: rate_trend_correlation(sims[name], test, ind, categories[ind]) if _is_cat(ind, categories)
                         else trend_correlation(sims[name], test, ind) for k, ind in indicators.items()}
         res["dynamics"] = {k: dynamics_fidelity(sims[name], test, ind) for k, ind in indicators.items()}
+        joint = None if getattr(model, "hidden_memory", False) else joint_distribution_error(model, test, seed)
+        if joint is not None:
+            res["joint"] = joint
         res["distribution"] = {}
         for k, ind in indicators.items():
             real_v = indicator_values(test, ind)[test.mask]
@@ -344,6 +374,15 @@ def fidelity_markdown(results: Mapping[str, Any], indicators: list[str]) -> str:
             cells.append(f"{r['trend'][k]['pearson']:.3f} | {d['total_abs_error']:.3f} | "
                          f"{d.get('total_variation', 0.5 * d['total_abs_error']):.3f} | {d['wasserstein1']:.4f}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if all("joint" in r for r in results.values()):
+        first = next(iter(results.values()))["joint"]
+        lines += ["", "### Joint outcomes of the discrete response (one sample at every logged test step)", "",
+                  "| method | " + " | ".join(f"share {tuple(o)}" for o in first["outcomes"]) + " | TV |",
+                  "|---|" + "---|" * (len(first["outcomes"]) + 1),
+                  "| (real) | " + " | ".join(f"{v:.4f}" for v in first["real_share"]) + " | — |"]
+        for name, r in results.items():
+            lines.append(f"| {name} | " + " | ".join(f"{v:.4f}" for v in r["joint"]["sim_share"])
+                         + f" | {r['joint']['total_variation']:.4f} |")
     if all("dynamics" in r for r in results.values()):
         lines += ["", "### Multi-step fidelity on test episodes: within-episode autocorrelation at lags 1 / 2 / 3 "
                   "(simulated - real) and the W1 error of the episode totals", "",

@@ -259,17 +259,18 @@ def report_markdown(metrics: dict[str, Any]) -> str:
     lines = [f"# Session world: {metrics['data']['train']}", "",
              "## Fidelity on the test logs", "",
              "Log-likelihood of the logged (clicked, left) per step; trend: Pearson of the per-step click and exit "
-             "rates (logged items replayed); TV: total-variation distance of the click / exit shares; session "
-             "lengths: the logged recommender run in each world until the user leaves (closed loop).", "",
-             "| method | test LL | trend clicked | trend left | TV clicked | TV left | mean session length (real "
-             f"{ev['session_lengths'][methods[0]]['real_mean']:.2f}) | TV session lengths |",
-             "|---|---|---|---|---|---|---|---|"]
+             "rates (logged items replayed); TV: total-variation distance of the click / exit shares, and of the "
+             "four joint (clicked, left) outcomes sampled at the logged steps; session lengths: the logged "
+             "recommender run in each world until the user leaves (closed loop).", "",
+             "| method | test LL | trend clicked | trend left | TV clicked | TV left | TV joint | mean session length "
+             f"(real {ev['session_lengths'][methods[0]]['real_mean']:.2f}) | TV session lengths |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for m in methods:
         r, ln = fid[m], ev["session_lengths"][m]
         lines.append(f"| {m} | {r['log_likelihood']['test']['response']:.4f} | {r['trend']['clicked']['pearson']:.3f} "
                      f"| {r['trend']['left']['pearson']:.3f} | {r['distribution']['clicked']['total_variation']:.4f} "
-                     f"| {r['distribution']['left']['total_variation']:.4f} | {ln['mean']:.2f} | "
-                     f"{ln['total_variation']:.3f} |")
+                     f"| {r['distribution']['left']['total_variation']:.4f} | {r['joint']['total_variation']:.4f} "
+                     f"| {ln['mean']:.2f} | {ln['total_variation']:.3f} |")
     cell = lambda d: f"{d['delta_pct']:+.1f} [{d['ci_low']:+.1f}, {d['ci_high']:+.1f}]"  # noqa: E731
     ab = ev["ab_test"]
     lines += ["", "## Platform policies in the true world (test period)", "",
