@@ -44,14 +44,16 @@ from sb3_demer.evaluation.driver_report import report_markdown
 from sb3_demer.evaluation.metrics import fidelity_report, policy_return, spearman
 from sb3_demer.experiments.settings import (
     TRAINING_OPTIONS,
-    RunSettings,
+    WorldExperimentSettings,
     experiment_methods,
     from_preset,
     grounding_kwargs,
     merge_kwargs,
     method_class,
     method_kwargs,
+    recon_budget,
     training_kwargs,
+    write_period_logs,
 )
 from sb3_demer.jobs import ProgressReporter, run_jobs
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
@@ -66,17 +68,9 @@ DIM_NAMES = {"0": "target", "1": "bonus"}
 
 
 @dataclass
-class DriverConfig(RunSettings):
-    """Settings of the driver experiment."""
+class DriverConfig(WorldExperimentSettings):
+    """Settings of the driver experiment (the shared ones: :class:`WorldExperimentSettings`)."""
 
-    preset: str = "quick"
-    """named preset the other fields started from (see ``PRESETS``)"""
-    methods: tuple[str, ...] = ("SUP", "GAIL", "MAIL", "DEMER")
-    """reconstruction methods compared"""
-    seed: int = 0
-    """seed of the reconstructions, the platform policies and the evaluations"""
-    data_seed: int = 2019
-    """seed of the true world's drivers and of the logs"""
     hidden: str = "daily"
     """the true world's hidden pressure: ``"daily"`` (drawn afresh every day, the default world) or ``"persistent"``
     (a per-driver state carried from day to day; :class:`~sb3_demer.worlds.driver.DriverWorld`)"""
@@ -84,22 +78,6 @@ class DriverConfig(RunSettings):
     """logged drivers per city x ``scale`` (cities of 3000/2000/1000 drivers at 1.0)"""
     horizon: int = 14
     """days per episode"""
-    iterations: int = 120
-    """reconstruction iterations (K generator steps of each agent + one discriminator step)"""
-    algo: str = "TRPO"
-    """SB3 algorithm of the reconstructions' agents"""
-    n_envs: int = 100
-    """N, simulated trajectories per generator step"""
-    n_generator_steps: int = 3
-    """K, generator steps per discriminator step"""
-    sup_epochs: int = 200
-    """SUP's epoch budget (it stops earlier on its held-out likelihood)"""
-    policy_algo: str = "PPO"
-    """SB3 algorithm of every platform policy (the same in every world)"""
-    policy_timesteps: int = 150_000
-    """environment steps of every platform policy (the same in every world)"""
-    policy_n_envs: int = 256
-    """parallel trajectories of the platform-policy training worlds"""
     policy_space: str = "residual"
     """``"residual"``: every platform policy (oracle included) adjusts the logged heuristic's program by at most
     ``residual_scale``, staying where the logs were recorded; ``"free"``: it acts anywhere in the logged action box"""
@@ -108,8 +86,6 @@ class DriverConfig(RunSettings):
     ab_scale: float = 5.0
     """drivers of the A/B test and the true-world evaluation, as a multiple of the default city sizes (5: 30,000
     drivers, so that per-city 95% intervals are about +-2%)"""
-    ll_samples: int = 256
-    """Monte-Carlo draws of the hidden noise for DEMER's log-likelihood"""
     dose_states: int = 4000
     """test-log states of the dose-response curves (each reconstruction and the truth, 20 samples per state)"""
     ensemble_size: int = 0
@@ -218,13 +194,7 @@ def ab_world(cfg: DriverConfig) -> W.DriverWorld:
 
 def write_logs(cfg: DriverConfig, run_dir: str) -> dict[str, str]:
     """Write the training- and test-period logs as long-format parquet; returns their paths."""
-    os.makedirs(os.path.join(run_dir, "data"), exist_ok=True)
-    world = log_world(cfg)
-    paths = {}
-    for period in ("train", "test"):
-        paths[period] = os.path.join(run_dir, "data", f"{period}.parquet")
-        world.generate_logs(period, seed=cfg.data_seed).to_parquet(paths[period], index=False)
-    return paths
+    return write_period_logs(log_world(cfg), run_dir, cfg.data_seed)
 
 
 def read_logs(path: str) -> TrajectoryDataset:
@@ -263,11 +233,7 @@ def _base_policy(cfg: DriverConfig) -> Any:
 
 
 def _recon_budget(cfg: DriverConfig, method: str, n_steps: int) -> int:
-    """Steps of one reconstruction: SUP counts logged samples, the others simulated steps (both agents)."""
-    if method == "SUP":
-        return cfg.sup_epochs * n_steps
-    return cfg.iterations * method_class(method).iteration_steps(  # type: ignore[attr-defined]
-        cfg.n_generator_steps, cfg.n_envs, cfg.horizon)
+    return recon_budget(cfg, method, n_steps, cfg.horizon)
 
 
 def _member_path(run_dir: str, method: str, i: int) -> str:

@@ -35,13 +35,15 @@ from sb3_demer.data import TrajectoryDataset
 from sb3_demer.evaluation.ab_test import relative_change
 from sb3_demer.evaluation.metrics import distribution_error, episode_outcomes, fidelity_report, spearman
 from sb3_demer.experiments.settings import (
-    RunSettings,
+    WorldExperimentSettings,
     from_preset,
     grounding_kwargs,
     merge_kwargs,
     method_class,
     method_kwargs,
+    recon_budget,
     training_kwargs,
+    write_period_logs,
 )
 from sb3_demer.jobs import ProgressReporter, run_jobs
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
@@ -53,33 +55,15 @@ OUTCOMES = ("revenue", "clicks", "length")
 
 
 @dataclass
-class SessionsConfig(RunSettings):
-    """Settings of the session experiment."""
+class SessionsConfig(WorldExperimentSettings):
+    """Settings of the session experiment (the shared ones: :class:`WorldExperimentSettings`)."""
 
-    preset: str = "quick"
-    """named preset the other fields started from (see ``PRESETS``)"""
-    methods: tuple[str, ...] = ("SUP", "GAIL", "MAIL", "DEMER")
-    """reconstruction methods compared"""
-    seed: int = 0
-    """seed of the reconstructions, the platform policies and the evaluations"""
-    data_seed: int = 2019
-    """seed of the true world's users and of the logs"""
     n_users: int = 3000
     """logged users (one session per period each)"""
     horizon: int = 20
     """the longest session, in recommendations"""
     iterations: int = 60
     """reconstruction iterations (K generator steps of each agent + one discriminator step)"""
-    algo: str = "TRPO"
-    """SB3 algorithm of the reconstructions' agents"""
-    n_envs: int = 100
-    """N, simulated trajectories per generator step"""
-    n_generator_steps: int = 3
-    """K, generator steps per discriminator step"""
-    sup_epochs: int = 200
-    """SUP's epoch budget (it stops earlier on its held-out likelihood)"""
-    policy_algo: str = "PPO"
-    """SB3 algorithm of every platform policy (the same in every world)"""
     policy_timesteps: int = 100_000
     """environment steps of every platform policy (the same in every world)"""
     policy_n_envs: int = 128
@@ -88,7 +72,6 @@ class SessionsConfig(RunSettings):
     """users of the A/B test (a fresh population: half treatment, half control)"""
     ll_samples: int = 64
     """Monte-Carlo draws of the hidden noise for DEMER's log-likelihood"""
-
 
 PRESETS: dict[str, dict[str, Any]] = {
     "quick": {},
@@ -122,12 +105,7 @@ def log_world(cfg: SessionsConfig) -> S.SessionWorld:
 
 def write_logs(cfg: SessionsConfig, run_dir: str) -> dict[str, str]:
     """Write the training- and test-period logs as long-format parquet; returns their paths."""
-    os.makedirs(os.path.join(run_dir, "data"), exist_ok=True)
-    world, paths = log_world(cfg), {}
-    for period in ("train", "test"):
-        paths[period] = os.path.join(run_dir, "data", f"{period}.parquet")
-        world.generate_logs(period, seed=cfg.data_seed).to_parquet(paths[period], index=False)
-    return paths
+    return write_period_logs(log_world(cfg), run_dir, cfg.data_seed)
 
 
 def read_logs(path: str) -> TrajectoryDataset:
@@ -155,10 +133,7 @@ def _policy_path(run_dir: str, name: str) -> str:
 
 
 def _recon_budget(cfg: SessionsConfig, method: str, n_steps: int) -> int:
-    """Steps of one reconstruction: SUP counts logged samples, the others simulated steps (both agents)."""
-    if method == "SUP":
-        return cfg.sup_epochs * n_steps
-    return cfg.iterations * method_class(method).iteration_steps(cfg.n_generator_steps, cfg.n_envs, cfg.horizon)
+    return recon_budget(cfg, method, n_steps, cfg.horizon)
 
 
 # ---------------------------------------------------------------------------------------------------- jobs

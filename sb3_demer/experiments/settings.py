@@ -56,6 +56,60 @@ class RunSettings:
     """adversarial methods: the discriminator's generated samples from all K rollouts, not only the last"""
 
 
+@dataclass
+class WorldExperimentSettings(RunSettings):
+    """What the experiments on a ground-truth world share (driver, sessions): its logs, the reconstructions, and the
+    platform policies trained in every rebuilt world with one algorithm and budget."""
+
+    preset: str = "quick"
+    """named preset the other fields started from (see the experiment's ``PRESETS``)"""
+    methods: tuple[str, ...] = ("SUP", "GAIL", "MAIL", "DEMER")
+    """reconstruction methods compared"""
+    seed: int = 0
+    """seed of the reconstructions, the platform policies and the evaluations"""
+    data_seed: int = 2019
+    """seed of the true world's population and of the logs"""
+    iterations: int = 120
+    """reconstruction iterations (K generator steps of each agent + one discriminator step)"""
+    algo: str = "TRPO"
+    """SB3 algorithm of the reconstructions' agents"""
+    n_envs: int = 100
+    """N, simulated trajectories per generator step"""
+    n_generator_steps: int = 3
+    """K, generator steps per discriminator step"""
+    sup_epochs: int = 200
+    """SUP's epoch budget (it stops earlier on its held-out likelihood)"""
+    policy_algo: str = "PPO"
+    """SB3 algorithm of every platform policy (the same in every world)"""
+    policy_timesteps: int = 150_000
+    """environment steps of every platform policy (the same in every world)"""
+    policy_n_envs: int = 256
+    """parallel trajectories of the platform-policy training worlds"""
+    ll_samples: int = 256
+    """Monte-Carlo draws of the hidden noise for DEMER's log-likelihood"""
+
+
+def recon_budget(cfg: WorldExperimentSettings, method: str, n_steps: int, horizon: int) -> int:
+    """Steps of one reconstruction: SUP counts logged samples (``sup_epochs`` epochs of ``n_steps``), the others
+    simulated steps of both agents (``iterations`` iterations of episodes of ``horizon`` steps)."""
+    if method == "SUP":
+        return cfg.sup_epochs * n_steps
+    return cfg.iterations * method_class(method).iteration_steps(cfg.n_generator_steps, cfg.n_envs, horizon)
+
+
+def write_period_logs(world: Any, run_dir: str, seed: int) -> dict[str, str]:
+    """A ground-truth world's training- and test-period logs (``world.generate_logs(period, seed)``) written as
+    long-format parquet, ``<run_dir>/data/<period>.parquet``; returns their paths."""
+    import os
+
+    os.makedirs(os.path.join(run_dir, "data"), exist_ok=True)
+    paths = {}
+    for period in ("train", "test"):
+        paths[period] = os.path.join(run_dir, "data", f"{period}.parquet")
+        world.generate_logs(period, seed=seed).to_parquet(paths[period], index=False)
+    return paths
+
+
 #: settings of :class:`~sb3_demer.config.AdversarialConfig` an experiment passes on when they are not the default
 GROUNDING_FIELDS = ("likelihood_lr", "likelihood_steps", "val_fraction", "bc_warmstart_epochs", "adversarial_updates",
                     "platform_min_std", "replay_fraction", "random_starts", "terminal_at_end")
