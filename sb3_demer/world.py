@@ -107,9 +107,9 @@ def _companion(name: str, x: Any, dim: int, n: int, single: bool,
     return _finite(name, arr)
 
 
-def _categories(space: Any, arr: np.ndarray) -> np.ndarray:
+def _categories(name: str, space: Any, arr: np.ndarray) -> np.ndarray:
     """A discrete field's rows refused unless each is a category of ``space`` (a continuous field: as it is)."""
-    return arr if space is None else check_categories_of(space, arr, arr.shape[0])
+    return arr if space is None else check_categories_of(space, arr, arr.shape[0], name)
 
 
 def _finite(name: str, arr: np.ndarray) -> np.ndarray:
@@ -275,7 +275,7 @@ class ReconstructedWorld:
         """Normalised ``<o_A, a_A>`` ``(n, obs_dim + act_a_dim)`` and whether one observation was given."""
         names = self.spec.feature_names
         obs, single = _observations(obs, self.spec.obs_dim, names)
-        act_a = _categories(self.spec.act_a_space, _companion("act_a", act_a, self.spec.act_a_dim, obs.shape[0],
+        act_a = _categories("act_a", self.spec.act_a_space, _companion("act_a", act_a, self.spec.act_a_dim, obs.shape[0],
                                                              single, names))
         self.act_a_range.check(act_a)
         x = np.concatenate([self.spec.obs_norm.normalize(obs), self.spec.act_a_norm.normalize(act_a)], axis=1)
@@ -376,7 +376,7 @@ class ReconstructedWorld:
             raise ValueError("hidden_memory: this world's response depends on each episode's past, so a row alone has "
                              "no likelihood; use sequence_log_prob_b(episodes)")
         x, single = self._joint_input(obs, act_a)
-        y = self.spec.act_b_norm.normalize(_categories(self.spec.act_b_space, _companion(
+        y = self.spec.act_b_norm.normalize(_categories("act_b", self.spec.act_b_space, _companion(
             "act_b", act_b, self.spec.act_b_dim, x.shape[0], single, self.spec.feature_names)))
         space = self.joint_policy.action_space
         hid = self.hidden_dim

@@ -249,8 +249,19 @@ def test_the_terminal_rule_ends_simulated_sessions_and_the_time_limit_the_others
     assert outcomes == {"terminated", "truncated"}
     with pytest.raises(ValueError, match=r"action: expected categories of Discrete\(3\)"):
         env.step(3)
-    with pytest.raises(ValueError, match=r"action: expected categories of Discrete\(3\)"):
+    with pytest.raises(ValueError, match=r"act_a: expected categories of Discrete\(3\)"):
         model.predict_action_b(data.obs[0, :2], np.array([[0.0], [1.5]]))
+    # random starts under a terminal rule: logged steps of the episodes, then up to the longest logged length
+    from wrappers.simulated import JointAgentVecEnv
+
+    spec = model.world.spec
+    env = JointAgentVecEnv(spec, ClickTransition(), 256, lambda o, a, b: np.zeros(len(o)), replay_act_a=np.zeros(
+        (data.n_episodes, data.horizon, 3), np.float32), start_obs=data.obs, seed=0)
+    env.reset()
+    state = env.get_state()
+    assert (state["offset"] < data.lengths[state["episode"]]).all() and (state["offset"] > 0).any()
+    assert np.array_equal(state["length"], data.horizon - state["offset"])
+    assert np.allclose(state["obs_raw"], data.obs[state["episode"], state["offset"]])
 
 
 def test_discrete_platform_policies_and_options_that_have_no_discrete_meaning(tmp_path):

@@ -119,18 +119,18 @@ def agent_actions(space: spaces.Space, features: Any) -> Any:
     return to_actions(space, features) if is_discrete(space) else features
 
 
-def check_categories_of(space: spaces.Space, actions: Any, n: int) -> np.ndarray:
-    """A platform's discrete actions for ``n`` rows as raw codes ``(n, dim)`` float32, refused unless every one is a
-    category of ``space``."""
+def check_categories_of(space: spaces.Space, actions: Any, n: int, name: str = "action") -> np.ndarray:
+    """Discrete actions (or responses) for ``n`` rows as raw codes ``(n, dim)`` float32, refused unless every one is
+    a category of ``space`` (the message names ``name``)."""
     counts = category_counts(space)
     arr = np.asarray(actions)
     if arr.size != n * counts.size:
-        raise ValueError(f"action: expected {n} action(s) of {space}, found shape {arr.shape}")
+        raise ValueError(f"{name}: expected {n} action(s) of {space}, found shape {arr.shape}")
     arr = arr.reshape(n, counts.size)
     bad = ~np.isfinite(arr.astype(np.float64)) | (arr != np.round(arr)) | (arr < 0) | (arr >= counts)
     if bad.any():
         i = int(np.flatnonzero(bad.any(axis=1))[0])
-        raise ValueError(f"action: expected categories of {space} (0 .. n - 1 per column), found {arr[i].tolist()}")
+        raise ValueError(f"{name}: expected categories of {space} (0 .. n - 1 per column), found {arr[i].tolist()}")
     return arr.astype(np.float32)
 
 

@@ -205,12 +205,13 @@ class SimulatedVecEnv(VecEnv):
         """``n`` random logged episodes: the start observations, the steps left, the episodes and start steps."""
         idx = self._rng.integers(0, self.data_spec.init_obs.shape[0], size=n)
         lengths = self.data_spec.lengths[idx]
+        offset = np.zeros(n, np.int64)
+        if self.start_obs is not None:  # a logged step of the episode
+            offset = np.minimum((self._rng.random(n) * lengths).astype(np.int64), lengths - 1)
         if self.terminal is not None:  # the rule ends a trajectory; the longest logged episode caps it
             lengths = np.full(n, int(self.data_spec.lengths.max()), np.int64)
-        if self.start_obs is None:
-            return self.data_spec.init_obs[idx].astype(np.float32), lengths, idx, np.zeros(n, np.int64)
-        offset = np.minimum((self._rng.random(n) * lengths).astype(np.int64), lengths - 1)
-        return self.start_obs[idx, offset], lengths - offset, idx, offset
+        start = self.data_spec.init_obs[idx].astype(np.float32) if self.start_obs is None else self.start_obs[idx, offset]
+        return start, lengths - offset, idx, offset
 
     def reset(self) -> np.ndarray:
         if self._seeds[0] is not None:
