@@ -180,6 +180,14 @@ def test_categorical_heads_give_exact_log_probabilities_and_entropy_given_the_no
     _, log_prob, entropy = policy.evaluate_actions(x, y)
     assert th.allclose(log_prob.detach(), hand, atol=1e-5)
     assert th.allclose(entropy.detach(), -(p1 * p1.log() + (1 - p1) * (1 - p1).log()).sum(1), atol=1e-5)
+    # TRPO's KL between the policy at two hidden draws: the Bernoulli KL of each head
+    from stable_baselines3.common.distributions import kl_divergence
+
+    x2 = th.cat([x[:, :-2], x[:, -2:] + 1.0], dim=1)
+    p2 = th.sigmoid(policy.action_net(policy.mlp_extractor.forward_actor(x2))).detach()
+    kl = kl_divergence(policy.get_distribution(x), policy.get_distribution(x2)).detach()
+    hand_kl = p1 * (p1 / p2).log() + (1 - p1) * ((1 - p1) / (1 - p2)).log()
+    assert kl.shape == (7, 2) and th.allclose(kl, hand_kl, atol=1e-5) and (hand_kl > 0).all()
     # the marginal over the hidden noise: log mean_s p(a_B | o, a_A, eps_s), the same draws as log_prob_b's
     s = 32
     eps = th.randn(s, 7, 2, generator=th.Generator().manual_seed(5))
