@@ -1,6 +1,8 @@
 """Discrete platform actions and responses: spaces from the data, one-hot coding, exact categorical likelihoods,
 the four methods end to end, envs for any SB3 algorithm, the metrics of discrete variables, clear errors."""
 
+import copy
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -8,6 +10,7 @@ import torch as th
 from gymnasium import spaces
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3 import A2C, DQN, PPO
+from stable_baselines3.common.distributions import kl_divergence
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 from sb3_demer import DEMER, GAIL, MAIL, SUP, TrajectoryDataset, load_any
@@ -180,14 +183,6 @@ def test_categorical_heads_give_exact_log_probabilities_and_entropy_given_the_no
     _, log_prob, entropy = policy.evaluate_actions(x, y)
     assert th.allclose(log_prob.detach(), hand, atol=1e-5)
     assert th.allclose(entropy.detach(), -(p1 * p1.log() + (1 - p1) * (1 - p1).log()).sum(1), atol=1e-5)
-    # TRPO's KL between the policy at two hidden draws: the Bernoulli KL of each head
-    from stable_baselines3.common.distributions import kl_divergence
-
-    x2 = th.cat([x[:, :-2], x[:, -2:] + 1.0], dim=1)
-    p2 = th.sigmoid(policy.action_net(policy.mlp_extractor.forward_actor(x2))).detach()
-    kl = kl_divergence(policy.get_distribution(x), policy.get_distribution(x2)).detach()
-    hand_kl = p1 * (p1 / p2).log() + (1 - p1) * ((1 - p1) / (1 - p2)).log()
-    assert kl.shape == (7, 2) and th.allclose(kl, hand_kl, atol=1e-5) and (hand_kl > 0).all()
     # the marginal over the hidden noise: log mean_s p(a_B | o, a_A, eps_s), the same draws as log_prob_b's
     s = 32
     eps = th.randn(s, 7, 2, generator=th.Generator().manual_seed(5))
@@ -196,6 +191,17 @@ def test_categorical_heads_give_exact_log_probabilities_and_entropy_given_the_no
     lik = (y * p + (1 - y) * (1 - p)).prod(2)
     expected = th.log(lik.mean(0)).numpy()
     assert np.allclose(world.log_prob_b(obs[:7], act_a[:7], act_b[:7], n_samples=s, seed=5), expected, atol=1e-5)
+    # TRPO's KL between the policy at two inputs (as TRPO takes it: the old distribution copied): per head Bernoulli
+    x2 = x.clone()
+    x2[:, 0] += 3.0
+    with th.no_grad():
+        policy.action_net.weight.mul_(100.0)  # SB3 starts the heads near uniform; make the two inputs differ
+        old = copy.copy(policy.get_distribution(x))
+        new = policy.get_distribution(x2)
+        q1, q2 = old.distribution.probs, new.distribution.probs
+        hand_kl = q2 * (q2 / q1).log() + (1 - q2) * ((1 - q2) / (1 - q1)).log()
+        kl = kl_divergence(new, old)
+    assert kl.shape == (7, 2) and th.allclose(kl, hand_kl, rtol=1e-4, atol=1e-7) and hand_kl.sum() > 1e-2
 
 
 # ---------------------------------------------------------------------------------------------------- methods
