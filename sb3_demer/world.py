@@ -425,8 +425,10 @@ class ReconstructedWorld:
                  deterministic_response: bool = False) -> Any:
         """The rebuilt world as a ``gymnasium.Env`` for training a new platform policy.
 
-        The platform acts ``a_A`` (raw units, within the logged range), the learned ``pi_hb`` responds, the
-        transition moves the state, ``reward_fn(obs, act_a, act_b) -> (n,)`` scores the step.
+        The platform acts ``a_A`` (raw units, within the logged range; a discrete ``a_A``: its categories, in its
+        ``Discrete`` / ``MultiDiscrete`` / ``MultiBinary`` space), the learned ``pi_hb`` responds, the transition
+        moves the state, ``reward_fn(obs, act_a, act_b) -> (n,)`` scores the step; a transition with a ``terminal``
+        rule ends the episode where it says so.
 
         :param reward_fn: the platform's batched reward
         :param transition: overrides the transition given at construction/load
