@@ -12,9 +12,9 @@ Prints a table and writes ``benchmarks/results.json``.  Everything runs on the p
    ``|corr(a_H, a_h)| >= 0.9`` (evaluation time excluded);
 6. ``threads_under_load``: a TRPO iteration while another process keeps every core busy with torch (as a second
    training would), with the library's default thread setting, one thread, and torch's default;
-7. ``discrete``: a TRPO iteration on the toy world's discrete twin (``a_A`` and ``a_B`` quantised into
+7. ``discrete``: a TRPO and a PPO iteration on the toy world's discrete twin (``a_A`` and ``a_B`` quantised into
    ``Discrete(5)``: categorical heads, one-hot inputs) against the continuous world, at the same ``N``, ``T``, ``K``,
-   networks and log size, the two timed in turn.
+   networks and log size, the four timed in turn.
 
 Sections 1-5 train with the process's torch threads (``--threads``, else torch's default), not the library's
 one-thread default, so that they measure the code rather than the setting; section 6 measures the setting.
@@ -107,24 +107,26 @@ def discrete_toy(n_episodes: int = 1000, n_bins: int = 5) -> tuple[Any, Quantise
             QuantisedToyTransition(*centres))
 
 
-def bench_discrete(repeats: int, n_envs: int = 200) -> dict[str, Any]:
-    """Seconds per TRPO iteration, continuous toy world and its discrete twin, alternately (median of
-    ``repeats`` each, after one warm-up)."""
+def bench_discrete(repeats: int, n_envs: int = 200, algos: tuple[str, ...] = ("TRPO", "PPO")) -> dict[str, Any]:
+    """Seconds per iteration of each algorithm on the continuous toy world and on its discrete twin, the four
+    worlds timed in turn (median of ``repeats`` each, after one warm-up)."""
     import statistics
 
     data, transition = discrete_toy()
-    models = {"continuous": _world(n_envs), "discrete": DEMER(data, transition, n_envs=n_envs, seed=0,
-                                                              n_threads=PROCESS_THREADS)}
-    times: dict[str, list[float]] = {k: [] for k in models}
+    models = {(algo, kind): _world(n_envs, algo=algo) if kind == "continuous" else
+              DEMER(data, transition, algo=algo, n_envs=n_envs, seed=0, n_threads=PROCESS_THREADS)
+              for algo in algos for kind in ("continuous", "discrete")}
+    times: dict[tuple[str, str], list[float]] = {k: [] for k in models}
     for i in range(repeats + 1):
         for k, m in models.items():
             t0 = time.perf_counter()
             m.learn(m.steps_per_iteration, reset_num_timesteps=i == 0)
             if i:
                 times[k].append(time.perf_counter() - t0)
-    out: dict[str, Any] = {k: statistics.median(v) for k, v in times.items()}
-    out["ratio"] = out["discrete"] / out["continuous"]
-    out["spaces"] = f"{data.act_a_space} / {data.act_b_space}"
+    out: dict[str, Any] = {"spaces": f"{data.act_a_space} / {data.act_b_space}", "repeats": repeats}
+    for algo in algos:
+        cont, disc = (statistics.median(times[(algo, k)]) for k in ("continuous", "discrete"))
+        out[algo] = {"continuous": cont, "discrete": disc, "ratio": disc / cont}
     return out
 
 
@@ -235,7 +237,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     q = args.quick
     if args.only == "discrete":
         old = json.load(open(args.out)) if os.path.exists(args.out) else {}
-        old["discrete"] = bench_discrete(1 if q else 5)
+        old["discrete"] = bench_discrete(1 if q else 7)
         with open(args.out, "w") as f:
             json.dump(old, f, indent=2)
         print(discrete_row(old["discrete"]))
@@ -264,7 +266,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     res["parquet"] = bench_parquet(10**4 if q else 10**6)
     res["time_to_quality"] = bench_time_to_quality(5 if q else 120)
     res["threads_under_load"] = bench_threads_under_load(1 if q else 2)
-    res["discrete"] = bench_discrete(1 if q else 5)
+    res["discrete"] = bench_discrete(1 if q else 7)
     with open(args.out, "w") as f:
         json.dump(res, f, indent=2)
     print(table(res))
@@ -272,8 +274,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 def discrete_row(d: dict[str, Any]) -> str:
-    return (f"| TRPO iteration, discrete {d['spaces']} vs continuous toy world | {d['discrete']:.2f} s vs "
-            f"{d['continuous']:.2f} s -> {d['ratio']:.2f}x |")
+    cells = "; ".join(f"{a} {d[a]['discrete']:.2f} s vs {d[a]['continuous']:.2f} s -> {d[a]['ratio']:.2f}x"
+                      for a in ("TRPO", "PPO") if a in d)
+    return f"| iteration, discrete {d['spaces']} vs the continuous toy world | {cells} |"
 
 
 def table(res: dict[str, Any]) -> str:
