@@ -25,6 +25,7 @@ from gymnasium import spaces
 from sb3_demer.fields import (
     CategoricalCoding,
     column_values,
+    plain,
     resolve_space,
     space_from_json,
     space_to_json,
@@ -43,11 +44,6 @@ def _as_float_array(name: str, value: Any) -> tuple[np.ndarray, str]:
         raise TypeError(f"{name}: expected a numeric or boolean array, found dtype {arr.dtype}")
     kind = "bool" if arr.dtype == np.bool_ else "int" if np.issubdtype(arr.dtype, np.integer) else "float"
     return np.array(arr, dtype=np.float32, copy=True), kind
-
-
-def _plain(value: Any) -> Any:
-    """A numpy scalar as the Python value it holds (for readable messages)."""
-    return value.item() if isinstance(value, np.generic) else value
 
 
 def _check_feature_names(names: Any, dims: dict[str, int]) -> dict[str, tuple[str, ...]] | None:
@@ -323,14 +319,14 @@ def _padded_from_long(df: Any, episode: str, steps: np.ndarray, groups: dict[str
         i = int(np.flatnonzero(dup)[0])
         raise ValueError(
             f"step: expected one row per (episode, step), found duplicate key "
-            f"({_plain(uniques[codes_sorted[i]])!r}, {steps_sorted[i]})"
+            f"({plain(uniques[codes_sorted[i]])!r}, {steps_sorted[i]})"
         )
     gap = same_ep & (steps_sorted[1:] != steps_sorted[:-1] + 1)
     if gap.any():
         i = int(np.flatnonzero(gap)[0])
         raise ValueError(
             f"step: expected consecutive steps within an episode, found {steps_sorted[i]} followed by "
-            f"{steps_sorted[i + 1]} in episode {_plain(uniques[codes_sorted[i]])!r}"
+            f"{steps_sorted[i + 1]} in episode {plain(uniques[codes_sorted[i]])!r}"
         )
     n_episodes = len(uniques)
     lengths = np.bincount(codes_sorted, minlength=n_episodes)
@@ -415,7 +411,7 @@ class TrajectoryDataset:
         mask = np.arange(horizon)[None, :] < lengths_arr[:, None]
 
         def where(ep: int) -> str:
-            return f"episode {_plain(episode_ids[ep])!r} (row {ep})" if episode_ids is not None else f"episode {ep}"
+            return f"episode {plain(episode_ids[ep])!r} (row {ep})" if episode_ids is not None else f"episode {ep}"
 
         for name, arr in arrays.items():
             finite = np.isfinite(arr).all(axis=2) | ~mask

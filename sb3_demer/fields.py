@@ -22,7 +22,8 @@ from gymnasium import spaces
 from wrappers.common import DISCRETE_SPACES, category_counts, to_actions, to_features
 
 
-def _plain(value: Any) -> Any:
+def plain(value: Any) -> Any:
+    """A numpy scalar as the Python value it holds (for readable messages)."""
     return value.item() if isinstance(value, np.generic) else value
 
 
@@ -108,7 +109,7 @@ def check_categories(field: str, arr: np.ndarray, space: spaces.Space, mask: np.
             ep, t, j = np.argwhere(bad)[0]
             col = repr(names[j]) if columns is not None else names[j]
             raise ValueError(f"{field}: {col} takes the categories 0 .. {counts[j] - 1} ({space}), found {what}, "
-                             f"{_plain(arr[ep, t, j])}, at {where(ep)}, step {t}")
+                             f"{plain(arr[ep, t, j])}, at {where(ep)}, step {t}")
 
 
 @dataclass(frozen=True)
@@ -165,7 +166,7 @@ def resolve_space(field: str, arr: np.ndarray, dtype_kind: str, declared: Any, m
             ep, t = np.argwhere((arr[..., j] < 0) & mask)[0]
             col = repr(columns[j]) if columns else f"column {j}"
             raise ValueError(f"{field}: {col} holds integer categories (counts), which start at 0; found the negative "
-                             f"value {_plain(arr[ep, t, j])} at {where(ep)}, step {t} (declare "
+                             f"value {plain(arr[ep, t, j])} at {where(ep)}, step {t} (declare "
                              f"{field}_space=gymnasium.spaces.Box(...) if it is a continuous quantity)")
         seen = list(counts or [int(valid[:, j].max()) + 1 if valid.size else 2 for j in range(arr.shape[2])])
         space = infer_space(field, kinds, seen, list(columns) if columns else [f"column {j}"
