@@ -32,7 +32,7 @@ SHARED = ("iterations", "n_generator_steps", "n_envs", "out_dir", "run_name", "w
           *GROUNDING)
 TOY_ONLY = ("eval_every", "reward_form", "disc_learning_rate", "sub_sampling_factor", "act_b_margin")
 DRIVER_ONLY = ("policy_timesteps", "policy_space", "ensemble_size", "worlds_from", "policy_warm_start", "hidden")
-SESSIONS_ONLY = ("policy_timesteps", "n_users")
+SESSIONS_ONLY = ("policy_timesteps", "n_users", "absorbing")
 
 
 def _integer(low: int):
@@ -173,6 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="steps of every platform policy")
     ses.add_argument("--policy-algo", default=None, dest="policy_algo", choices=("ppo", "trpo", "a2c"),
                      help="SB3 algorithm of every platform policy (ppo)")
+    ses.add_argument("--absorbing", action="store_const", const=True, default=None,
+                     help="adversarial methods: pad the sessions that end with absorbing states (DAC's remedy for the "
+                          "survival bias of the discriminator's positive reward)")
     p.task_parsers = {"toy": toy, "driver": drv, "sessions": ses,  # type: ignore[attr-defined]
                       "sweep": _sweep_parser(sub)}
     return p

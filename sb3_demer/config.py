@@ -233,6 +233,11 @@ class DiscriminatorConfig(_Config):
         imitation): a Lipschitz control that keeps ``D``'s reward smooth (``0``: none, the paper)
     :param all_rollouts: draw the generated minibatches from all ``K`` rollouts since the last discriminator step
         (``False``: the last rollout only, the paper's Algorithm 1)
+    :param absorbing: for a transition that states where episodes end (``transition.terminal``): every episode,
+        logged or simulated, that ends before the longest logged length is padded with an *absorbing state* up to
+        that length (DAC's remedy, Kostrikov et al. 2019, for the survival bias of a positive reward); ``D`` learns to
+        tell real from generated absorbing steps (one more input, the absorbing flag), and an agent whose
+        trajectory ends receives the discounted reward of the absorbing steps it will not live (``False``: the paper)
     """
 
     net_arch: tuple[int, ...] | None = None
@@ -243,6 +248,7 @@ class DiscriminatorConfig(_Config):
     reward_form: str = "softplus"
     gradient_penalty: float = 0.0
     all_rollouts: bool = False
+    absorbing: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "net_arch", _arch("disc_net_arch", self.net_arch))

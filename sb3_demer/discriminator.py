@@ -43,19 +43,24 @@ class CompatibleDiscriminator(nn.Module):
     :param act_b_dim: dimension of ``a_B``
     :param net_arch: hidden layers (paper: the policies' structure, 2 x 64)
     :param activation_fn: activation (paper: tanh)
+    :param absorbing: one more input, the absorbing-state flag (see ``DiscriminatorConfig.absorbing``)
     """
 
     def __init__(self, obs_dim: int, act_a_dim: int, act_b_dim: int, net_arch: list[int] | None = None,
-                 activation_fn: type[nn.Module] = nn.Tanh) -> None:
+                 activation_fn: type[nn.Module] = nn.Tanh, absorbing: bool = False) -> None:
         super().__init__()
-        self.dims = (obs_dim, act_a_dim, act_b_dim)
+        self.dims, self.absorbing = (obs_dim, act_a_dim, act_b_dim), bool(absorbing)
         net_arch = [64, 64] if net_arch is None else list(net_arch)
-        self.net = nn.Sequential(*create_mlp(obs_dim + act_a_dim + act_b_dim + 1, 1, net_arch, activation_fn))
+        width = obs_dim + act_a_dim + act_b_dim + 1 + int(self.absorbing)
+        self.net = nn.Sequential(*create_mlp(width, 1, net_arch, activation_fn))
 
-    def forward(self, obs: th.Tensor, act_a: th.Tensor, act_b: th.Tensor | None) -> th.Tensor:
+    def forward(self, obs: th.Tensor, act_a: th.Tensor, act_b: th.Tensor | None,
+                absorbing: th.Tensor | None = None) -> th.Tensor:
         """Logits ``(n,)``; ``act_b=None`` is the zero-padded ``a`` task.
 
         :param obs: ``(n, obs_dim)``; :param act_a: ``(n, act_a_dim)``; :param act_b: ``(n, act_b_dim)`` or None
+        :param absorbing: with an absorbing input, each row's flag ``(n,)`` (1: an absorbing step, whose other
+            inputs are zero; ``None``: none is)
         """
         n = obs.shape[0]
         assert obs.shape[1] == self.dims[0] and act_a.shape == (n, self.dims[1]), (obs.shape, act_a.shape)
@@ -64,7 +69,12 @@ class CompatibleDiscriminator(nn.Module):
         else:
             assert act_b.shape == (n, self.dims[2]), act_b.shape
             flag = obs.new_ones(n, 1)
-        logits = self.net(th.cat([obs, act_a, act_b, flag], dim=1)).squeeze(1)
+        parts = [obs, act_a, act_b, flag]
+        if self.absorbing:
+            parts.append(obs.new_zeros(n, 1) if absorbing is None else absorbing.reshape(n, 1).to(obs.dtype))
+        elif absorbing is not None:
+            raise ValueError("absorbing: this discriminator has no absorbing input (absorbing=False)")
+        logits = self.net(th.cat(parts, dim=1)).squeeze(1)
         assert logits.shape == (n,)
         return logits
 
@@ -92,7 +102,9 @@ class DiscriminatorCallback:
     classified real), ``acc_gen_<task>`` (generated classified generated), ``mean_reward_<task>``.
 
     :param discriminator: the network
-    :param real: normalised real samples ``(obs, act_a, act_b)``, each ``(n_real, dim)``
+    :param real: normalised real samples ``(obs, act_a, act_b)``, each ``(n_real, dim)``, and with an absorbing
+        discriminator a fourth array, each row's absorbing flag ``(n_real,)`` (see
+        :func:`~wrappers.common.with_absorbing_rows`)
     :param tasks: tasks that have a learning agent (``("hb", "a")``; GAIL only ``("hb",)``)
     :param config: updates, batch size, learning rate, reward bound and form
     :param seed: seed of the minibatch sampling
@@ -115,10 +127,25 @@ class DiscriminatorCallback:
         self.device = th.device(device)
         self.discriminator = discriminator.to(self.device)
         self.optimizer = th.optim.Adam(self.discriminator.parameters(), lr=self.config.learning_rate)
-        self.real = tuple(th.as_tensor(x, dtype=th.float32, device=self.device) for x in real)
+        self.real = self._with_flags(real)
         self.tasks = tuple(tasks)
         self.rng = np.random.default_rng(seed)
         self.n_disc_updates = 0
+
+    def _with_flags(self, samples: tuple[np.ndarray, ...]) -> tuple[th.Tensor, ...]:
+        """Samples as tensors ``(obs, act_a, act_b, absorbing flag)`` (the flag 0 where not given)."""
+        out = [th.as_tensor(x, dtype=th.float32, device=self.device) for x in samples[:3]]
+        flags = samples[3] if len(samples) > 3 else np.zeros(out[0].shape[0], np.float32)
+        return (*out, th.as_tensor(flags, dtype=th.float32, device=self.device))
+
+    @th.no_grad()
+    def absorbing_reward(self, task: str) -> float:
+        """The reward of one absorbing step of ``task`` (``"hb"`` or ``"a"``), for an absorbing discriminator."""
+        if not self.discriminator.absorbing:
+            raise ValueError("absorbing: this discriminator has no absorbing input (absorbing=False)")
+        o, a, b = (th.zeros(1, d, device=self.device) for d in self.discriminator.dims)
+        logit = self.discriminator(o, a, b if task == "hb" else None, th.ones(1, device=self.device))
+        return float(reward_from_logits(logit, self.config.max_logit, self.config.reward_form)[0])
 
     # ------------------------------------------------------------------ rewards (called inside the simulators)
     @th.no_grad()
@@ -134,16 +161,21 @@ class DiscriminatorCallback:
         gi = th.as_tensor(self.rng.integers(0, n_gen, size=min(self.config.batch_size, n_gen)), device=self.device)
         ri = th.as_tensor(self.rng.integers(0, n_real, size=gi.shape[0]), device=self.device)
         use_b = task == "hb"
-        real_logits = self.discriminator(self.real[0][ri], self.real[1][ri], self.real[2][ri] if use_b else None)
-        gen_logits = self.discriminator(gen[0][gi], gen[1][gi], gen[2][gi] if use_b else None)
+        flags = self.discriminator.absorbing
+        real_logits = self.discriminator(self.real[0][ri], self.real[1][ri], self.real[2][ri] if use_b else None,
+                                         self.real[3][ri] if flags else None)
+        gen_logits = self.discriminator(gen[0][gi], gen[1][gi], gen[2][gi] if use_b else None,
+                                        gen[3][gi] if flags else None)
         # Real labelled 1, generated 0 (eqs. 14-15 with the sign of a loss to minimise).
         loss = F.binary_cross_entropy_with_logits(real_logits, th.ones_like(real_logits)) + \
             F.binary_cross_entropy_with_logits(gen_logits, th.zeros_like(gen_logits))
         reward = reward_from_logits(gen_logits.detach(), self.config.max_logit, self.config.reward_form)
         stats = {}
         if self.config.gradient_penalty > 0:
-            parts = 3 if use_b else 2
-            penalty = self.gradient_penalty([x[ri] for x in self.real[:parts]], [x[gi] for x in gen[:parts]])
+            idx = [0, 1, 2] if use_b else [0, 1]
+            if flags:  # the absorbing flag is one more input, interpolated as the others
+                idx.append(3)
+            penalty = self.gradient_penalty([self.real[i][ri] for i in idx], [gen[i][gi] for i in idx], use_b)
             loss = loss + self.config.gradient_penalty * penalty
             stats[f"gradient_penalty_{task}"] = penalty.item()
         stats.update({
@@ -154,27 +186,33 @@ class DiscriminatorCallback:
         })
         return loss, stats
 
-    def gradient_penalty(self, real: list[th.Tensor], gen: list[th.Tensor]) -> th.Tensor:
+    def gradient_penalty(self, real: list[th.Tensor], gen: list[th.Tensor], use_b: bool | None = None) -> th.Tensor:
         """``mean (||grad_x logit(x)|| - 1)^2`` over random interpolations ``x`` of real and generated samples.
 
-        :param real: ``[obs, act_a]`` (the ``a`` task) or ``[obs, act_a, act_b]`` (``hb``), as many rows as ``gen``
+        :param real: ``[obs, act_a]`` (the ``a`` task) or ``[obs, act_a, act_b]`` (``hb``), then the absorbing flag
+            ``(n,)`` for an absorbing discriminator; as many rows as ``gen``
+        :param use_b: the ``hb`` task (``None``: three parts without an absorbing flag)
         """
         alpha = th.as_tensor(self.rng.random((real[0].shape[0], 1)), dtype=th.float32, device=self.device)
-        mixed = [(alpha * r + (1 - alpha) * g).requires_grad_(True) for r, g in zip(real, gen, strict=True)]
-        logits = self.discriminator(mixed[0], mixed[1], mixed[2] if len(mixed) == 3 else None)
+        mix = lambda r, g: alpha * r + (1 - alpha) * g if r.ndim == 2 else alpha[:, 0] * r + (1 - alpha[:, 0]) * g  # noqa: E731
+        mixed = [mix(r, g).requires_grad_(True) for r, g in zip(real, gen, strict=True)]
+        use_b = len(mixed) == 3 if use_b is None else use_b
+        flag = mixed[-1] if self.discriminator.absorbing else None
+        logits = self.discriminator(mixed[0], mixed[1], mixed[2] if use_b else None, flag)
         grads = th.autograd.grad(logits.sum(), mixed, create_graph=True)
-        return ((th.cat(grads, dim=1).norm(dim=1) - 1) ** 2).mean()
+        return ((th.cat([g.reshape(g.shape[0], -1) for g in grads], dim=1).norm(dim=1) - 1) ** 2).mean()
 
     def train(self, samples: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]) -> dict[str, float]:
         """One discriminator step on generated samples: ``n_updates`` gradient steps per task, the tasks in turn.
 
-        :param samples: per task, the normalised generated ``(obs, act_a, act_b)`` a simulator recorded
+        :param samples: per task, the normalised generated ``(obs, act_a, act_b)`` a simulator recorded (and the
+            absorbing flag per row, :meth:`~wrappers.simulated.SimulatedVecEnv.generated_samples`)
         :return: the mean loss, accuracies and reward per task
         """
         missing = [t for t in self.tasks if t not in samples]
         if missing:
             raise ValueError(f"samples: expected generated samples for the tasks {list(self.tasks)}, missing {missing}")
-        gen = {t: tuple(th.as_tensor(x, device=self.device) for x in samples[t]) for t in self.tasks}
+        gen = {t: self._with_flags(samples[t]) for t in self.tasks}
         stats: dict[str, list[float]] = {}
         for _ in range(self.config.n_updates):
             for task in self.tasks:

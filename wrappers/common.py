@@ -134,6 +134,15 @@ def check_categories_of(space: spaces.Space, actions: Any, n: int, name: str = "
     return arr.astype(np.float32)
 
 
+def with_absorbing_rows(real: tuple[np.ndarray, ...], n_absorbing: int) -> tuple[np.ndarray, ...]:
+    """Samples ``(obs, act_a, act_b)`` followed by ``n_absorbing`` absorbing rows (zero features), and the flag of
+    every row (1 for the absorbing ones) as a fourth array."""
+    rows = [np.concatenate([np.asarray(x, np.float32), np.zeros((n_absorbing, x.shape[1]), np.float32)])
+            for x in real[:3]]
+    flags = np.concatenate([np.zeros(real[0].shape[0], np.float32), np.ones(n_absorbing, np.float32)])
+    return (*rows, flags)
+
+
 def box(low: np.ndarray, high: np.ndarray) -> spaces.Box:
     """Float32 box from per-dimension bounds."""
     return spaces.Box(low=np.asarray(low, np.float32), high=np.asarray(high, np.float32), dtype=np.float32)

@@ -50,6 +50,7 @@ from wrappers.common import (
     terminal_of,
     to_features,
     unbounded_box,
+    with_absorbing_rows,
 )
 
 
@@ -106,6 +107,10 @@ class SimulatedVecEnv(VecEnv):
     :param memory_dim: dimension of the hidden memory ``m`` (0: none)
     :param next_memory: with a memory, ``pi_h``'s batched map from joint observations ``<o_A, a_A, m, eps>`` to the
         next step's memory rows (``ConfounderPolicy.next_memory``)
+    :param absorbing: with a transition's ``terminal`` rule, ``(reward of one absorbing step () -> float, gamma)``:
+        a trajectory that ends ``k`` steps before its cap is padded with ``k`` absorbing steps, recorded for the
+        discriminator (:meth:`generated_samples`), and its last reward gets their discounted reward
+        ``r_abs * gamma (1 - gamma^k) / (1 - gamma)`` (DAC's absorbing states; ``None``: none)
     """
 
     #: ``"a"`` or ``"hb"``: which discriminator task this env's samples and rewards belong to
@@ -124,6 +129,7 @@ class SimulatedVecEnv(VecEnv):
         terminal_at_end: bool = False,
         memory_dim: int = 0,
         next_memory: Callable[[np.ndarray], np.ndarray] | None = None,
+        absorbing: tuple[Callable[[], float], float] | None = None,
     ) -> None:
         if n_envs < 1:
             raise ValueError(f"n_envs: expected >= 1, found {n_envs}")
@@ -146,6 +152,11 @@ class SimulatedVecEnv(VecEnv):
             raise ValueError(f"memory_dim: a hidden memory needs a hidden confounder and pi_h's next_memory=, found "
                              f"hidden_dim {hidden_dim} and next_memory={next_memory!r}")
         self.memory_dim, self.next_memory = int(memory_dim), next_memory
+        if absorbing is not None and self.terminal is None:
+            raise ValueError("absorbing: absorbing states pad the trajectories a terminal rule ends; this transition "
+                             "has none (transition.terminal)")
+        self.absorbing = absorbing
+        self._n_absorbing = 0  # absorbing steps recorded since clear_samples
         self._memory = np.zeros((n_envs, self.memory_dim), np.float32)  # what each slot's previous step left
         self._next_memory = self._memory
         self._actions: np.ndarray | None = None
@@ -246,6 +257,12 @@ class SimulatedVecEnv(VecEnv):
         halted = self._halted()
         timed_out = self._t >= self._length
         dones = timed_out | (False if halted is None else halted) | (False if ended is None else ended)
+        if self.absorbing is not None and ended is not None and ended.any():
+            pad = (self._length - self._t)[ended]  # the steps to the cap this trajectory will not live
+            r_abs, gamma = float(self.absorbing[0]()), float(self.absorbing[1])
+            rewards[ended] += (r_abs * gamma * (1.0 - gamma**pad) / (1.0 - gamma)).astype(np.float32)
+            if self.record_samples:
+                self._n_absorbing += int(pad.sum())
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         if dones.any():
             # One batched call of the other agent's policy for both the terminal observations (SB3 bootstraps the
@@ -319,12 +336,15 @@ class SimulatedVecEnv(VecEnv):
     def clear_samples(self) -> None:
         """Forget the recorded generated samples (the trainer calls it before every rollout)."""
         self._samples = []
+        self._n_absorbing = 0
 
-    def generated_samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Normalised ``(obs, act_a, act_b)`` of every step since :meth:`clear_samples`, each ``(n, dim)``."""
+    def generated_samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Normalised ``(obs, act_a, act_b)`` of every step since :meth:`clear_samples`, each ``(n, dim)``, then the
+        absorbing steps recorded (zero rows) and every row's absorbing flag ``(n,)``."""
         if not self._samples:
             raise RuntimeError("no generated samples recorded: step the env first")
-        return tuple(np.concatenate(part) for part in zip(*self._samples, strict=True))  # type: ignore[return-value]
+        steps = tuple(np.concatenate(part) for part in zip(*self._samples, strict=True))
+        return with_absorbing_rows(steps, self._n_absorbing)  # type: ignore[return-value]
 
 
 class PolicyAgentVecEnv(SimulatedVecEnv):

@@ -72,6 +72,9 @@ class SessionsConfig(WorldExperimentSettings):
     """users of the A/B test (a fresh population: half treatment, half control)"""
     ll_samples: int = 64
     """Monte-Carlo draws of the hidden noise for DEMER's log-likelihood"""
+    absorbing: bool = False
+    """adversarial methods: pad the sessions that end with absorbing states (``DiscriminatorConfig.absorbing``,
+    DAC's remedy for the survival bias of a positive reward; ``False``: the paper)"""
 
 PRESETS: dict[str, dict[str, Any]] = {
     "quick": {},
@@ -151,7 +154,8 @@ def _job(cfg: SessionsConfig, kind: str, name: str, run_dir: str, queue: Any = N
     train = read_logs(os.path.join(run_dir, "data", "train.parquet"))
     if kind == "recon":
         shared = merge_kwargs({"algo": cfg.algo, "n_envs": cfg.n_envs, "n_generator_steps": cfg.n_generator_steps},
-                              training_kwargs(cfg), cfg.model_kwargs)
+                              training_kwargs(cfg), {"disc_kwargs": {"absorbing": True}} if cfg.absorbing else {},
+                              cfg.model_kwargs)
         model = method_class(name)(train, S.session_transition, seed=cfg.seed, tensorboard_log=tb,
                                    **method_kwargs(name, shared))
         budget = _recon_budget(cfg, name, train.n_steps)

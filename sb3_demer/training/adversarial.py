@@ -20,6 +20,7 @@ from __future__ import annotations
 import inspect
 import math
 import os
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -52,7 +53,7 @@ from sb3_demer.training.likelihood import (
     validation_nll,
 )
 from sb3_demer.world import ReconstructedWorld
-from wrappers.common import PolicySampler, Transition
+from wrappers.common import PolicySampler, Transition, check_terminal_output, terminal_of, with_absorbing_rows
 from wrappers.simulated import JointAgentVecEnv, PolicyAgentVecEnv, platform_action_space, response_action_space
 
 #: saved names of the training state beyond the world's weights
@@ -60,12 +61,14 @@ _OPTIMIZERS = {"pi_hb": "joint_optimizer", "pi_a": "policy_a_optimizer"}
 
 
 def build_simulators(world: ReconstructedWorld, data: TrajectoryDataset, transition: Transition,
-                     config: AdversarialConfig, reward: Any, sub_seed: Any
+                     config: AdversarialConfig, reward: Any, sub_seed: Any,
+                     absorbing: tuple[Callable[[str], float], float] | None = None
                      ) -> tuple[JointAgentVecEnv, PolicyAgentVecEnv | None]:
     """The agents' simulators: ``pi_hb``'s (platform actions from ``pi_a``, replayed in part or, for GAIL, all from
     the logs) and ``pi_a``'s (``None`` without a learned platform), each with the discriminator's ``reward``.
 
     :param sub_seed: ``k -> seed + k`` (or ``None``); the simulators take ``k = 100`` and ``200``
+    :param absorbing: ``(task -> reward of one absorbing step, gamma)`` for absorbing states (``None``: none)
     """
     spec, n, hid, margin = world.spec, config.n_envs, world.hidden_dim, world.config.act_a_margin
     if spec.act_a_space is not None and config.platform_min_std > 0:
@@ -75,18 +78,32 @@ def build_simulators(world: ReconstructedWorld, data: TrajectoryDataset, transit
     if world.config.hidden_memory:  # the simulators carry pi_h's last hidden action per trajectory
         options.update(memory_dim=world.config.memory_dim, next_memory=world.joint_policy.next_memory)
     logged_act_a = spec.act_a_norm.normalize(data.act_a)
+    task = lambda t: {} if absorbing is None else {"absorbing": (lambda: absorbing[0](t), absorbing[1])}  # noqa: E731
     if world.platform_policy is None:  # GAIL: the logged platform actions are replayed as a static environment
         return JointAgentVecEnv(spec, transition, n, reward, hid, seed=sub_seed(100), replay_act_a=logged_act_a,
-                                **options), None
+                                **options, **task("hb")), None
     replay = config.replay_fraction > 0  # part of the trajectories replay the logged programs
     joint_env = JointAgentVecEnv(spec, transition, n, reward, hid, seed=sub_seed(100),
                                  platform=PolicySampler(world.platform_policy, platform_action_space(spec, margin)),
                                  replay_act_a=logged_act_a if replay else None,
-                                 replay_fraction=config.replay_fraction if replay else None, **options)
+                                 replay_fraction=config.replay_fraction if replay else None, **options, **task("hb"))
     respond = PolicySampler(world.joint_policy, response_action_space(spec))
     policy_env = PolicyAgentVecEnv(spec, transition, n, respond, reward, hid, seed=sub_seed(200), act_a_margin=margin,
-                                   **options)
+                                   **options, **task("a"))
     return joint_env, policy_env
+
+
+def terminal_padding(data: TrajectoryDataset, transition: Transition, horizon: int) -> int:
+    """The absorbing steps of ``data`` padded to ``horizon``: ``horizon - length`` for every episode whose last step
+    ends it by the transition's terminal rule (an episode cut by the log's end is not padded)."""
+    terminal = terminal_of(transition)
+    if terminal is None:
+        raise ValueError("absorbing: absorbing states pad the episodes a terminal rule ends; this transition has none "
+                         "(give it a terminal(obs, act_a, act_b) method)")
+    rows, last = np.arange(data.n_episodes), data.lengths - 1
+    ended = check_terminal_output(terminal(data.obs[rows, last].copy(), data.act_a[rows, last].copy(),
+                                           data.act_b[rows, last].copy()), data.n_episodes)
+    return int(((horizon - data.lengths) * ended).sum())
 
 
 class AdversarialTrainer(TrainerBase):
@@ -124,18 +141,20 @@ class AdversarialTrainer(TrainerBase):
         self.world = ReconstructedWorld.build(spec, world_config, transition, lr, seed, self.device)
         disc = CompatibleDiscriminator(spec.obs_dim, spec.act_a_width, spec.act_b_width,
                                        net_arch=list(disc_config.net_arch or world_config.net_arch),
-                                       activation_fn=getattr(th.nn, ACTIVATIONS[world_config.activation_fn]))
+                                       activation_fn=getattr(th.nn, ACTIVATIONS[world_config.activation_fn]),
+                                       absorbing=disc_config.absorbing)
         rng_after_networks = th.get_rng_state()
         tasks = ("hb", "a") if world_config.learn_platform else ("hb",)
         # Held-out episodes for model selection; the discriminator and the likelihood term see the others only.
         fit, val = data.split(config.val_fraction, seed=seed) if config.val_fraction > 0 else (data, None)
         fit_steps = normalised_steps(spec, fit)
-        self.discriminator = DiscriminatorCallback(disc, fit_steps, tasks, disc_config, seed=sub_seed(300),
-                                                   device=self.device)
+        real = with_absorbing_rows(fit_steps, terminal_padding(fit, transition, horizon)) if disc.absorbing else fit_steps
+        self.discriminator = DiscriminatorCallback(disc, real, tasks, disc_config, seed=sub_seed(300), device=self.device)
 
         # The simulators, each with the other agent's sampler and the discriminator's reward, and the agents.
+        gamma = float(algo_kwargs.get("gamma", params["gamma"].default))  # the value of the absorbing steps
         joint_env, policy_env = build_simulators(self.world, data, transition, config, self.discriminator.reward,
-                                                 sub_seed)
+                                                 sub_seed, (self.discriminator.absorbing_reward, gamma) if disc.absorbing else None)
         build = lambda name, env, policy, k: Agent.build(name, env, policy, algo_class, algo_kwargs,  # noqa: E731
                                                          sub_seed(k), self.device, self.verbose)
         self.agents = [build("pi_hb", joint_env, self.world.joint_policy, 0)]
