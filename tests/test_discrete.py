@@ -349,3 +349,42 @@ def test_joint_outcomes_by_hand_and_an_ensemble_answers_the_most_frequent_catego
 def test_to_features_is_one_hot_per_column():
     out = to_features(spaces.MultiBinary(3), np.array([[1, 0, 1]]))
     assert out.tolist() == [[0, 1, 1, 0, 0, 1]]
+
+
+def test_absorbing_states_pad_ended_sessions_for_the_discriminator_and_pay_the_end(tmp_path):
+    from sb3_demer.discriminator import CompatibleDiscriminator
+    from sb3_demer.worlds import toy
+    from wrappers.simulated import JointAgentVecEnv
+
+    data = click_logs()
+    kwargs = small_model_kwargs()
+    kwargs["disc_kwargs"] = {**kwargs["disc_kwargs"], "absorbing": True}
+    model = DEMER(data, ClickTransition(), **kwargs)
+    real = model.trainer.discriminator.real
+    left_at_end = data.act_b[np.arange(data.n_episodes), data.lengths - 1, 1] > 0.5
+    expected = int(((data.horizon - data.lengths) * left_at_end).sum())  # padded to the longest session
+    n_fit = model.trainer.discriminator.real[0].shape[0] - expected
+    assert n_fit == data.n_steps and int(real[3].sum()) == expected > 0
+    assert th.all(real[0][n_fit:] == 0) and th.all(real[3][:n_fit] == 0)
+    model.learn(model.steps_per_iteration)
+    model.save(tmp_path / "abs.zip")
+    back = DEMER.load(tmp_path / "abs.zip", data=data, transition=ClickTransition())
+    assert back.trainer.disc_config.absorbing and back.trainer.discriminator.discriminator.absorbing
+
+    # every simulated session ends at its first step (the response says "left"): 5 absorbing steps each, paid
+    # r_abs * gamma (1 - gamma^5) / (1 - gamma) at the end and recorded for the discriminator
+    spec = model.world.spec
+    env = JointAgentVecEnv(spec, ClickTransition(), 8, lambda o, a, b: np.zeros(len(o)), replay_act_a=spec.act_a_norm
+                           .normalize(data.act_a), seed=0, absorbing=(lambda: 2.0, 0.5))
+    env.reset()
+    _, rewards, dones, infos = env.step(np.tile([0, 1], (8, 1)))
+    assert dones.all() and not any(i.get("TimeLimit.truncated", False) for i in infos)
+    assert np.allclose(rewards, 2.0 * 0.5 * (1 - 0.5**5) / 0.5)
+    samples = env.generated_samples()
+    assert samples[0].shape[0] == 8 + 8 * 5 and samples[3].sum() == 8 * 5 and not samples[3][:8].any()
+
+    with pytest.raises(ValueError, match="absorbing: this discriminator has no absorbing input"):
+        CompatibleDiscriminator(2, 3, 4)(th.zeros(1, 2), th.zeros(1, 3), None, th.ones(1))
+    toy_data, _ = toy.generate_toy_data(10, seed=0)
+    with pytest.raises(ValueError, match="absorbing: absorbing states pad the episodes a terminal rule ends"):
+        DEMER(toy_data, toy.toy_transition, disc_kwargs={"absorbing": True}, n_envs=4)
