@@ -23,7 +23,7 @@ import numpy as np
 import torch as th
 
 from sb3_demer.data import TrajectoryDataset
-from wrappers.common import check_reward_output
+from wrappers.common import category_counts, check_reward_output, check_terminal_output, terminal_of
 
 #: an indicator of the response: a column index of ``a_B`` or ``f(obs, act_a, act_b) -> (n,)``
 Indicator = int | Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -99,8 +99,6 @@ def category_bins(n_categories: int) -> np.ndarray:
 
 def discrete_columns(data: TrajectoryDataset) -> dict[int, int]:
     """``{column of a_B: its number of categories}`` for a discrete ``a_B`` (empty for a continuous one)."""
-    from wrappers.common import category_counts
-
     space = data.act_b_space
     return {} if space is None else {j: int(n) for j, n in enumerate(category_counts(space))}
 
@@ -285,8 +283,6 @@ def episode_outcomes(response: Response | Any, policy: Callable[[np.ndarray], np
                      deterministic: bool = False, seed: int = 0) -> dict[str, np.ndarray]:
     """Each episode's undiscounted return and length ``(n,)`` under ``policy`` inside a world (see
     :func:`policy_return`): ``{"returns", "lengths"}``."""
-    from wrappers.common import check_terminal_output, terminal_of
-
     response = _batched_response(response, deterministic, seed)
     terminal = terminal_of(transition)
     o = np.asarray(init_obs, np.float32).copy()
