@@ -76,8 +76,6 @@ class DriverConfig(WorldExperimentSettings):
     (a per-driver state carried from day to day; :class:`~sb3_demer.worlds.driver.DriverWorld`)"""
     scale: float = 0.2
     """logged drivers per city x ``scale`` (cities of 3000/2000/1000 drivers at 1.0)"""
-    horizon: int = 14
-    """days per episode"""
     policy_space: str = "residual"
     """``"residual"``: every platform policy (oracle included) adjusts the logged heuristic's program by at most
     ``residual_scale``, staying where the logs were recorded; ``"free"``: it acts anywhere in the logged action box"""
@@ -232,10 +230,6 @@ def _base_policy(cfg: DriverConfig) -> Any:
     return W.logged_program if cfg.policy_space == "residual" else None
 
 
-def _recon_budget(cfg: DriverConfig, method: str, n_steps: int) -> int:
-    return recon_budget(cfg, method, n_steps, cfg.horizon)
-
-
 def _member_path(run_dir: str, method: str, i: int) -> str:
     return os.path.join(run_dir, "models", f"{method.lower()}_train_member{i}.zip")
 
@@ -308,7 +302,7 @@ def _job(cfg: DriverConfig, kind: str, name: str, variant: str, run_dir: str, qu
                               training_kwargs(cfg), cfg.model_kwargs)
         model = method_class(name)(data, W.driver_transition, seed=seed, tensorboard_log=tb,
                               **method_kwargs(name, shared))
-        budget = _recon_budget(cfg, name, data.n_steps)
+        budget = recon_budget(cfg, name, data.n_steps)
         model.learn(budget, callback=callback, tb_log_name=run, progress_bar=show_bar)
         model.save(path)
         return {"train_seconds": time.perf_counter() - t0, "num_timesteps": int(model.num_timesteps),
@@ -522,7 +516,7 @@ def run_driver(cfg: DriverConfig) -> str:
     phase1 = [("recon", m, "train") for m in cfg.methods] + [("recon", m, "test") for m in EVAL_METHODS]
     phase1 += [("member", m, str(i)) for m in cfg.ensemble_methods for i in range(1, cfg.ensemble_size)]
     phase1 = [] if cfg.worlds_from is not None else phase1
-    phase1 = sorted(phase1, key=lambda j: -_recon_budget(cfg, j[1], train.n_steps)) + [("policy", ORACLE, "test")]
+    phase1 = sorted(phase1, key=lambda j: -recon_budget(cfg, j[1], train.n_steps)) + [("policy", ORACLE, "test")]
     phase2 = [("policy", m, "train") for m in cfg.methods]
     phase2 += [("penalised", m, f"{p}@{c:g}") for m in cfg.ensemble_methods if cfg.penalty_coefs
                for p in _penalties_of(cfg, m) for c in cfg.penalty_coefs]
@@ -530,7 +524,7 @@ def run_driver(cfg: DriverConfig) -> str:
     if cfg.ensemble_size and "behaviour" in cfg.penalties and not os.path.exists(_support_path(run_dir)):
         fit_behaviour_support(cfg, run_dir)  # once, for every job and the report that use it
     for phase, desc in ((phase1, "driver: worlds"), (phase2, "driver: policies")):
-        totals = [_recon_budget(cfg, n, train.n_steps) if k in ("recon", "member") else cfg.policy_timesteps
+        totals = [recon_budget(cfg, n, train.n_steps) if k in ("recon", "member") else cfg.policy_timesteps
                   for k, n, _ in phase]
         outs = run_jobs(_job, [(cfg, *j, run_dir) for j in phase], totals, cfg.workers, cfg.progress_bar, desc,
                         cfg.engine, cfg.address)

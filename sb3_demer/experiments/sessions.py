@@ -135,10 +135,6 @@ def _policy_path(run_dir: str, name: str) -> str:
     return os.path.join(run_dir, "policies", f"{name.lower()}.zip")
 
 
-def _recon_budget(cfg: SessionsConfig, method: str, n_steps: int) -> int:
-    return recon_budget(cfg, method, n_steps, cfg.horizon)
-
-
 # ---------------------------------------------------------------------------------------------------- jobs
 def _job(cfg: SessionsConfig, kind: str, name: str, run_dir: str, queue: Any = None, job: int = 0) -> dict[str, Any]:
     """One training job (in a worker process when ``workers > 1``): ``"recon"`` (method ``name`` from the training
@@ -158,7 +154,7 @@ def _job(cfg: SessionsConfig, kind: str, name: str, run_dir: str, queue: Any = N
                               cfg.model_kwargs)
         model = method_class(name)(train, S.session_transition, seed=cfg.seed, tensorboard_log=tb,
                                    **method_kwargs(name, shared))
-        budget = _recon_budget(cfg, name, train.n_steps)
+        budget = recon_budget(cfg, name, train.n_steps)
         model.learn(budget, callback=callback, tb_log_name=name, progress_bar=show_bar)
         model.save(_model_path(run_dir, name))
         return {"train_seconds": time.perf_counter() - t0, "num_timesteps": int(model.num_timesteps), "budget": budget}
@@ -302,12 +298,12 @@ def run_sessions(cfg: SessionsConfig) -> str:
     t_start = time.perf_counter()
     paths = write_logs(cfg, run_dir)
     train, test = read_logs(paths["train"]), read_logs(paths["test"])
-    phase1 = sorted([("recon", m) for m in cfg.methods], key=lambda j: -_recon_budget(cfg, j[1], train.n_steps))
+    phase1 = sorted([("recon", m) for m in cfg.methods], key=lambda j: -recon_budget(cfg, j[1], train.n_steps))
     phases = [(phase1 + [("policy", ORACLE)], "sessions: worlds"), ([("policy", m) for m in cfg.methods],
                                                                     "sessions: policies")]
     timings: dict[str, Any] = {}
     for phase, desc in phases:
-        totals = [_recon_budget(cfg, n, train.n_steps) if k == "recon" else cfg.policy_timesteps for k, n in phase]
+        totals = [recon_budget(cfg, n, train.n_steps) if k == "recon" else cfg.policy_timesteps for k, n in phase]
         outs = run_jobs(_job, [(cfg, k, n, run_dir) for k, n in phase], totals, cfg.workers, cfg.progress_bar, desc,
                         cfg.engine, cfg.address)
         timings.update({f"{k}:{n}": out for (k, n), out in zip(phase, outs, strict=True)})

@@ -69,6 +69,8 @@ class WorldExperimentSettings(RunSettings):
     """seed of the reconstructions, the platform policies and the evaluations"""
     data_seed: int = 2019
     """seed of the true world's population and of the logs"""
+    horizon: int = 14
+    """the longest episode, in steps"""
     iterations: int = 120
     """reconstruction iterations (K generator steps of each agent + one discriminator step)"""
     algo: str = "TRPO"
@@ -89,12 +91,12 @@ class WorldExperimentSettings(RunSettings):
     """Monte-Carlo draws of the hidden noise for DEMER's log-likelihood"""
 
 
-def recon_budget(cfg: WorldExperimentSettings, method: str, n_steps: int, horizon: int) -> int:
+def recon_budget(cfg: WorldExperimentSettings, method: str, n_steps: int) -> int:
     """Steps of one reconstruction: SUP counts logged samples (``sup_epochs`` epochs of ``n_steps``), the others
     simulated steps of both agents (``iterations`` iterations of episodes of ``horizon`` steps)."""
     if method == "SUP":
         return cfg.sup_epochs * n_steps
-    return cfg.iterations * method_class(method).iteration_steps(cfg.n_generator_steps, cfg.n_envs, horizon)
+    return cfg.iterations * method_class(method).iteration_steps(cfg.n_generator_steps, cfg.n_envs, cfg.horizon)
 
 
 def write_period_logs(world: Any, run_dir: str, seed: int) -> dict[str, str]:
