@@ -106,6 +106,11 @@ def log_world(cfg: SessionsConfig) -> S.SessionWorld:
     return S.SessionWorld(n_users=cfg.n_users, horizon=cfg.horizon, seed=cfg.data_seed)
 
 
+def ab_world(cfg: SessionsConfig) -> S.SessionWorld:
+    """The true world of the A/B test and the true-world evaluation: ``ab_users`` users drawn afresh."""
+    return S.SessionWorld(n_users=cfg.ab_users, horizon=cfg.horizon, seed=cfg.data_seed + 1)
+
+
 def write_logs(cfg: SessionsConfig, run_dir: str) -> dict[str, str]:
     """Write the training- and test-period logs as long-format parquet; returns their paths."""
     return write_period_logs(log_world(cfg), run_dir, cfg.data_seed)
@@ -186,7 +191,7 @@ def session_totals(run: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 def ab_test(cfg: SessionsConfig, policies: dict[str, Any]) -> dict[str, Any]:
     """Each policy (treatment) against the logged recommender (control) on a fresh population of ``ab_users``
     users split at random, test-period dynamics: relative changes with 95% intervals, and the groups' totals."""
-    world = S.SessionWorld(n_users=cfg.ab_users, horizon=cfg.horizon, seed=cfg.data_seed + 1)
+    world = ab_world(cfg)
     treat = np.random.default_rng((cfg.seed, 7)).random(world.n_users) < 0.5
     t_idx, c_idx = np.flatnonzero(treat), np.flatnonzero(~treat)
     control = session_totals(world.rollout(None, "test", cfg.seed + 1, users=c_idx))
@@ -205,7 +210,7 @@ def evaluate(cfg: SessionsConfig, policies: dict[str, Any], worlds: dict[str, An
     acting = {p: LoggedPolicy(cfg.seed) if p == LOGGED else pol for p, pol in policies.items()}
     sim = {w: {p: episode_outcomes(model, pol, S.platform_reward, init_obs, full, S.session_transition,
                                    seed=cfg.seed) for p, pol in acting.items()} for w, model in worlds.items()}
-    truth = S.SessionWorld(n_users=cfg.ab_users, horizon=cfg.horizon, seed=cfg.data_seed + 1)
+    truth = ab_world(cfg)
     true_totals = {p: session_totals(truth.rollout(None if p == LOGGED else pol, "test", cfg.seed))
                    for p, pol in policies.items()}
     true_returns = {p: float(t["revenue"].mean()) for p, t in true_totals.items()}
