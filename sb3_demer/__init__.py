@@ -17,6 +17,7 @@ from sb3_demer.config import (
 from sb3_demer.data import DataSpec, Normalizer, TrajectoryDataset
 from sb3_demer.demer import DEMER, MAIL
 from sb3_demer.discriminator import CompatibleDiscriminator, DiscriminatorCallback
+from sb3_demer.ensemble import Ensemble
 from sb3_demer.fields import CategoricalCoding
 from sb3_demer.policies import ConfounderPolicy
 from sb3_demer.reconstructed_env import ReconstructedEnv, ReconstructedVecEnv
@@ -46,6 +47,7 @@ __all__ = [
     "DataSpec",
     "DiscriminatorCallback",
     "DiscriminatorConfig",
+    "Ensemble",
     "Normalizer",
     "ReconstructedEnv",
     "ReconstructedVecEnv",

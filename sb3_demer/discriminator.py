@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from stable_baselines3.common.torch_layers import create_mlp
 from torch import nn
 
-from sb3_demer.config import REWARD_FORMS, DiscriminatorConfig, check_reward_form
+from sb3_demer.config import ACTIVATIONS, REWARD_FORMS, DiscriminatorConfig, check_reward_form
 
 TASKS = ("hb", "a")
 __all__ = ["REWARD_FORMS", "TASKS", "CompatibleDiscriminator", "DiscriminatorCallback", "check_reward_form",
@@ -53,6 +53,15 @@ class CompatibleDiscriminator(nn.Module):
         net_arch = [64, 64] if net_arch is None else list(net_arch)
         width = obs_dim + act_a_dim + act_b_dim + 1 + int(self.absorbing)
         self.net = nn.Sequential(*create_mlp(width, 1, net_arch, activation_fn))
+
+    @classmethod
+    def build(cls, spec: Any, world_config: Any, disc_config: DiscriminatorConfig) -> CompatibleDiscriminator:
+        """The discriminator of a world with ``spec`` (its widths), ``world_config`` (the layers and activation it
+        falls back on) and ``disc_config``: what the trainer builds, and what a saved file's weights load into."""
+        return cls(spec.obs_dim, spec.act_a_width, spec.act_b_width,
+                   net_arch=list(disc_config.net_arch or world_config.net_arch),
+                   activation_fn=getattr(th.nn, ACTIVATIONS[world_config.activation_fn]),
+                   absorbing=disc_config.absorbing)
 
     def forward(self, obs: th.Tensor, act_a: th.Tensor, act_b: th.Tensor | None,
                 absorbing: th.Tensor | None = None) -> th.Tensor:

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from sb3_demer.config import ACTIVATIONS
+from sb3_demer.config import DiscriminatorConfig, WorldConfig
 from sb3_demer.discriminator import CompatibleDiscriminator
 from wrappers.common import Transition
 
@@ -93,9 +93,8 @@ class DiscriminatorScore:
         if not world.get("learn_platform", False):
             raise ValueError(f"penalty: 'discriminator' needs a discriminator with a platform task (DEMER, MAIL); "
                              f"{saved.meta.get('method')}'s platform is replayed from the logs")
-        disc = CompatibleDiscriminator(spec.obs_dim, spec.act_a_width, spec.act_b_width,
-                                       net_arch=list(training["disc"].get("net_arch") or world["net_arch"]),
-                                       activation_fn=getattr(th.nn, ACTIVATIONS[world["activation_fn"]]))
+        disc = CompatibleDiscriminator.build(spec, WorldConfig.from_dict(world),
+                                             DiscriminatorConfig.from_dict(training["disc"]))
         disc.load_state_dict(saved.tensors["disc_discriminator"])
         return cls(disc, spec)
 

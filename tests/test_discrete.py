@@ -370,6 +370,14 @@ def test_absorbing_states_pad_ended_sessions_for_the_discriminator_and_pay_the_e
     model.save(tmp_path / "abs.zip")
     back = DEMER.load(tmp_path / "abs.zip", data=data, transition=ClickTransition())
     assert back.trainer.disc_config.absorbing and back.trainer.discriminator.discriminator.absorbing
+    # the saved discriminator, rebuilt with its absorbing input, scores programs as the trained one does
+    loaded = DEMER.load(tmp_path / "abs.zip", transition=ClickTransition())
+    obs, act_a, _ = data.flat()
+    assert np.allclose(loaded.discriminator_score()(obs, act_a), model.discriminator_score()(obs, act_a))
+    venv = loaded.make_vec_env(4, lambda o, a, b: b[:, 0].astype(float), penalty="discriminator", seed=0)
+    venv.reset()
+    _, rewards, _, infos = venv.step(np.zeros(4, dtype=np.int64))
+    assert np.all(np.isfinite(rewards)) and all(i["penalty"] >= 0 for i in infos)
 
     # every simulated session ends at its first step (the response says "left"): 5 absorbing steps each, paid
     # r_abs * gamma (1 - gamma^5) / (1 - gamma) at the end and recorded for the discriminator

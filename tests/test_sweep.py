@@ -3,6 +3,7 @@ without Ray."""
 
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -55,11 +56,27 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def cluster():
-    """A head node and a worker node (real Ray processes, one CPU each), stopped at the end."""
+def cluster(tmp_path_factory):
+    """A head node and a worker node (real Ray processes, one CPU each), stopped at the end.
+
+    Ray 2.61 starts clusters with token authentication on: the cluster gets a token of its own, written to a
+    temporary file and named by Ray's own variables (``RAY_AUTH_MODE``, ``RAY_AUTH_TOKEN_PATH``) for the nodes and
+    for this process, which connects to it; nothing in the home folder is read or written.
+    """
     ray = pytest.importorskip("ray")
     port = _free_port()
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    token = tmp_path_factory.mktemp("ray_auth") / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    auth = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token)}
+    with pytest.MonkeyPatch.context() as mp:
+        for key, value in auth.items():
+            mp.setenv(key, value)
+        yield from _two_nodes(ray, port, {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+
+
+def _two_nodes(ray, port, env):
+    """Start the head and a worker node with `env`, yield `(address, node ids)`, stop them."""
     common = ["--num-cpus=1", "--node-ip-address=127.0.0.1", "--object-store-memory=200000000",
               "--disable-usage-stats"]
     subprocess.run([RAY_BIN, "start", "--head", f"--port={port}", "--include-dashboard=false", *common],

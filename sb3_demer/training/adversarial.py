@@ -29,7 +29,6 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_demer.bootstrap import BatchedTimeoutBootstrap
 from sb3_demer.config import (
-    ACTIVATIONS,
     ALGO_DEFAULTS,
     AdversarialConfig,
     DiscriminatorConfig,
@@ -139,10 +138,7 @@ class AdversarialTrainer(TrainerBase):
         # The networks, seeded as SB3 seeds its algorithms' policies (pi_hb: seed, pi_a: seed + 1), then D.
         lr = algo_kwargs.get("learning_rate", params["learning_rate"].default)
         self.world = ReconstructedWorld.build(spec, world_config, transition, lr, seed, self.device)
-        disc = CompatibleDiscriminator(spec.obs_dim, spec.act_a_width, spec.act_b_width,
-                                       net_arch=list(disc_config.net_arch or world_config.net_arch),
-                                       activation_fn=getattr(th.nn, ACTIVATIONS[world_config.activation_fn]),
-                                       absorbing=disc_config.absorbing)
+        disc = CompatibleDiscriminator.build(spec, world_config, disc_config)
         rng_after_networks = th.get_rng_state()
         tasks = ("hb", "a") if world_config.learn_platform else ("hb",)
         # Held-out episodes for model selection; the discriminator and the likelihood term see the others only.
