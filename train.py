@@ -25,7 +25,7 @@ TASKS = ("toy", "driver", "sessions", "sweep")
 #: that --help imports nothing heavy (tests/test_driver_experiment.py checks the two agree)
 GROUNDING = ("likelihood_lr", "likelihood_steps", "val_fraction", "bc_warmstart_epochs", "adversarial_updates",
              "platform_min_std", "replay_fraction", "random_starts", "terminal_at_end", "act_a_margin",
-             "gradient_penalty", "disc_all_rollouts")
+             "gradient_penalty", "disc_all_rollouts", "trainer")
 PRESETS = {"toy": ("default", "paper", "tiny"), "driver": ("quick", "paper", "tiny"), "sessions": ("quick", "tiny")}
 #: settings both tasks take, by their config field names
 SHARED = ("iterations", "n_generator_steps", "n_envs", "out_dir", "run_name", "workers", "engine", "address",
@@ -79,8 +79,13 @@ def _shared_flags() -> argparse.ArgumentParser:
                    help="held-out share of episodes to keep the best iterate (0: the last iterate)")
     g.add_argument("--bc-warmstart", type=_integer(0), default=None, dest="bc_warmstart_epochs",
                    help="epochs of the marginal-likelihood warm start (0)")
-    g.add_argument("--likelihood-only", action="store_const", const=False, default=None, dest="adversarial_updates",
-                   help="train by the likelihood term alone, no policy-gradient update (an ablation)")
+    g.add_argument("--likelihood-only", action="store_const", const="likelihood", default=None, dest="trainer",
+                   help="fit DEMER's, MAIL's and GAIL's networks by maximum marginal likelihood of the logs alone: no "
+                        "simulation or discriminator, SUP's epoch budget and early stop (the likelihood trainer)")
+    g.add_argument("--no-adversarial-updates", action="store_const", const=False, default=None,
+                   dest="adversarial_updates",
+                   help="inside Algorithm 1, train by the likelihood term alone, no policy-gradient update (the "
+                        "ablation --likelihood-only meant before the likelihood trainer)")
     g = p.add_argument_group("more training options (adversarial methods; off by default)")
     g.add_argument("--platform-min-std", type=_non_negative, default=None, dest="platform_min_std",
                    help="floor on pi_a's standard deviation in normalised units (0: none)")

@@ -12,6 +12,7 @@ from sb3_demer.config import (
     AdversarialConfig,
     BCConfig,
     DiscriminatorConfig,
+    LikelihoodConfig,
     WorldConfig,
 )
 from sb3_demer.data import DataSpec, Normalizer, TrajectoryDataset
@@ -48,6 +49,7 @@ __all__ = [
     "DiscriminatorCallback",
     "DiscriminatorConfig",
     "Ensemble",
+    "LikelihoodConfig",
     "Normalizer",
     "ReconstructedEnv",
     "ReconstructedVecEnv",

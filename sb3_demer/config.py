@@ -3,7 +3,8 @@
 * :class:`WorldConfig` -- what a rebuilt world needs to rebuild its networks (saved with the world);
 * :class:`AdversarialConfig` -- the alternating trainer of DEMER, MAIL and GAIL (Algorithm 1);
 * :class:`DiscriminatorConfig` -- the compatible discriminator and its training;
-* :class:`BCConfig` -- SUP's behaviour cloning.
+* :class:`BCConfig` -- SUP's behaviour cloning;
+* :class:`LikelihoodConfig` -- maximum marginal likelihood of DEMER's (MAIL's, GAIL's) networks, no simulation.
 
 Also here: the method names (:data:`METHOD_NAMES`), the on-policy algorithms the trainer accepts
 (:func:`resolve_algo`, :data:`ALGO_DEFAULTS`) and the one formula of an iteration's simulated steps
@@ -286,6 +287,43 @@ class BCConfig(_Config):
             object.__setattr__(self, name, _integer(name, getattr(self, name), 1))
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate: expected > 0, found {self.learning_rate}")
+
+
+@dataclass(frozen=True)
+class LikelihoodConfig(_Config):
+    """Fitting a world's networks by maximum marginal likelihood of the logs, no simulation
+    (:class:`~sb3_demer.training.likelihood_trainer.LikelihoodTrainer`, ``trainer="likelihood"``).
+
+    :param val_fraction: share of the training episodes held out; each network keeps its parameters with the best
+        held-out likelihood
+    :param patience: epochs without held-out improvement before a network stops training (all stopped: ``learn``
+        ends)
+    :param batch_size: logged steps per minibatch (with a hidden memory: whole episodes holding about as many)
+    :param learning_rate: Adam learning rate
+    :param n_samples: Monte-Carlo draws of the hidden noise per logged step (particles per episode with a hidden
+        memory), in training and in the held-out score
+    :param seed: seed of the split, the minibatches, the noise and the networks
+    """
+
+    val_fraction: float = 0.1
+    patience: int = 10
+    batch_size: int = 512
+    learning_rate: float = 1e-3
+    n_samples: int = 16
+    seed: int | None = None
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.val_fraction, numbers.Real) and 0.0 < self.val_fraction < 1.0):
+            raise ValueError(f"val_fraction: expected a value in (0, 1), found {self.val_fraction!r}")
+        for name in ("patience", "batch_size", "n_samples"):
+            object.__setattr__(self, name, _integer(name, getattr(self, name), 1))
+        if not (isinstance(self.learning_rate, numbers.Real) and math.isfinite(self.learning_rate)
+                and self.learning_rate > 0):
+            raise ValueError(f"learning_rate: expected a finite value > 0, found {self.learning_rate!r}")
+
+
+#: how a DEMER, MAIL or GAIL world is trained: Algorithm 1, or maximum marginal likelihood alone
+TRAINERS = ("adversarial", "likelihood")
 
 
 def iteration_steps(n_agents: int, n_generator_steps: int, n_envs: int, horizon: int) -> int:

@@ -8,8 +8,10 @@ import numpy as np
 import torch as th
 
 from sb3_demer.config import (
+    TRAINERS,
     AdversarialConfig,
     DiscriminatorConfig,
+    LikelihoodConfig,
     WorldConfig,
     iteration_steps,
     resolve_algo,
@@ -17,7 +19,7 @@ from sb3_demer.config import (
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.reconstruction import Reconstruction
 from sb3_demer.serialization import SavedFile
-from sb3_demer.training import AdversarialTrainer
+from sb3_demer.training import AdversarialTrainer, LikelihoodTrainer
 from wrappers.common import Transition
 
 
@@ -81,10 +83,21 @@ class AdversarialReconstruction(Reconstruction):
         term, the warm start and model selection then use the episodes' likelihood (a particle filter with
         ``likelihood_samples`` particles); predictions keep it per row (:meth:`start_episodes`).  A trajectory that
         starts at a later logged step (``random_starts``) starts from an empty memory too.  DEMER only
+    :param trainer: ``"adversarial"`` (the paper's Algorithm 1, :class:`~sb3_demer.training.AdversarialTrainer`) or,
+        beyond the paper, ``"likelihood"``: the same networks fitted by maximum marginal likelihood of the logs alone,
+        with a held-out early stop and no simulation, critic or discriminator
+        (:class:`~sb3_demer.training.LikelihoodTrainer`; ``learn``'s ``total_timesteps`` then counts logged samples
+        processed, at most).  It takes ``val_fraction`` (``0``: 0.1), ``likelihood_batch_size``,
+        ``likelihood_samples``, ``seed`` and ``likelihood_kwargs``; the adversarial trainer's other options do not
+        apply to it
+    :param likelihood_kwargs: settings of :class:`~sb3_demer.config.LikelihoodConfig` for ``trainer="likelihood"``
+        (``patience``, ``learning_rate``, ...), over those taken from the arguments above
     """
 
     #: whether the method learns a platform policy (two agents) or replays the logged one (one agent)
     learns_platform_policy: ClassVar[bool] = True
+    #: the likelihood trainer's settings (``trainer="likelihood"``), else ``None``
+    likelihood_config: LikelihoodConfig | None = None
 
     def __init__(
         self,
@@ -122,9 +135,16 @@ class AdversarialReconstruction(Reconstruction):
         terminal_at_end: bool = False,
         act_a_margin: float = 0.0,
         hidden_memory: bool = False,
+        trainer: str = "adversarial",
+        likelihood_kwargs: dict[str, Any] | None = None,
     ) -> None:
         if not isinstance(data, TrajectoryDataset):
             raise TypeError(f"data: expected a TrajectoryDataset, found {type(data).__name__}")
+        if trainer not in TRAINERS:
+            raise ValueError(f"trainer: expected one of {TRAINERS}, found {trainer!r}")
+        if likelihood_kwargs and trainer != "likelihood":
+            raise ValueError(f"likelihood_kwargs: settings of the likelihood trainer, found them with trainer "
+                             f"{trainer!r} (use trainer='likelihood')")
         self._algo = algo
         self.world_config = WorldConfig(
             method=self.method_name, hidden_dim=data.dims[1] if hidden_dim is None else hidden_dim,
@@ -139,16 +159,26 @@ class AdversarialReconstruction(Reconstruction):
             adversarial_updates=adversarial_updates, platform_min_std=platform_min_std,
             replay_fraction=replay_fraction, random_starts=random_starts, terminal_at_end=terminal_at_end)
         self.disc_config = DiscriminatorConfig.from_dict({"net_arch": disc_net_arch, **(disc_kwargs or {})})
+        self.likelihood_config = None if trainer != "likelihood" else LikelihoodConfig.from_dict({
+            "val_fraction": val_fraction or LikelihoodConfig.val_fraction, "batch_size": likelihood_batch_size,
+            "n_samples": likelihood_samples, "seed": seed, **(likelihood_kwargs or {})})
         self._init(data, transition, None, tensorboard_log, device, verbose, n_threads)
         self.world = self.trainer.world
 
-    def _make_trainer(self, init: SavedFile | None) -> AdversarialTrainer:
+    def _make_trainer(self, init: SavedFile | None) -> AdversarialTrainer | LikelihoodTrainer:
         if init is not None:  # a loaded world: its own settings
-            training = init.meta["training"]
+            training = init.meta["training"] or {}
             self.world_config = WorldConfig.from_dict(init.meta["world"])
-            self.config = AdversarialConfig.from_dict(training["config"])
-            self.disc_config = DiscriminatorConfig.from_dict(training["disc"])
-            self._algo = training.get("algo", self.config.algo)
+            if training.get("kind") == LikelihoodTrainer.kind:
+                self.likelihood_config = LikelihoodConfig.from_dict(training["config"])
+            else:
+                self.likelihood_config = None
+                self.config = AdversarialConfig.from_dict(training["config"])
+                self.disc_config = DiscriminatorConfig.from_dict(training["disc"])
+                self._algo = training.get("algo", self.config.algo)
+        if self.likelihood_config is not None:
+            return LikelihoodTrainer(self.data, self.transition, self.world_config,  # type: ignore[arg-type]
+                                     self.likelihood_config, init=init, **self._runtime)
         return AdversarialTrainer(self.data, self.transition, self.world_config, self.config,  # type: ignore[arg-type]
                                   self.disc_config, algo=self._algo, init=init, **self._runtime)
 
@@ -159,11 +189,21 @@ class AdversarialReconstruction(Reconstruction):
 
     @property
     def steps_per_iteration(self) -> int:
-        """Simulated steps of one iteration: ``K * agents * N * T`` (9,600 with the paper's settings)."""
+        """Simulated steps of one iteration: ``K * agents * N * T`` (9,600 with the paper's settings); with
+        ``trainer="likelihood"``, the logged samples of one epoch."""
         return self.trainer.steps_per_iteration
+
+    @property
+    def best_val_nll(self) -> float:
+        """With ``trainer="likelihood"``: the best held-out negative log-likelihood of ``pi_hb`` of the last
+        ``learn`` (its parameters are the ones kept); otherwise the best one model selection saw."""
+        return self.trainer.best_val_nll
 
     def pretrain_bc(self, n_epochs: int, batch_size: int = 256, learning_rate: float = 1e-3) -> dict[str, float]:
         """Maximum-likelihood warm start of the agents' actors (see :meth:`AdversarialTrainer.pretrain_bc`)."""
+        if self.likelihood_config is not None:
+            raise ValueError("pretrain_bc: a world trained by maximum likelihood (trainer='likelihood') has no "
+                             "adversarial training to warm-start; learn() fits it")
         return self.trainer.pretrain_bc(n_epochs, batch_size, learning_rate)
 
 

@@ -39,7 +39,10 @@ class RunSettings:
     bc_warmstart_epochs: int = 0
     """adversarial methods: epochs of the marginal-likelihood warm start (0: none)"""
     adversarial_updates: bool = True
-    """adversarial methods: ``False`` trains by the likelihood term alone (an ablation)"""
+    """adversarial methods: ``False`` trains by the likelihood term alone inside Algorithm 1 (an ablation)"""
+    trainer: str = "adversarial"
+    """adversarial methods: ``"likelihood"`` fits their networks by maximum marginal likelihood of the logs alone,
+    no simulation (their budget is then ``sup_epochs`` epochs, with SUP's early stop)"""
     platform_min_std: float = 0.0
     """adversarial methods: floor on ``pi_a``'s standard deviation, normalised units (0: none)"""
     replay_fraction: float = 0.0
@@ -91,10 +94,17 @@ class WorldExperimentSettings(RunSettings):
     """Monte-Carlo draws of the hidden noise for DEMER's log-likelihood"""
 
 
+def counts_logged_samples(cfg: RunSettings, method: str) -> bool:
+    """Whether ``method``'s budget counts logged samples (SUP, and every method with ``trainer="likelihood"``) rather
+    than simulated steps."""
+    return method == "SUP" or cfg.trainer == "likelihood"
+
+
 def recon_budget(cfg: WorldExperimentSettings, method: str, n_steps: int) -> int:
-    """Steps of one reconstruction: SUP counts logged samples (``sup_epochs`` epochs of ``n_steps``), the others
-    simulated steps of both agents (``iterations`` iterations of episodes of ``horizon`` steps)."""
-    if method == "SUP":
+    """Steps of one reconstruction: SUP and the likelihood trainer count logged samples (``sup_epochs`` epochs of
+    ``n_steps``), the others simulated steps of both agents (``iterations`` iterations of episodes of ``horizon``
+    steps)."""
+    if counts_logged_samples(cfg, method):
         return cfg.sup_epochs * n_steps
     return cfg.iterations * method_class(method).iteration_steps(cfg.n_generator_steps, cfg.n_envs, cfg.horizon)
 
@@ -116,7 +126,7 @@ def write_period_logs(world: Any, run_dir: str, seed: int) -> dict[str, str]:
 GROUNDING_FIELDS = ("likelihood_lr", "likelihood_steps", "val_fraction", "bc_warmstart_epochs", "adversarial_updates",
                     "platform_min_std", "replay_fraction", "random_starts", "terminal_at_end")
 #: every training option beyond the paper an experiment takes: those, the world's and the discriminator's
-TRAINING_OPTIONS = (*GROUNDING_FIELDS, "act_a_margin", "gradient_penalty", "disc_all_rollouts")
+TRAINING_OPTIONS = (*GROUNDING_FIELDS, "act_a_margin", "gradient_penalty", "disc_all_rollouts", "trainer")
 #: the discriminator's options, experiment field -> :class:`~sb3_demer.config.DiscriminatorConfig` field
 _DISC_OPTIONS = {"gradient_penalty": "gradient_penalty", "disc_all_rollouts": "all_rollouts"}
 
@@ -139,8 +149,12 @@ def training_kwargs(cfg: RunSettings) -> dict[str, Any]:
 
     out = grounding_kwargs(cfg)
     AdversarialConfig(**out)
-    out.update(_changed(cfg, ("act_a_margin",)))
+    out.update(_changed(cfg, ("act_a_margin", "trainer")))
     WorldConfig(act_a_margin=cfg.act_a_margin)
+    from sb3_demer.config import TRAINERS
+
+    if cfg.trainer not in TRAINERS:
+        raise ValueError(f"trainer: expected one of {TRAINERS}, found {cfg.trainer!r}")
     disc = {_DISC_OPTIONS[k]: v for k, v in _changed(cfg, _DISC_OPTIONS).items()}
     DiscriminatorConfig(**disc)
     if disc:
@@ -165,7 +179,8 @@ def merge_kwargs(*parts: Mapping[str, Any]) -> dict[str, Any]:
 ADVERSARIAL_ONLY = ("algo", "n_envs", "n_generator_steps", "disc_kwargs", "disc_net_arch", "agent_kwargs",
                     "bc_warmstart_epochs", "likelihood_lr", "likelihood_steps", "likelihood_batch_size",
                     "likelihood_samples", "val_fraction", "select_every", "adversarial_updates", "platform_min_std",
-                    "replay_fraction", "random_starts", "terminal_at_end", "act_a_margin")
+                    "replay_fraction", "random_starts", "terminal_at_end", "act_a_margin", "trainer",
+                    "likelihood_kwargs")
 
 
 #: variants the experiments compare beside the four methods: name -> (method, its constructor arguments)

@@ -24,6 +24,7 @@ from sb3_demer.evaluation.toy import toy_metrics
 from sb3_demer.evaluation.toy_plots import policy_maps, save_learning_curves, save_policy_maps
 from sb3_demer.experiments.settings import (
     RunSettings,
+    counts_logged_samples,
     experiment_methods,
     from_preset,
     grounding_kwargs,
@@ -202,8 +203,9 @@ def _toy_data(cfg: ToyConfig) -> tuple[Any, Any, np.ndarray]:
 
 
 def _budget(cfg: ToyConfig, method: str) -> tuple[int, int]:
-    """``(total_timesteps, evaluation interval)`` of one run: SUP counts logged samples, the others simulated steps."""
-    if method == "SUP":
+    """``(total_timesteps, evaluation interval)`` of one run: SUP and the likelihood trainer count logged samples, the
+    others simulated steps."""
+    if counts_logged_samples(cfg, method):
         n_steps = cfg.n_train_episodes * toy.HORIZON
         n_evals = max(1, cfg.iterations // cfg.eval_every)
         return cfg.sup_epochs * n_steps, max(1, cfg.sup_epochs // n_evals) * n_steps
@@ -222,7 +224,7 @@ def _train_one(cfg: ToyConfig, method: str, seed: int, run_dir: str, queue: Any 
     model = method_class(method)(train, toy.toy_transition, seed=seed, tensorboard_log=os.path.join(run_dir, "tb"),
                             **model_kwargs(cfg, method))
     budget, every = _budget(cfg, method)
-    if method != "SUP":
+    if not counts_logged_samples(cfg, method):
         assert budget == cfg.iterations * model.steps_per_iteration, "budget out of step with the trainer"
     curve_cb = MetricsCurveCallback(every, test, test_hidden)
     curve_cb.init_callback(model)  # type: ignore[arg-type]

@@ -1,0 +1,245 @@
+"""Maximum marginal likelihood of the logs, with no simulation: the fast way to DEMER's best measured worlds.
+
+:class:`LikelihoodTrainer` fits a world's networks -- ``pi_a(a_A | o_A)`` and the confounder embedded policy
+``pi_hb = pi_b o pi_h`` -- by minibatch Adam on the logged data's negative log-likelihood, the hidden action
+integrated out by Monte Carlo (:func:`~sb3_demer.training.likelihood.marginal_nll`; with a hidden memory, the
+episodes' likelihood by a particle filter, :func:`~sb3_demer.training.likelihood.sequence_nll`).  It holds out
+part of the training episodes, keeps each network's parameters with the best held-out likelihood and stops a
+network after ``patience`` epochs without improvement.  It builds no SB3 algorithm, simulator, critic or
+discriminator: what the adversarial trainer does with ``adversarial_updates=False`` (its likelihood term alone)
+at the cost of a few epochs over the logs.
+
+The same loop with one network and no hidden action is behaviour cloning: SUP's
+:class:`~sb3_demer.training.bc.BehaviourCloningTrainer` is this class under SUP's names.
+
+Like the adversarial trainer it logs to TensorBoard, takes SB3 callbacks (``on_step`` once per epoch), shows a
+progress bar over the logged samples processed, writes resumable checkpoints and continues from them bit for bit.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import time
+from typing import Any, ClassVar
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_demer.config import LikelihoodConfig, WorldConfig
+from sb3_demer.data import TrajectoryDataset
+from sb3_demer.progress import progress_bar as progress_bar_for
+from sb3_demer.serialization import SavedFile
+from sb3_demer.training import checkpoint
+from sb3_demer.training.base import TrainerBase, check_transition, torch_threads
+from sb3_demer.training.likelihood import (
+    actor_parameters,
+    minibatches,
+    nll,
+    normalised_episodes,
+    normalised_steps,
+    validation_nll,
+)
+from sb3_demer.world import ReconstructedWorld
+from wrappers.common import Transition
+
+
+class LikelihoodTrainer(TrainerBase):
+    """Fits a world's ``pi_hb`` (and ``pi_a``) by maximum marginal likelihood with a held-out early stop.
+
+    :param data: logged episodes
+    :param transition: the predefined transition (checked here; used when the world is simulated)
+    :param world_config: the networks (any method's: DEMER's hidden action and memory, MAIL's, GAIL's)
+    :param config: split, patience, minibatches, learning rate, Monte-Carlo draws, seed
+    :param init: a saved file to continue from (its weights, optimisers and counters)
+    :param kwargs: ``tensorboard_log``, ``device``, ``verbose``, ``n_threads`` (see :class:`TrainerBase`)
+    """
+
+    #: what a saved file records as ``training.kind``, and the configuration class it holds
+    kind: ClassVar[str] = "likelihood"
+    config_class: ClassVar[type] = LikelihoodConfig
+    #: TensorBoard group
+    log_prefix: ClassVar[str] = "likelihood"
+
+    def __init__(self, data: TrajectoryDataset, transition: Transition, world_config: WorldConfig, config: Any,
+                 init: SavedFile | None = None, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        check_transition(data, transition)
+        self.data, self.world_config, self.config = data, world_config, config
+        spec = data.spec().with_act_b_margin(world_config.act_b_margin)
+        self.world = ReconstructedWorld.build(spec, world_config, transition, config.learning_rate, config.seed,
+                                              self.device)
+        self.policies = {"pi_hb": ("hb", self.world.joint_policy)}
+        if self.world.platform_policy is not None:
+            self.policies["pi_a"] = ("a", self.world.platform_policy)
+        self.optimizers = {name: th.optim.Adam(actor_parameters(policy), lr=config.learning_rate)
+                           for name, (_, policy) in self.policies.items()}
+        seed = config.seed
+        self.generator = th.Generator().manual_seed(0 if seed is None else seed)
+        fit, val = data.split(config.val_fraction, seed=seed)
+        to_t = lambda d: tuple(th.as_tensor(x, device=self.device) for x in normalised_steps(spec, d))  # noqa: E731
+        self._fit, self._val = to_t(fit), to_t(val)
+        memory = world_config.hidden_memory  # pi_hb's likelihood is then that of whole episodes
+        fit_episodes = normalised_episodes(spec, fit, self.device) if memory else None
+        self._val_episodes = normalised_episodes(spec, val, self.device) if memory else None
+        n_samples = getattr(config, "n_samples", 1)
+        self._batches = {name: minibatches(name, role, policy, self._fit, fit_episodes, config.batch_size,
+                                           self.world.hidden_dim, n_samples, self.generator)
+                         for name, (role, policy) in self.policies.items()}
+        self.num_timesteps, self.n_epochs_trained = 0, 0
+        self.best_val_nll = float("inf")  # pi_hb's, the response model's
+        if init is not None:
+            self._load_training_state(init)
+
+    # ------------------------------------------------------------------ names
+    @property
+    def steps_per_iteration(self) -> int:
+        """Logged samples of one epoch (what one pass over the training split adds to ``num_timesteps``)."""
+        return int(self._fit[0].shape[0])
+
+    def _key(self, name: str, what: str) -> str:
+        """TensorBoard key of a quantity of network ``name`` (``<group>/<what>`` when there is only one network)."""
+        return f"{self.log_prefix}/{what}" if len(self.policies) == 1 else f"{self.log_prefix}/{name}_{what}"
+
+    def _optimizer_name(self, name: str) -> str:
+        return f"likelihood_optimizer_{name}"
+
+    def settings(self) -> dict[str, Any]:
+        return {**self.world_config.to_dict(), **self.config.to_dict()}
+
+    def _saved_settings(self, saved: SavedFile) -> dict[str, Any]:
+        return {**WorldConfig.from_dict(saved.meta["world"]).to_dict(),
+                **self.config_class.from_dict(saved.meta["training"]["config"]).to_dict()}
+
+    # ------------------------------------------------------------------ held-out score
+    def _val_nll(self, name: str) -> float:
+        """Network ``name``'s mean negative log-likelihood per held-out step, with fixed noise (so epochs compare)."""
+        role, policy = self.policies[name]
+        seed = 0 if self.config.seed is None else self.config.seed + 1
+        if role == "a":
+            with th.no_grad():
+                return nll(policy, "a", *self._val, 0).item()
+        samples = self._val_episodes if self._val_episodes is not None else self._val
+        return validation_nll(policy, samples, self.world.hidden_dim, getattr(self.config, "n_samples", 1), seed)
+
+    # ------------------------------------------------------------------ the loop
+    def learn(self, total_timesteps: int, callback: BaseCallback | None = None, log_interval: int = 1,
+              tb_log_name: str | None = None, reset_num_timesteps: bool = True, progress_bar: bool = False,
+              checkpoint_dir: str | None = None, checkpoint_every: int = 10,
+              resume_from: str | os.PathLike | None = None) -> None:
+        """Epochs of minibatch Adam until ``total_timesteps`` logged samples are processed or every network has
+        gone ``patience`` epochs without a better held-out likelihood; each network's best parameters are kept.
+
+        :param callback: an SB3 callback already initialised; ``on_step`` is called once per epoch
+        :param checkpoint_every: epochs between checkpoints (``<checkpoint_dir>/latest.zip``)
+        """
+        if int(total_timesteps) < 1:
+            raise ValueError(f"total_timesteps: expected >= 1, found {total_timesteps}")
+        if checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every: expected >= 1, found {checkpoint_every}")
+        names = list(self.policies)
+        run: dict[str, Any] = {
+            "target": int(total_timesteps), "processed": 0, "epoch": 0, "log_dir": None,
+            "stale": dict.fromkeys(names, 0), "best_val": dict.fromkeys(names, float("inf")),
+            "best_state": {k: copy.deepcopy(p.state_dict()) for k, (_, p) in self.policies.items()}}
+        if resume_from is not None:
+            run = self._resume(resume_from)
+            reset_num_timesteps = False
+        elif reset_num_timesteps:
+            self.num_timesteps = 0
+        self._open_run(tb_log_name or self.world.method, reset_num_timesteps, run["log_dir"])
+        if reset_num_timesteps:
+            self._log_hparams({**self.settings(), "method": self.world.method}, self._key("pi_hb", "val_nll"))
+        if callback is not None:
+            callback.on_training_start(locals(), globals())
+        cfg, n_steps, t0 = self.config, self.steps_per_iteration, time.perf_counter()
+        with torch_threads(self.n_threads), progress_bar_for(run["target"], progress_bar, "sample",
+                                                             self.world.method) as bar:
+            bar.update(run["processed"])
+            while run["processed"] < run["target"]:
+                active = [k for k in names if run["stale"][k] < cfg.patience]
+                if not active:
+                    break
+                losses = {k: self._epoch(k) for k in active}
+                run["processed"] += n_steps
+                run["epoch"] += 1
+                self.num_timesteps += n_steps
+                bar.update(n_steps)
+                for k in active:
+                    val_nll = self._val_nll(k)
+                    if not np.isfinite(val_nll):
+                        raise FloatingPointError(f"{self.world.method}: non-finite held-out NLL of {k} at epoch "
+                                                 f"{run['epoch']}")
+                    if val_nll < run["best_val"][k] - 1e-6:
+                        run["best_val"][k], run["stale"][k] = val_nll, 0
+                        run["best_state"][k] = copy.deepcopy(self.policies[k][1].state_dict())
+                    else:
+                        run["stale"][k] += 1
+                    self.logger.record(self._key(k, "train_nll"), losses[k])
+                    self.logger.record(self._key(k, "val_nll"), val_nll)
+                if log_interval and run["epoch"] % log_interval == 0:
+                    self.logger.record(f"{self.log_prefix}/epoch", run["epoch"])
+                    self.logger.record("time/seconds", time.perf_counter() - t0)
+                    self.logger.dump(self.num_timesteps)
+                if checkpoint_dir is not None and run["epoch"] % checkpoint_every == 0:
+                    self.save(os.path.join(checkpoint_dir, "latest.zip"), resumable=run)
+                if callback is not None:
+                    callback.update_locals(locals())
+                    if not callback.on_step():
+                        break
+        for k, (_, policy) in self.policies.items():
+            policy.load_state_dict(run["best_state"][k])
+        self.best_val_nll, self.n_epochs_trained = run["best_val"]["pi_hb"], run["epoch"]
+        if callback is not None:
+            callback.on_training_end()
+        if self.logger.name_to_value:  # what callbacks recorded at the end (an empty dump warns on stdout)
+            self.logger.dump(self.num_timesteps)
+
+    def _epoch(self, name: str) -> float:
+        """One pass of minibatch Adam over the training units of network ``name``; its mean minibatch loss."""
+        n, size, batch_nll = self._batches[name]
+        opt, losses = self.optimizers[name], []
+        perm = th.randperm(n, generator=self.generator).to(self.device)
+        for i in range(0, n, size):
+            loss = batch_nll(perm[i : i + size])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        return float(np.mean(losses))
+
+    # ------------------------------------------------------------------ saved and checkpoint state
+    def save(self, path: str | os.PathLike, resumable: dict[str, Any] | None = None) -> None:
+        """The world plus its optimisers and counters; with ``resumable`` (the run's state) a checkpoint."""
+        training = {"kind": self.kind, "config": self.config.to_dict(), "num_timesteps": self.num_timesteps,
+                    "n_epochs_trained": self.n_epochs_trained, "best_val_nll": self.best_val_nll}
+        tensors: dict[str, Any] = {self._optimizer_name(k): opt.state_dict() for k, opt in self.optimizers.items()}
+        arrays, train_json = {}, None
+        if resumable is not None:
+            state = {**resumable, "log_dir": self.logger.get_dir(), "generator": self.generator.get_state(),
+                     "best_state": {k: dict(v) for k, v in resumable["best_state"].items()}}
+            train_json, arrays["train_state"], tensors["train_state"] = checkpoint.split(state)
+        self.world.num_timesteps = self.num_timesteps
+        os.makedirs(os.path.dirname(os.fspath(path)) or ".", exist_ok=True)
+        self.world.save(path, training, tensors, arrays, train_json)
+
+    def _resume(self, path: str | os.PathLike) -> dict[str, Any]:
+        saved = self._read_checkpoint(path, self.world.method)
+        self._load_training_state(saved)
+        run = checkpoint.join(saved.train_json, saved.arrays.get("train_state", {}),  # type: ignore[arg-type]
+                              saved.tensors.get("train_state", {}))
+        self.generator.set_state(run.pop("generator"))
+        if not isinstance(run["best_val"], dict):  # a SUP checkpoint of the layout with one network
+            run.update({key: {"pi_hb": run[key]} for key in ("stale", "best_val", "best_state")})
+        return run
+
+    def _load_training_state(self, saved: SavedFile) -> None:
+        self.world.load_state_dicts(saved.tensors)
+        for k, opt in self.optimizers.items():
+            if self._optimizer_name(k) in saved.tensors:
+                opt.load_state_dict(saved.tensors[self._optimizer_name(k)])
+        training = saved.meta.get("training") or {}
+        self.num_timesteps = int(training.get("num_timesteps", 0))
+        self.n_epochs_trained = int(training.get("n_epochs_trained", 0))
+        self.best_val_nll = float(training.get("best_val_nll", float("inf")))

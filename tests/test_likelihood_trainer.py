@@ -1,0 +1,132 @@
+"""The likelihood trainer (``trainer="likelihood"``): DEMER's networks fitted by maximum marginal likelihood of the
+logs, no simulation; held-out selection, early stop, TensorBoard, save/load and exact resume."""
+
+import numpy as np
+import pytest
+import torch as th
+from conftest import small_model_kwargs
+from stable_baselines3.common.callbacks import BaseCallback
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from sb3_demer import DEMER, MAIL, LikelihoodConfig
+from sb3_demer.training import LikelihoodTrainer
+from sb3_demer.training.likelihood import marginal_nll, normalised_steps
+from sb3_demer.worlds import toy
+
+LIK = {"net_arch": [16, 16], "seed": 0, "trainer": "likelihood"}
+
+
+class _StopAtEpoch(BaseCallback):
+    def __init__(self, epoch):
+        super().__init__()
+        self.epoch = epoch
+
+    def _on_step(self):
+        return self.locals["run"]["epoch"] < self.epoch
+
+
+def _params(model):
+    nets = [model.world.joint_policy, model.world.platform_policy]
+    return th.cat([p.detach().flatten() for net in nets if net is not None for p in net.parameters()])
+
+
+def test_it_raises_the_marginal_likelihood_of_both_agents_without_simulating(toy_data, tmp_path):
+    train = toy_data[0]
+    model = DEMER(train, toy.toy_transition, tensorboard_log=str(tmp_path),
+                  likelihood_kwargs={"batch_size": 64, "learning_rate": 1e-2}, **LIK)
+    trainer = model.trainer
+    assert isinstance(trainer, LikelihoodTrainer) and set(trainer.policies) == {"pi_hb", "pi_a"}
+    assert not hasattr(trainer, "agents") and not hasattr(trainer, "discriminator")  # nothing simulated
+    steps = tuple(th.as_tensor(x) for x in normalised_steps(model.spec, train))
+    gen = lambda: th.Generator().manual_seed(5)  # noqa: E731
+    before_b = marginal_nll(model.world.joint_policy, "hb", *steps, model.hidden_dim, 32, gen()).item()
+    before_a = marginal_nll(model.world.platform_policy, "a", *steps, 0, 1).item()
+    model.learn(8 * train.n_steps)
+    after_b = marginal_nll(model.world.joint_policy, "hb", *steps, model.hidden_dim, 32, gen()).item()
+    after_a = marginal_nll(model.world.platform_policy, "a", *steps, 0, 1).item()
+    assert after_b < before_b - 0.5 and after_a < before_a - 0.5
+    # total_timesteps counts logged samples: whole epochs over the training split (the held-out part excluded)
+    assert model.num_timesteps == trainer.n_epochs_trained * model.steps_per_iteration
+    assert model.steps_per_iteration < train.n_steps and model.num_timesteps >= 8 * train.n_steps
+    assert model.best_val_nll == pytest.approx(trainer._val_nll("pi_hb"))  # the kept iterate is the best one
+    ea = EventAccumulator(str(tmp_path / "DEMER_1"))
+    ea.Reload()
+    tags = set(ea.Tags()["scalars"])
+    for name in ("pi_hb", "pi_a"):
+        assert {f"likelihood/{name}_train_nll", f"likelihood/{name}_val_nll"} <= tags
+    vals = [e.value for e in ea.Scalars("likelihood/pi_hb_val_nll")]
+    assert len(vals) == trainer.n_epochs_trained and min(vals) == pytest.approx(model.best_val_nll)
+
+
+def test_each_network_stops_on_its_own_patience_and_keeps_its_best_parameters(toy_data):
+    class Record(BaseCallback):
+        def _on_step(self):
+            run = self.locals["run"]
+            self.rows = [*getattr(self, "rows", []), (dict(run["stale"]), dict(run["best_val"]))]
+            return True
+
+    rec = Record()
+    model = DEMER(toy_data[0], toy.toy_transition, likelihood_kwargs={"patience": 1, "learning_rate": 0.05}, **LIK)
+    model.learn(10_000 * toy_data[0].n_steps, callback=rec)  # the budget is not what stops it
+    final_stale, final_best = rec.rows[-1]
+    assert all(s >= 1 for s in final_stale.values())
+    assert model.trainer.n_epochs_trained < 10_000
+    assert final_best["pi_hb"] == pytest.approx(model.trainer._val_nll("pi_hb"))
+    assert final_best["pi_a"] == pytest.approx(model.trainer._val_nll("pi_a"))
+
+
+@pytest.mark.parametrize("hidden_memory", [False, True])
+def test_save_load_and_resume_are_exact(toy_data, tmp_path, hidden_memory):
+    train = toy_data[0]
+    kwargs = {**LIK, "hidden_memory": hidden_memory, "likelihood_kwargs": {"patience": 50}}
+    budget = 6 * train.n_steps
+    full = DEMER(train, toy.toy_transition, **kwargs).learn(budget)
+    cut = DEMER(train, toy.toy_transition, **kwargs)
+    cut.learn(budget, checkpoint_dir=str(tmp_path), checkpoint_every=1, callback=_StopAtEpoch(3))
+    assert cut.trainer.n_epochs_trained == 3
+    resumed = DEMER(train, toy.toy_transition, **kwargs)
+    resumed.learn(1, resume_from=tmp_path / "latest.zip")  # the checkpoint's target, from epoch 3
+    assert resumed.num_timesteps == full.num_timesteps and resumed.best_val_nll == full.best_val_nll
+    th.testing.assert_close(_params(resumed), _params(full), rtol=0, atol=0)
+
+    full.save(tmp_path / "world.zip")
+    back = DEMER.load(tmp_path / "world.zip", data=train, transition=toy.toy_transition)
+    obs, act_a, act_b = toy_data[1].flat()
+    score = (lambda m: m.sequence_log_prob_b(toy_data[1])) if hidden_memory else (  # noqa: E731
+        lambda m: m.log_prob_b(obs, act_a, act_b))
+    assert np.array_equal(score(back), score(full))
+    assert np.array_equal(back.predict_action_a(obs), full.predict_action_a(obs))
+    assert isinstance(back.trainer, LikelihoodTrainer) and back.trainer.config == full.likelihood_config
+    assert back.trainer.num_timesteps == full.num_timesteps
+    other = DEMER(train, toy.toy_transition, **{**kwargs, "likelihood_kwargs": {"patience": 3}})
+    with pytest.raises(ValueError, match=r"other settings \['patience'\]"):
+        other.learn(1, resume_from=tmp_path / "latest.zip")
+
+
+def test_mail_and_the_rebuilt_world_host_a_platform_policy(toy_data):
+    from stable_baselines3 import PPO
+
+    model = MAIL(toy_data[0], toy.toy_transition, **LIK)
+    assert model.hidden_dim == 0 and set(model.trainer.policies) == {"pi_hb", "pi_a"}
+    model.learn(2 * toy_data[0].n_steps)
+    venv = model.make_vec_env(8, lambda o, a, b: b[:, 0], seed=0)
+    PPO("MlpPolicy", venv, n_steps=16, batch_size=32, seed=0).learn(128)
+
+
+def test_bad_settings_are_refused_before_training(toy_data):
+    train = toy_data[0]
+    with pytest.raises(ValueError, match="trainer: expected one of"):
+        DEMER(train, toy.toy_transition, trainer="mle")
+    with pytest.raises(ValueError, match="likelihood_kwargs: settings of the likelihood trainer"):
+        DEMER(train, toy.toy_transition, likelihood_kwargs={"patience": 3})
+    with pytest.raises(ValueError, match="patience: expected an integer >= 1"):
+        DEMER(train, toy.toy_transition, likelihood_kwargs={"patience": 0}, **LIK)
+    with pytest.raises(ValueError, match="LikelihoodConfig: unknown setting"):
+        DEMER(train, toy.toy_transition, likelihood_kwargs={"epochs": 3}, **LIK)
+    with pytest.raises(ValueError, match=r"val_fraction: expected a value in \(0, 1\)"):
+        LikelihoodConfig(val_fraction=1.0)
+    model = DEMER(train, toy.toy_transition, **LIK)
+    with pytest.raises(ValueError, match="pretrain_bc: a world trained by maximum likelihood"):
+        model.pretrain_bc(1)
+    with pytest.raises(ValueError, match="penalty: 'discriminator' needs an adversarial world"):
+        model.discriminator_score()
