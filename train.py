@@ -6,6 +6,7 @@
     python train.py driver                   # ride-hailing world: reconstructions, policies, true A/B test
     python train.py driver --preset paper    # larger logs, longer training
     python train.py sessions                 # click logs, discrete actions, sessions that end when users leave
+    python train.py recommender              # a logged policy that read the users' hidden interest (confounding)
     python train.py sweep --method demer --seeds 0 1 2 --param likelihood_lr=0,1e-3   # Ray Tune trials ([ray])
 
 Every run writes <out>/<run>/ with metrics.json, figures, TensorBoard runs (tb/) and models (models/).
@@ -20,19 +21,21 @@ import os
 import sys
 import time
 
-TASKS = ("toy", "driver", "sessions", "sweep")
+TASKS = ("toy", "driver", "sessions", "recommender", "sweep")
 #: the training options beyond the paper both tasks take: sb3_demer.experiments.settings.TRAINING_OPTIONS, copied so
 #: that --help imports nothing heavy (tests/test_driver_experiment.py checks the two agree)
 GROUNDING = ("likelihood_lr", "likelihood_steps", "val_fraction", "bc_warmstart_epochs", "adversarial_updates",
              "platform_min_std", "replay_fraction", "random_starts", "terminal_at_end", "act_a_margin",
              "gradient_penalty", "disc_all_rollouts", "trainer")
-PRESETS = {"toy": ("default", "paper", "tiny"), "driver": ("quick", "paper", "tiny"), "sessions": ("quick", "tiny")}
+PRESETS = {"toy": ("default", "paper", "tiny"), "driver": ("quick", "paper", "tiny"), "sessions": ("quick", "tiny"),
+           "recommender": ("quick", "paper", "tiny")}
 #: settings both tasks take, by their config field names
 SHARED = ("iterations", "n_generator_steps", "n_envs", "out_dir", "run_name", "workers", "engine", "address",
           *GROUNDING)
 TOY_ONLY = ("eval_every", "reward_form", "disc_learning_rate", "sub_sampling_factor", "act_b_margin")
 DRIVER_ONLY = ("policy_timesteps", "policy_space", "ensemble_size", "worlds_from", "policy_warm_start", "hidden")
 SESSIONS_ONLY = ("policy_timesteps", "n_users", "absorbing")
+RECOMMENDER_ONLY = ("policy_timesteps", "n_users", "confounding", "policy_warm_start")
 
 
 def _integer(low: int):
@@ -61,9 +64,11 @@ def _non_negative(text: str) -> float:
 def _shared_flags() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
     g = p.add_argument_group("reconstruction")
-    g.add_argument("--method", default=["all"], nargs="+", choices=("all", "demer", "mail", "gail", "sup", "demer-mem"),
-                   help="reconstruction method(s); all = DEMER, MAIL, GAIL and SUP (default: all); demer-mem = DEMER "
-                        "whose hidden confounder observes its previous hidden action (hidden_memory)")
+    g.add_argument("--method", default=["all"], nargs="+",
+                   choices=("all", "demer", "mail", "gail", "sup", "demer-mem", "demer-dc"),
+                   help="reconstruction method(s); all = the task's default set; demer-mem = DEMER whose hidden "
+                        "confounder observes its previous hidden action (hidden_memory); demer-dc = the deconfounding "
+                        "DEMER (a persistent hidden state the logged platform policy reads too; with --likelihood-only)")
     g.add_argument("--algo", default=None, choices=("trpo", "ppo", "a2c"), help="SB3 algorithm of the agents (trpo)")
     g.add_argument("--iterations", type=_integer(1), default=None,
                    help="iterations per reconstruction (K generator steps of every agent + 1 discriminator step)")
@@ -115,7 +120,7 @@ def _shared_flags() -> argparse.ArgumentParser:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="train.py", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="task", metavar="{toy,driver,sessions,sweep}", required=True)
+    sub = p.add_subparsers(dest="task", metavar="{toy,driver,sessions,recommender,sweep}", required=True)
     shared = _shared_flags()
 
     toy = sub.add_parser("toy", parents=[shared], help="the paper's artificial world (the default task)",
@@ -181,8 +186,28 @@ def build_parser() -> argparse.ArgumentParser:
     ses.add_argument("--absorbing", action="store_const", const=True, default=None,
                      help="adversarial methods: pad the sessions that end with absorbing states (DAC's remedy for the "
                           "survival bias of the discriminator's positive reward)")
+    rec = sub.add_parser("recommender", parents=[shared],
+                         help="a logged policy that read the users' hidden interest: worlds, policies, the truth",
+                         description="Reconstruct a recommender whose logged policy focused slates on the users' "
+                                     "hidden interest part of the time (confounding), train a platform policy in "
+                                     "every reconstruction and evaluate it in the true world beside the logged "
+                                     "policy, random scores, a heuristic and an oracle.")
+    rec.add_argument("--preset", default="quick", choices=PRESETS["recommender"],
+                     help="quick (the default), paper (larger logs, longer policy training), tiny")
+    rec.add_argument("--seed", type=int, default=None, help="seed of the reconstructions, policies and evaluations")
+    rec.add_argument("--confounding", type=float, default=None,
+                     help="the logged policy's probability of focusing on the hidden interest, in [0, 1] (0.2)")
+    rec.add_argument("--users", type=_integer(1), default=None, dest="n_users", help="logged users (1000)")
+    rec.add_argument("--trainer", default=None, choices=("likelihood", "adversarial"), dest="trainer",
+                     help="how DEMER, MAIL and GAIL are trained here (likelihood: maximum marginal likelihood)")
+    rec.add_argument("--policy-timesteps", type=_integer(1), default=None, dest="policy_timesteps",
+                     help="steps of every platform policy")
+    rec.add_argument("--policy-warm-start", action="store_const", const=True, default=None, dest="policy_warm_start",
+                     help="start every platform policy as the logged one (its actor fitted to the training logs)")
+    rec.add_argument("--policy-algo", default=None, dest="policy_algo", choices=("ppo", "trpo", "a2c"),
+                     help="SB3 algorithm of every platform policy (ppo)")
     p.task_parsers = {"toy": toy, "driver": drv, "sessions": ses,  # type: ignore[attr-defined]
-                      "sweep": _sweep_parser(sub)}
+                      "recommender": rec, "sweep": _sweep_parser(sub)}
     return p
 
 
@@ -253,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
                  if task != args.task and flag.split("=")[0] in tp._option_string_actions]
         subparser.error(f"unrecognized arguments: {' '.join(extra)}" + (f" ({'; '.join(hints)})" if hints else ""))
     try:
-        run = {"driver": run_driver_task, "sessions": run_sessions_task,
+        run = {"driver": run_driver_task, "sessions": run_sessions_task, "recommender": run_recommender_task,
                "sweep": run_sweep_task}.get(args.task, run_toy_task)
         return run(args)
     except (ValueError, ImportError) as err:  # refused before any training: a usage error, not a traceback
@@ -265,8 +290,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _overrides(args: argparse.Namespace, names: tuple[str, ...]) -> dict:
     out = {k: getattr(args, k) for k in names}
-    out["methods"] = None if "all" in args.method else tuple("DEMER-mem" if m == "demer-mem" else m.upper()
-                                                             for m in args.method)
+    out["methods"] = None if "all" in args.method else tuple(m.upper() if "-" not in m else
+                                                             "DEMER-" + m.split("-", 1)[1] for m in args.method)
     out["algo"] = args.algo.upper() if args.algo else None
     if args.no_progress:
         out["progress_bar"] = False
@@ -385,6 +410,21 @@ def run_sessions_task(args: argparse.Namespace) -> int:
     cfg = sessions_exp.make_config(args.preset, **overrides)
     t0 = time.perf_counter()
     run_dir = _train(sessions_exp.run_sessions, cfg)
+    with open(os.path.join(run_dir, "report.md")) as f:
+        print(f.read())
+    print(f"run folder : {run_dir}  ({time.perf_counter() - t0:.0f} s)")
+    print(f"tensorboard: tensorboard --logdir {os.path.join(run_dir, 'tb')}")
+    return 0
+
+
+def run_recommender_task(args: argparse.Namespace) -> int:
+    from sb3_demer.experiments import recommender as rec_exp
+
+    overrides = _overrides(args, (*SHARED, *RECOMMENDER_ONLY))
+    overrides.update(policy_algo=args.policy_algo.upper() if args.policy_algo else None, seed=args.seed)
+    cfg = rec_exp.make_config(args.preset, **overrides)
+    t0 = time.perf_counter()
+    run_dir = _train(rec_exp.run_recommender, cfg)
     with open(os.path.join(run_dir, "report.md")) as f:
         print(f.read())
     print(f"run folder : {run_dir}  ({time.perf_counter() - t0:.0f} s)")

@@ -101,6 +101,11 @@ class WorldConfig(_Config):
         fraction of it on each side (its predictions stay clipped to the logged range)
     :param hidden_memory: ``pi_h`` also observes its own previous hidden action (``a_H`` at ``t - 1``, zero at an
         episode's first step), so the world carries a latent state through time (needs ``hidden_dim > 0``)
+    :param deconfound: the hidden state confounds both sides: it is drawn before the platform acts
+        (``pi_h(o_A, m)``, without ``a_A``), the model of the logged platform policy reads it
+        (``pi_a(a_A | o_A, a_H)``) and ``pi_b`` responds to it (needs ``hidden_memory``; fitted by the likelihood
+        trainer to whole logged episodes).  A new platform policy in the rebuilt world acts on ``o_A`` alone, so its
+        actions carry no information about the hidden state, as in the real world
     """
 
     method: str = "DEMER"
@@ -113,13 +118,20 @@ class WorldConfig(_Config):
     act_b_margin: float = 0.0
     act_a_margin: float = 0.0
     hidden_memory: bool = False
+    deconfound: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_dim", _integer("hidden_dim", self.hidden_dim, 0))
-        if not isinstance(self.hidden_memory, bool):
-            raise ValueError(f"hidden_memory: expected True or False, found {self.hidden_memory!r}")
+        for name in ("hidden_memory", "deconfound"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: expected True or False, found {getattr(self, name)!r}")
         if self.hidden_memory and self.hidden_dim == 0:
             raise ValueError("hidden_memory: a hidden memory needs a hidden confounder, found hidden_dim = 0")
+        if self.deconfound and not (self.hidden_memory and self.learn_platform):
+            raise ValueError("deconfound: a hidden state that both the logged platform policy and the response read "
+                             "is identified by its persistence over an episode: it needs hidden_memory=True and a "
+                             f"learned platform policy, found hidden_memory={self.hidden_memory}, "
+                             f"learn_platform={self.learn_platform}")
         object.__setattr__(self, "net_arch", _arch("net_arch", self.net_arch, allow_none=False))
         object.__setattr__(self, "joint_net_arch", _arch("joint_net_arch", self.joint_net_arch))
         if self.activation_fn not in ACTIVATIONS:
@@ -302,21 +314,29 @@ class LikelihoodConfig(_Config):
     :param learning_rate: Adam learning rate
     :param n_samples: Monte-Carlo draws of the hidden noise per logged step (particles per episode with a hidden
         memory), in training and in the held-out score
+    :param lr_decay: a network's learning rate is multiplied by this after ``lr_patience`` epochs without held-out
+        improvement (torch's ``ReduceLROnPlateau``; ``1``: constant)
+    :param lr_patience: epochs without held-out improvement before the learning rate decays
     :param seed: seed of the split, the minibatches, the noise and the networks
     """
 
     val_fraction: float = 0.1
     patience: int = 10
     batch_size: int = 512
-    learning_rate: float = 1e-3
+    learning_rate: float = 1e-2
     n_samples: int = 16
+    lr_decay: float = 0.3
+    lr_patience: int = 2
     seed: int | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.val_fraction, numbers.Real) and 0.0 < self.val_fraction < 1.0):
             raise ValueError(f"val_fraction: expected a value in (0, 1), found {self.val_fraction!r}")
+        if not (isinstance(self.lr_decay, numbers.Real) and 0.0 < self.lr_decay <= 1.0):
+            raise ValueError(f"lr_decay: expected a value in (0, 1], found {self.lr_decay!r}")
         for name in ("patience", "batch_size", "n_samples"):
             object.__setattr__(self, name, _integer(name, getattr(self, name), 1))
+        object.__setattr__(self, "lr_patience", _integer("lr_patience", self.lr_patience, 0))
         if not (isinstance(self.learning_rate, numbers.Real) and math.isfinite(self.learning_rate)
                 and self.learning_rate > 0):
             raise ValueError(f"learning_rate: expected a finite value > 0, found {self.learning_rate!r}")

@@ -92,6 +92,10 @@ class AdversarialReconstruction(Reconstruction):
         apply to it
     :param likelihood_kwargs: settings of :class:`~sb3_demer.config.LikelihoodConfig` for ``trainer="likelihood"``
         (``patience``, ``learning_rate``, ...), over those taken from the arguments above
+    :param deconfound: beyond the paper, for logs whose platform policy read what the logs don't: the hidden state
+        confounds both sides (``WorldConfig.deconfound``): ``pi_h(o_A, m)`` acts before the platform, the model of
+        the logged platform policy reads it, ``pi_a(a_A | o_A, a_H)``, and the response does.  Needs
+        ``hidden_memory=True`` and ``trainer="likelihood"``; DEMER only (docs/deconfounding.md)
     """
 
     #: whether the method learns a platform policy (two agents) or replays the logged one (one agent)
@@ -137,6 +141,7 @@ class AdversarialReconstruction(Reconstruction):
         hidden_memory: bool = False,
         trainer: str = "adversarial",
         likelihood_kwargs: dict[str, Any] | None = None,
+        deconfound: bool = False,
     ) -> None:
         if not isinstance(data, TrajectoryDataset):
             raise TypeError(f"data: expected a TrajectoryDataset, found {type(data).__name__}")
@@ -145,12 +150,15 @@ class AdversarialReconstruction(Reconstruction):
         if likelihood_kwargs and trainer != "likelihood":
             raise ValueError(f"likelihood_kwargs: settings of the likelihood trainer, found them with trainer "
                              f"{trainer!r} (use trainer='likelihood')")
+        if deconfound and trainer != "likelihood":
+            raise ValueError(f"deconfound: a deconfounding world is fitted to whole logged episodes by the likelihood "
+                             f"trainer, found trainer {trainer!r} (use trainer='likelihood')")
         self._algo = algo
         self.world_config = WorldConfig(
             method=self.method_name, hidden_dim=data.dims[1] if hidden_dim is None else hidden_dim,
             net_arch=(64, 64) if net_arch is None else tuple(net_arch), joint_net_arch=joint_net_arch, activation_fn=activation_fn,
             policy_kwargs=dict(policy_kwargs or {}), learn_platform=learn_platform, act_b_margin=act_b_margin,
-            act_a_margin=act_a_margin, hidden_memory=hidden_memory)
+            act_a_margin=act_a_margin, hidden_memory=hidden_memory, deconfound=deconfound)
         self.config = AdversarialConfig(
             algo=resolve_algo(algo)[0], n_envs=n_envs, n_generator_steps=n_generator_steps,
             agent_kwargs=dict(agent_kwargs or {}), bc_warmstart_epochs=bc_warmstart_epochs, seed=seed,

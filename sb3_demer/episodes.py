@@ -57,7 +57,9 @@ def sequence_log_prob_b(world: Any, episodes: TrajectoryDataset, n_samples: int 
 
     With a hidden memory the hidden chain is integrated out by a particle filter with ``n_samples`` particles per
     episode (:func:`~sb3_demer.training.likelihood.filtered_log_likelihood`, ``chunk`` steps at a time); without one
-    each step is ``log_prob_b`` of its row (the past adds nothing).
+    each step is ``log_prob_b`` of its row (the past adds nothing).  In a deconfounding world, whose logged platform
+    policy reads the hidden state, the particles are weighed by both logged actions and each step is the response's
+    conditional ``log p(a_B_t | a_A_t, past)``.
     """
     from sb3_demer.training.likelihood import episode_batch, filtered_log_likelihood, normalised_episodes
 
@@ -71,8 +73,10 @@ def sequence_log_prob_b(world: Any, episodes: TrajectoryDataset, n_samples: int 
     steps = normalised_episodes(world.spec, episodes, world.device)
     gen = th.Generator().manual_seed(seed)
     size = episode_batch(steps, chunk)
+    platform = world.platform_policy if world.config.deconfound else None  # the response's conditional likelihood
     parts = [filtered_log_likelihood(world.joint_policy, steps.subset(th.arange(i, min(i + size, len(out)))),
-                                     n_samples, gen).cpu().numpy() for i in range(0, len(out), size)]
+                                     n_samples, gen, platform, conditional=True).cpu().numpy()
+             for i in range(0, len(out), size)]
     # normalised -> raw units, as log_prob_b
     lp = np.concatenate(parts) - world.spec.act_b_norm.log_scale()
     out[episodes.mask] = lp[episodes.mask]

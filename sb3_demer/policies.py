@@ -85,7 +85,7 @@ class ConfounderExtractor(nn.Module):
 
     def __init__(self, feature_dim: int, obs_act_dim: int, hidden_dim: int, hidden_net_arch: list[int],
                  pi_net_arch: list[int], vf_net_arch: list[int], activation_fn: type[nn.Module],
-                 hidden_log_std_init: float, memory_dim: int = 0) -> None:
+                 hidden_log_std_init: float, memory_dim: int = 0, hidden_obs_dim: int | None = None) -> None:
         super().__init__()
         if memory_dim not in (0, hidden_dim + 1) or (memory_dim and not hidden_dim):
             raise ValueError(f"memory_dim: expected 0 or hidden_dim + 1 = {hidden_dim + 1} (hidden_dim > 0), found "
@@ -94,12 +94,17 @@ class ConfounderExtractor(nn.Module):
         if feature_dim != expected:
             raise ValueError(f"observation: expected dim obs_dim + act_a_dim + memory_dim + hidden_dim = {expected}, "
                              f"found {feature_dim}")
+        if hidden_obs_dim is not None and not 0 < hidden_obs_dim <= obs_act_dim:
+            raise ValueError(f"hidden_obs_dim: expected 1 .. {obs_act_dim} (the observation's width), found "
+                             f"{hidden_obs_dim}")
         self.obs_act_dim, self.memory_dim = obs_act_dim, memory_dim
-        self.hidden_dim = hidden_dim
-        #: width of ``pi_h``'s input: ``<o_A, a_A>`` or, with a memory, ``<o_A, a_A, m>``
+        self.hidden_dim, self.hidden_obs_dim = hidden_dim, hidden_obs_dim
+        #: end of ``pi_h``'s context in the features: ``<o_A, a_A>`` or, with a memory, ``<o_A, a_A, m>``
         self.context_dim = obs_act_dim + memory_dim
+        #: ``pi_h``'s input width: the context, less ``a_A`` where ``pi_h`` acts before the platform
+        in_dim = self.context_dim if hidden_obs_dim is None else hidden_obs_dim + memory_dim
         self.confounder = (
-            HiddenConfounder(self.context_dim, hidden_dim, hidden_net_arch, activation_fn, hidden_log_std_init,
+            HiddenConfounder(in_dim, hidden_dim, hidden_net_arch, activation_fn, hidden_log_std_init,
                              state_dependent_std=memory_dim > 0)
             if hidden_dim > 0 else None
         )
@@ -112,7 +117,10 @@ class ConfounderExtractor(nn.Module):
         """``a_H`` ``(n, hidden_dim)`` for features ``<o_A, a_A, [m,] eps>`` ``(n, feature_dim)``."""
         if self.confounder is None:
             raise ValueError("hidden_dim: this policy has no hidden confounder (hidden_dim = 0)")
-        return self.confounder(features[:, : self.context_dim], features[:, self.context_dim :])
+        context = features[:, : self.context_dim]
+        if self.hidden_obs_dim is not None:  # pi_h acts before the platform: it never sees a_A
+            context = th.cat([context[:, : self.hidden_obs_dim], context[:, self.obs_act_dim :]], dim=1)
+        return self.confounder(context, features[:, self.context_dim :])
 
     def actor_and_hidden(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
         """``pi_b``'s latent and the hidden action ``a_H`` behind it (``None`` without a confounder), one pass."""
@@ -148,6 +156,8 @@ class ConfounderPolicy(ActorCriticPolicy):
     :param activation_fn: activation of every hidden layer (paper: tanh)
     :param hidden_log_std_init: initial ``log sigma_h``
     :param memory_dim: ``hidden_dim + 1``: ``pi_h`` observes the previous hidden action (a hidden memory); 0: not
+    :param hidden_obs_dim: the observation's width when ``pi_h`` acts *before* the platform (it reads ``<o_A, m>``
+        and never ``a_A``: the deconfounding world, ``WorldConfig.deconfound``); ``None``: ``pi_h(o_A, a_A, m)``
     :param kwargs: passed to ``ActorCriticPolicy``
     """
 
@@ -163,11 +173,13 @@ class ConfounderPolicy(ActorCriticPolicy):
         activation_fn: type[nn.Module] = nn.Tanh,
         hidden_log_std_init: float = 0.0,
         memory_dim: int = 0,
+        hidden_obs_dim: int | None = None,
         **kwargs: Any,
     ) -> None:
         self.obs_act_dim = obs_act_dim
         self.hidden_dim = hidden_dim
         self.memory_dim = memory_dim
+        self.hidden_obs_dim = hidden_obs_dim
         self.hidden_net_arch = list(hidden_net_arch) if hidden_net_arch is not None else [64, 64]
         self.hidden_log_std_init = hidden_log_std_init
         super().__init__(observation_space, action_space, lr_schedule, net_arch=net_arch, activation_fn=activation_fn,
@@ -178,13 +190,14 @@ class ConfounderPolicy(ActorCriticPolicy):
         pi_arch, vf_arch = (arch.get("pi", []), arch.get("vf", [])) if isinstance(arch, dict) else (arch, arch)
         self.mlp_extractor = ConfounderExtractor(
             self.features_dim, self.obs_act_dim, self.hidden_dim, self.hidden_net_arch, list(pi_arch), list(vf_arch),
-            self.activation_fn, self.hidden_log_std_init, self.memory_dim,
+            self.activation_fn, self.hidden_log_std_init, self.memory_dim, self.hidden_obs_dim,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(obs_act_dim=self.obs_act_dim, hidden_dim=self.hidden_dim, hidden_net_arch=self.hidden_net_arch,
-                    hidden_log_std_init=self.hidden_log_std_init, memory_dim=self.memory_dim)
+                    hidden_log_std_init=self.hidden_log_std_init, memory_dim=self.memory_dim,
+                    hidden_obs_dim=self.hidden_obs_dim)
         return data
 
     @property

@@ -48,6 +48,7 @@ def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
         "obs_act_dim": spec.obs_dim + spec.act_a_width,
         "hidden_dim": config.hidden_dim,
         "memory_dim": config.memory_dim,
+        "hidden_obs_dim": spec.obs_dim if config.deconfound else None,
         "hidden_net_arch": list(config.net_arch),
         "net_arch": {"pi": list(config.joint_arch), "vf": list(config.net_arch)},
         "activation_fn": getattr(nn, ACTIVATIONS[config.activation_fn]),
@@ -55,10 +56,29 @@ def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
     }
 
 
+def platform_spaces(spec: DataSpec, config: WorldConfig) -> tuple[Any, Any]:
+    """``pi_a``'s observation space, ``<o_A>`` (``<o_A, a_H>`` in a deconfounding world), and its training action box
+    (the logged range widened by ``act_a_margin``; its predictions stay within the logged range)."""
+    width = spec.obs_dim + (config.hidden_dim if config.deconfound else 0)
+    return unbounded_box(width), platform_action_space(spec, config.act_a_margin)
+
+
 def platform_policy_kwargs(config: WorldConfig) -> dict[str, Any]:
     """Constructor arguments of the platform policy ``pi_a`` (an SB3 ``MlpPolicy``)."""
     return {"net_arch": {"pi": list(config.net_arch), "vf": list(config.net_arch)},
             "activation_fn": getattr(nn, ACTIVATIONS[config.activation_fn]), **config.policy_kwargs}
+
+
+def platform_input(world: ReconstructedWorld, obs_n: np.ndarray, deterministic: bool,
+                   generator: th.Generator | None) -> np.ndarray:
+    """What a world's ``pi_a`` reads for normalised observations: ``o_A``, or in a deconfounding world ``<o_A, a_H>``
+    with the hidden state drawn from ``pi_h`` at an episode's first step (memory 0; at its mean if
+    ``deterministic``): the logged policy as it acts on a user it knows nothing about yet."""
+    if not world.config.deconfound:
+        return obs_n
+    pad = np.zeros((obs_n.shape[0], world.spec.act_a_width), np.float32)  # pi_h does not read a_A there
+    hidden = world.joint_policy.hidden_action(np.concatenate([obs_n, pad], axis=1), deterministic, generator)
+    return np.concatenate([obs_n, hidden], axis=1).astype(np.float32)
 
 
 def columns_of(field: str, x: Any, names: dict[str, tuple[str, ...]] | None) -> Any:
@@ -206,14 +226,12 @@ class ReconstructedWorld:
         if seed is not None:
             set_random_seed(seed, using_cuda=device.type == "cuda")
         joint = ConfounderPolicy(joint_observation_space(spec, config.hidden_dim, config.memory_dim),
-                                 response_action_space(spec),
-                                 schedule, **joint_policy_kwargs(spec, config)).to(device)
+                                 response_action_space(spec), schedule, **joint_policy_kwargs(spec, config)).to(device)
         platform = None
         if config.learn_platform:
             if seed is not None:
                 set_random_seed(seed + 1, using_cuda=device.type == "cuda")
-            box_a = platform_action_space(spec, config.act_a_margin)  # the training box; predictions: the logged one
-            platform = ActorCriticPolicy(unbounded_box(spec.obs_dim), box_a, schedule,
+            platform = ActorCriticPolicy(*platform_spaces(spec, config), schedule,
                                          **platform_policy_kwargs(config)).to(device)
         return cls(spec, config, joint, platform, transition)
 
@@ -256,8 +274,8 @@ class ReconstructedWorld:
         """
         policy = self._require_platform()
         obs, single = _observations(obs, self.spec.obs_dim, self.spec.feature_names)
-        act = PolicySampler(policy, platform_action_space(self.spec))(self.spec.obs_norm.normalize(obs), generator,
-                                                                      deterministic)
+        x = platform_input(self, self.spec.obs_norm.normalize(obs), deterministic, generator)
+        act = PolicySampler(policy, platform_action_space(self.spec))(x, generator, deterministic)
         out = self.spec.act_a_norm.denormalize(act)
         return out[0] if single else out
 
@@ -406,15 +424,17 @@ class ReconstructedWorld:
 
     @th.no_grad()
     def log_prob_a(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
-        """``log pi_a(a_A | o_A)`` per row ``(n,)`` in raw units (learned platform policy only)."""
+        """``log pi_a(a_A | o_A)`` per row ``(n,)``, raw units (a deconfounding world's: 64 draws of ``a_H`` mixed)."""
         policy = self._require_platform()
         names = self.spec.feature_names
         obs, single = _observations(obs, self.spec.obs_dim, names)
         act_a = _companion("act_a", act_a, self.spec.act_a_dim, obs.shape[0], single, names)
-        x = th.as_tensor(self.spec.obs_norm.normalize(obs))
-        y = agent_actions(policy.action_space, th.as_tensor(self.spec.act_a_norm.normalize(act_a)))
-        lp = policy.get_distribution(x.to(self.device)).log_prob(y.to(self.device)).cpu().numpy()
-        lp = lp - self.spec.act_a_norm.log_scale()
+        obs_n = self.spec.obs_norm.normalize(obs)
+        y = agent_actions(policy.action_space, th.as_tensor(self.spec.act_a_norm.normalize(act_a))).to(self.device)
+        draws, gen = (64 if self.config.deconfound else 1), th.Generator().manual_seed(0)  # a_H marginalised
+        lps = [policy.get_distribution(th.as_tensor(platform_input(self, obs_n, draws == 1, gen)).to(self.device))
+               .log_prob(y) for _ in range(draws)]
+        lp = (th.logsumexp(th.stack(lps), dim=0) - np.log(draws)).cpu().numpy() - self.spec.act_a_norm.log_scale()
         return lp[0] if single else lp
 
     # ------------------------------------------------------------------ hosting a new platform policy

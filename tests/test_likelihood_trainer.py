@@ -130,3 +130,78 @@ def test_bad_settings_are_refused_before_training(toy_data):
         model.pretrain_bc(1)
     with pytest.raises(ValueError, match="penalty: 'discriminator' needs an adversarial world"):
         model.discriminator_score()
+
+
+# ------------------------------------------------------------------------------------------ the deconfounding world
+def _recommender_logs(n_users=30, horizon=5, confounding=0.5):
+    """Click logs of the confounded recommender (``MultiBinary`` clicks) and its transition."""
+    from sb3_demer import TrajectoryDataset
+    from sb3_demer.worlds import recommender as R
+
+    frame = R.RecommenderWorld(n_users, horizon, confounding, seed=0).generate_logs("train", seed=0)
+    data = TrajectoryDataset.from_dataframe(frame, episode="session_id", step="step", obs=list(R.OBS_NAMES),
+                                            act_a=list(R.ACT_A_NAMES), act_b=list(R.ACT_B_NAMES))
+    return data, R.RecommenderTransition(horizon)
+
+
+def test_the_deconfounding_world_draws_the_hidden_state_before_the_platform_and_pi_a_reads_it():
+    data, transition = _recommender_logs()
+    model = DEMER(data, transition, deconfound=True, hidden_memory=True, **LIK)
+    joint, platform = model.world.joint_policy, model.world.platform_policy
+    assert platform.observation_space.shape == (data.dims[0] + model.hidden_dim,)  # <o_A, a_H>
+    # pi_h never reads a_A: the same noise and memory give the same hidden action whatever the platform did
+    n, d_obs, width = 7, data.dims[0], model.spec.act_a_width
+    gen = th.Generator().manual_seed(0)
+    obs, mem, eps = th.randn(n, d_obs, generator=gen), th.randn(n, model.hidden_dim + 1, generator=gen), \
+        th.randn(n, model.hidden_dim, generator=gen)
+    h = [joint.mlp_extractor.hidden_action(th.cat([obs, th.randn(n, width, generator=gen), mem, eps], 1))
+         for _ in range(2)]
+    th.testing.assert_close(h[0], h[1])
+    with pytest.raises(ValueError, match="deconfound: a deconfounding world is fitted to whole logged episodes"):
+        DEMER(data, transition, deconfound=True, hidden_memory=True)
+    with pytest.raises(ValueError, match="deconfound: .* needs hidden_memory=True"):
+        DEMER(data, transition, deconfound=True, **LIK)
+
+
+def test_the_joint_filter_weighs_particles_by_both_logged_actions_by_hand():
+    from sb3_demer.training.likelihood import filtered_log_likelihood, normalised_episodes
+    from wrappers.common import agent_actions
+
+    data, transition = _recommender_logs(n_users=4, horizon=1)
+    model = DEMER(data, transition, deconfound=True, hidden_memory=True, **LIK)
+    joint, platform = model.world.joint_policy, model.world.platform_policy
+    ep = normalised_episodes(model.spec, data)
+    s = 5
+    got = {c: filtered_log_likelihood(joint, ep, s, th.Generator().manual_seed(3), platform, conditional=c)[:, 0]
+           for c in (False, True)}
+    # by hand, with the same noise: one step, S particles from the zero memory
+    eps = th.randn(s, 4, model.hidden_dim, generator=th.Generator().manual_seed(3))
+    rows = []
+    for k in range(s):
+        feats = th.cat([ep.obs[:, 0], ep.act_a[:, 0], th.zeros(4, model.hidden_dim + 1), eps[k]], 1)
+        latent, hidden = joint.mlp_extractor.actor_and_hidden(feats)
+        lb = joint._get_action_dist_from_latent(latent).log_prob(agent_actions(joint.action_space, ep.act_b[:, 0]))
+        la = platform.get_distribution(th.cat([ep.obs[:, 0], hidden], 1)).log_prob(ep.act_a[:, 0])
+        rows.append((la, lb))
+    la, lb = (th.stack(x) for x in zip(*rows, strict=True))
+    lme = lambda x: th.logsumexp(x, 0) - np.log(s)  # noqa: E731
+    th.testing.assert_close(got[False], lme(la + lb))
+    th.testing.assert_close(got[True], lme(la + lb) - lme(la))
+    assert th.all(got[True] <= 0.0)  # a probability of binary clicks
+
+
+def test_a_deconfounding_world_trains_saves_loads_and_hosts_a_platform_policy(tmp_path):
+    data, transition = _recommender_logs()
+    model = DEMER(data, transition, deconfound=True, hidden_memory=True, **LIK).learn(4 * data.n_steps)
+    assert set(model.trainer.policies) == {"pi_hb"}  # pi_a is fitted inside the joint likelihood
+    model.save(tmp_path / "dc.zip")
+    back = DEMER.load(tmp_path / "dc.zip", transition=transition)
+    assert back.world.config.deconfound
+    ll = back.sequence_log_prob_b(data)
+    assert np.array_equal(ll, model.sequence_log_prob_b(data)) and np.all(ll[data.mask] <= 0)
+    obs, act_a, _ = data.flat()
+    assert back.predict_action_a(obs).shape == act_a.shape and np.isfinite(back.log_prob_a(obs, act_a)).all()
+    venv = back.make_vec_env(4, lambda o, a, b: b.sum(axis=1).astype(float), seed=0)
+    venv.reset()
+    _, rewards, _, _ = venv.step(np.zeros((4, act_a.shape[1]), np.float32))
+    assert rewards.shape == (4,) and np.all((rewards >= 0) & (rewards <= act_a.shape[1]))

@@ -184,7 +184,10 @@ ADVERSARIAL_ONLY = ("algo", "n_envs", "n_generator_steps", "disc_kwargs", "disc_
 
 
 #: variants the experiments compare beside the four methods: name -> (method, its constructor arguments)
-VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {"DEMER-mem": ("DEMER", {"hidden_memory": True})}
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
+    "DEMER-mem": ("DEMER", {"hidden_memory": True}),
+    "DEMER-dc": ("DEMER", {"hidden_memory": True, "deconfound": True}),  # the deconfounding world (likelihood trainer)
+}
 
 
 def experiment_methods() -> tuple[str, ...]:

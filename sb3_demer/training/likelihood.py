@@ -77,12 +77,20 @@ def memory_dim(policy: nn.Module) -> int:
 
 
 def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes, n_particles: int,
-                            generator: th.Generator | None = None) -> th.Tensor:
+                            generator: th.Generator | None = None, platform: ActorCriticPolicy | None = None,
+                            conditional: bool = False) -> th.Tensor:
     """Per-step ``log p(a_B_t | a_B_<t, o, a_A)`` ``(n_episodes, T)`` (0 at padding) of a joint policy with a hidden
     memory, by a particle filter with ``n_particles`` particles per episode (one batched forward pass per step).
 
     Particles start from the memory's initial value (zero), are moved by ``pi_h``, weighted by ``pi_b``'s density
     of the logged ``a_B_t`` and resampled (multinomial, not differentiated) after every valid step.
+
+    :param platform: a deconfounding world's ``pi_a(a_A | o_A, a_H)`` (its ``pi_h`` acts before the platform): the
+        particles are weighted by the density of both logged actions, and each step's term is
+        ``log p(a_A_t, a_B_t | past)``, the episodes' joint likelihood, which identifies the hidden state from the
+        logged policy's actions too
+    :param conditional: with ``platform``, each step's term is ``log p(a_B_t | a_A_t, past)`` instead (the joint
+        less ``log p(a_A_t | past)``): the response's likelihood, comparable with a world without ``platform``
     """
     n_ep, horizon, _ = episodes.obs.shape
     hid, s, dev = policy.hidden_dim, n_particles, episodes.obs.device
@@ -95,7 +103,15 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         latent, hidden = policy.mlp_extractor.actor_and_hidden(feats)  # one pass of pi_h for the weights and the move
         dist = policy._get_action_dist_from_latent(latent)
         log_w = dist.log_prob(agent_actions(policy.action_space, episodes.act_b[:, t].repeat(s, 1))).reshape(s, n_ep)
-        out.append(th.logsumexp(log_w, dim=0) - math.log(s))
+        if platform is not None:  # the logged platform action is evidence about the hidden state as well
+            obs_h = th.cat([episodes.obs[:, t].repeat(s, 1), hidden], dim=1)
+            log_a = platform.get_distribution(obs_h).log_prob(
+                agent_actions(platform.action_space, episodes.act_a[:, t].repeat(s, 1))).reshape(s, n_ep)
+            log_w = log_w + log_a
+        step = th.logsumexp(log_w, dim=0) - math.log(s)
+        if platform is not None and conditional:
+            step = step - (th.logsumexp(log_a, dim=0) - math.log(s))
+        out.append(step)
         if t + 1 < horizon:
             hidden = hidden.reshape(s, n_ep, hid)
             with th.no_grad():
@@ -107,9 +123,11 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
 
 
 def sequence_nll(policy: ActorCriticPolicy, episodes: LoggedEpisodes, n_particles: int,
-                 generator: th.Generator | None = None) -> th.Tensor:
-    """Mean negative log-likelihood per valid step of logged episodes under a joint policy with a hidden memory."""
-    return -filtered_log_likelihood(policy, episodes, n_particles, generator).sum() / episodes.mask.sum().clamp(min=1)
+                 generator: th.Generator | None = None, platform: ActorCriticPolicy | None = None) -> th.Tensor:
+    """Mean negative log-likelihood per valid step of logged episodes under a joint policy with a hidden memory
+    (with a deconfounding world's ``platform``: of both logged actions, see :func:`filtered_log_likelihood`)."""
+    ll = filtered_log_likelihood(policy, episodes, n_particles, generator, platform)
+    return -ll.sum() / episodes.mask.sum().clamp(min=1)
 
 
 def episode_batch(episodes: LoggedEpisodes, batch_size: int) -> int:
@@ -136,15 +154,16 @@ def nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th.Tensor, 
 
 def minibatches(name: str, role: str, policy: ActorCriticPolicy, samples: tuple[th.Tensor, ...],
                 episodes: LoggedEpisodes | None, batch_size: int, hidden_dim: int, n_samples: int,
-                generator: th.Generator) -> tuple[int, int, Any]:
+                generator: th.Generator, platform: ActorCriticPolicy | None = None) -> tuple[int, int, Any]:
     """How agent ``name``'s likelihood is taken on minibatches: ``(units, units per minibatch, nll(index))``, a unit
     being a logged step (:func:`marginal_nll`) or, for a joint policy with a hidden memory, a whole logged episode
-    (:func:`sequence_nll`, about ``batch_size`` steps per minibatch)."""
+    (:func:`sequence_nll`, about ``batch_size`` steps per minibatch; with a deconfounding world's ``platform``, the
+    likelihood of both logged actions)."""
     if role == "hb" and memory_dim(policy):
         if episodes is None:
             raise ValueError(f"episodes: {name} has a hidden memory, whose likelihood needs the logged episodes")
         return (episodes.obs.shape[0], episode_batch(episodes, batch_size),
-                lambda idx: sequence_nll(policy, episodes.subset(idx), n_samples, generator))
+                lambda idx: sequence_nll(policy, episodes.subset(idx), n_samples, generator, platform))
     n = samples[0].shape[0]
     return (n, min(batch_size, n),
             lambda idx: marginal_nll(policy, role, *(x[idx] for x in samples), hidden_dim, n_samples, generator))
@@ -196,15 +215,17 @@ def marginal_nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th
 
 @th.no_grad()
 def validation_nll(policy: ActorCriticPolicy, samples: tuple[th.Tensor, ...] | LoggedEpisodes, hidden_dim: int,
-                   n_samples: int, seed: int = 0, chunk: int = 4096) -> float:
+                   n_samples: int, seed: int = 0, chunk: int = 4096, platform: ActorCriticPolicy | None = None
+                   ) -> float:
     """``pi_hb``'s mean marginal negative log-likelihood on held-out samples, with a fixed noise seed (on held-out
-    :class:`LoggedEpisodes` for a policy with a hidden memory: :func:`sequence_nll`, ``chunk`` steps at a time)."""
+    :class:`LoggedEpisodes` for a policy with a hidden memory: :func:`sequence_nll`, ``chunk`` steps at a time; with
+    a deconfounding world's ``platform``, of both logged actions)."""
     gen = th.Generator().manual_seed(seed)
     if isinstance(samples, LoggedEpisodes):
         size, total = episode_batch(samples, chunk), 0.0
         for i in range(0, samples.obs.shape[0], size):
             part = samples.subset(th.arange(i, min(i + size, samples.obs.shape[0])))
-            total += float(filtered_log_likelihood(policy, part, n_samples, gen).sum())
+            total += float(filtered_log_likelihood(policy, part, n_samples, gen, platform).sum())
         return -total / max(float(samples.mask.sum()), 1.0)
     n = samples[0].shape[0]
     total = 0.0

@@ -9,6 +9,11 @@ network after ``patience`` epochs without improvement.  It builds no SB3 algorit
 discriminator: what the adversarial trainer does with ``adversarial_updates=False`` (its likelihood term alone)
 at the cost of a few epochs over the logs.
 
+In a deconfounding world (``WorldConfig.deconfound``) the hidden state is drawn before the platform acts and the
+model of the logged platform policy reads it: ``pi_a`` is then fitted together with ``pi_hb`` to the episodes' joint
+likelihood of both logged actions (one particle filter weighs the particles by both), so the hidden state is
+identified from what the logged policy did as well as from the responses.
+
 The same loop with one network and no hidden action is behaviour cloning: SUP's
 :class:`~sb3_demer.training.bc.BehaviourCloningTrainer` is this class under SUP's names.
 
@@ -26,6 +31,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
+from torch import nn
 
 from sb3_demer.config import LikelihoodConfig, WorldConfig
 from sb3_demer.data import TrajectoryDataset
@@ -71,12 +77,27 @@ class LikelihoodTrainer(TrainerBase):
         self.world = ReconstructedWorld.build(spec, world_config, transition, config.learning_rate, config.seed,
                                               self.device)
         self.policies = {"pi_hb": ("hb", self.world.joint_policy)}
-        if self.world.platform_policy is not None:
+        #: a deconfounding world's pi_a reads the hidden state: it is fitted with pi_hb, to the episodes' likelihood
+        #: of both logged actions, and kept with it
+        self._platform = self.world.platform_policy if world_config.deconfound else None
+        self._kept: dict[str, nn.Module] = {"pi_hb": self.world.joint_policy}
+        if self._platform is not None:
+            self._kept["pi_hb"] = nn.ModuleList([self.world.joint_policy, self._platform])
+        elif self.world.platform_policy is not None:
             self.policies["pi_a"] = ("a", self.world.platform_policy)
-        self.optimizers = {name: th.optim.Adam(actor_parameters(policy), lr=config.learning_rate)
-                           for name, (_, policy) in self.policies.items()}
+            self._kept["pi_a"] = self.world.platform_policy
+        self.optimizers = {name: th.optim.Adam(actor_parameters(self._kept[name]), lr=config.learning_rate)
+                           for name in self.policies}
+        decay = getattr(config, "lr_decay", 1.0)  # SUP's BCConfig keeps a constant rate
+        self.schedulers = {} if decay == 1.0 else {
+            name: th.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=decay, patience=config.lr_patience,
+                                                          threshold=1e-6, threshold_mode="abs")
+            for name, opt in self.optimizers.items()}
         seed = config.seed
-        self.generator = th.Generator().manual_seed(0 if seed is None else seed)
+        #: one generator per network (minibatches and noise), so that one network's early stop leaves the others'
+        #: random streams as they were
+        self.generators = {name: th.Generator().manual_seed((0 if seed is None else seed) + i)
+                           for i, name in enumerate(self.policies)}
         fit, val = data.split(config.val_fraction, seed=seed)
         to_t = lambda d: tuple(th.as_tensor(x, device=self.device) for x in normalised_steps(spec, d))  # noqa: E731
         self._fit, self._val = to_t(fit), to_t(val)
@@ -85,7 +106,8 @@ class LikelihoodTrainer(TrainerBase):
         self._val_episodes = normalised_episodes(spec, val, self.device) if memory else None
         n_samples = getattr(config, "n_samples", 1)
         self._batches = {name: minibatches(name, role, policy, self._fit, fit_episodes, config.batch_size,
-                                           self.world.hidden_dim, n_samples, self.generator)
+                                           self.world.hidden_dim, n_samples, self.generators[name],
+                                           self._platform if role == "hb" else None)
                          for name, (role, policy) in self.policies.items()}
         self.num_timesteps, self.n_epochs_trained = 0, 0
         self.best_val_nll = float("inf")  # pi_hb's, the response model's
@@ -121,7 +143,8 @@ class LikelihoodTrainer(TrainerBase):
             with th.no_grad():
                 return nll(policy, "a", *self._val, 0).item()
         samples = self._val_episodes if self._val_episodes is not None else self._val
-        return validation_nll(policy, samples, self.world.hidden_dim, getattr(self.config, "n_samples", 1), seed)
+        return validation_nll(policy, samples, self.world.hidden_dim, getattr(self.config, "n_samples", 1), seed,
+                              platform=self._platform)
 
     # ------------------------------------------------------------------ the loop
     def learn(self, total_timesteps: int, callback: BaseCallback | None = None, log_interval: int = 1,
@@ -142,7 +165,7 @@ class LikelihoodTrainer(TrainerBase):
         run: dict[str, Any] = {
             "target": int(total_timesteps), "processed": 0, "epoch": 0, "log_dir": None,
             "stale": dict.fromkeys(names, 0), "best_val": dict.fromkeys(names, float("inf")),
-            "best_state": {k: copy.deepcopy(p.state_dict()) for k, (_, p) in self.policies.items()}}
+            "best_state": {k: copy.deepcopy(m.state_dict()) for k, m in self._kept.items()}}
         if resume_from is not None:
             run = self._resume(resume_from)
             reset_num_timesteps = False
@@ -171,9 +194,12 @@ class LikelihoodTrainer(TrainerBase):
                     if not np.isfinite(val_nll):
                         raise FloatingPointError(f"{self.world.method}: non-finite held-out NLL of {k} at epoch "
                                                  f"{run['epoch']}")
+                    if k in self.schedulers:
+                        self.schedulers[k].step(val_nll)
+                        self.logger.record(self._key(k, "learning_rate"), self.optimizers[k].param_groups[0]["lr"])
                     if val_nll < run["best_val"][k] - 1e-6:
                         run["best_val"][k], run["stale"][k] = val_nll, 0
-                        run["best_state"][k] = copy.deepcopy(self.policies[k][1].state_dict())
+                        run["best_state"][k] = copy.deepcopy(self._kept[k].state_dict())
                     else:
                         run["stale"][k] += 1
                     self.logger.record(self._key(k, "train_nll"), losses[k])
@@ -188,8 +214,8 @@ class LikelihoodTrainer(TrainerBase):
                     callback.update_locals(locals())
                     if not callback.on_step():
                         break
-        for k, (_, policy) in self.policies.items():
-            policy.load_state_dict(run["best_state"][k])
+        for k, module in self._kept.items():
+            module.load_state_dict(run["best_state"][k])
         self.best_val_nll, self.n_epochs_trained = run["best_val"]["pi_hb"], run["epoch"]
         if callback is not None:
             callback.on_training_end()
@@ -200,7 +226,7 @@ class LikelihoodTrainer(TrainerBase):
         """One pass of minibatch Adam over the training units of network ``name``; its mean minibatch loss."""
         n, size, batch_nll = self._batches[name]
         opt, losses = self.optimizers[name], []
-        perm = th.randperm(n, generator=self.generator).to(self.device)
+        perm = th.randperm(n, generator=self.generators[name]).to(self.device)
         for i in range(0, n, size):
             loss = batch_nll(perm[i : i + size])
             opt.zero_grad()
@@ -215,9 +241,11 @@ class LikelihoodTrainer(TrainerBase):
         training = {"kind": self.kind, "config": self.config.to_dict(), "num_timesteps": self.num_timesteps,
                     "n_epochs_trained": self.n_epochs_trained, "best_val_nll": self.best_val_nll}
         tensors: dict[str, Any] = {self._optimizer_name(k): opt.state_dict() for k, opt in self.optimizers.items()}
+        tensors.update({f"likelihood_scheduler_{k}": sch.state_dict() for k, sch in self.schedulers.items()})
         arrays, train_json = {}, None
         if resumable is not None:
-            state = {**resumable, "log_dir": self.logger.get_dir(), "generator": self.generator.get_state(),
+            state = {**resumable, "log_dir": self.logger.get_dir(),
+                     "generator": {k: g.get_state() for k, g in self.generators.items()},
                      "best_state": {k: dict(v) for k, v in resumable["best_state"].items()}}
             train_json, arrays["train_state"], tensors["train_state"] = checkpoint.split(state)
         self.world.num_timesteps = self.num_timesteps
@@ -229,9 +257,12 @@ class LikelihoodTrainer(TrainerBase):
         self._load_training_state(saved)
         run = checkpoint.join(saved.train_json, saved.arrays.get("train_state", {}),  # type: ignore[arg-type]
                               saved.tensors.get("train_state", {}))
-        self.generator.set_state(run.pop("generator"))
+        generators = run.pop("generator")
         if not isinstance(run["best_val"], dict):  # a SUP checkpoint of the layout with one network
             run.update({key: {"pi_hb": run[key]} for key in ("stale", "best_val", "best_state")})
+            generators = {"pi_hb": generators}
+        for k, g in self.generators.items():
+            g.set_state(generators[k])
         return run
 
     def _load_training_state(self, saved: SavedFile) -> None:
@@ -239,6 +270,9 @@ class LikelihoodTrainer(TrainerBase):
         for k, opt in self.optimizers.items():
             if self._optimizer_name(k) in saved.tensors:
                 opt.load_state_dict(saved.tensors[self._optimizer_name(k)])
+        for k, sch in self.schedulers.items():
+            if f"likelihood_scheduler_{k}" in saved.tensors:
+                sch.load_state_dict(saved.tensors[f"likelihood_scheduler_{k}"])
         training = saved.meta.get("training") or {}
         self.num_timesteps = int(training.get("num_timesteps", 0))
         self.n_epochs_trained = int(training.get("n_epochs_trained", 0))

@@ -1,0 +1,249 @@
+"""The confounded recommender end to end: does a policy trained in a rebuilt world beat the logged one?
+
+``python train.py recommender`` (``--preset quick``, the default; ``--confounding C`` sets how often the logged
+policy read the users' hidden interest):
+
+1. the true world (:mod:`sb3_demer.worlds.recommender`) writes training and test logs of the logged policy
+   (``data/train.parquet``, ``data/test.parquet``: continuous topic scores, boolean clicks, so ``a_B`` is
+   ``MultiBinary(5)``);
+2. each method rebuilds the world from the training logs (the quick preset: SUP, DEMER and DEMER with a hidden
+   memory, fitted by maximum likelihood, ``trainer="likelihood"``); their held-out log-likelihood on the test logs;
+3. a platform policy is trained in each rebuilt world with the same SB3 algorithm and budget, and an **oracle** in
+   the true world;
+4. every policy is evaluated in the true world on fresh users (clicks per session, 95% interval) and in its own
+   world (what the world promises), beside the references: the logged policy (which reads the hidden interest),
+   uniformly random scores and a heuristic reading the observation only.
+
+Writes ``logs/<run>/``: ``metrics.json``, ``report.md``, TensorBoard runs (``tb/``), models and policies.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sb3_demer.data import TrajectoryDataset
+from sb3_demer.evaluation.metrics import episode_outcomes
+from sb3_demer.experiments.settings import (
+    WorldExperimentSettings,
+    from_preset,
+    merge_kwargs,
+    method_class,
+    method_kwargs,
+    recon_budget,
+    training_kwargs,
+    write_period_logs,
+)
+from sb3_demer.jobs import ProgressReporter, run_jobs
+from sb3_demer.platform import PlatformPolicy, train_platform_policy
+from sb3_demer.worlds import recommender as R
+
+ORACLE, LOGGED = "oracle", "logged"
+
+
+@dataclass
+class RecommenderConfig(WorldExperimentSettings):
+    """Settings of the recommender experiment (the shared ones: :class:`WorldExperimentSettings`)."""
+
+    methods: tuple[str, ...] = ("SUP", "DEMER", "DEMER-mem")
+    """reconstruction methods compared"""
+    trainer: str = "likelihood"
+    """how the adversarial methods are trained: ``"likelihood"`` (maximum marginal likelihood, the default here) or
+    ``"adversarial"`` (Algorithm 1)"""
+    n_users: int = 1000
+    """logged users (one session per period each)"""
+    horizon: int = 30
+    """slates per session"""
+    confounding: float = 0.2
+    """the logged policy's probability of focusing a slate on the user's hidden interest (0: random logging)"""
+    policy_timesteps: int = 150_000
+    """environment steps of every platform policy (the same in every world)"""
+    policy_n_envs: int = 128
+    """parallel trajectories of the platform-policy training worlds"""
+    policy_warm_start: bool = False
+    """start every platform policy (the oracle's too) as the logged policy: its actor fitted to the training logs'
+    scores by maximum likelihood (``train_platform_policy(warm_start=...)``)"""
+    eval_users: int = 4000
+    """fresh users on whom every policy is evaluated in the true world"""
+    ll_samples: int = 64
+    """Monte-Carlo draws of the hidden noise for DEMER's held-out log-likelihood"""
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "quick": {},
+    "paper": {"n_users": 2000, "policy_timesteps": 400_000},
+    "tiny": {"n_users": 40, "horizon": 6, "sup_epochs": 3, "policy_timesteps": 512, "policy_n_envs": 16,
+             "eval_users": 100, "ll_samples": 4, "progress_bar": False, "workers": 1,
+             "model_kwargs": {"net_arch": [16, 16]}},
+}
+
+
+def make_config(preset: str = "quick", **overrides: Any) -> RecommenderConfig:
+    """A :class:`RecommenderConfig` from a preset name and field overrides (``None`` overrides are ignored)."""
+    from sb3_demer.experiments.settings import experiment_methods
+
+    cfg = from_preset(RecommenderConfig, PRESETS, preset, overrides, "recommender", experiment_methods())
+    for name in ("n_users", "horizon", "sup_epochs", "policy_timesteps", "policy_n_envs", "eval_users", "ll_samples"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name}: expected an integer >= 1, found {getattr(cfg, name)}")
+    if not 0.0 <= cfg.confounding <= 1.0:
+        raise ValueError(f"confounding: expected a value in [0, 1], found {cfg.confounding}")
+    training_kwargs(cfg)
+    return cfg
+
+
+# ---------------------------------------------------------------------------------------------------- data
+def log_world(cfg: RecommenderConfig) -> R.RecommenderWorld:
+    """The true world whose users are logged."""
+    return R.RecommenderWorld(cfg.n_users, cfg.horizon, cfg.confounding, seed=cfg.data_seed)
+
+
+def eval_world(cfg: RecommenderConfig) -> R.RecommenderWorld:
+    """The true world of the evaluation: ``eval_users`` users drawn afresh."""
+    return R.RecommenderWorld(cfg.eval_users, cfg.horizon, cfg.confounding, seed=cfg.data_seed + 1)
+
+
+def read_logs(path: str) -> TrajectoryDataset:
+    """One period of logs as the reconstructions see them (the clicks, boolean columns, are ``MultiBinary``)."""
+    return TrajectoryDataset.from_parquet(path, episode="session_id", step="step", obs=list(R.OBS_NAMES),
+                                          act_a=list(R.ACT_A_NAMES), act_b=list(R.ACT_B_NAMES))
+
+
+def _path(run_dir: str, kind: str, name: str) -> str:
+    return os.path.join(run_dir, kind, f"{name.lower()}.zip")
+
+
+# ---------------------------------------------------------------------------------------------------- jobs
+def _job(cfg: RecommenderConfig, kind: str, name: str, run_dir: str, queue: Any = None, job: int = 0
+         ) -> dict[str, Any]:
+    """One training job (in a worker process when ``workers > 1``): ``"recon"`` (method ``name`` from the training
+    logs) or ``"policy"`` (a platform policy in ``name``'s rebuilt world, or the oracle in the true world)."""
+    import torch as th
+
+    from sb3_demer.reconstructed_env import ReconstructedVecEnv
+
+    if cfg.torch_threads:
+        th.set_num_threads(cfg.torch_threads)
+    callback = ProgressReporter(queue, job) if queue is not None else None
+    show_bar, tb, t0 = cfg.progress_bar and queue is None, os.path.join(run_dir, "tb"), time.perf_counter()
+    train = read_logs(os.path.join(run_dir, "data", "train.parquet"))
+    transition = R.RecommenderTransition(cfg.horizon)
+    if kind == "recon":
+        shared = merge_kwargs({"algo": cfg.algo, "n_envs": cfg.n_envs, "n_generator_steps": cfg.n_generator_steps},
+                              training_kwargs(cfg), cfg.model_kwargs)
+        model = method_class(name)(train, transition, seed=cfg.seed, tensorboard_log=tb, **method_kwargs(name, shared))
+        budget = recon_budget(cfg, name, train.n_steps)
+        model.learn(budget, callback=callback, tb_log_name=name, progress_bar=show_bar)
+        model.save(_path(run_dir, "models", name))
+        return {"train_seconds": time.perf_counter() - t0, "num_timesteps": int(model.num_timesteps), "budget": budget}
+    if name == ORACLE:
+        response = R.TrueRecommenderResponse(log_world(cfg), train.spec(), seed=cfg.seed + 1)
+        venv = ReconstructedVecEnv(response, transition, R.platform_reward, cfg.policy_n_envs, seed=cfg.seed)
+    else:
+        model = method_class(name).load(_path(run_dir, "models", name), transition=transition)
+        venv = model.make_vec_env(cfg.policy_n_envs, R.platform_reward, seed=cfg.seed)
+    obs, act_a, _ = train.flat()
+    policy = train_platform_policy(venv, cfg.policy_algo, cfg.policy_timesteps, seed=cfg.seed, tensorboard_log=tb,
+                                   tb_log_name=f"policy_{name}", callback=callback, progress_bar=show_bar,
+                                   warm_start=(obs, act_a) if cfg.policy_warm_start else None)
+    policy.save(_path(run_dir, "policies", name))
+    return {"train_seconds": time.perf_counter() - t0, "num_timesteps": int(policy.model.num_timesteps),
+            "budget": cfg.policy_timesteps}
+
+
+# ---------------------------------------------------------------------------------------------------- evaluation
+def interval(x: np.ndarray) -> dict[str, float]:
+    """Mean and its 95% normal interval."""
+    half = 1.96 * float(np.std(x, ddof=1)) / np.sqrt(len(x)) if len(x) > 1 else 0.0
+    return {"mean": float(np.mean(x)), "ci_low": float(np.mean(x)) - half, "ci_high": float(np.mean(x)) + half}
+
+
+def evaluate(cfg: RecommenderConfig, policies: dict[str, Any], worlds: dict[str, Any], train: TrajectoryDataset
+             ) -> dict[str, Any]:
+    """Every policy's clicks per session in the true world (fresh users) and in every rebuilt world, the references,
+    and each policy's share of the oracle's gain over the logged policy."""
+    truth = eval_world(cfg)
+    acting = {**policies, **R.reference_policies(cfg.seed)}
+    true = {p: interval(truth.rollout(pol, "test", cfg.seed)["returns"]) for p, pol in acting.items()}
+    true[LOGGED] = interval(truth.rollout(None, "test", cfg.seed)["returns"])
+    init_obs, lengths = train.obs[:, 0], train.lengths
+    promised = {w: {p: float(episode_outcomes(model, pol, R.platform_reward, init_obs, lengths, model.transition,
+                                              seed=cfg.seed)["returns"].mean()) for p, pol in acting.items()}
+                for w, model in worlds.items()}
+    gain = true[ORACLE]["mean"] - true[LOGGED]["mean"]
+    return {"true": true, "promised": promised, "logged_in_logs": float(train.act_b.sum(axis=(1, 2)).mean()),
+            "oracle_share": {p: (true[p]["mean"] - true[LOGGED]["mean"]) / gain if gain > 0 else None
+                             for p in acting if p != ORACLE}}
+
+
+def held_out_log_likelihood(models: dict[str, Any], test: TrajectoryDataset, n_samples: int, seed: int
+                            ) -> dict[str, float]:
+    """Mean log-likelihood per test step of the logged clicks under each world (episodes' for a hidden memory)."""
+    out = {}
+    for name, model in models.items():
+        if model.hidden_memory:
+            ll = model.sequence_log_prob_b(test, n_samples=n_samples, seed=seed)
+            out[name] = float(ll[test.mask].mean())
+        else:
+            obs, a, b = test.flat()
+            out[name] = float(model.log_prob_b(obs, a, b, n_samples=n_samples, seed=seed).mean())
+    return out
+
+
+def report_markdown(metrics: dict[str, Any]) -> str:
+    """The run's report: held-out fidelity, then every policy in the true world beside its world's promise."""
+    ev, cfg = metrics["evaluation"], metrics["config"]
+    lines = [f"# Confounded recommender (confounding {cfg['confounding']:g}): {metrics['data']['train']}", "",
+             "Held-out log-likelihood of the logged clicks per step: "
+             + ", ".join(f"{m} {v:.4f}" for m, v in metrics["log_likelihood"].items()), "",
+             f"Clicks per {cfg['horizon']}-slate session. The logged policy read the users' hidden interest "
+             f"({ev['logged_in_logs']:.2f} in the training logs).", "",
+             "| policy | true clicks [95% CI] | share of the oracle's gain | its own world's promise |",
+             "|---|---|---|---|"]
+    for p, t in ev["true"].items():
+        share = ev["oracle_share"].get(p)
+        own = ev["promised"].get(p, {}).get(p)
+        lines.append(f"| {p} | {t['mean']:.2f} [{t['ci_low']:.2f}, {t['ci_high']:.2f}] | "
+                     f"{'—' if share is None else f'{100 * share:.0f}%'} | {'—' if own is None else f'{own:.2f}'} |")
+    lines += ["", "Every policy in every rebuilt world (rows: worlds):", "",
+              "| world | " + " | ".join(ev["true"]) + " |", "|---|" + "---|" * len(ev["true"])]
+    for w, row in ev["promised"].items():
+        lines.append(f"| {w} | " + " | ".join(f"{row[p]:.2f}" if p in row else "—" for p in ev["true"]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def run_recommender(cfg: RecommenderConfig) -> str:
+    """Run the experiment; returns the run folder."""
+    run_name = cfg.run_name or f"recommender__{cfg.preset}__{time.strftime('%Y%m%d-%H%M%S')}"
+    run_dir = os.path.join(cfg.out_dir, run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    t_start = time.perf_counter()
+    paths = write_period_logs(log_world(cfg), run_dir, cfg.data_seed)
+    train, test = read_logs(paths["train"]), read_logs(paths["test"])
+    phase1 = sorted([("recon", m) for m in cfg.methods], key=lambda j: -recon_budget(cfg, j[1], train.n_steps))
+    phases = [(phase1 + [("policy", ORACLE)], "recommender: worlds"),
+              ([("policy", m) for m in cfg.methods], "recommender: policies")]
+    timings: dict[str, Any] = {}
+    for phase, desc in phases:
+        totals = [recon_budget(cfg, n, train.n_steps) if k == "recon" else cfg.policy_timesteps for k, n in phase]
+        outs = run_jobs(_job, [(cfg, k, n, run_dir) for k, n in phase], totals, cfg.workers, cfg.progress_bar, desc,
+                        cfg.engine, cfg.address)
+        timings.update({f"{k}:{n}": out for (k, n), out in zip(phase, outs, strict=True)})
+    transition = R.RecommenderTransition(cfg.horizon)
+    models = {m: method_class(m).load(_path(run_dir, "models", m), transition=transition) for m in cfg.methods}
+    policies = {p: PlatformPolicy.load(_path(run_dir, "policies", p)) for p in [*cfg.methods, ORACLE]}
+    metrics = {"config": dataclasses.asdict(cfg), "data": {"train": repr(train), "test": repr(test)},
+               "log_likelihood": held_out_log_likelihood(models, test, cfg.ll_samples, cfg.seed),
+               "evaluation": evaluate(cfg, policies, models, train), "timings": timings,
+               "wall_seconds": time.perf_counter() - t_start}
+    with open(os.path.join(run_dir, "metrics.json"), "w") as f:
+        json.dump(metrics, f, indent=2, default=float)
+    with open(os.path.join(run_dir, "report.md"), "w") as f:
+        f.write(report_markdown(metrics))
+    return run_dir
