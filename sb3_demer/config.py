@@ -321,7 +321,7 @@ class LikelihoodConfig(_Config):
     """
 
     val_fraction: float = 0.1
-    patience: int = 10
+    patience: int = 6
     batch_size: int = 512
     learning_rate: float = 1e-2
     n_samples: int = 16

@@ -64,8 +64,9 @@ class HiddenConfounder(nn.Module):
         self.log_std = nn.Parameter(th.full((hidden_dim,), float(log_std_init)))
 
     def forward(self, obs_act: th.Tensor, eps: th.Tensor) -> th.Tensor:
-        """:param obs_act: ``(n, input_dim)`` (``<o_A, a_A>`` or ``<o_A, a_A, m>``); :param eps: ``(n, hidden_dim)``
-        -> ``a_H`` ``(n, hidden_dim)``"""
+        """:param obs_act: ``(n, input_dim)`` (``<o_A, a_A>`` or ``<o_A, a_A, m>``); :param eps: ``(n, hidden_dim)``,
+        or ``(S, n, hidden_dim)`` for ``S`` draws per row (the mean network then runs once per row) -> ``a_H`` of
+        ``eps``'s shape"""
         out = self.mean_net(obs_act)
         if not self.state_dependent_std:
             return out + self.log_std.exp() * eps
@@ -121,6 +122,18 @@ class ConfounderExtractor(nn.Module):
         if self.hidden_obs_dim is not None:  # pi_h acts before the platform: it never sees a_A
             context = th.cat([context[:, : self.hidden_obs_dim], context[:, self.obs_act_dim :]], dim=1)
         return self.confounder(context, features[:, self.context_dim :])
+
+    def actor_and_hidden_draws(self, obs_act: th.Tensor, eps: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """``pi_b``'s latent ``(S * n, latent)`` and ``a_H`` ``(S * n, hidden_dim)`` for ``S`` draws of the noise
+        ``eps`` ``(S, n, hidden_dim)`` at each of ``n`` rows ``<o_A, a_A>`` (no memory): what the rows ``<o_A, a_A,
+        eps_s>`` give, with ``pi_h``'s mean network run once per row instead of once per draw."""
+        if self.confounder is None or self.memory_dim:
+            raise ValueError("actor_and_hidden_draws: needs a hidden confounder without a memory")
+        s, n = eps.shape[:2]
+        context = obs_act if self.hidden_obs_dim is None else obs_act[:, : self.hidden_obs_dim]
+        hidden = self.confounder(context, eps).reshape(s * n, -1)
+        x = obs_act.expand(s, n, -1).reshape(s * n, -1)
+        return self.policy_net(th.cat([x, hidden], dim=1)), hidden
 
     def actor_and_hidden(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
         """``pi_b``'s latent and the hidden action ``a_H`` behind it (``None`` without a confounder), one pass."""

@@ -6,8 +6,9 @@ policy read the users' hidden interest):
 1. the true world (:mod:`sb3_demer.worlds.recommender`) writes training and test logs of the logged policy
    (``data/train.parquet``, ``data/test.parquet``: continuous topic scores, boolean clicks, so ``a_B`` is
    ``MultiBinary(5)``);
-2. each method rebuilds the world from the training logs (the quick preset: SUP, DEMER and DEMER with a hidden
-   memory, fitted by maximum likelihood, ``trainer="likelihood"``); their held-out log-likelihood on the test logs;
+2. each method rebuilds the world from the training logs (by default SUP, DEMER, DEMER with a hidden memory and the
+   deconfounding DEMER, ``DEMER-dc``, all fitted by maximum likelihood, ``trainer="likelihood"``); their held-out
+   log-likelihood of the test logs' clicks;
 3. a platform policy is trained in each rebuilt world with the same SB3 algorithm and budget, and an **oracle** in
    the true world;
 4. every policy is evaluated in the true world on fresh users (clicks per session, 95% interval) and in its own
@@ -51,7 +52,7 @@ ORACLE, LOGGED = "oracle", "logged"
 class RecommenderConfig(WorldExperimentSettings):
     """Settings of the recommender experiment (the shared ones: :class:`WorldExperimentSettings`)."""
 
-    methods: tuple[str, ...] = ("SUP", "DEMER", "DEMER-mem")
+    methods: tuple[str, ...] = ("SUP", "DEMER", "DEMER-mem", "DEMER-dc")
     """reconstruction methods compared"""
     trainer: str = "likelihood"
     """how the adversarial methods are trained: ``"likelihood"`` (maximum marginal likelihood, the default here) or

@@ -208,8 +208,9 @@ def marginal_nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th
         return nll(policy, role, obs, act_a, act_b, hidden_dim, generator)
     m, s = obs.shape[0], n_samples
     eps = th.randn(s, m, hidden_dim, generator=generator).to(obs.device)
-    x = th.cat([th.cat([obs, act_a], dim=1).expand(s, m, -1), eps], dim=2).reshape(s * m, -1)
-    log_prob = policy.get_distribution(x).log_prob(agent_actions(policy.action_space, act_b.repeat(s, 1))).reshape(s, m)
+    latent, _ = policy.mlp_extractor.actor_and_hidden_draws(th.cat([obs, act_a], dim=1), eps)
+    log_prob = policy._get_action_dist_from_latent(latent).log_prob(
+        agent_actions(policy.action_space, act_b.repeat(s, 1))).reshape(s, m)
     return -(th.logsumexp(log_prob, dim=0) - math.log(s)).mean()
 
 
