@@ -107,7 +107,7 @@ def run_one(recipe: str, w: dict[str, Any], seed: int, max_epochs: int = 200) ->
     model = _model(recipe, w, seed)
     adversarial = recipe in ("grounded", "paper")
     scores = _Scores(w, seed, w["every"] if adversarial else None)
-    budget = w["iterations"] * model.steps_per_iteration if adversarial else max_epochs * model.steps_per_iteration
+    budget = w["iterations"] * model.steps_per_iteration if adversarial else max_epochs * model.trainer.steps_per_iteration
     model.learn(budget, callback=scores)
     scores.record()  # the kept iterate (the best held-out one where the recipe selects)
     return {"trace": scores.trace, **_reached(scores.trace, w["hidden"] is not None)}
@@ -138,6 +138,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     worlds = _worlds(args.quick)
     res: dict[str, Any] = {"seeds": seeds, "quick": args.quick, "runs": {}}
     for wname in args.worlds:
+        toy_col = " | to pi_p, pi_d <= 0.02, corr >= 0.9" if worlds[wname]["hidden"] is not None else ""
+        print(f"| world | recipe | to within 1% of the final held-out LL | final held-out LL | training{toy_col} |")
+        print("|---|---|---|---|---|" + ("---|" if toy_col else ""))
         for recipe in args.recipes:
             runs = [run_one(recipe, worlds[wname], s) for s in seeds]
             res["runs"][f"{wname}/{recipe}"] = runs
