@@ -62,7 +62,7 @@ def _non_negative(text: str) -> float:
 
 
 def _shared_flags() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(add_help=False)
+    p = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     g = p.add_argument_group("reconstruction")
     g.add_argument("--method", default=["all"], nargs="+",
                    choices=("all", "demer", "mail", "gail", "sup", "demer-mem", "demer-dc"),
@@ -118,12 +118,12 @@ def _shared_flags() -> argparse.ArgumentParser:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="train.py", description=__doc__,
+    p = argparse.ArgumentParser(prog="train.py", description=__doc__, allow_abbrev=False,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="task", metavar="{toy,driver,sessions,recommender,sweep}", required=True)
     shared = _shared_flags()
 
-    toy = sub.add_parser("toy", parents=[shared], help="the paper's artificial world (the default task)",
+    toy = sub.add_parser("toy", allow_abbrev=False, parents=[shared], help="the paper's artificial world (the default task)",
                          description="Reconstruct the paper's artificial world (section 5.1) and compare the "
                                      "methods' policy functions with the known rules.")
     toy.add_argument("--preset", default="default", choices=PRESETS["toy"],
@@ -142,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     toy.add_argument("--sub-sampling-factor", type=_integer(1), default=None, dest="sub_sampling_factor",
                      help="TRPO: Fisher-vector products on every k-th sample of a batch (1: all)")
 
-    drv = sub.add_parser("driver", parents=[shared], help="the ride-hailing world: worlds, policies, true A/B test",
+    drv = sub.add_parser("driver", allow_abbrev=False, parents=[shared], help="the ride-hailing world: worlds, policies, true A/B test",
                          description="Reconstruct a ground-truth ride-hailing world from its logs, train a platform "
                                      "policy in every reconstruction and A/B-test them in the true world.")
     drv.add_argument("--preset", default="quick", choices=PRESETS["driver"],
@@ -172,7 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--worlds-from", default=None, dest="worlds_from",
                    help="reuse the logs and reconstructions of this finished run folder (same world settings); "
                         "only the platform policies are trained")
-    ses = sub.add_parser("sessions", parents=[shared], help="click logs with discrete actions: worlds, policies, A/B test",
+    ses = sub.add_parser("sessions", allow_abbrev=False, parents=[shared], help="click logs with discrete actions: worlds, policies, A/B test",
                          description="Reconstruct a ground-truth recommendation world from click logs (an item out "
                                      "of five, clicked and left as booleans; sessions end when the user leaves), "
                                      "train a recommender in every reconstruction and A/B-test them in the true world.")
@@ -186,7 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     ses.add_argument("--absorbing", action="store_const", const=True, default=None,
                      help="adversarial methods: pad the sessions that end with absorbing states (DAC's remedy for the "
                           "survival bias of the discriminator's positive reward)")
-    rec = sub.add_parser("recommender", parents=[shared],
+    rec = sub.add_parser("recommender", allow_abbrev=False, parents=[shared],
                          help="a logged policy that read the users' hidden interest: worlds, policies, the truth",
                          description="Reconstruct a recommender whose logged policy focused slates on the users' "
                                      "hidden interest part of the time (confounding), train a platform policy in "
@@ -234,7 +234,7 @@ def _param(text: str) -> tuple[str, object]:
 
 
 def _sweep_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    sw = sub.add_parser("sweep", help="many trainings as Ray Tune trials: seeds, ensembles, searches ([ray] extra)",
+    sw = sub.add_parser("sweep", allow_abbrev=False, help="many trainings as Ray Tune trials: seeds, ensembles, searches ([ray] extra)",
                         description="Train one method many times as Ray Tune trials, over seeds, ensemble members "
                                     "and a search space, on this machine or a Ray cluster; every trial reports a "
                                     "held-out fidelity score (val_nll) and checkpoints. Needs the [ray] extra.")
@@ -269,6 +269,9 @@ def _sweep_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and not argv[0].startswith("-") and argv[0] not in TASKS:
+        parser.error(f"task: expected one of {', '.join(TASKS)}, found {argv[0]!r} (no task runs the toy "
+                     "reconstruction)")
     if not argv or argv[0] not in (*TASKS, "-h", "--help"):
         argv = ["toy", *argv]  # the toy reconstruction is the default task
     args, extra = parser.parse_known_args(argv)
@@ -366,7 +369,7 @@ def sweep_data(world: str) -> tuple[object, object]:
 
 
 def run_sweep_task(args: argparse.Namespace) -> int:
-    from sb3_demer import METHODS
+    from sb3_demer.methods import METHODS
     from sb3_demer.tune import require_ray, run_sweep
 
     require_ray()

@@ -23,16 +23,13 @@ from sb3_demer.fields import CategoricalCoding
 from sb3_demer.policies import ConfounderPolicy
 from sb3_demer.reconstructed_env import ReconstructedEnv, ReconstructedVecEnv
 from sb3_demer.reconstruction import Reconstruction
-from sb3_demer.serialization import load_any
+from sb3_demer.methods import METHODS, load_any
 from sb3_demer.world import ReconstructedWorld
 
 __version__ = "0.2.0"
 
-#: the method registry: name -> class, in :data:`~sb3_demer.config.METHOD_NAMES` order
-METHODS: dict[str, type[Reconstruction]] = {name: globals()[name] for name in METHOD_NAMES}
-
 if "sb3_demer/Reconstructed-v0" not in gym.registry:
-    gym.register(id="sb3_demer/Reconstructed-v0", entry_point="sb3_demer.reconstructed_env:make_reconstructed_env")
+    gym.register(id="sb3_demer/Reconstructed-v0", entry_point="sb3_demer.methods:make_reconstructed_env")
 
 __all__ = [
     "DEMER",

@@ -17,6 +17,7 @@ import dataclasses
 import json
 import math
 import numbers
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -317,6 +318,9 @@ class LikelihoodConfig(_Config):
     :param lr_decay: a network's learning rate is multiplied by this after ``lr_patience`` epochs without held-out
         improvement (torch's ``ReduceLROnPlateau``; ``1``: constant)
     :param lr_patience: epochs without held-out improvement before the learning rate decays
+    :param posterior: with a hidden memory, the particle filter proposes its particles from a learned posterior
+        ``q(a_H | o_A, a_A, a_B, m)`` trained with the networks (:mod:`sb3_demer.training.posterior`), instead of
+        from ``pi_h``; the world still simulates with ``pi_h``
     :param seed: seed of the split, the minibatches, the noise and the networks
     """
 
@@ -327,6 +331,7 @@ class LikelihoodConfig(_Config):
     n_samples: int = 16
     lr_decay: float = 0.3
     lr_patience: int = 2
+    posterior: bool = False
     seed: int | None = None
 
     def __post_init__(self) -> None:
@@ -372,3 +377,16 @@ def resolve_algo(algo: Any) -> tuple[str, type]:
 
         return name, getattr(stable_baselines3, name)
     raise ValueError(f"algo: expected 'TRPO', 'PPO', 'A2C' or an OnPolicyAlgorithm class, found {algo!r}")
+
+
+def merge_kwargs(*parts: Mapping[str, Any]) -> dict[str, Any]:
+    """Constructor arguments from several sources, later ones winning; ``disc_kwargs``, ``agent_kwargs`` and
+    ``likelihood_kwargs`` are merged key by key."""
+    out: dict[str, Any] = {}
+    for part in parts:
+        for key, value in part.items():
+            if key in ("disc_kwargs", "agent_kwargs", "likelihood_kwargs") and isinstance(value, Mapping):
+                out[key] = {**out.get(key, {}), **value}
+            else:
+                out[key] = value
+    return out

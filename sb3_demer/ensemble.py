@@ -43,7 +43,7 @@ MEMORY_REFUSED = ("hidden_memory: an ensemble scores its members' disagreement r
 
 
 def _method_name(method: str | type) -> str:
-    from sb3_demer import METHODS
+    from sb3_demer.methods import METHODS
 
     name = method if isinstance(method, str) else getattr(method, "method_name", repr(method))
     if name not in METHODS:
@@ -61,7 +61,7 @@ def _train_member(method: str, data: TrajectoryDataset, transition: Transition, 
                   total_timesteps: int, path: str, tensorboard_log: str | None, tb_log_name: str, progress_bar: bool,
                   queue: Any = None, job: int = 0) -> str:
     """One member, trained and saved to ``path`` (in a worker process when the ensemble trains in parallel)."""
-    from sb3_demer import METHODS
+    from sb3_demer.methods import METHODS
     from sb3_demer.jobs import ProgressReporter
 
     model = METHODS[method](data, transition, seed=seed, tensorboard_log=tensorboard_log, **kwargs)
@@ -181,7 +181,7 @@ class Ensemble:
 
     @staticmethod
     def _load_member(path: str, transition: Transition | None, device: str = "auto") -> Any:
-        from sb3_demer.serialization import load_any
+        from sb3_demer.methods import load_any
 
         return load_any(path, transition=transition, device=device)
 

@@ -20,6 +20,19 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_demer.progress import progress_bar as progress_bar_for
 
+RAY_MISSING = ("Ray Tune is not installed; it comes with the optional extra: pip install -e \".[ray]\" (or pip "
+               "install \"sb3-demer[ray]\")")
+
+
+def require_ray() -> Any:
+    """The ``ray`` module, or an ``ImportError`` naming the extra that installs it."""
+    try:
+        import ray
+        from ray import tune  # noqa: F401
+    except ImportError as err:
+        raise ImportError(RAY_MISSING) from err
+    return ray
+
 
 class ProgressReporter(BaseCallback):
     """Sends a job's step count to the parent process: at the end of each rollout, and from ``on_step`` at most
@@ -116,7 +129,6 @@ def run_jobs(fn: Callable[..., Any], jobs: Sequence[tuple], totals: Sequence[int
 def _run_ray(fn: Callable[..., Any], jobs: Sequence[tuple], totals: Sequence[int], workers: int,
              progress_bar: bool, desc: str, address: str | None) -> list[Any]:
     """The jobs as Ray tasks of one CPU each (one torch thread), their progress through a Ray queue."""
-    from sb3_demer.tune import require_ray
 
     ray = require_ray()
     from ray.util.queue import Queue

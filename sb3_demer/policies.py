@@ -67,11 +67,15 @@ class HiddenConfounder(nn.Module):
         """:param obs_act: ``(n, input_dim)`` (``<o_A, a_A>`` or ``<o_A, a_A, m>``); :param eps: ``(n, hidden_dim)``,
         or ``(S, n, hidden_dim)`` for ``S`` draws per row (the mean network then runs once per row) -> ``a_H`` of
         ``eps``'s shape"""
+        mean, log_std = self.gaussian(obs_act)
+        return mean + log_std.exp() * eps
+
+    def gaussian(self, obs_act: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """``(mean, log sigma_h)`` of ``a_H`` at rows ``obs_act`` ``(n, input_dim)``, each ``(n, hidden_dim)``."""
         out = self.mean_net(obs_act)
         if not self.state_dependent_std:
-            return out + self.log_std.exp() * eps
-        mean, log_std = out[:, : self.hidden_dim], (self.log_std + out[:, self.hidden_dim :]).clamp(*LOG_STD_RANGE)
-        return mean + log_std.exp() * eps
+            return out, self.log_std.expand_as(out)
+        return out[:, : self.hidden_dim], (self.log_std + out[:, self.hidden_dim :]).clamp(*LOG_STD_RANGE)
 
 
 class ConfounderExtractor(nn.Module):
@@ -114,14 +118,23 @@ class ConfounderExtractor(nn.Module):
         self.latent_dim_pi = pi_net_arch[-1] if pi_net_arch else obs_act_dim + hidden_dim
         self.latent_dim_vf = vf_net_arch[-1] if vf_net_arch else feature_dim
 
+    def hidden_context(self, features: th.Tensor) -> th.Tensor:
+        """What ``pi_h`` reads of features ``<o_A, a_A, [m,] ...>``: ``<o_A, a_A, [m]>``, or ``<o_A, [m]>`` where it
+        acts before the platform."""
+        context = features[:, : self.context_dim]
+        if self.hidden_obs_dim is not None:  # pi_h acts before the platform: it never sees a_A
+            context = th.cat([context[:, : self.hidden_obs_dim], context[:, self.obs_act_dim :]], dim=1)
+        return context
+
     def hidden_action(self, features: th.Tensor) -> th.Tensor:
         """``a_H`` ``(n, hidden_dim)`` for features ``<o_A, a_A, [m,] eps>`` ``(n, feature_dim)``."""
         if self.confounder is None:
             raise ValueError("hidden_dim: this policy has no hidden confounder (hidden_dim = 0)")
-        context = features[:, : self.context_dim]
-        if self.hidden_obs_dim is not None:  # pi_h acts before the platform: it never sees a_A
-            context = th.cat([context[:, : self.hidden_obs_dim], context[:, self.obs_act_dim :]], dim=1)
-        return self.confounder(context, features[:, self.context_dim :])
+        return self.confounder(self.hidden_context(features), features[:, self.context_dim :])
+
+    def actor_given_hidden(self, obs_act: th.Tensor, hidden: th.Tensor) -> th.Tensor:
+        """``pi_b``'s latent for rows ``<o_A, a_A>`` and hidden actions ``a_H`` drawn elsewhere (a proposal)."""
+        return self.policy_net(th.cat([obs_act, hidden], dim=1))
 
     def actor_and_hidden_draws(self, obs_act: th.Tensor, eps: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """``pi_b``'s latent ``(S * n, latent)`` and ``a_H`` ``(S * n, hidden_dim)`` for ``S`` draws of the noise

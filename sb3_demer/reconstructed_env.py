@@ -12,8 +12,8 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
-from sb3_demer.world import ExtrapolationWarning
 from wrappers.common import (
+    ExtrapolationWarning,
     PlatformReward,
     Transition,
     box,
@@ -121,15 +121,6 @@ class ReconstructedEnv(gym.Env):
         truncated = not terminated and self._t >= self._length
         return (self._obs.copy(), float(reward[0]), terminated, truncated,
                 {"act_b": act_b[0], "action_clipped": clipped})
-
-
-def make_reconstructed_env(path: str | os.PathLike, transition: Transition, reward_fn: PlatformReward,
-                           deterministic_response: bool = False) -> ReconstructedEnv:
-    """Entry point of ``gymnasium.make("sb3_demer/Reconstructed-v0", path=..., transition=..., reward_fn=...)``."""
-    from sb3_demer.serialization import load_any
-
-    model = load_any(path, transition=transition)
-    return model.make_env(reward_fn=reward_fn, deterministic_response=deterministic_response)
 
 
 class ReconstructedVecEnv(SimulatedVecEnv):

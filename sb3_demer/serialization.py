@@ -139,13 +139,3 @@ def saved_method(path: str | os.PathLike) -> str:
             return str(json.loads(zf.read("meta.json"))["method"])
     except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, FileNotFoundError) as err:
         raise ValueError(f"{os.fspath(path)}: not a readable sb3_demer file ({err})") from err
-
-
-def load_any(path: str | os.PathLike, **kwargs: Any) -> Any:
-    """Load a saved reconstruction with the class that saved it; ``kwargs`` go to its ``load``."""
-    from sb3_demer import METHODS
-
-    method = saved_method(path)
-    if method not in METHODS:
-        raise ValueError(f"{os.fspath(path)}: unknown method {method!r}, expected one of {sorted(METHODS)}")
-    return METHODS[method].load(path, **kwargs)

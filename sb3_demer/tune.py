@@ -46,24 +46,13 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_demer.data import TrajectoryDataset
+from sb3_demer.jobs import RAY_MISSING, require_ray  # noqa: F401 (RAY_MISSING: re-exported, the message's one home)
 from wrappers.common import Transition
 
-RAY_MISSING = ("Ray Tune is not installed; it comes with the optional extra: pip install -e \".[ray]\" (or pip "
-               "install \"sb3-demer[ray]\")")
 SEARCHES = ("grid", "optuna")
 SCHEDULERS = (None, "asha", "median")
 #: what a trial reports besides the score
 _REPORTED = ("val_nll", "num_timesteps", "unit", "start_unit", "node_id", "pid", "seconds")
-
-
-def require_ray() -> Any:
-    """The ``ray`` module, or an ``ImportError`` naming the extra that installs it."""
-    try:
-        import ray
-        from ray import tune  # noqa: F401
-    except ImportError as err:
-        raise ImportError(RAY_MISSING) from err
-    return ray
 
 
 # ---------------------------------------------------------------------------------------------------- the trial
@@ -135,9 +124,9 @@ def _trial(config: dict[str, Any], *, method: str, data: TrajectoryDataset, val:
     import torch as th
     from ray import tune
 
-    from sb3_demer import METHODS
+    from sb3_demer.methods import METHODS
     from sb3_demer.ensemble import bootstrap_episodes
-    from sb3_demer.experiments.settings import merge_kwargs
+    from sb3_demer.config import merge_kwargs
 
     t0 = time.perf_counter()
     config = dict(config)
@@ -314,7 +303,7 @@ def _check(method: str, data: Any, transition: Any, search: str, scheduler: str 
            num_samples: int, param_space: Mapping[str, Any]) -> None:
     import pickle
 
-    from sb3_demer import METHODS
+    from sb3_demer.methods import METHODS
 
     if method not in METHODS:
         raise ValueError(f"method: expected one of {list(METHODS)}, found {method!r}")
@@ -451,7 +440,7 @@ def _search_and_scheduler(search: str, scheduler: str | None) -> dict[str, Any]:
 def _write_ensembles(result: SweepResult, transition: Transition, data: TrajectoryDataset) -> None:
     """One :class:`~sb3_demer.ensemble.Ensemble` file per configuration and seed from its finished members."""
     from sb3_demer.ensemble import Ensemble
-    from sb3_demer.serialization import load_any
+    from sb3_demer.methods import load_any
 
     groups: dict[tuple[str, Any], list[str]] = {}
     for row in result.trials:

@@ -32,6 +32,7 @@ from sb3_demer.data import DataSpec, TrajectoryDataset
 from sb3_demer.policies import ConfounderPolicy
 from sb3_demer.serialization import SavedFile, read_file, write_file
 from wrappers.common import (
+    ExtrapolationWarning,
     PlatformReward,
     PolicySampler,
     Transition,
@@ -144,10 +145,6 @@ def require_transition(given: Transition | None, own: Transition | None, what: s
     if transition is None:
         raise ValueError(f"transition: this {what} was loaded without a transition; pass transition=")
     return transition
-
-
-class ExtrapolationWarning(UserWarning):
-    """A rebuilt world was asked about platform actions outside the range of the logs it was trained on."""
 
 
 class RangeMonitor:

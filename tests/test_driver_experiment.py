@@ -128,6 +128,18 @@ def test_cli_refuses_settings_with_a_usage_error(argv, message, capsys):
     assert re.search(message, err), err
 
 
+def test_cli_refuses_an_unknown_task_and_abbreviated_flags(capsys):
+    import train
+
+    for argv, message in ((["fit", "x.parquet", "--act-a", "discount"], "task: expected one of toy, driver"),
+                          (["toy", "--act-a", "1"], "unrecognized arguments: --act-a 1"),  # not --act-a-margin
+                          (["driver", "--likelihood", "1"], "unrecognized arguments: --likelihood 1")):
+        with pytest.raises(SystemExit) as exit_info:
+            train.main(argv)
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err
+
+
 def test_cli_help_is_per_task(capsys):
     import train
 

@@ -75,10 +75,10 @@ def test_each_network_stops_on_its_own_patience_and_keeps_its_best_parameters(to
     assert final_best["pi_a"] == pytest.approx(model.trainer._val_nll("pi_a"))
 
 
-@pytest.mark.parametrize("hidden_memory", [False, True])
-def test_save_load_and_resume_are_exact(toy_data, tmp_path, hidden_memory):
+@pytest.mark.parametrize("hidden_memory, posterior", [(False, False), (True, False), (True, True)])
+def test_save_load_and_resume_are_exact(toy_data, tmp_path, hidden_memory, posterior):
     train = toy_data[0]
-    kwargs = {**LIK, "hidden_memory": hidden_memory, "likelihood_kwargs": {"patience": 50}}
+    kwargs = {**LIK, "hidden_memory": hidden_memory, "likelihood_kwargs": {"patience": 50, "posterior": posterior}}
     budget = 6 * train.n_steps
     full = DEMER(train, toy.toy_transition, **kwargs).learn(budget)
     cut = DEMER(train, toy.toy_transition, **kwargs)
@@ -98,7 +98,7 @@ def test_save_load_and_resume_are_exact(toy_data, tmp_path, hidden_memory):
     assert np.array_equal(back.predict_action_a(obs), full.predict_action_a(obs))
     assert isinstance(back.trainer, LikelihoodTrainer) and back.trainer.config == full.likelihood_config
     assert back.trainer.num_timesteps == full.num_timesteps
-    other = DEMER(train, toy.toy_transition, **{**kwargs, "likelihood_kwargs": {"patience": 3}})
+    other = DEMER(train, toy.toy_transition, **{**kwargs, "likelihood_kwargs": {"patience": 3, "posterior": posterior}})
     with pytest.raises(ValueError, match=r"other settings \['patience'\]"):
         other.learn(1, resume_from=tmp_path / "latest.zip")
 
@@ -123,6 +123,8 @@ def test_bad_settings_are_refused_before_training(toy_data):
         DEMER(train, toy.toy_transition, likelihood_kwargs={"patience": 0}, **LIK)
     with pytest.raises(ValueError, match="LikelihoodConfig: unknown setting"):
         DEMER(train, toy.toy_transition, likelihood_kwargs={"epochs": 3}, **LIK)
+    with pytest.raises(ValueError, match="posterior: a learned posterior proposes the particle filter"):
+        DEMER(train, toy.toy_transition, likelihood_kwargs={"posterior": True}, **LIK)
     with pytest.raises(ValueError, match=r"val_fraction: expected a value in \(0, 1\)"):
         LikelihoodConfig(val_fraction=1.0)
     model = DEMER(train, toy.toy_transition, **LIK)
@@ -205,3 +207,33 @@ def test_a_deconfounding_world_trains_saves_loads_and_hosts_a_platform_policy(tm
     venv.reset()
     _, rewards, _, _ = venv.step(np.zeros((4, act_a.shape[1]), np.float32))
     assert rewards.shape == (4,) and np.all((rewards >= 0) & (rewards <= act_a.shape[1]))
+
+
+def test_a_proposal_that_is_the_prior_changes_nothing_and_a_learned_one_estimates_the_same_likelihood():
+    from torch import nn
+
+    from sb3_demer.training.likelihood import filtered_log_likelihood, normalised_episodes
+    from sb3_demer.training.posterior import HiddenPosterior
+
+    data, transition = _recommender_logs(n_users=6, horizon=3)
+    model = DEMER(data, transition, hidden_memory=True, **LIK)
+    joint, ep = model.world.joint_policy, normalised_episodes(model.spec, data)
+    ext = joint.mlp_extractor
+
+    class Prior(nn.Module):  # q = pi_h: the bootstrap filter again
+        def forward(self, obs_act, act_b, memory):
+            return ext.confounder.gaussian(ext.hidden_context(th.cat([obs_act, memory], dim=1)))
+
+    class Wider(Prior):  # shifted and wider than the prior: importance weights of finite variance
+        def forward(self, obs_act, act_b, memory):
+            mean, log_std = super().forward(obs_act, act_b, memory)
+            return mean + 0.3, log_std + 0.5
+
+    run = lambda q, s=7: filtered_log_likelihood(joint, ep, s, th.Generator().manual_seed(1), proposal=q)  # noqa: E731
+    with th.no_grad():
+        th.testing.assert_close(run(Prior()), run(None))
+        # another proposal estimates the same first-step likelihood (before any resampling), many particles
+        a, b = run(None, 20000)[:, 0], run(Wider(), 20000)[:, 0]
+        assert th.allclose(a, b, atol=0.02), (a, b)
+        q = HiddenPosterior(ext.obs_act_dim, model.spec.act_b_width, ext.memory_dim, model.hidden_dim, [8], nn.Tanh)
+        assert th.isfinite(run(q)).all() and (run(q) <= 0).all()  # binary clicks: log-probabilities

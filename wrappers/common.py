@@ -41,6 +41,11 @@ PlatformReward = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 Sampler = Callable[[np.ndarray, "th.Generator | None"], np.ndarray]
 
 
+class ExtrapolationWarning(UserWarning):
+    """A rebuilt world was asked about (or clipped) platform actions outside the range of the logs it was trained on
+    (raised by :class:`sb3_demer.world.RangeMonitor` and the rebuilt envs; ``sb3_demer.world`` re-exports it)."""
+
+
 class _Norm(Protocol):
     #: number of normalised features (``dim`` for a continuous field, the categories' total for a discrete one)
     width: int

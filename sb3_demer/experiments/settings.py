@@ -7,6 +7,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
+from sb3_demer.config import merge_kwargs  # noqa: F401 (the experiments' constructor arguments are merged by it)
+
 C = TypeVar("C", bound="RunSettings")
 
 
@@ -162,19 +164,6 @@ def training_kwargs(cfg: RunSettings) -> dict[str, Any]:
     return out
 
 
-def merge_kwargs(*parts: Mapping[str, Any]) -> dict[str, Any]:
-    """Constructor arguments from several sources, later ones winning; ``disc_kwargs`` and ``agent_kwargs`` are
-    merged key by key."""
-    out: dict[str, Any] = {}
-    for part in parts:
-        for key, value in part.items():
-            if key in ("disc_kwargs", "agent_kwargs") and isinstance(value, Mapping):
-                out[key] = {**out.get(key, {}), **value}
-            else:
-                out[key] = value
-    return out
-
-
 #: constructor arguments only the adversarial methods take (SUP trains by maximum likelihood)
 ADVERSARIAL_ONLY = ("algo", "n_envs", "n_generator_steps", "disc_kwargs", "disc_net_arch", "agent_kwargs",
                     "bc_warmstart_epochs", "likelihood_lr", "likelihood_steps", "likelihood_batch_size",
@@ -199,7 +188,7 @@ def experiment_methods() -> tuple[str, ...]:
 
 def method_class(name: str) -> Any:
     """The reconstruction class behind a method or variant name (``"DEMER-mem"`` -> :class:`~sb3_demer.DEMER`)."""
-    from sb3_demer import METHODS
+    from sb3_demer.methods import METHODS
 
     return METHODS[VARIANTS[name][0] if name in VARIANTS else name]
 
@@ -233,7 +222,7 @@ def from_preset(cls: type[C], presets: Mapping[str, Mapping[str, Any]], preset: 
     if cfg.engine not in ENGINES:
         raise ValueError(f"engine: expected one of {ENGINES}, found {cfg.engine!r}")
     if cfg.engine == "ray":
-        from sb3_demer.tune import require_ray
+        from sb3_demer.jobs import require_ray
 
         require_ray()  # a clear message naming the extra, before any training
     elif cfg.address is not None:

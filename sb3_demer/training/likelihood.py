@@ -37,6 +37,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 
 from sb3_demer.data import DataSpec, TrajectoryDataset
+from sb3_demer.training.posterior import gaussian_log_prob
 from wrappers.common import agent_actions
 
 
@@ -78,7 +79,7 @@ def memory_dim(policy: nn.Module) -> int:
 
 def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes, n_particles: int,
                             generator: th.Generator | None = None, platform: ActorCriticPolicy | None = None,
-                            conditional: bool = False) -> th.Tensor:
+                            conditional: bool = False, proposal: nn.Module | None = None) -> th.Tensor:
     """Per-step ``log p(a_B_t | a_B_<t, o, a_A)`` ``(n_episodes, T)`` (0 at padding) of a joint policy with a hidden
     memory, by a particle filter with ``n_particles`` particles per episode (one batched forward pass per step).
 
@@ -91,6 +92,8 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         logged policy's actions too
     :param conditional: with ``platform``, each step's term is ``log p(a_B_t | a_A_t, past)`` instead (the joint
         less ``log p(a_A_t | past)``): the response's likelihood, comparable with a world without ``platform``
+    :param proposal: a learned ``q(a_H | o_A, a_A, a_B, m)`` (:class:`~sb3_demer.training.posterior.HiddenPosterior`)
+        that proposes the particles instead of ``pi_h``; each weight gains ``log p(a_H | o_A, m) - log q(a_H | ...)``
     """
     n_ep, horizon, _ = episodes.obs.shape
     hid, s, dev = policy.hidden_dim, n_particles, episodes.obs.device
@@ -100,9 +103,20 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         x = th.cat([episodes.obs[:, t], episodes.act_a[:, t]], dim=1).expand(s, n_ep, -1)
         eps = th.randn(s, n_ep, hid, generator=generator).to(dev)
         feats = th.cat([x, memory, eps], dim=2).reshape(s * n_ep, -1)
-        latent, hidden = policy.mlp_extractor.actor_and_hidden(feats)  # one pass of pi_h for the weights and the move
+        correction = 0.0
+        if proposal is None:  # one pass of pi_h for the weights and the move
+            latent, hidden = policy.mlp_extractor.actor_and_hidden(feats)
+        else:  # the particles proposed given the step's logged response, reweighed by the prior pi_h
+            ext, x_flat, m_flat = policy.mlp_extractor, x.reshape(s * n_ep, -1), memory.reshape(s * n_ep, -1)
+            q_mean, q_log_std = proposal(x_flat, episodes.act_b[:, t].repeat(s, 1), m_flat)
+            hidden = q_mean + q_log_std.exp() * eps.reshape(s * n_ep, -1)
+            p_mean, p_log_std = ext.confounder.gaussian(ext.hidden_context(feats))
+            correction = (gaussian_log_prob(hidden, p_mean, p_log_std)
+                          - gaussian_log_prob(hidden, q_mean, q_log_std)).reshape(s, n_ep)
+            latent = ext.actor_given_hidden(x_flat, hidden)
         dist = policy._get_action_dist_from_latent(latent)
         log_w = dist.log_prob(agent_actions(policy.action_space, episodes.act_b[:, t].repeat(s, 1))).reshape(s, n_ep)
+        log_w = log_w + correction
         if platform is not None:  # the logged platform action is evidence about the hidden state as well
             obs_h = th.cat([episodes.obs[:, t].repeat(s, 1), hidden], dim=1)
             log_a = platform.get_distribution(obs_h).log_prob(
@@ -110,7 +124,7 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
             log_w = log_w + log_a
         step = th.logsumexp(log_w, dim=0) - math.log(s)
         if platform is not None and conditional:
-            step = step - (th.logsumexp(log_a, dim=0) - math.log(s))
+            step = step - (th.logsumexp(log_a + correction, dim=0) - math.log(s))
         out.append(step)
         if t + 1 < horizon:
             hidden = hidden.reshape(s, n_ep, hid)
@@ -123,10 +137,12 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
 
 
 def sequence_nll(policy: ActorCriticPolicy, episodes: LoggedEpisodes, n_particles: int,
-                 generator: th.Generator | None = None, platform: ActorCriticPolicy | None = None) -> th.Tensor:
+                 generator: th.Generator | None = None, platform: ActorCriticPolicy | None = None,
+                 proposal: nn.Module | None = None) -> th.Tensor:
     """Mean negative log-likelihood per valid step of logged episodes under a joint policy with a hidden memory
-    (with a deconfounding world's ``platform``: of both logged actions, see :func:`filtered_log_likelihood`)."""
-    ll = filtered_log_likelihood(policy, episodes, n_particles, generator, platform)
+    (with a deconfounding world's ``platform``: of both logged actions; with a ``proposal``, its particles; see
+    :func:`filtered_log_likelihood`)."""
+    ll = filtered_log_likelihood(policy, episodes, n_particles, generator, platform, proposal=proposal)
     return -ll.sum() / episodes.mask.sum().clamp(min=1)
 
 
@@ -154,7 +170,8 @@ def nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th.Tensor, 
 
 def minibatches(name: str, role: str, policy: ActorCriticPolicy, samples: tuple[th.Tensor, ...],
                 episodes: LoggedEpisodes | None, batch_size: int, hidden_dim: int, n_samples: int,
-                generator: th.Generator, platform: ActorCriticPolicy | None = None) -> tuple[int, int, Any]:
+                generator: th.Generator, platform: ActorCriticPolicy | None = None,
+                proposal: nn.Module | None = None) -> tuple[int, int, Any]:
     """How agent ``name``'s likelihood is taken on minibatches: ``(units, units per minibatch, nll(index))``, a unit
     being a logged step (:func:`marginal_nll`) or, for a joint policy with a hidden memory, a whole logged episode
     (:func:`sequence_nll`, about ``batch_size`` steps per minibatch; with a deconfounding world's ``platform``, the
@@ -163,7 +180,7 @@ def minibatches(name: str, role: str, policy: ActorCriticPolicy, samples: tuple[
         if episodes is None:
             raise ValueError(f"episodes: {name} has a hidden memory, whose likelihood needs the logged episodes")
         return (episodes.obs.shape[0], episode_batch(episodes, batch_size),
-                lambda idx: sequence_nll(policy, episodes.subset(idx), n_samples, generator, platform))
+                lambda idx: sequence_nll(policy, episodes.subset(idx), n_samples, generator, platform, proposal))
     n = samples[0].shape[0]
     return (n, min(batch_size, n),
             lambda idx: marginal_nll(policy, role, *(x[idx] for x in samples), hidden_dim, n_samples, generator))
@@ -216,8 +233,8 @@ def marginal_nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th
 
 @th.no_grad()
 def validation_nll(policy: ActorCriticPolicy, samples: tuple[th.Tensor, ...] | LoggedEpisodes, hidden_dim: int,
-                   n_samples: int, seed: int = 0, chunk: int = 4096, platform: ActorCriticPolicy | None = None
-                   ) -> float:
+                   n_samples: int, seed: int = 0, chunk: int = 4096, platform: ActorCriticPolicy | None = None,
+                   proposal: nn.Module | None = None) -> float:
     """``pi_hb``'s mean marginal negative log-likelihood on held-out samples, with a fixed noise seed (on held-out
     :class:`LoggedEpisodes` for a policy with a hidden memory: :func:`sequence_nll`, ``chunk`` steps at a time; with
     a deconfounding world's ``platform``, of both logged actions)."""
@@ -226,7 +243,7 @@ def validation_nll(policy: ActorCriticPolicy, samples: tuple[th.Tensor, ...] | L
         size, total = episode_batch(samples, chunk), 0.0
         for i in range(0, samples.obs.shape[0], size):
             part = samples.subset(th.arange(i, min(i + size, samples.obs.shape[0])))
-            total += float(filtered_log_likelihood(policy, part, n_samples, gen, platform).sum())
+            total += float(filtered_log_likelihood(policy, part, n_samples, gen, platform, proposal=proposal).sum())
         return -total / max(float(samples.mask.sum()), 1.0)
     n = samples[0].shape[0]
     total = 0.0

@@ -33,7 +33,7 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from torch import nn
 
-from sb3_demer.config import LikelihoodConfig, WorldConfig
+from sb3_demer.config import ACTIVATIONS, LikelihoodConfig, WorldConfig
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.progress import progress_bar as progress_bar_for
 from sb3_demer.serialization import SavedFile
@@ -47,6 +47,7 @@ from sb3_demer.training.likelihood import (
     normalised_steps,
     validation_nll,
 )
+from sb3_demer.training.posterior import HiddenPosterior
 from sb3_demer.world import ReconstructedWorld
 from wrappers.common import Transition
 
@@ -80,10 +81,10 @@ class LikelihoodTrainer(TrainerBase):
         #: a deconfounding world's pi_a reads the hidden state: it is fitted with pi_hb, to the episodes' likelihood
         #: of both logged actions, and kept with it
         self._platform = self.world.platform_policy if world_config.deconfound else None
-        self._kept: dict[str, nn.Module] = {"pi_hb": self.world.joint_policy}
-        if self._platform is not None:
-            self._kept["pi_hb"] = nn.ModuleList([self.world.joint_policy, self._platform])
-        elif self.world.platform_policy is not None:
+        self._proposal = self._build_proposal(spec, world_config, config)
+        joint = [m for m in (self.world.joint_policy, self._platform, self._proposal) if m is not None]
+        self._kept: dict[str, nn.Module] = {"pi_hb": joint[0] if len(joint) == 1 else nn.ModuleList(joint)}
+        if self._platform is None and self.world.platform_policy is not None:
             self.policies["pi_a"] = ("a", self.world.platform_policy)
             self._kept["pi_a"] = self.world.platform_policy
         self.optimizers = {name: th.optim.Adam(actor_parameters(self._kept[name]), lr=config.learning_rate)
@@ -107,12 +108,24 @@ class LikelihoodTrainer(TrainerBase):
         n_samples = getattr(config, "n_samples", 1)
         self._batches = {name: minibatches(name, role, policy, self._fit, fit_episodes, config.batch_size,
                                            self.world.hidden_dim, n_samples, self.generators[name],
-                                           self._platform if role == "hb" else None)
+                                           self._platform if role == "hb" else None,
+                                           self._proposal if role == "hb" else None)
                          for name, (role, policy) in self.policies.items()}
         self.num_timesteps, self.n_epochs_trained = 0, 0
         self.best_val_nll = float("inf")  # pi_hb's, the response model's
         if init is not None:
             self._load_training_state(init)
+
+    def _build_proposal(self, spec: Any, world_config: WorldConfig, config: Any) -> HiddenPosterior | None:
+        """The particle filter's learned proposal (``config.posterior``), or ``None``."""
+        if not getattr(config, "posterior", False):
+            return None
+        if not world_config.hidden_memory:
+            raise ValueError("posterior: a learned posterior proposes the particle filter's hidden states; it needs "
+                             "hidden_memory=True, found hidden_memory=False")
+        return HiddenPosterior(spec.obs_dim + spec.act_a_width, spec.act_b_width, world_config.memory_dim,
+                               world_config.hidden_dim, list(world_config.net_arch),
+                               getattr(nn, ACTIVATIONS[world_config.activation_fn])).to(self.device)
 
     # ------------------------------------------------------------------ names
     @property
@@ -144,7 +157,7 @@ class LikelihoodTrainer(TrainerBase):
                 return nll(policy, "a", *self._val, 0).item()
         samples = self._val_episodes if self._val_episodes is not None else self._val
         return validation_nll(policy, samples, self.world.hidden_dim, getattr(self.config, "n_samples", 1), seed,
-                              platform=self._platform)
+                              platform=self._platform, proposal=self._proposal)
 
     # ------------------------------------------------------------------ the loop
     def learn(self, total_timesteps: int, callback: BaseCallback | None = None, log_interval: int = 1,
@@ -242,6 +255,8 @@ class LikelihoodTrainer(TrainerBase):
                     "n_epochs_trained": self.n_epochs_trained, "best_val_nll": self.best_val_nll}
         tensors: dict[str, Any] = {self._optimizer_name(k): opt.state_dict() for k, opt in self.optimizers.items()}
         tensors.update({f"likelihood_scheduler_{k}": sch.state_dict() for k, sch in self.schedulers.items()})
+        if self._proposal is not None:
+            tensors["likelihood_posterior"] = self._proposal.state_dict()
         arrays, train_json = {}, None
         if resumable is not None:
             state = {**resumable, "log_dir": self.logger.get_dir(),
@@ -273,6 +288,8 @@ class LikelihoodTrainer(TrainerBase):
         for k, sch in self.schedulers.items():
             if f"likelihood_scheduler_{k}" in saved.tensors:
                 sch.load_state_dict(saved.tensors[f"likelihood_scheduler_{k}"])
+        if self._proposal is not None and "likelihood_posterior" in saved.tensors:
+            self._proposal.load_state_dict(saved.tensors["likelihood_posterior"])
         training = saved.meta.get("training") or {}
         self.num_timesteps = int(training.get("num_timesteps", 0))
         self.n_epochs_trained = int(training.get("n_epochs_trained", 0))
