@@ -406,28 +406,23 @@ def run_sweep_task(args: argparse.Namespace) -> int:
 
 
 def run_sessions_task(args: argparse.Namespace) -> int:
-    from sb3_demer.experiments import sessions as sessions_exp
-
-    overrides = _overrides(args, (*SHARED, *SESSIONS_ONLY))
-    overrides.update(policy_algo=args.policy_algo.upper() if args.policy_algo else None, seed=args.seed)
-    cfg = sessions_exp.make_config(args.preset, **overrides)
-    t0 = time.perf_counter()
-    run_dir = _train(sessions_exp.run_sessions, cfg)
-    with open(os.path.join(run_dir, "report.md")) as f:
-        print(f.read())
-    print(f"run folder : {run_dir}  ({time.perf_counter() - t0:.0f} s)")
-    print(f"tensorboard: tensorboard --logdir {os.path.join(run_dir, 'tb')}")
-    return 0
+    return _run_report_task(args, "sessions", SESSIONS_ONLY)
 
 
 def run_recommender_task(args: argparse.Namespace) -> int:
-    from sb3_demer.experiments import recommender as rec_exp
+    return _run_report_task(args, "recommender", RECOMMENDER_ONLY)
 
-    overrides = _overrides(args, (*SHARED, *RECOMMENDER_ONLY))
+
+def _run_report_task(args: argparse.Namespace, task: str, own: tuple[str, ...]) -> int:
+    """An experiment of ``sb3_demer.experiments.<task>`` with ``make_config`` and ``run_<task>``; prints its report."""
+    import importlib
+
+    exp = importlib.import_module(f"sb3_demer.experiments.{task}")
+    overrides = _overrides(args, (*SHARED, *own))
     overrides.update(policy_algo=args.policy_algo.upper() if args.policy_algo else None, seed=args.seed)
-    cfg = rec_exp.make_config(args.preset, **overrides)
+    cfg = exp.make_config(args.preset, **overrides)
     t0 = time.perf_counter()
-    run_dir = _train(rec_exp.run_recommender, cfg)
+    run_dir = _train(getattr(exp, f"run_{task}"), cfg)
     with open(os.path.join(run_dir, "report.md")) as f:
         print(f.read())
     print(f"run folder : {run_dir}  ({time.perf_counter() - t0:.0f} s)")

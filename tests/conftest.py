@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_demer.worlds import toy
 
@@ -39,3 +40,15 @@ def ragged_arrays(seed=0, n=6, horizon=5):
     act_b = rng.normal(size=(n, horizon, 3)).astype(np.float32)
     lengths = rng.integers(1, horizon + 1, size=n)
     return obs, act_a, act_b, lengths
+
+
+class StopAtEpoch(BaseCallback):
+    """Stops a likelihood or behaviour-cloning training after ``epoch`` epochs (their ``on_step`` comes once per
+    epoch, with the run's state in ``locals["run"]``)."""
+
+    def __init__(self, epoch):
+        super().__init__()
+        self.epoch = epoch
+
+    def _on_step(self):
+        return self.locals["run"]["epoch"] < self.epoch

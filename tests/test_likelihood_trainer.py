@@ -4,7 +4,7 @@ logs, no simulation; held-out selection, early stop, TensorBoard, save/load and 
 import numpy as np
 import pytest
 import torch as th
-from conftest import small_model_kwargs
+from conftest import StopAtEpoch, small_model_kwargs
 from stable_baselines3.common.callbacks import BaseCallback
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -14,15 +14,6 @@ from sb3_demer.training.likelihood import marginal_nll, normalised_steps
 from sb3_demer.worlds import toy
 
 LIK = {"net_arch": [16, 16], "seed": 0, "trainer": "likelihood"}
-
-
-class _StopAtEpoch(BaseCallback):
-    def __init__(self, epoch):
-        super().__init__()
-        self.epoch = epoch
-
-    def _on_step(self):
-        return self.locals["run"]["epoch"] < self.epoch
 
 
 def _params(model):
@@ -82,7 +73,7 @@ def test_save_load_and_resume_are_exact(toy_data, tmp_path, hidden_memory, poste
     budget = 6 * train.n_steps
     full = DEMER(train, toy.toy_transition, **kwargs).learn(budget)
     cut = DEMER(train, toy.toy_transition, **kwargs)
-    cut.learn(budget, checkpoint_dir=str(tmp_path), checkpoint_every=1, callback=_StopAtEpoch(3))
+    cut.learn(budget, checkpoint_dir=str(tmp_path), checkpoint_every=1, callback=StopAtEpoch(3))
     assert cut.trainer.n_epochs_trained == 3
     resumed = DEMER(train, toy.toy_transition, **kwargs)
     resumed.learn(1, resume_from=tmp_path / "latest.zip")  # the checkpoint's target, from epoch 3

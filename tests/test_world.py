@@ -17,7 +17,7 @@ from sb3_demer import DEMER, MAIL, SUP, ReconstructedWorld, WorldConfig, load_an
 from sb3_demer.config import AdversarialConfig
 from sb3_demer.platform import train_platform_policy
 from sb3_demer.worlds import toy
-from tests.conftest import small_model_kwargs
+from tests.conftest import StopAtEpoch, small_model_kwargs
 
 DATA = pathlib.Path(__file__).parent / "data"
 ROOT = pathlib.Path(__file__).parent.parent
@@ -125,21 +125,12 @@ def test_learn_uses_one_torch_thread_by_default_and_restores_the_setting(toy_dat
         DEMER(toy_data[0], toy.toy_transition, **small_model_kwargs(n_threads=0))
 
 
-class _StopAtEpoch(BaseCallback):
-    def __init__(self, epoch):
-        super().__init__()
-        self.epoch = epoch
-
-    def _on_step(self):
-        return self.locals["run"]["epoch"] < self.epoch
-
-
 def test_sup_checkpoint_resume_is_bit_identical(toy_data, tmp_path):
     train = toy_data[0]
     budget = 12 * train.n_steps
     full = SUP(train, toy.toy_transition, seed=0, patience=50).learn(budget)
     cut = SUP(train, toy.toy_transition, seed=0, patience=50)
-    cut.learn(budget, checkpoint_dir=str(tmp_path), checkpoint_every=2, callback=_StopAtEpoch(5))
+    cut.learn(budget, checkpoint_dir=str(tmp_path), checkpoint_every=2, callback=StopAtEpoch(5))
     assert cut.n_epochs_trained == 5
     resumed = SUP(train, toy.toy_transition, seed=0, patience=50)
     resumed.learn(1, resume_from=tmp_path / "latest.zip")  # the checkpoint's target, from epoch 4

@@ -63,8 +63,6 @@ class RecommenderConfig(WorldExperimentSettings):
     """slates per session"""
     confounding: float = 0.2
     """the logged policy's probability of focusing a slate on the user's hidden interest (0: random logging)"""
-    policy_timesteps: int = 150_000
-    """environment steps of every platform policy (the same in every world)"""
     policy_n_envs: int = 128
     """parallel trajectories of the platform-policy training worlds"""
     policy_warm_start: bool = False
