@@ -61,6 +61,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sb3_demer.worlds.rows import RowStates
+
 STATIC = ("tenure", "premium", "home_demand", "activity", "bonus_sens")
 OBS_NAMES = (*STATIC, "city_a", "city_b", "city_c", "dow", "last_fos", "last_hours")
 ACT_A_NAMES = ("target", "bonus")
@@ -366,7 +368,7 @@ class DriverWorldEnv(gym.Env):
         return self._obs.copy(), reward, False, self._t >= self.world.horizon, info
 
 
-class TrueResponse:
+class TrueResponse(RowStates):
     """The true world as a response model: the same interface as a reconstruction, answered by :class:`DriverWorld`.
 
     It lets the true world stand wherever a reconstruction does: ``ReconstructedVecEnv(TrueResponse(...), ...)``
@@ -374,6 +376,8 @@ class TrueResponse:
     :func:`~sb3_demer.evaluation.metrics.policy_return` evaluates a policy in it (``TrueResponse`` is also a plain
     batched ``(obs, act_a) -> act_b`` callable).  The hidden confounder and the noise are always sampled
     (``deterministic`` is accepted for compatibility and ignored: the true world has no mean response to use).
+    In the persistent world each row is one driver whose hidden state carries over until ``start_episodes``
+    restarts it (:class:`~sb3_demer.worlds.rows.RowStates`; ``reset(seed)`` restarts the randomness too).
 
     :param world: the :class:`DriverWorld`
     :param spec: start states, lengths and units of the episodes to simulate (e.g. ``logs.spec()``)
@@ -384,22 +388,7 @@ class TrueResponse:
     def __init__(self, world: DriverWorld, spec: Any, period: str = "test", seed: int = 0) -> None:
         world.city_params(np.zeros(1, int), period)  # validates period
         self.world, self.spec, self.period = world, spec, period
-        self.reset(seed)
-
-    def reset(self, seed: int) -> None:
-        """Restart the world's randomness from ``seed`` (e.g. to evaluate policies on common random numbers) and
-        forget the drivers' hidden states."""
-        self.rng = np.random.default_rng(seed)
-        self.state: dict[str, np.ndarray] | None = None
-        self._restart = np.zeros(0, np.int64)  # rows whose episode restarts at the next call
-
-    def start_episodes(self, rows: np.ndarray | None = None) -> None:
-        """The persistent world: rows ``rows`` (``None``: every row) start a new driver-episode at their next call,
-        from a fresh hidden state (the daily world keeps none).  Simulators call it when trajectories restart."""
-        if rows is None:
-            self.state = None
-        else:
-            self._restart = np.union1d(self._restart, np.asarray(rows, np.int64))
+        super().__init__(seed)
 
     def predict_action_b(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = False,
                          generator: Any = None) -> np.ndarray:
@@ -410,13 +399,7 @@ class TrueResponse:
         """
         obs = np.asarray(obs, np.float64)
         if self.world.persistent:
-            if self.state is None or self.state["pressure"].shape[0] != obs.shape[0]:
-                self.state, self._restart = self.world.initial_state(obs, self.rng, self.period), np.zeros(0, np.int64)
-            elif self._restart.size:
-                fresh = self.world.initial_state(obs[self._restart], self.rng, self.period)
-                for k, v in fresh.items():
-                    self.state[k][self._restart] = v
-                self._restart = np.zeros(0, np.int64)
+            self.states(obs.shape[0], lambda rows: self.world.initial_state(obs[rows], self.rng, self.period))
         return self.world.step(obs, np.asarray(act_a, np.float64), self.rng, self.period,
                                self.state)[1].astype(np.float32)
 

@@ -43,6 +43,8 @@ from typing import Any
 
 import numpy as np
 
+from sb3_demer.worlds.rows import RowStates
+
 N_TOPICS = 5
 TEMPERATURE = 2.5
 SWITCH = 0.02
@@ -224,9 +226,9 @@ class RecommenderWorld:
         return pd.DataFrame(table)
 
 
-class TrueRecommenderResponse:
+class TrueRecommenderResponse(RowStates):
     """The true world as a response model (a reconstruction's interface): each row is one user whose hidden state
-    carries over from call to call until :meth:`start_episodes` restarts it.
+    carries over from call to call until ``start_episodes`` restarts it (:class:`~sb3_demer.worlds.rows.RowStates`).
 
     ``ReconstructedVecEnv(TrueRecommenderResponse(...), world.transition, platform_reward, ...)`` trains an oracle
     on the same start states as the rebuilt worlds, and :func:`~sb3_demer.evaluation.metrics.policy_return`
@@ -239,29 +241,14 @@ class TrueRecommenderResponse:
 
     def __init__(self, world: RecommenderWorld, spec: Any, seed: int = 0) -> None:
         self.world, self.spec = world, spec
-        self.rng = np.random.default_rng(seed)
-        self.state: dict[str, np.ndarray] | None = None
-        self._restart = np.zeros(0, np.int64)
-
-    def start_episodes(self, rows: np.ndarray | None = None) -> None:
-        """Rows ``rows`` (``None``: every row) are new users at their next call."""
-        if rows is None:
-            self.state = None
-        else:
-            self._restart = np.union1d(self._restart, np.asarray(rows, np.int64))
+        super().__init__(seed)
 
     def predict_action_b(self, obs: np.ndarray, act_a: np.ndarray, deterministic: bool = False,
                          generator: Any = None) -> np.ndarray:
         """The users' clicks ``(n, K)`` (always sampled: the true world has no mean response)."""
         act_a = np.asarray(act_a, np.float64)
-        n = act_a.shape[0]
-        if self.state is None or self.state["interest"].shape[0] != n:
-            self.state, self._restart = self.world.initial_state(n, self.rng), np.zeros(0, np.int64)
-        elif self._restart.size:
-            for k, v in self.world.initial_state(self._restart.size, self.rng).items():
-                self.state[k][self._restart] = v
-            self._restart = np.zeros(0, np.int64)
-        return self.world.step(act_a, self.state, self.rng)
+        state = self.states(act_a.shape[0], lambda rows: self.world.initial_state(rows.size, self.rng))
+        return self.world.step(act_a, state, self.rng)
 
     def __call__(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
         return self.predict_action_b(obs, act_a)
