@@ -320,7 +320,9 @@ class LikelihoodConfig(_Config):
     :param lr_patience: epochs without held-out improvement before the learning rate decays
     :param posterior: with a hidden memory, the particle filter proposes its particles from a learned posterior
         ``q(a_H | o_A, a_A, a_B, m)`` trained with the networks (:mod:`sb3_demer.training.posterior`), instead of
-        from ``pi_h``; the world still simulates with ``pi_h``
+        from ``pi_h``; the world still simulates with ``pi_h``.  ``None`` (the default): on for a deconfounding world
+        (``WorldConfig.deconfound``), where it is what makes the hidden state carry what the logged policy read
+        (docs/deconfounding.md), off otherwise
     :param seed: seed of the split, the minibatches, the noise and the networks
     """
 
@@ -331,7 +333,7 @@ class LikelihoodConfig(_Config):
     n_samples: int = 16
     lr_decay: float = 0.3
     lr_patience: int = 2
-    posterior: bool = False
+    posterior: bool | None = None
     seed: int | None = None
 
     def __post_init__(self) -> None:
@@ -342,6 +344,9 @@ class LikelihoodConfig(_Config):
         for name in ("patience", "batch_size", "n_samples"):
             object.__setattr__(self, name, _integer(name, getattr(self, name), 1))
         object.__setattr__(self, "lr_patience", _integer("lr_patience", self.lr_patience, 0))
+        if self.posterior not in (None, True, False):
+            raise ValueError(f"posterior: expected True, False or None (on for a deconfounding world), found "
+                             f"{self.posterior!r}")
         if not (isinstance(self.learning_rate, numbers.Real) and math.isfinite(self.learning_rate)
                 and self.learning_rate > 0):
             raise ValueError(f"learning_rate: expected a finite value > 0, found {self.learning_rate!r}")

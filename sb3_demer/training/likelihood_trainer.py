@@ -118,7 +118,8 @@ class LikelihoodTrainer(TrainerBase):
 
     def _build_proposal(self, spec: Any, world_config: WorldConfig, config: Any) -> HiddenPosterior | None:
         """The particle filter's learned proposal (``config.posterior``), or ``None``."""
-        if not getattr(config, "posterior", False):
+        posterior = getattr(config, "posterior", False)
+        if not (world_config.deconfound if posterior is None else posterior):
             return None
         if not world_config.hidden_memory:
             raise ValueError("posterior: a learned posterior proposes the particle filter's hidden states; it needs "
