@@ -202,13 +202,94 @@ def behaviour_clone(policy: Any, obs: np.ndarray, actions: np.ndarray, n_epochs:
     return losses["platform"]
 
 
+class BehaviourRegulariser(BaseCallback):
+    """Behaviour-regularised policy search: after every policy update, ``steps`` Adam steps on the logged actions'
+    negative log-likelihood under the agent's policy (its actor only), at the logged states.
+
+    The proximal form of a behaviour-cloning term in the objective, as TD3+BC adds one for model-free offline RL,
+    for any SB3 algorithm (TRPO's natural-gradient step has no place for an extra loss term): the policy improves
+    on the rebuilt world's reward but is pulled back towards what the logs show wherever it drifts away from it.
+    ``steps x learning_rate`` is its weight.  ``train_platform_policy(behaviour=...)`` adds it.
+
+    :param obs: logged states ``(n, obs_dim)``, raw units (normalised with the agent's running statistics each time)
+    :param actions: the logged actions in the agent's units (``[-1, 1]``; categories for a discrete platform)
+    :param steps: Adam steps after each update
+    :param learning_rate: their step size
+    :param batch_size: logged pairs per step
+    :param seed: seed of the minibatches
+    """
+
+    def __init__(self, obs: np.ndarray, actions: np.ndarray, steps: int = 5, learning_rate: float = 1e-3,
+                 batch_size: int = 256, seed: int = 0) -> None:
+        super().__init__()
+        if steps < 1 or not learning_rate > 0:
+            raise ValueError(f"behaviour_steps, behaviour_lr: expected >= 1 and > 0, found {steps}, {learning_rate}")
+        self.obs, self.actions = np.asarray(obs, np.float64), actions
+        self.steps, self.learning_rate, self.batch_size = int(steps), float(learning_rate), int(batch_size)
+        self.rng = np.random.default_rng(seed)
+        self.last_nll = float("nan")
+
+    def _on_training_start(self) -> None:
+        import torch as th
+
+        from sb3_demer.training.likelihood import actor_parameters
+
+        self.optimizer = th.optim.Adam(actor_parameters(self.model.policy), lr=self.learning_rate)
+        self._updates_seen = 0
+
+    def _on_rollout_start(self) -> None:
+        import torch as th
+
+        from sb3_demer.training.likelihood import nll
+
+        if self.model._n_updates == self._updates_seen:  # no policy update since the last pull (the first rollout)
+            return
+        self._updates_seen = self.model._n_updates
+        policy, norm = self.model.policy, self.model.get_vec_normalize_env()
+        x = norm.normalize_obs(self.obs) if norm is not None else self.obs
+        x, y = th.as_tensor(np.asarray(x, np.float32)), th.as_tensor(np.asarray(self.actions, np.float32))
+        for _ in range(self.steps):
+            idx = th.as_tensor(self.rng.integers(0, x.shape[0], min(self.batch_size, x.shape[0])))
+            loss = nll(policy, "a", x[idx].to(policy.device), y[idx].to(policy.device), y[idx].to(policy.device), 0)
+            self.optimizer.zero_grad()
+            loss.backward()
+            self.optimizer.step()
+            self.last_nll = loss.item()
+        self.logger.record("behaviour/nll", self.last_nll)
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def _agent_units(rescaled: Any, discrete: bool, base_policy: Any, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+    """Logged raw actions in the agent's units: ``[-1, 1]`` over the box, the adjustment of ``base_policy``, or the
+    one-hot categories of a discrete platform (what :func:`behaviour_clone` and :class:`BehaviourRegulariser` fit)."""
+    if base_policy is not None:
+        unit = (act - np.asarray(base_policy(obs), np.float64)) / rescaled.scale
+    elif discrete:
+        return to_features(rescaled.action_space, act)
+    else:
+        unit = 2.0 * (act - rescaled.low) / (rescaled.high - rescaled.low) - 1.0
+    return np.clip(unit, -1.0, 1.0).astype(np.float32)
+
+
+def _logged_pairs(name: str, pairs: Any, act_dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Logged ``(obs, act_a)`` checked: two ``(n, dim)`` arrays of one length, ``act_dim`` action columns."""
+    obs, act = (np.asarray(x, np.float64) for x in pairs)
+    if obs.ndim != 2 or act.ndim != 2 or obs.shape[0] != act.shape[0] or act.shape[1] != act_dim:
+        raise ValueError(f"{name}: expected (obs (n, obs_dim), act_a (n, {act_dim})), found shapes {obs.shape}, "
+                         f"{act.shape}")
+    return obs, act
+
+
 def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timesteps: int = 200_000,
                           seed: int | None = None, tensorboard_log: str | None = None, tb_log_name: str = "platform",
                           callback: Any = None, progress_bar: bool = False, policy_kwargs: dict[str, Any] | None = None,
                           algo_kwargs: dict[str, Any] | None = None, base_policy: Any = None,
                           residual_scale: Any = None, verbose: int = 0,
                           warm_start: tuple[np.ndarray, np.ndarray] | None = None,
-                          warm_start_epochs: int = 20) -> PlatformPolicy:
+                          warm_start_epochs: int = 20, behaviour: tuple[np.ndarray, np.ndarray] | None = None,
+                          behaviour_steps: int = 5, behaviour_lr: float = 1e-3) -> PlatformPolicy:
     """Train a platform policy with an SB3 algorithm in a world with a bounded ``Box`` or a discrete action space.
 
     The agent acts in ``[-1, 1]`` (:class:`~wrappers.rescale.VecRescaleAction`; in a discrete space (``Discrete``,
@@ -228,6 +309,9 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
         observation normaliser is set to the logged states' statistics and its actor is fitted to the logged
         programs by maximum likelihood (:func:`behaviour_clone`, ``warm_start_epochs`` epochs), so that it starts
         as the logged policy (a residual agent: as its logged adjustment of ``base_policy``)
+    :param behaviour: logged ``(obs, act_a)`` (raw units): behaviour-regularised search, ``behaviour_steps`` Adam
+        steps of size ``behaviour_lr`` on their negative log-likelihood after every update
+        (:class:`BehaviourRegulariser`; logged as ``behaviour/nll``)
     :return: the deployable :class:`PlatformPolicy`
     """
     from sb3_demer.config import resolve_algo
@@ -252,25 +336,23 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
     env = VecNormalize(VecMonitor(rescaled), norm_obs=True, norm_reward=True, gamma=kwargs.get("gamma", 0.99))
     model = algo_class("MlpPolicy", env, seed=seed, tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs,
                        verbose=verbose, **kwargs)
-    if warm_start is not None:
-        obs, act = (np.asarray(x, np.float64) for x in warm_start)
-        act_dim = category_counts(venv.action_space).size if discrete else rescaled.low.shape[0]
-        if obs.ndim != 2 or act.ndim != 2 or obs.shape[0] != act.shape[0] or act.shape[1] != act_dim:
-            raise ValueError(f"warm_start: expected (obs (n, obs_dim), act_a (n, {act_dim})), found "
-                             f"shapes {obs.shape}, {act.shape}")
+    act_dim = category_counts(venv.action_space).size if discrete else rescaled.low.shape[0]
+    logged = {name: _logged_pairs(name, pairs, act_dim) for name, pairs in (("warm_start", warm_start),
+                                                                          ("behaviour", behaviour)) if pairs is not None}
+    if "warm_start" in logged:
+        obs, act = logged["warm_start"]
         env.obs_rms.mean, env.obs_rms.var, env.obs_rms.count = obs.mean(0), obs.var(0), float(obs.shape[0])
         x = np.clip((obs - env.obs_rms.mean) / np.sqrt(env.obs_rms.var + env.epsilon), -env.clip_obs, env.clip_obs)
-        if base_policy is not None:
-            unit = (act - np.asarray(base_policy(obs), np.float64)) / rescaled.scale
-        elif discrete:
-            unit = act
-        else:
-            unit = 2.0 * (act - rescaled.low) / (rescaled.high - rescaled.low) - 1.0
-        behaviour_clone(model.policy, x, unit, warm_start_epochs, seed=seed or 0)
-    if isinstance(venv, ReconstructedVecEnv):  # what the world reports per step (clipping, uncertainty) in TensorBoard
+        behaviour_clone(model.policy, x, act if discrete else _agent_units(rescaled, discrete, base_policy, obs, act),
+                        warm_start_epochs, seed=seed or 0)
+    extra: list[BaseCallback] = [WorldInfoLogger()] if isinstance(venv, ReconstructedVecEnv) else []
+    if "behaviour" in logged:
+        obs, act = logged["behaviour"]
+        extra.append(BehaviourRegulariser(obs, _agent_units(rescaled, discrete, base_policy, obs, act),
+                                          behaviour_steps, behaviour_lr, seed=seed or 0))
+    if extra:  # what the world reports per step (clipping, uncertainty) in TensorBoard; the behaviour term
         user = [] if callback is None else list(callback) if isinstance(callback, list) else [callback]
-        callback = CallbackList([WorldInfoLogger()] + [c if isinstance(c, BaseCallback) else ConvertCallback(c)
-                                                         for c in user])
+        callback = CallbackList(extra + [c if isinstance(c, BaseCallback) else ConvertCallback(c) for c in user])
     model.learn(total_timesteps, callback=callback, tb_log_name=tb_log_name, progress_bar=progress_bar)
     low, high = (None, None) if discrete else (rescaled.low, rescaled.high)
     return PlatformPolicy(model, env.obs_rms.mean, env.obs_rms.var, low, high, env.clip_obs, env.epsilon, base_policy,

@@ -131,3 +131,26 @@ def test_a_warm_started_free_policy_starts_as_the_logged_one():
     assert np.all(err(cold) > 2 * err(warm)), (err(cold), err(warm))
     with pytest.raises(ValueError, match="warm_start: expected"):
         train_platform_policy(venv, "PPO", 32, warm_start=(obs, act_a[:, :1]))
+
+
+def test_behaviour_regularised_search_stays_near_the_logged_programs(small_logs, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    world, data = small_logs
+    obs, act_a, _ = data.flat()
+    # a reward that pays for the largest bonus: a free policy runs to the edge of the box, away from the logs
+    greedy = lambda o, a, b: a[:, 1].astype(np.float64)  # noqa: E731
+    make = lambda: ReconstructedVecEnv(W.TrueResponse(world, data.spec()), W.driver_transition, greedy, 16,  # noqa: E731
+                                       seed=0)
+    kw = {"algo_kwargs": {"n_steps": 16, "batch_size": 256, "learning_rate": 3e-3}, "seed": 0}
+    free = train_platform_policy(make(), "PPO", 4096, **kw)
+    held = train_platform_policy(make(), "PPO", 4096, behaviour=(obs, act_a), behaviour_steps=30, behaviour_lr=1e-2,
+                                 tensorboard_log=str(tmp_path), **kw)
+    gap = lambda p: float(np.mean(np.abs(p(obs)[:, 1] - act_a[:, 1])))  # noqa: E731
+    assert gap(held) < 0.5 * gap(free), (gap(held), gap(free))
+    assert free(obs)[:, 1].mean() > held(obs)[:, 1].mean()  # the free one took the larger bonus
+    ea = EventAccumulator(str(tmp_path / "platform_1"))
+    ea.Reload()
+    assert "behaviour/nll" in ea.Tags()["scalars"]
+    with pytest.raises(ValueError, match=r"behaviour: expected \(obs \(n, obs_dim\), act_a \(n, 2\)\)"):
+        train_platform_policy(make(), "PPO", 64, behaviour=(obs, act_a[:, :1]))
