@@ -48,10 +48,9 @@ from sb3_demer.experiments.settings import (
     experiment_methods,
     from_preset,
     grounding_kwargs,
-    merge_kwargs,
     method_class,
-    method_kwargs,
     recon_budget,
+    train_reconstruction,
     training_kwargs,
     write_period_logs,
 )
@@ -298,15 +297,8 @@ def _job(cfg: DriverConfig, kind: str, name: str, variant: str, run_dir: str, qu
             i = int(variant)
             data, seed = bootstrap_episodes(data, cfg.seed + 1000 + i), cfg.seed + i
             path, run = _member_path(run_dir, name, i), f"{name}_member{i}"
-        shared = merge_kwargs({"algo": cfg.algo, "n_envs": cfg.n_envs, "n_generator_steps": cfg.n_generator_steps},
-                              training_kwargs(cfg), cfg.model_kwargs)
-        model = method_class(name)(data, W.driver_transition, seed=seed, tensorboard_log=tb,
-                              **method_kwargs(name, shared))
-        budget = recon_budget(cfg, name, data.n_steps)
-        model.learn(budget, callback=callback, tb_log_name=run, progress_bar=show_bar)
-        model.save(path)
-        return {"train_seconds": time.perf_counter() - t0, "num_timesteps": int(model.num_timesteps),
-                "budget": budget}
+        return train_reconstruction(cfg, name, data, W.driver_transition, path, seed=seed, tensorboard_log=tb,
+                                    tb_log_name=run, callback=callback, progress_bar=show_bar)
     policy_name = name
     if name == ORACLE:
         test = read_logs(os.path.join(run_dir, "data", "test.parquet"))

@@ -34,10 +34,9 @@ from sb3_demer.evaluation.metrics import episode_outcomes
 from sb3_demer.experiments.settings import (
     WorldExperimentSettings,
     from_preset,
-    merge_kwargs,
     method_class,
-    method_kwargs,
     recon_budget,
+    train_reconstruction,
     training_kwargs,
     write_period_logs,
 )
@@ -134,13 +133,8 @@ def _job(cfg: RecommenderConfig, kind: str, name: str, run_dir: str, queue: Any 
     train = read_logs(os.path.join(run_dir, "data", "train.parquet"))
     transition = R.RecommenderTransition(cfg.horizon)
     if kind == "recon":
-        shared = merge_kwargs({"algo": cfg.algo, "n_envs": cfg.n_envs, "n_generator_steps": cfg.n_generator_steps},
-                              training_kwargs(cfg), cfg.model_kwargs)
-        model = method_class(name)(train, transition, seed=cfg.seed, tensorboard_log=tb, **method_kwargs(name, shared))
-        budget = recon_budget(cfg, name, train.n_steps)
-        model.learn(budget, callback=callback, tb_log_name=name, progress_bar=show_bar)
-        model.save(_path(run_dir, "models", name))
-        return {"train_seconds": time.perf_counter() - t0, "num_timesteps": int(model.num_timesteps), "budget": budget}
+        return train_reconstruction(cfg, name, train, transition, _path(run_dir, "models", name), seed=cfg.seed,
+                                    tensorboard_log=tb, tb_log_name=name, callback=callback, progress_bar=show_bar)
     if name == ORACLE:
         response = R.TrueRecommenderResponse(log_world(cfg), train.spec(), seed=cfg.seed + 1)
         venv = ReconstructedVecEnv(response, transition, R.platform_reward, cfg.policy_n_envs, seed=cfg.seed)

@@ -38,10 +38,9 @@ from sb3_demer.experiments.settings import (
     WorldExperimentSettings,
     from_preset,
     grounding_kwargs,
-    merge_kwargs,
     method_class,
-    method_kwargs,
     recon_budget,
+    train_reconstruction,
     training_kwargs,
     write_period_logs,
 )
@@ -154,15 +153,9 @@ def _job(cfg: SessionsConfig, kind: str, name: str, run_dir: str, queue: Any = N
     show_bar, tb, t0 = cfg.progress_bar and queue is None, os.path.join(run_dir, "tb"), time.perf_counter()
     train = read_logs(os.path.join(run_dir, "data", "train.parquet"))
     if kind == "recon":
-        shared = merge_kwargs({"algo": cfg.algo, "n_envs": cfg.n_envs, "n_generator_steps": cfg.n_generator_steps},
-                              training_kwargs(cfg), {"disc_kwargs": {"absorbing": True}} if cfg.absorbing else {},
-                              cfg.model_kwargs)
-        model = method_class(name)(train, S.session_transition, seed=cfg.seed, tensorboard_log=tb,
-                                   **method_kwargs(name, shared))
-        budget = recon_budget(cfg, name, train.n_steps)
-        model.learn(budget, callback=callback, tb_log_name=name, progress_bar=show_bar)
-        model.save(_model_path(run_dir, name))
-        return {"train_seconds": time.perf_counter() - t0, "num_timesteps": int(model.num_timesteps), "budget": budget}
+        return train_reconstruction(cfg, name, train, S.session_transition, _model_path(run_dir, name), seed=cfg.seed,
+                                    tensorboard_log=tb, tb_log_name=name, callback=callback, progress_bar=show_bar,
+                                    extra={"disc_kwargs": {"absorbing": True}} if cfg.absorbing else None)
     if name == ORACLE:
         test = read_logs(os.path.join(run_dir, "data", "test.parquet"))
         response = S.TrueSessionResponse(log_world(cfg), test.spec(), "test", seed=cfg.seed + 1)

@@ -111,6 +111,25 @@ def recon_budget(cfg: WorldExperimentSettings, method: str, n_steps: int) -> int
     return cfg.iterations * method_class(method).iteration_steps(cfg.n_generator_steps, cfg.n_envs, cfg.horizon)
 
 
+def train_reconstruction(cfg: WorldExperimentSettings, method: str, data: Any, transition: Any, path: str, *,
+                         seed: int, tensorboard_log: str, tb_log_name: str, callback: Any = None,
+                         progress_bar: bool = False, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """One reconstruction job of an experiment: ``method`` (or a variant) built with the experiment's shared
+    constructor arguments (its algorithm, ``N``, ``K``, the training options that are on, ``extra``, then
+    ``model_kwargs``), trained for :func:`recon_budget` and saved to ``path``; returns its timing row."""
+    import time
+
+    t0 = time.perf_counter()
+    shared = merge_kwargs({"algo": cfg.algo, "n_envs": cfg.n_envs, "n_generator_steps": cfg.n_generator_steps},
+                          training_kwargs(cfg), dict(extra or {}), cfg.model_kwargs)
+    model = method_class(method)(data, transition, seed=seed, tensorboard_log=tensorboard_log,
+                                 **method_kwargs(method, shared))
+    budget = recon_budget(cfg, method, data.n_steps)
+    model.learn(budget, callback=callback, tb_log_name=tb_log_name, progress_bar=progress_bar)
+    model.save(path)
+    return {"train_seconds": time.perf_counter() - t0, "num_timesteps": int(model.num_timesteps), "budget": budget}
+
+
 def write_period_logs(world: Any, run_dir: str, seed: int) -> dict[str, str]:
     """A ground-truth world's training- and test-period logs (``world.generate_logs(period, seed)``) written as
     long-format parquet, ``<run_dir>/data/<period>.parquet``; returns their paths."""
