@@ -8,7 +8,6 @@ import gymnasium as gym
 
 from sb3_demer.baselines import GAIL, SUP
 from sb3_demer.config import (
-    METHOD_NAMES,
     AdversarialConfig,
     BCConfig,
     DiscriminatorConfig,
