@@ -48,13 +48,14 @@ from sb3_demer.experiments.settings import (
     experiment_methods,
     from_preset,
     grounding_kwargs,
+    job_context,
     method_class,
     recon_budget,
     train_reconstruction,
     training_kwargs,
     write_period_logs,
 )
-from sb3_demer.jobs import ProgressReporter, run_jobs
+from sb3_demer.jobs import run_jobs
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
 from sb3_demer.uncertainty import PENALTIES, BehaviourSupport, select_penalty_coef
 from sb3_demer.worlds import driver as W
@@ -280,15 +281,9 @@ def _job(cfg: DriverConfig, kind: str, name: str, variant: str, run_dir: str, qu
     ``variant`` of ``name``'s ensemble), ``"policy"`` (a platform policy in ``name``'s training world, or the oracle)
     or ``"penalised"`` (a policy in ``name``'s world penalised as ``variant = "<penalty>@<coef>"``).
     """
-    import torch as th
-
     from sb3_demer.reconstructed_env import ReconstructedVecEnv
 
-    if cfg.torch_threads:
-        th.set_num_threads(cfg.torch_threads)
-    callback = ProgressReporter(queue, job) if queue is not None else None
-    show_bar = cfg.progress_bar and queue is None
-    tb = os.path.join(run_dir, "tb")
+    callback, show_bar, tb = job_context(cfg, run_dir, queue, job)
     t0 = time.perf_counter()
     if kind in ("recon", "member"):
         data = read_logs(os.path.join(run_dir, "data", f"{'train' if kind == 'member' else variant}.parquet"))

@@ -34,13 +34,14 @@ from sb3_demer.evaluation.metrics import episode_outcomes
 from sb3_demer.experiments.settings import (
     WorldExperimentSettings,
     from_preset,
+    job_context,
     method_class,
     recon_budget,
     train_reconstruction,
     training_kwargs,
     write_period_logs,
 )
-from sb3_demer.jobs import ProgressReporter, run_jobs
+from sb3_demer.jobs import run_jobs
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
 from sb3_demer.worlds import recommender as R
 
@@ -122,14 +123,10 @@ def _job(cfg: RecommenderConfig, kind: str, name: str, run_dir: str, queue: Any 
          ) -> dict[str, Any]:
     """One training job (in a worker process when ``workers > 1``): ``"recon"`` (method ``name`` from the training
     logs) or ``"policy"`` (a platform policy in ``name``'s rebuilt world, or the oracle in the true world)."""
-    import torch as th
-
     from sb3_demer.reconstructed_env import ReconstructedVecEnv
 
-    if cfg.torch_threads:
-        th.set_num_threads(cfg.torch_threads)
-    callback = ProgressReporter(queue, job) if queue is not None else None
-    show_bar, tb, t0 = cfg.progress_bar and queue is None, os.path.join(run_dir, "tb"), time.perf_counter()
+    callback, show_bar, tb = job_context(cfg, run_dir, queue, job)
+    t0 = time.perf_counter()
     train = read_logs(os.path.join(run_dir, "data", "train.parquet"))
     transition = R.RecommenderTransition(cfg.horizon)
     if kind == "recon":

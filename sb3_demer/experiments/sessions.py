@@ -38,13 +38,14 @@ from sb3_demer.experiments.settings import (
     WorldExperimentSettings,
     from_preset,
     grounding_kwargs,
+    job_context,
     method_class,
     recon_budget,
     train_reconstruction,
     training_kwargs,
     write_period_logs,
 )
-from sb3_demer.jobs import ProgressReporter, run_jobs
+from sb3_demer.jobs import run_jobs
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
 from sb3_demer.worlds import sessions as S
 
@@ -143,14 +144,10 @@ def _policy_path(run_dir: str, name: str) -> str:
 def _job(cfg: SessionsConfig, kind: str, name: str, run_dir: str, queue: Any = None, job: int = 0) -> dict[str, Any]:
     """One training job (in a worker process when ``workers > 1``): ``"recon"`` (method ``name`` from the training
     logs) or ``"policy"`` (a platform policy in ``name``'s rebuilt world, or the oracle in the true world)."""
-    import torch as th
-
     from sb3_demer.reconstructed_env import ReconstructedVecEnv
 
-    if cfg.torch_threads:
-        th.set_num_threads(cfg.torch_threads)
-    callback = ProgressReporter(queue, job) if queue is not None else None
-    show_bar, tb, t0 = cfg.progress_bar and queue is None, os.path.join(run_dir, "tb"), time.perf_counter()
+    callback, show_bar, tb = job_context(cfg, run_dir, queue, job)
+    t0 = time.perf_counter()
     train = read_logs(os.path.join(run_dir, "data", "train.parquet"))
     if kind == "recon":
         return train_reconstruction(cfg, name, train, S.session_transition, _model_path(run_dir, name), seed=cfg.seed,

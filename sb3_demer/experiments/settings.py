@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -111,6 +112,20 @@ def recon_budget(cfg: WorldExperimentSettings, method: str, n_steps: int) -> int
     return cfg.iterations * method_class(method).iteration_steps(cfg.n_generator_steps, cfg.n_envs, cfg.horizon)
 
 
+def job_context(cfg: RunSettings, run_dir: str, queue: Any, job: int) -> tuple[Any, bool, str]:
+    """What every training job of an experiment sets up first (in its worker process when ``workers > 1``): its torch
+    threads; ``(callback, progress_bar, tensorboard folder)``: the progress reporter to the parent (``None`` when
+    the job runs in this process) and whether the job shows its own bar."""
+    import torch as th
+
+    from sb3_demer.jobs import ProgressReporter
+
+    if cfg.torch_threads:
+        th.set_num_threads(cfg.torch_threads)
+    callback = ProgressReporter(queue, job) if queue is not None else None
+    return callback, cfg.progress_bar and queue is None, os.path.join(run_dir, "tb")
+
+
 def train_reconstruction(cfg: WorldExperimentSettings, method: str, data: Any, transition: Any, path: str, *,
                          seed: int, tensorboard_log: str, tb_log_name: str, callback: Any = None,
                          progress_bar: bool = False, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -133,8 +148,6 @@ def train_reconstruction(cfg: WorldExperimentSettings, method: str, data: Any, t
 def write_period_logs(world: Any, run_dir: str, seed: int) -> dict[str, str]:
     """A ground-truth world's training- and test-period logs (``world.generate_logs(period, seed)``) written as
     long-format parquet, ``<run_dir>/data/<period>.parquet``; returns their paths."""
-    import os
-
     os.makedirs(os.path.join(run_dir, "data"), exist_ok=True)
     paths = {}
     for period in ("train", "test"):
