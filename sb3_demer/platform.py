@@ -212,7 +212,8 @@ class BehaviourRegulariser(BaseCallback):
     ``steps x learning_rate`` is its weight.  ``train_platform_policy(behaviour=...)`` adds it.
 
     :param obs: logged states ``(n, obs_dim)``, raw units (normalised with the agent's running statistics each time)
-    :param actions: the logged actions in the agent's units (``[-1, 1]``; categories for a discrete platform)
+    :param actions: the logged actions in the agent's units (``[-1, 1]``; categories for a discrete platform, scored
+        one-hot as :func:`behaviour_clone` does)
     :param steps: Adam steps after each update
     :param learning_rate: their step size
     :param batch_size: logged pairs per step
@@ -236,6 +237,8 @@ class BehaviourRegulariser(BaseCallback):
 
         self.optimizer = th.optim.Adam(actor_parameters(self.model.policy), lr=self.learning_rate)
         self._updates_seen = 0
+        if is_discrete(self.model.policy.action_space):
+            self.actions = to_features(self.model.policy.action_space, self.actions)
 
     def _on_rollout_start(self) -> None:
         import torch as th
@@ -263,11 +266,11 @@ class BehaviourRegulariser(BaseCallback):
 
 def _agent_units(rescaled: Any, discrete: bool, base_policy: Any, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
     """Logged raw actions in the agent's units: ``[-1, 1]`` over the box, the adjustment of ``base_policy``, or the
-    one-hot categories of a discrete platform (what :func:`behaviour_clone` and :class:`BehaviourRegulariser` fit)."""
+    categories of a discrete platform (what :func:`behaviour_clone` and :class:`BehaviourRegulariser` fit)."""
+    if discrete:
+        return act
     if base_policy is not None:
         unit = (act - np.asarray(base_policy(obs), np.float64)) / rescaled.scale
-    elif discrete:
-        return to_features(rescaled.action_space, act)
     else:
         unit = 2.0 * (act - rescaled.low) / (rescaled.high - rescaled.low) - 1.0
     return np.clip(unit, -1.0, 1.0).astype(np.float32)
@@ -343,8 +346,8 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
         obs, act = logged["warm_start"]
         env.obs_rms.mean, env.obs_rms.var, env.obs_rms.count = obs.mean(0), obs.var(0), float(obs.shape[0])
         x = np.clip((obs - env.obs_rms.mean) / np.sqrt(env.obs_rms.var + env.epsilon), -env.clip_obs, env.clip_obs)
-        behaviour_clone(model.policy, x, act if discrete else _agent_units(rescaled, discrete, base_policy, obs, act),
-                        warm_start_epochs, seed=seed or 0)
+        behaviour_clone(model.policy, x, _agent_units(rescaled, discrete, base_policy, obs, act), warm_start_epochs,
+                        seed=seed or 0)
     extra: list[BaseCallback] = [WorldInfoLogger()] if isinstance(venv, ReconstructedVecEnv) else []
     if "behaviour" in logged:
         obs, act = logged["behaviour"]

@@ -14,6 +14,8 @@ It is a training device, as the critics are for the adversarial trainer: the reb
 
 from __future__ import annotations
 
+import math
+
 import torch as th
 from stable_baselines3.common.torch_layers import create_mlp
 from torch import nn
@@ -47,4 +49,4 @@ class HiddenPosterior(nn.Module):
 
 def gaussian_log_prob(x: th.Tensor, mean: th.Tensor, log_std: th.Tensor) -> th.Tensor:
     """``log N(x; mean, diag exp(log_std)^2)`` summed over the last dimension."""
-    return (-0.5 * ((x - mean) / log_std.exp()) ** 2 - log_std - 0.5 * float(th.log(th.tensor(2 * th.pi)))).sum(-1)
+    return (-0.5 * ((x - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
