@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 import zipfile
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -103,6 +104,9 @@ class PlatformPolicy:
         self.low = None if low is None else np.asarray(low, np.float64)
         self.high = None if high is None else np.asarray(high, np.float64)
         self.clip_obs, self.epsilon = float(clip_obs), float(epsilon)
+        #: the verdict of a :class:`~sb3_demer.certificate.Certifier` (``train_platform_policy(certify=...)``), as
+        #: its dict; saved with the policy
+        self.certificate: dict[str, Any] | None = None
 
     def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Raw platform actions ``(n, act_a_dim)`` for raw observations ``(n, obs_dim)`` (the mean action)."""
@@ -139,7 +143,8 @@ class PlatformPolicy:
                 "low": None if self.low is None else self.low.tolist(),
                 "high": None if self.high is None else self.high.tolist(), "clip_obs": self.clip_obs, "epsilon": self.epsilon,
                 "base_policy": _qualname(self.base_policy),
-                "residual_scale": None if self.residual_scale is None else self.residual_scale.tolist()}
+                "residual_scale": None if self.residual_scale is None else self.residual_scale.tolist(),
+                "certificate": self.certificate}
         with zipfile.ZipFile(path, "w") as zf:
             zf.writestr("platform_policy.json", json.dumps(meta))
             zf.write(agent, "agent.zip")
@@ -169,8 +174,10 @@ class PlatformPolicy:
             raise ValueError(f"base_policy: expected {expected or 'None'} (the base this policy adjusts), found "
                              f"{_qualname(base_policy) or 'None'}")
         model = resolve_algo(meta["algo"])[1].load(agent, device=device)
-        return cls(model, meta["obs_mean"], meta["obs_var"], meta["low"], meta["high"], meta["clip_obs"],
-                   meta["epsilon"], base_policy, meta.get("residual_scale"))
+        policy = cls(model, meta["obs_mean"], meta["obs_var"], meta["low"], meta["high"], meta["clip_obs"],
+                     meta["epsilon"], base_policy, meta.get("residual_scale"))
+        policy.certificate = meta.get("certificate")
+        return policy
 
 
 def _qualname(fn: Any) -> str | None:
@@ -292,7 +299,8 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
                           residual_scale: Any = None, verbose: int = 0,
                           warm_start: tuple[np.ndarray, np.ndarray] | None = None,
                           warm_start_epochs: int = 20, behaviour: tuple[np.ndarray, np.ndarray] | None = None,
-                          behaviour_steps: int = 5, behaviour_lr: float = 1e-3) -> PlatformPolicy:
+                          behaviour_steps: int = 5, behaviour_lr: float = 1e-3,
+                          certify: Callable[[PlatformPolicy], Any] | None = None) -> PlatformPolicy:
     """Train a platform policy with an SB3 algorithm in a world with a bounded ``Box`` or a discrete action space.
 
     The agent acts in ``[-1, 1]`` (:class:`~wrappers.rescale.VecRescaleAction`; in a discrete space (``Discrete``,
@@ -315,7 +323,10 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
     :param behaviour: logged ``(obs, act_a)`` (raw units): behaviour-regularised search, ``behaviour_steps`` Adam
         steps of size ``behaviour_lr`` on their negative log-likelihood after every update
         (:class:`BehaviourRegulariser`; logged as ``behaviour/nll``)
-    :return: the deployable :class:`PlatformPolicy`
+    :param certify: a :class:`~sb3_demer.certificate.Certifier` (any ``policy -> Certificate``): the trained policy
+        is checked against the logged one before it is returned; the verdict is in ``policy.certificate`` (a dict:
+        ``deploy``, ``reason``, ``certified_value``, ...), logged as ``certificate/*`` and saved with the policy
+    :return: the trained :class:`PlatformPolicy`
     """
     from sb3_demer.config import resolve_algo
     from sb3_demer.reconstructed_env import ReconstructedVecEnv
@@ -358,5 +369,14 @@ def train_platform_policy(venv: VecEnv, algo: str | type = "PPO", total_timestep
         callback = CallbackList(extra + [c if isinstance(c, BaseCallback) else ConvertCallback(c) for c in user])
     model.learn(total_timesteps, callback=callback, tb_log_name=tb_log_name, progress_bar=progress_bar)
     low, high = (None, None) if discrete else (rescaled.low, rescaled.high)
-    return PlatformPolicy(model, env.obs_rms.mean, env.obs_rms.var, low, high, env.clip_obs, env.epsilon, base_policy,
-                          None if base_policy is None else rescaled.scale)
+    policy = PlatformPolicy(model, env.obs_rms.mean, env.obs_rms.var, low, high, env.clip_obs, env.epsilon,
+                            base_policy, None if base_policy is None else rescaled.scale)
+    if certify is not None:
+        verdict = certify(policy)
+        policy.certificate = verdict.to_dict() if hasattr(verdict, "to_dict") else dict(verdict)
+        model.logger.record("certificate/deploy", float(policy.certificate["deploy"]))
+        if policy.certificate.get("certified_value") is not None:
+            model.logger.record("certificate/certified_value", policy.certificate["certified_value"])
+        model.logger.record("certificate/logged_value", policy.certificate["logged_value"]["mean"])
+        model.logger.dump(model.num_timesteps)
+    return policy

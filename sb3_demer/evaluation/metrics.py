@@ -280,9 +280,15 @@ def episode_outcomes(response: Response | Any, policy: Callable[[np.ndarray], np
                      reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
                      init_obs: np.ndarray, lengths: np.ndarray,
                      transition: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
-                     deterministic: bool = False, seed: int = 0) -> dict[str, np.ndarray]:
+                     deterministic: bool = False, seed: int = 0,
+                     adjust: Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None
+                     ) -> dict[str, np.ndarray]:
     """Each episode's undiscounted return and length ``(n,)`` under ``policy`` inside a world (see
-    :func:`policy_return`): ``{"returns", "lengths"}``."""
+    :func:`policy_return`): ``{"returns", "lengths"}``.
+
+    :param adjust: ``adjust(obs, act_a, rewards, alive) -> rewards``, applied to every step's rewards before they
+        are summed (``alive``: the rows whose episode is still running) (a certificate's pessimism where the logs give no support: :mod:`sb3_demer.certificate`)
+    """
     response = _batched_response(response, deterministic, seed)
     terminal = terminal_of(transition)
     o = np.asarray(init_obs, np.float32).copy()
@@ -293,6 +299,8 @@ def episode_outcomes(response: Response | Any, policy: Callable[[np.ndarray], np
         a = np.asarray(policy(o), np.float32).reshape(o.shape[0], -1)
         b = np.asarray(response(o, a), np.float32).reshape(o.shape[0], -1)
         r = check_reward_output(reward_fn(o, a, b), o.shape[0], f" at step {t}")
+        if adjust is not None:
+            r = adjust(o, a, r, alive)
         total += np.where(alive, r, 0.0)
         steps += alive
         if terminal is not None:

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_demer.certificate import Certifier, interval
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.evaluation.metrics import episode_outcomes
 from sb3_demer.experiments.settings import (
@@ -148,16 +149,29 @@ def _job(cfg: RecommenderConfig, kind: str, name: str, run_dir: str, queue: Any 
 
 
 # ---------------------------------------------------------------------------------------------------- evaluation
-def interval(x: np.ndarray) -> dict[str, float]:
-    """Mean and its 95% normal interval."""
-    half = 1.96 * float(np.std(x, ddof=1)) / np.sqrt(len(x)) if len(x) > 1 else 0.0
-    return {"mean": float(np.mean(x)), "ci_low": float(np.mean(x)) - half, "ci_high": float(np.mean(x)) + half}
+def certificates(cfg: RecommenderConfig, acting: dict[str, Any], worlds: dict[str, Any], test: TrajectoryDataset,
+                 true: dict[str, dict[str, float]]) -> dict[str, Any]:
+    """Every acting policy's :class:`~sb3_demer.certificate.Certificate` from the held-out logs and every rebuilt
+    world, beside the truth: ``deployed`` (the true value of what the verdict runs: the candidate or the logged
+    policy), ``false_accept`` (deployed, yet more than 1% below the logged policy in truth) and ``refused_gain``
+    (refused, yet more than 1% above it)."""
+    certifier = Certifier(test, list(worlds.values()), R.platform_reward, R.RecommenderTransition(cfg.horizon),
+                          seed=cfg.seed)
+    logged, out = true[LOGGED]["mean"], {}
+    for name, policy in acting.items():
+        cert = certifier(policy).to_dict()
+        value = true[name]["mean"]
+        cert.update(deployed=value if cert["deploy"] else logged,
+                    false_accept=bool(cert["deploy"] and value < 0.99 * logged),
+                    refused_gain=bool(not cert["deploy"] and value > 1.01 * logged))
+        out[name] = cert
+    return out
 
 
-def evaluate(cfg: RecommenderConfig, policies: dict[str, Any], worlds: dict[str, Any], train: TrajectoryDataset
-             ) -> dict[str, Any]:
+def evaluate(cfg: RecommenderConfig, policies: dict[str, Any], worlds: dict[str, Any], train: TrajectoryDataset,
+             test: TrajectoryDataset) -> dict[str, Any]:
     """Every policy's clicks per session in the true world (fresh users) and in every rebuilt world, the references,
-    and each policy's share of the oracle's gain over the logged policy."""
+    each policy's share of the oracle's gain over the logged policy, and its deployment certificate."""
     truth = eval_world(cfg)
     acting = {**policies, **R.reference_policies(cfg.seed)}
     true = {p: interval(truth.rollout(pol, "test", cfg.seed)["returns"]) for p, pol in acting.items()}
@@ -169,7 +183,8 @@ def evaluate(cfg: RecommenderConfig, policies: dict[str, Any], worlds: dict[str,
     gain = true[ORACLE]["mean"] - true[LOGGED]["mean"]
     return {"true": true, "promised": promised, "logged_in_logs": float(train.act_b.sum(axis=(1, 2)).mean()),
             "oracle_share": {p: (true[p]["mean"] - true[LOGGED]["mean"]) / gain if gain > 0 else None
-                             for p in acting if p != ORACLE}}
+                             for p in acting if p != ORACLE},
+            "certificates": certificates(cfg, acting, worlds, test, true)}
 
 
 def held_out_log_likelihood(models: dict[str, Any], test: TrajectoryDataset, n_samples: int, seed: int
@@ -194,18 +209,34 @@ def report_markdown(metrics: dict[str, Any]) -> str:
              + ", ".join(f"{m} {v:.4f}" for m, v in metrics["log_likelihood"].items()), "",
              f"Clicks per {cfg['horizon']}-slate session. The logged policy read the users' hidden interest "
              f"({ev['logged_in_logs']:.2f} in the training logs).", "",
-             "| policy | true clicks [95% CI] | share of the oracle's gain | its own world's promise |",
-             "|---|---|---|---|"]
+             "| policy | true clicks [95% CI] | share of the oracle's gain | its own world's promise | certificate |",
+             "|---|---|---|---|---|"]
+    certs = ev.get("certificates", {})
     for p, t in ev["true"].items():
         share = ev["oracle_share"].get(p)
         own = ev["promised"].get(p, {}).get(p)
         lines.append(f"| {p} | {t['mean']:.2f} [{t['ci_low']:.2f}, {t['ci_high']:.2f}] | "
-                     f"{'—' if share is None else f'{100 * share:.0f}%'} | {'—' if own is None else f'{own:.2f}'} |")
+                     f"{'—' if share is None else f'{100 * share:.0f}%'} | {'—' if own is None else f'{own:.2f}'} | "
+                     f"{_verdict(certs.get(p))} |")
+    if certs:
+        first = next(iter(certs.values()))
+        lines += ["", f"Certificates (held-out logs, every rebuilt world): logged value from the logs "
+                      f"{first['logged_value']['mean']:.2f}; false accepts "
+                      f"{sum(c['false_accept'] for c in certs.values())}, refused gains "
+                      f"{sum(c['refused_gain'] for c in certs.values())} of {len(certs)}. {first['reason'] if first['certified_value'] is None else ''}"]
     lines += ["", "Every policy in every rebuilt world (rows: worlds):", "",
               "| world | " + " | ".join(ev["true"]) + " |", "|---|" + "---|" * len(ev["true"])]
     for w, row in ev["promised"].items():
         lines.append(f"| {w} | " + " | ".join(f"{row[p]:.2f}" if p in row else "—" for p in ev["true"]) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _verdict(cert: dict[str, Any] | None) -> str:
+    """A certificate in a table cell: the verdict and the certified value."""
+    if cert is None:
+        return "—"
+    value = cert["certified_value"]
+    return ("deploy" if cert["deploy"] else "keep logged") + ("" if value is None else f" ({value:.2f})")
 
 
 def run_recommender(cfg: RecommenderConfig) -> str:
@@ -230,7 +261,7 @@ def run_recommender(cfg: RecommenderConfig) -> str:
     policies = {p: PlatformPolicy.load(_path(run_dir, "policies", p)) for p in [*cfg.methods, ORACLE]}
     metrics = {"config": dataclasses.asdict(cfg), "data": {"train": repr(train), "test": repr(test)},
                "log_likelihood": held_out_log_likelihood(models, test, cfg.ll_samples, cfg.seed),
-               "evaluation": evaluate(cfg, policies, models, train), "timings": timings,
+               "evaluation": evaluate(cfg, policies, models, train, test), "timings": timings,
                "wall_seconds": time.perf_counter() - t_start}
     with open(os.path.join(run_dir, "metrics.json"), "w") as f:
         json.dump(metrics, f, indent=2, default=float)

@@ -1,0 +1,207 @@
+"""Deploy only what the logs can vouch for: a certificate that compares a candidate platform policy with the logged one.
+
+A world rebuilt from logs promises what it learned, and where it learned something wrong every world rebuilt from
+the same logs promises it alike (an ensemble's lower bound then certifies the worst policy: docs/deconfounding.md).
+:class:`Certifier` therefore trusts the worlds only as far as the logs themselves can check them:
+
+1. **The logged policy's value comes from the logs**, not from a model: the mean logged return per episode and its
+   95% interval.
+2. **Confounded logs certify nothing.**  If the logged actions carry information about the users beyond the
+   observation (:func:`~sb3_demer.confounding.confounding_test`: they predict the *past* responses, which no action
+   can cause), every world rebuilt from them mistakes what the logged policy knew for what its actions did; the
+   verdict is to keep the policy in production, whatever the worlds promise.
+3. **Where the logs are silent, assume the worst** (SPIBB's principle).  The candidate runs in each world from the
+   logs' start states; at every step whose action the logs do not support (its score under a model of the logged
+   policy, :class:`~sb3_demer.uncertainty.BehaviourSupport`, beyond the ``1 - support_quantile`` quantile of the
+   logged actions' own scores) the world's reward is replaced by the lowest reward of a logged step.
+4. **Each world pays for its own optimism on the logs**: its return when it replays the logged actions, less the
+   logged return, where positive, is subtracted.
+5. The **certified value** is the smallest corrected value over the worlds, less its sampling half-width; the
+   candidate is deployed only if it exceeds the logged value's upper 95% bound (plus ``margin``).
+
+.. code-block:: python
+
+    certifier = Certifier(train, worlds=ensemble, reward_fn=reward, transition=transition)
+    cert = certifier(candidate)            # a Certificate: cert.deploy, cert.reason, cert.certified_value, ...
+    policy = cert.choose(candidate, production)
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from sb3_demer.confounding import ConfoundingTest, confounding_test, fit_behaviour
+from sb3_demer.data import TrajectoryDataset
+from wrappers.common import Transition, check_reward_output
+
+
+def interval(x: np.ndarray) -> dict[str, float]:
+    """Mean of ``x`` and its 95% normal interval: ``{"mean", "ci_low", "ci_high"}``."""
+    x = np.asarray(x, np.float64)
+    half = 1.96 * float(np.std(x, ddof=1)) / math.sqrt(x.size) if x.size > 1 else 0.0
+    mean = float(np.mean(x))
+    return {"mean": mean, "ci_low": mean - half, "ci_high": mean + half}
+
+
+def logged_rewards(data: TrajectoryDataset, reward_fn: Callable) -> np.ndarray:
+    """Every logged step's reward ``(n_episodes, T)``, 0 at padding."""
+    n, T = data.n_episodes, data.horizon
+    flat = [x.reshape(n * T, -1) for x in (data.obs, data.act_a, data.act_b)]
+    r = check_reward_output(reward_fn(*flat), n * T, " on the logs").reshape(n, T)
+    return np.where(data.mask, r, 0.0)
+
+
+@dataclass
+class Certificate:
+    """A verdict on one candidate (what :class:`Certifier` returns).
+
+    :param deploy: whether the candidate is certified to beat the logged policy
+    :param reason: why, in one sentence with the numbers
+    :param logged_value: the logged return per episode from the logs, ``{"mean", "ci_low", "ci_high"}``
+    :param certified_value: the candidate's certified (lower-bound) return; ``None`` where nothing was certified
+        because the logs are confounded
+    :param worlds: per world: ``promised`` (its plain value of the candidate), ``pessimistic`` (unsupported steps at
+        the floor), ``optimism`` (its replay of the logs less the logged return), ``corrected`` and
+        ``unsupported`` (the share of the candidate's steps outside the logs' support)
+    :param confounding: the logs' confounding test
+    """
+
+    deploy: bool
+    reason: str
+    logged_value: dict[str, float]
+    certified_value: float | None
+    worlds: list[dict[str, float]] = field(default_factory=list)
+    confounding: dict[str, Any] = field(default_factory=dict)
+
+    def __bool__(self) -> bool:
+        return self.deploy
+
+    def choose(self, candidate: Any, production: Any) -> Any:
+        """The policy to run: ``candidate`` if certified, else ``production`` (the policy the logs came from)."""
+        return candidate if self.deploy else production
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def __str__(self) -> str:
+        return f"{'deploy' if self.deploy else 'keep the policy in production'}: {self.reason}"
+
+
+class _Pessimism:
+    """``adjust`` of :func:`~sb3_demer.evaluation.metrics.episode_outcomes`: rewards at unsupported steps to the floor,
+    counting them."""
+
+    def __init__(self, score: Callable, threshold: float, floor: float) -> None:
+        self.score, self.threshold, self.floor = score, threshold, floor
+        self.steps = self.unsupported = 0
+
+    def __call__(self, obs: np.ndarray, act_a: np.ndarray, rewards: np.ndarray, alive: np.ndarray) -> np.ndarray:
+        outside = np.asarray(self.score(obs, act_a)) > self.threshold
+        self.steps += int(alive.sum())
+        self.unsupported += int((outside & alive).sum())
+        return np.where(outside, self.floor, rewards)
+
+
+class Certifier:
+    """Certifies candidate platform policies against the logged one, from the logs and rebuilt worlds only (the
+    module docstring gives the procedure and its reasons).  Everything that does not depend on the candidate (the
+    confounding test, the behaviour model, the logged value, the worlds' optimism) is computed once, here.
+
+    :param data: the logs (the training logs the worlds were rebuilt from, or held-out ones)
+    :param worlds: the worlds to check the candidate in: a reconstruction, a sequence of them, or an
+        :class:`~sb3_demer.ensemble.Ensemble` (its members)
+    :param reward_fn: the platform's reward ``(obs, act_a, act_b) -> (n,)``
+    :param transition: the known transition (``None``: each world's own)
+    :param support_quantile: the share of the logged actions themselves that the support test calls unsupported
+    :param reward_floor: the reward assumed at unsupported steps (``None``: the lowest reward of a logged step)
+    :param margin: the improvement over the logged value's upper bound that a deployment needs
+    :param alpha: the confounding test's level
+    :param confounding: a confounding test already run on ``data`` (``None``: run here, a minute at most)
+    :param behaviour: a behaviour model fitted to ``data`` (``None``: :func:`~sb3_demer.confounding.fit_behaviour`)
+    :param seed: seeds the behaviour model, the test and the worlds' rollouts
+    """
+
+    def __init__(self, data: TrajectoryDataset, worlds: Any, reward_fn: Callable, transition: Transition | None = None,
+                 support_quantile: float = 0.05, reward_floor: float | None = None, margin: float = 0.0,
+                 alpha: float = 0.01, confounding: ConfoundingTest | None = None, behaviour: Any = None,
+                 seed: int = 0) -> None:
+        from sb3_demer.evaluation.metrics import simulate_open_loop
+
+        if not 0.0 < support_quantile < 1.0:
+            raise ValueError(f"support_quantile: expected a share in (0, 1), found {support_quantile}")
+        self.worlds = _as_worlds(worlds)
+        self.data, self.reward_fn, self.transition, self.seed = data, reward_fn, transition, seed
+        self.margin = float(margin)
+        rewards = logged_rewards(data, reward_fn)
+        self.logged_value = interval(rewards.sum(1))
+        self.floor = float(rewards[data.mask].min()) if reward_floor is None else float(reward_floor)
+        self.behaviour = fit_behaviour(data, seed) if behaviour is None else behaviour
+        self.confounding = confounding_test(data, alpha, behaviour=self.behaviour, seed=seed) \
+            if confounding is None else confounding
+        obs, act_a, _ = data.flat()
+        self.threshold = float(np.quantile(self.behaviour(obs, act_a), 1.0 - support_quantile))
+        self.optimism = []
+        for world in self.worlds:
+            replay = simulate_open_loop(world, data, self._transition(world), seed=seed)
+            self.optimism.append(float(logged_rewards(replay, reward_fn).sum(1).mean() - self.logged_value["mean"]))
+
+    def _transition(self, world: Any) -> Transition:
+        from sb3_demer.world import require_transition
+
+        return require_transition(self.transition, getattr(world, "transition", None), "certifier")
+
+    def __call__(self, candidate: Callable[[np.ndarray], np.ndarray]) -> Certificate:
+        """The verdict on ``candidate`` (a batched ``obs -> act_a``, e.g. a :class:`~sb3_demer.platform.PlatformPolicy`)."""
+        from sb3_demer.evaluation.metrics import episode_outcomes
+
+        logged, test = self.logged_value, self.confounding
+        if test.confounded:
+            return Certificate(False, f"{test}: the worlds rebuilt from these logs take what the logged policy knew for "
+                                      f"what its actions did, so no change can be certified", logged, None,
+                               confounding=test.to_dict())
+        init_obs, lengths = self.data.obs[:, 0], self.data.lengths
+        rows, lowest = [], math.inf
+        for world, optimism in zip(self.worlds, self.optimism, strict=True):
+            transition = self._transition(world)
+            plain = episode_outcomes(world, candidate, self.reward_fn, init_obs, lengths, transition, seed=self.seed)
+            pessimism = _Pessimism(self.behaviour, self.threshold, self.floor)
+            low = episode_outcomes(world, candidate, self.reward_fn, init_obs, lengths, transition, seed=self.seed,
+                                   adjust=pessimism)["returns"]
+            corrected = interval(low)["ci_low"] - max(optimism, 0.0)
+            lowest = min(lowest, corrected)
+            rows.append({"promised": float(plain["returns"].mean()), "pessimistic": float(low.mean()),
+                         "optimism": optimism, "corrected": corrected,
+                         "unsupported": pessimism.unsupported / max(pessimism.steps, 1)})
+        bar = logged["ci_high"] + self.margin
+        unsupported = max(r["unsupported"] for r in rows)
+        deploy = lowest > bar
+        reason = (f"certified return {lowest:.4g} {'>' if deploy else '<='} {bar:.4g} (the logged return's upper 95% "
+                  f"bound{f' + margin {self.margin:g}' if self.margin else ''}; logged {logged['mean']:.4g}); "
+                  f"{100 * unsupported:.1f}% of the candidate's steps outside the logs' support in the worst world")
+        return Certificate(bool(deploy), reason, logged, float(lowest), rows, test.to_dict())
+
+
+def _as_worlds(worlds: Any) -> list[Any]:
+    """A list of worlds from one world, a sequence or an ensemble."""
+    members = getattr(worlds, "members", None)
+    if members:
+        return list(members)
+    out = list(worlds) if isinstance(worlds, Sequence) else [worlds]
+    if not out:
+        raise ValueError("worlds: expected at least one rebuilt world, found none")
+    return out
+
+
+def certify(candidate: Callable[[np.ndarray], np.ndarray], data: TrajectoryDataset, worlds: Any,
+            reward_fn: Callable, transition: Transition | None = None, **kwargs: Any) -> Certificate:
+    """One candidate's :class:`Certificate` (``Certifier(data, worlds, reward_fn, transition, **kwargs)(candidate)``;
+    build the :class:`Certifier` once to check several)."""
+    return Certifier(data, worlds, reward_fn, transition, **kwargs)(candidate)
+
+
+__all__ = ["Certificate", "Certifier", "certify", "interval", "logged_rewards"]

@@ -1,0 +1,227 @@
+"""Did the logged platform policy read something the logs don't hold?  A placebo test on the logs alone.
+
+Every reconstruction trusts that the logged actions carry no information about the users beyond the observation the
+logs hold: otherwise the response model learns what the logged policy *knew* as an effect of what it *did*, and a
+new policy that takes the same actions anywhere is promised what they earned where they were aimed
+(docs/deconfounding.md).  That assumption can be tested with data the logs already have, because an action cannot
+cause the past:
+
+    if ``a_A,t`` depends on ``o_A,t`` and on noise of its own only, it is independent of the previous response
+    ``a_B,t-1`` given ``o_A,t``.
+
+So wherever the logged actions predict the previous response beyond what the observation predicts, the logged
+policy read a state that also drove that response (a hidden interest, a mood, a history the observation lost).
+:func:`confounding_test` measures it by cross-fitted partialling out (double machine learning): ``a_B,t-1`` and
+``a_A,t`` are each residualised on quadratic features of ``o_A,t`` (ridge, fitted on the other half of the
+episodes), the residual response is regressed on the residual actions (and their squares) on one half and scored on
+the other, and the episodes' held-out gains give a one-sided z-test.  Under the null hypothesis the expected gain is
+at most zero whatever the policy's dependence on the observation, because the residual actions are then independent
+of the past.  It needs episodes of at least two steps; it says nothing about confounders that leave no trace in the
+previous response (a hidden state drawn afresh every step).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from sb3_demer.data import TrajectoryDataset
+from wrappers.common import to_features
+
+
+#: below this :attr:`ConfoundingTest.exploration` the logged policy is taken as a function of the observation
+MIN_EXPLORATION = 0.01
+
+
+@dataclass(frozen=True)
+class ConfoundingTest:
+    """What :func:`confounding_test` found.
+
+    :param confounded: whether the logged actions predict the previous response beyond the observation
+        (``p_value < alpha``)
+    :param z: the one-sided statistic (the episodes' mean held-out gain over its standard error)
+    :param p_value: its one-sided normal p-value
+    :param explained: the held-out correlation between the past responses and their prediction from the logged
+        actions, beyond the observation (about 0 when the actions know nothing more)
+    :param alpha: the test's level
+    :param n_pairs: the ``(t-1, t)`` step pairs tested
+    :param exploration: how much the logged actions vary beyond the observation, by the behaviour model: the mean
+        share of their variance it leaves unexplained (a ``Box``), or the mean probability of not taking its most
+        likely category (a discrete platform).  Below ``MIN_EXPLORATION`` the actions are a function of the
+        observation: they cannot carry information beyond it (``confounded`` is False, nothing is tested), and the
+        logs show no other action anywhere
+    """
+
+    confounded: bool
+    z: float
+    p_value: float
+    explained: float
+    alpha: float
+    n_pairs: int
+    exploration: float
+
+    @property
+    def deterministic(self) -> bool:
+        """Whether the logged actions are (nearly) a function of the observation."""
+        return self.exploration < MIN_EXPLORATION
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def __str__(self) -> str:
+        if self.deterministic:
+            return (f"the logged actions are a function of the observation ({100 * self.exploration:.2f}% of their "
+                    f"variation unexplained by it): they carry nothing beyond it, and the logs show no other action")
+        verdict = "the logged actions carry information beyond the observation" if self.confounded else \
+            "no sign that the logged policy read more than the observation"
+        return (f"{verdict} (they predict the past responses beyond the observation with held-out correlation {self.explained:.3f} "
+                f"on held-out episodes; z = {self.z:.1f}, p = {self.p_value:.2g}, {self.n_pairs} step pairs)")
+
+
+def _ridge(x: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
+    """Ridge coefficients ``(d, k)`` of ``y`` on ``x``, the penalty relative to the mean feature variance."""
+    gram = x.T @ x
+    return np.linalg.solve(gram + ridge * np.trace(gram) / gram.shape[0] * np.eye(gram.shape[0]), x.T @ y)
+
+
+def _nearest_other_episode(x: np.ndarray, ep: np.ndarray, rng: np.random.Generator, chunk: int = 2048
+                           ) -> np.ndarray:
+    """For every row of ``x`` the index of its nearest row (Euclidean) in another episode, ties broken at random."""
+    sq = (x ** 2).sum(1)
+    out = np.empty(x.shape[0], np.int64)
+    for i in range(0, x.shape[0], chunk):
+        d = sq[i : i + chunk, None] + sq[None, :] - 2.0 * x[i : i + chunk] @ x.T
+        d = np.maximum(d, 0.0) + rng.uniform(0.0, 1e-9, d.shape)
+        d[ep[i : i + chunk, None] == ep[None, :]] = np.inf
+        out[i : i + chunk] = d.argmin(1)
+    return out
+
+
+def _features(space: Any, x: np.ndarray) -> np.ndarray:
+    """Logged actions as regression features: the values, or one-hot categories for a discrete space."""
+    return np.asarray(x if space is None else to_features(space, x), np.float64)
+
+
+def _standardise(x: np.ndarray) -> np.ndarray:
+    return (x - x.mean(0)) / np.maximum(x.std(0), 1e-8)
+
+
+def _pairs(obs: np.ndarray, ep: np.ndarray, fold: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Each row's partner: its nearest observation in another episode of the same half."""
+    partner = np.empty(ep.size, np.int64)
+    for rows in (np.flatnonzero(fold), np.flatnonzero(~fold)):  # no row is in both halves' regressions
+        partner[rows] = rows[_nearest_other_episode(obs[rows], ep[rows], rng)]
+    return partner
+
+
+def _statistic(act: np.ndarray, y_res: list[np.ndarray], null: np.ndarray, partner: np.ndarray, ep: np.ndarray,
+               fold: np.ndarray, episodes: np.ndarray, ridge: float) -> tuple[float, float]:
+    """How well the pairs' action differences predict their past differences on held-out episodes: the z-score of
+    the episodes' summed held-out inner products of prediction and target, and their correlation."""
+    act = _standardise(act)
+    d_act = act - act[partner]
+    scores, y_sq, p_sq = np.zeros(ep.size), np.zeros(ep.size), np.zeros(ep.size)
+    for k, fit in enumerate((fold, ~fold)):  # cross-fitted: coefficients from one half, scored on the other
+        score = ~fit
+        a_res = d_act - null @ _ridge(null[fit], d_act[fit], ridge)
+        pred = a_res[score] @ _ridge(a_res[fit], y_res[k][fit], ridge)
+        scores[score] = (y_res[k][score] * pred).sum(1)
+        y_sq[score], p_sq[score] = (y_res[k][score] ** 2).sum(1), (pred ** 2).sum(1)
+    per_episode = np.bincount(ep, scores)[episodes]
+    se = per_episode.std(ddof=1) / math.sqrt(episodes.size)
+    return (float(per_episode.mean() / se) if se > 0 else 0.0,
+            float(scores.sum() / math.sqrt(max(y_sq.sum() * p_sq.sum(), 1e-300))))
+
+
+def fit_behaviour(data: TrajectoryDataset, seed: int = 0) -> Any:
+    """The model of the logged platform policy given the observation that the test and the certificate use: a
+    :class:`~sb3_demer.uncertainty.BehaviourSupport` fitted long enough to find a deterministic rule (200 epochs of
+    minibatches of 1,024 steps, and at least 3,000 minibatches)."""
+    from sb3_demer.uncertainty import BehaviourSupport
+
+    epochs = max(200, math.ceil(3000 / math.ceil(data.n_steps / 1024)))
+    return BehaviourSupport.fit(data, n_epochs=epochs, batch_size=1024, learning_rate=3e-3, seed=seed)
+
+
+def _exploration(model: Any, obs_n: np.ndarray) -> float:
+    """:attr:`ConfoundingTest.exploration` of a fitted behaviour model at normalised observations."""
+    import torch as th
+
+    with th.no_grad():
+        dist = model.policy.get_distribution(th.as_tensor(obs_n)).distribution
+        if isinstance(dist, list):  # MultiDiscrete: one categorical per dimension
+            return float(th.stack([1.0 - d.probs.max(dim=-1).values for d in dist]).mean())
+        if isinstance(dist, th.distributions.Bernoulli):  # MultiBinary
+            return float(th.minimum(dist.probs, 1.0 - dist.probs).mean())
+        if isinstance(dist, th.distributions.Categorical):
+            return float((1.0 - dist.probs.max(dim=-1).values).mean())
+        return float(dist.stddev.pow(2).mean())  # normalised actions: unit variance in the logs
+
+
+def confounding_test(data: TrajectoryDataset, alpha: float = 0.01, n_draws: int = 50, behaviour: Any = None,
+                     ridge: float = 1e-3, seed: int = 0) -> ConfoundingTest:
+    """Test whether the logged platform actions carry information about the users beyond the logged observation
+    (the module docstring says how, and why an action predicting the *past* is the sign).
+
+    :param data: logged episodes (at least 4 with two or more steps)
+    :param alpha: the level of the one-sided test
+    :param n_draws: draws of the actions from the behaviour model, which give the statistic's null distribution
+    :param behaviour: a :class:`~sb3_demer.uncertainty.BehaviourSupport` fitted to ``data`` (``None``:
+        :func:`fit_behaviour`, seconds)
+    :param ridge: the ridge regularisation of the regressions, relative to the mean feature variance
+    :param seed: the halves, the pairs' ties, the behaviour model and its draws
+    """
+    import torch as th
+
+    from wrappers.common import PolicySampler
+
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"alpha: expected a level in (0, 1), found {alpha}")
+    if n_draws < 2:
+        raise ValueError(f"n_draws: expected >= 2, found {n_draws}")
+    spec = data.spec()
+    ep, t = np.nonzero(data.mask[:, 1:] & data.mask[:, :-1])  # pairs (t-1, t) within an episode
+    t = t + 1
+    episodes = np.unique(ep)
+    if episodes.size < 4:
+        raise ValueError(f"data: the confounding test needs at least 4 episodes of two or more steps, found "
+                         f"{episodes.size}")
+    obs_n = spec.obs_norm.normalize(data.obs[ep, t]).astype(np.float32)
+    obs = _standardise(np.concatenate([obs_n, (t / max(data.horizon - 1, 1))[:, None]], axis=1))
+    obs = obs[:, obs.std(0) > 1e-8]
+    b = _features(spec.act_b_space, data.act_b.reshape(-1, data.act_b.shape[2])).reshape(*data.act_b.shape[:2], -1)
+    a = _features(spec.act_a_space, data.act_a.reshape(-1, data.act_a.shape[2])).reshape(*data.act_a.shape[:2], -1)
+    run_b, run_a = (np.cumsum(x * data.mask[:, :, None], axis=1) / np.arange(1, data.horizon + 1)[None, :, None]
+                    for x in (b, a))
+    past = _standardise(np.concatenate([b[ep, t - 1], run_b[ep, t - 1]], axis=1))
+    past = past[:, past.std(0) > 1e-8]
+    if a[ep, t].std(0).max() <= 1e-8 or past.shape[1] == 0:
+        raise ValueError("data: the logged platform actions or responses never vary, so nothing can be tested")
+    fold = np.isin(ep, np.random.default_rng(seed).permutation(episodes)[: episodes.size // 2])
+    partner = _pairs(obs, ep, fold, np.random.default_rng(seed + 1))
+    d_obs, mid = obs - obs[partner], 0.5 * (obs + obs[partner])
+    i, j = np.triu_indices(obs.shape[1])
+    # the null model: a smooth function of the observation, to second order around the pair's midpoint
+    null = np.concatenate([np.ones((ep.size, 1)), d_obs, (d_obs[:, :, None] * mid[:, None, :]).reshape(ep.size, -1),
+                           d_obs[:, i] * d_obs[:, j]], axis=1)
+    d_past = past - past[partner]
+    y_res = [d_past - null @ _ridge(null[fit], d_past[fit], ridge) for fit in (fold, ~fold)]
+    model = fit_behaviour(data, seed) if behaviour is None else behaviour
+    explore = _exploration(model, obs_n)
+    if explore < MIN_EXPLORATION:
+        return ConfoundingTest(False, float("nan"), float("nan"), float("nan"), alpha, int(ep.size), explore)
+    z_obs, r = _statistic(a[ep, t], y_res, null, partner, ep, fold, episodes, ridge)
+    # the statistic's null distribution: actions drawn from a model of the logged policy given the observation only
+    draw = PolicySampler(model.policy, model.policy.action_space)
+    gen = th.Generator().manual_seed(seed)
+    null_z = np.array([_statistic(draw(obs_n, gen), y_res, null, partner, ep, fold, episodes, ridge)[0]
+                       for _ in range(n_draws)])
+    z = float((z_obs - null_z.mean()) / max(null_z.std(ddof=1), 1e-12))
+    p = 0.5 * math.erfc(z / math.sqrt(2.0))
+    return ConfoundingTest(bool(p < alpha), z, float(p), r, alpha, int(ep.size), explore)
+
+
+__all__ = ["MIN_EXPLORATION", "ConfoundingTest", "confounding_test", "fit_behaviour"]

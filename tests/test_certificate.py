@@ -1,0 +1,145 @@
+"""The confounding test on logs and the certificate that decides whether a candidate policy may replace the logged one.
+
+Small synthetic logs whose truth is known: a response that follows the action (``b = a + noise``), logged by a
+policy that explores around 0 from the observation alone, or by one that reads a hidden per-episode state that also
+drives the response while the action does nothing (confounded).
+"""
+
+import numpy as np
+import pytest
+
+from sb3_demer import TrajectoryDataset
+from sb3_demer.certificate import Certificate, Certifier, logged_rewards
+from sb3_demer.confounding import confounding_test
+from sb3_demer.worlds import recommender as R
+
+N, T = 300, 6
+
+
+def reward(obs, act_a, act_b):
+    return act_b[:, 0]
+
+
+def transition(obs, act_a, act_b):
+    return np.concatenate([obs[:, :1] + 1.0, act_b], axis=1).astype(np.float32)  # step counter, last response
+
+
+def logs(confounded: bool, seed: int = 0) -> TrajectoryDataset:
+    """``T``-step episodes: ``b = a + noise`` (unconfounded) or ``b = h + noise`` with ``a = h + noise`` (confounded:
+    the action only looks effective because it was aimed at the hidden ``h``)."""
+    rng = np.random.default_rng(seed)
+    h = rng.normal(0.0, 1.0, N)
+    obs = np.zeros((N, T, 2), np.float32)
+    act_a, act_b = np.zeros((N, T, 1), np.float32), np.zeros((N, T, 1), np.float32)
+    o = np.zeros((N, 2), np.float32)
+    for t in range(T):
+        a = (h if confounded else 0.0) + rng.normal(0.0, 0.5, N)
+        b = (h if confounded else a) + rng.normal(0.0, 0.3, N)
+        obs[:, t], act_a[:, t, 0], act_b[:, t, 0] = o, a, b
+        o = transition(o, a[:, None], b[:, None])
+    return TrajectoryDataset.from_arrays(obs, act_a, act_b)
+
+
+class ActionFollows:
+    """A world whose response is ``a + bias`` (the truth of the unconfounded logs when ``bias = 0``)."""
+
+    def __init__(self, bias: float = 0.0) -> None:
+        self.bias, self.rng = bias, np.random.default_rng(1)
+
+    def __call__(self, obs, act_a):
+        return act_a + self.bias + self.rng.normal(0.0, 0.3, act_a.shape)
+
+
+def quick_behaviour(seed: int):
+    """A model of the unconfounded logs' policy (Gaussian noise around 0), fitted in a second."""
+    from sb3_demer.uncertainty import BehaviourSupport
+
+    return BehaviourSupport.fit(logs(confounded=False, seed=seed), n_epochs=20, batch_size=512, seed=seed)
+
+
+def constant(value: float):
+    return lambda obs: np.full((obs.shape[0], 1), value, np.float32)
+
+
+@pytest.fixture(scope="module")
+def clean():
+    return logs(confounded=False, seed=1)
+
+
+@pytest.fixture(scope="module")
+def clean_certifier(clean):
+    return Certifier(clean, ActionFollows(), reward, transition, seed=0)
+
+
+def test_the_test_finds_an_action_that_was_aimed_at_the_hidden_state():
+    result = confounding_test(logs(confounded=True), n_draws=20)
+    assert result.confounded and result.z > 5 and result.explained > 0.05
+    assert "beyond the observation" in str(result)
+
+
+def test_the_test_passes_logs_whose_policy_read_the_observation_only():
+    results = [confounding_test(logs(confounded=False, seed=s), n_draws=20, behaviour=quick_behaviour(s), seed=s)
+               for s in range(5)]
+    assert sum(r.confounded for r in results) <= 1  # a 1% test: one false alarm in five is already unlikely
+    assert not any(r.deterministic for r in results) and np.median([r.p_value for r in results]) > 0.1
+
+
+def test_the_test_reports_a_deterministic_logged_policy():
+    from sb3_demer.worlds.toy import generate_toy_data
+
+    result = confounding_test(generate_toy_data(300, seed=0)[0])
+    assert result.deterministic and not result.confounded
+    assert "function of the observation" in str(result)
+
+
+def test_the_recommender_confounding_knob_is_detected_at_full_strength_only_when_on():
+    def data(c):
+        run = R.RecommenderWorld(300, 30, c, seed=0).rollout(None, "train", 0)
+        return TrajectoryDataset.from_arrays(run["obs"], run["act_a"], run["act_b"])
+
+    assert confounding_test(data(1.0), n_draws=20).confounded
+    assert not confounding_test(data(0.0), n_draws=20).confounded
+
+
+def test_a_supported_improvement_is_certified_and_a_loss_is_not(clean_certifier):
+    good = clean_certifier(constant(0.3))  # in truth 0.3 per step over the logged 0
+    assert isinstance(good, Certificate) and good.deploy
+    assert good.certified_value == pytest.approx(0.3 * T, abs=0.25)
+    assert good.certified_value > good.logged_value["ci_high"]
+    worse = clean_certifier(constant(-0.3))
+    assert not worse.deploy and worse.certified_value < worse.logged_value["mean"]
+    assert worse.choose("candidate", "production") == "production" and good.choose("candidate", "x") == "candidate"
+
+
+def test_an_action_the_logs_never_showed_earns_the_floor(clean_certifier, clean):
+    far = clean_certifier(constant(5.0))  # ten logged spreads away: the world's 5 per step is not believed
+    assert not far.deploy
+    assert far.worlds[0]["promised"] > 4.0 * T and far.worlds[0]["unsupported"] == 1.0
+    floor = logged_rewards(clean, reward)[clean.mask].min()
+    assert far.worlds[0]["pessimistic"] == pytest.approx(floor * T)
+
+
+def test_a_world_that_overrates_the_logs_pays_for_it(clean):
+    fair = Certifier(clean, ActionFollows(), reward, transition, seed=0)
+    rosy = Certifier(clean, ActionFollows(bias=0.5), reward, transition, confounding=fair.confounding,
+                     behaviour=fair.behaviour, seed=0)
+    assert rosy.optimism[0] == pytest.approx(0.5 * T, abs=0.2)
+    cert = rosy(constant(0.3))
+    assert cert.worlds[0]["promised"] > fair(constant(0.3)).worlds[0]["promised"] + 2.0
+    assert cert.certified_value == pytest.approx(fair(constant(0.3)).certified_value, abs=0.3)
+
+
+def test_confounded_logs_certify_nothing_whatever_the_world_promises():
+    data = logs(confounded=True)
+    cert = Certifier(data, ActionFollows(), reward, transition, seed=0)(constant(1.0))
+    assert not cert.deploy and cert.certified_value is None
+    assert cert.confounding["confounded"] and "no change can be certified" in cert.reason
+
+
+def test_bad_settings_are_named(clean):
+    with pytest.raises(ValueError, match="support_quantile"):
+        Certifier(clean, ActionFollows(), reward, transition, support_quantile=1.5)
+    with pytest.raises(ValueError, match="worlds: expected at least one"):
+        Certifier(clean, [], reward, transition)
+    with pytest.raises(ValueError, match="alpha"):
+        confounding_test(clean, alpha=0.0)
