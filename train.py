@@ -8,6 +8,7 @@
     python train.py sessions                 # click logs, discrete actions, sessions that end when users leave
     python train.py recommender              # a logged policy that read the users' hidden interest (confounding)
     python train.py sweep --method demer --seeds 0 1 2 --param likelihood_lr=0,1e-3   # Ray Tune trials ([ray])
+    python train.py fit --config examples/shop.toml      # your own logs: a world, a policy, its certificate, a report
 
 Every run writes <out>/<run>/ with metrics.json, figures, TensorBoard runs (tb/) and models (models/).
 "python train.py <task> --help" lists each task's flags.
@@ -21,7 +22,7 @@ import os
 import sys
 import time
 
-TASKS = ("toy", "driver", "sessions", "recommender", "sweep")
+TASKS = ("toy", "driver", "sessions", "recommender", "sweep", "fit")
 #: the training options beyond the paper both tasks take: sb3_demer.experiments.settings.TRAINING_OPTIONS, copied so
 #: that --help imports nothing heavy (tests/test_driver_experiment.py checks the two agree)
 GROUNDING = ("likelihood_lr", "likelihood_steps", "val_fraction", "bc_warmstart_epochs", "adversarial_updates",
@@ -36,6 +37,21 @@ TOY_ONLY = ("eval_every", "reward_form", "disc_learning_rate", "sub_sampling_fac
 DRIVER_ONLY = ("policy_timesteps", "policy_space", "ensemble_size", "worlds_from", "policy_warm_start", "hidden")
 SESSIONS_ONLY = ("policy_timesteps", "n_users", "absorbing")
 RECOMMENDER_ONLY = ("policy_timesteps", "n_users", "confounding", "policy_warm_start")
+
+
+def _light(name: str):
+    """``sb3_demer/<name>.py``, whose top level imports only the standard library, loaded without the package, so
+    that ``--help`` imports no torch (the options it declares are read from it, not copied here)."""
+    import importlib.util
+
+    key = f"_sb3_demer_light_{name}"
+    if key not in sys.modules:
+        path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "sb3_demer", f"{name}.py")
+        spec = importlib.util.spec_from_file_location(key, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[key] = module
+        spec.loader.exec_module(module)
+    return sys.modules[key]
 
 
 def _integer(low: int):
@@ -69,6 +85,8 @@ def _shared_flags() -> argparse.ArgumentParser:
                    help="reconstruction method(s); all = the task's default set; demer-mem = DEMER whose hidden "
                         "confounder observes its previous hidden action (hidden_memory); demer-dc = the deconfounding "
                         "DEMER (a persistent hidden state the logged platform policy reads too; with --likelihood-only)")
+    g.add_argument("--recipe", default=None, choices=sorted(_light("recipes").RECIPES),
+                   help="a named recipe's world settings (sb3_demer/recipes.py; the flags below win over it)")
     g.add_argument("--algo", default=None, choices=("trpo", "ppo", "a2c"), help="SB3 algorithm of the agents (trpo)")
     g.add_argument("--iterations", type=_integer(1), default=None,
                    help="iterations per reconstruction (K generator steps of every agent + 1 discriminator step)")
@@ -120,7 +138,7 @@ def _shared_flags() -> argparse.ArgumentParser:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="train.py", description=__doc__, allow_abbrev=False,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="task", metavar="{toy,driver,sessions,recommender,sweep}", required=True)
+    sub = p.add_subparsers(dest="task", metavar="{toy,driver,sessions,recommender,sweep,fit}", required=True)
     shared = _shared_flags()
 
     toy = sub.add_parser("toy", allow_abbrev=False, parents=[shared], help="the paper's artificial world (the default task)",
@@ -207,8 +225,55 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--policy-algo", default=None, dest="policy_algo", choices=("ppo", "trpo", "a2c"),
                      help="SB3 algorithm of every platform policy (ppo)")
     p.task_parsers = {"toy": toy, "driver": drv, "sessions": ses,  # type: ignore[attr-defined]
-                      "recommender": rec, "sweep": _sweep_parser(sub)}
+                      "recommender": rec, "sweep": _sweep_parser(sub), "fit": _fit_parser(sub)}
     return p
+
+
+def _fit_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """``fit``'s flags, one per field of ``sb3_demer.fit.FitConfig`` (its doc is the help)."""
+    import dataclasses
+
+    fit_module = _light("fit")
+    fp = sub.add_parser("fit", allow_abbrev=False, help="your own logs: a world, a policy, its certificate, a report",
+                        description=fit_module.__doc__.split("\n\n")[0])
+    fp.add_argument("--config", default=None, help="a TOML file with the same keys, one table per section ("
+                    + ", ".join(f"[{t}]" for t in fit_module.FitConfig.sections()) + "); the flags given win over it")
+    for f in dataclasses.fields(fit_module.FitConfig):
+        doc, kind = f.metadata["doc"], str(f.type)
+        if f.name == "logs":
+            fp.add_argument("logs", nargs="?", default=None, help=doc)
+        elif kind == "bool":
+            fp.add_argument(f"--no-{f.name.split('_')[0]}", action="store_const", const=False, default=None,
+                            dest=f.name, help=f"do not {doc}")
+        elif kind.startswith("list"):
+            fp.add_argument(f"--{f.name.replace('_', '-')}", nargs="+", default=None, metavar="COL", help=doc)
+        else:
+            typ = int if "int" in kind else float if "float" in kind else str
+            extra = {"choices": sorted(_light("recipes").RECIPES)} if f.name == "recipe" else {}
+            fp.add_argument(f"--{f.name.replace('_', '-')}", type=typ, default=None, help=doc, **extra)
+    return fp
+
+
+def run_fit_task(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from sb3_demer.fit import FitConfig, check_fit, run_fit
+
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(FitConfig)}
+    cfg = FitConfig.from_toml(args.config, values) if args.config else FitConfig.from_dict(values)
+    job = check_fit(cfg)  # every bad input is a usage error before any training
+    t0 = time.perf_counter()
+    run_dir = _train(lambda c: run_fit(c, job), cfg)
+    with open(os.path.join(run_dir, "metrics.json")) as f:
+        metrics = json.load(f)
+    cert = metrics["certificate"]
+    if cert is not None:
+        print(("recommended over the logged policy: " + ("yes" if cert["deploy"] else "no")) + f" ({cert['reason']})")
+    print(f"\nrun folder : {run_dir}  ({time.perf_counter() - t0:.0f} s)")
+    print(f"report     : {os.path.join(run_dir, 'report.md')}")
+    print(f"policy     : {os.path.join(run_dir, 'policy.zip')}")
+    print(f"tensorboard: tensorboard --logdir {os.path.join(run_dir, 'tb')}")
+    return 0
 
 
 def _param(text: str) -> tuple[str, object]:
@@ -282,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
         subparser.error(f"unrecognized arguments: {' '.join(extra)}" + (f" ({'; '.join(hints)})" if hints else ""))
     try:
         run = {"driver": run_driver_task, "sessions": run_sessions_task, "recommender": run_recommender_task,
-               "sweep": run_sweep_task}.get(args.task, run_toy_task)
+               "sweep": run_sweep_task, "fit": run_fit_task}.get(args.task, run_toy_task)
         return run(args)
     except (ValueError, ImportError) as err:  # refused before any training: a usage error, not a traceback
         if getattr(err, "during_training", False):
@@ -296,6 +361,10 @@ def _overrides(args: argparse.Namespace, names: tuple[str, ...]) -> dict:
     out["methods"] = None if "all" in args.method else tuple(m.upper() if "-" not in m else
                                                              "DEMER-" + m.split("-", 1)[1] for m in args.method)
     out["algo"] = args.algo.upper() if args.algo else None
+    if args.recipe is not None:  # the recipe's world settings where no flag set them
+        for key, value in _light("recipes").RECIPES[args.recipe].world.items():
+            if out.get(key) is None:
+                out[key] = value
     if args.no_progress:
         out["progress_bar"] = False
     return out

@@ -21,74 +21,26 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 
 import numpy as np
-import pandas as pd
 import torch as th
 
 from sb3_demer import DEMER, SUP, ReconstructedWorld, TrajectoryDataset
 from sb3_demer.evaluation.metrics import fidelity_markdown, fidelity_report, policy_return
 from sb3_demer.platform import train_platform_policy
 
-OBS, ACT_A, ACT_B = ["loyalty", "last_spend"], ["discount"], ["spend"]
-MAX_DISCOUNT = 0.5
-
-
-# ---------------------------------------------------------------------------------------------------- the shop
-def shop_transition(obs: np.ndarray, act_a: np.ndarray, act_b: np.ndarray) -> np.ndarray:
-    """Known dynamics (batched): loyalty grows on days with a purchase, decays otherwise; the spend is remembered."""
-    bought = (act_b[:, 0] > 5.0).astype(np.float32)
-    loyalty = np.clip(0.9 * obs[:, 0] + 0.1 * bought, 0.0, 1.0)
-    return np.stack([loyalty, act_b[:, 0]], axis=1).astype(np.float32)
-
-
-def shop_reward(obs: np.ndarray, act_a: np.ndarray, act_b: np.ndarray) -> np.ndarray:
-    """The shop's margin: 40% of the spend, less the discount given on it."""
-    return act_b[:, 0] * (0.4 - act_a[:, 0])
-
-
-def true_spend(obs: np.ndarray, discount: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """The customers' true response, with the hidden mood (never logged) that the discount lifts."""
-    mood = rng.normal(0.8 * discount[:, 0] + 0.5 * (obs[:, 0] - 0.5), 0.3)
-    spend = 6.0 + 12.0 * obs[:, 0] + 0.2 * obs[:, 1] + 14.0 * discount[:, 0] + 8.0 * mood + rng.normal(0, 2.0, len(obs))
-    return np.maximum(spend, 0.0)[:, None].astype(np.float32)
-
-
-def logged_rule(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """The shop's current discount rule, with some exploration: more discount for less loyal customers."""
-    d = 0.3 - 0.25 * obs[:, 0] + rng.normal(0, 0.05, len(obs))
-    return np.clip(d, 0.0, MAX_DISCOUNT)[:, None].astype(np.float32)
-
-
-def start_states(n: int, rng: np.random.Generator) -> np.ndarray:
-    return np.stack([rng.uniform(0.1, 0.9, n), rng.uniform(0.0, 20.0, n)], axis=1).astype(np.float32)
-
-
-def write_logs(path: str, n_customers: int, days: int, seed: int = 0) -> pd.DataFrame:
-    """Run the shop under its logged rule and write one row per customer and day (the hidden mood is not kept)."""
-    rng = np.random.default_rng(seed)
-    obs = start_states(n_customers, rng)
-    rows = []
-    for day in range(days):
-        discount = logged_rule(obs, rng)
-        spend = true_spend(obs, discount, rng)
-        rows.append(pd.DataFrame({"customer_id": [f"c{i:04d}" for i in range(n_customers)], "day": day,
-                                  "loyalty": obs[:, 0], "last_spend": obs[:, 1], "discount": discount[:, 0],
-                                  "spend": spend[:, 0]}))
-        obs = shop_transition(obs, discount, spend)
-    df = pd.concat(rows, ignore_index=True)
-    df.to_parquet(path, index=False)
-    return df
-
-
-class TrueShop:
-    """The true customers as a batched response ``(obs, act_a) -> act_b`` (what ``policy_return`` evaluates in)."""
-
-    def __init__(self, seed: int = 1) -> None:
-        self.rng = np.random.default_rng(seed)
-
-    def __call__(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
-        return true_spend(obs, np.clip(act_a, 0.0, MAX_DISCOUNT), self.rng)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from shop_model import (  # noqa: E402 (the shop's module beside this script, as train.py fit imports it)
+    ACT_A,
+    ACT_B,
+    OBS,
+    TrueShop,
+    logged_rule,
+    shop_reward,
+    shop_transition,
+    write_logs,
+)
 
 
 # ---------------------------------------------------------------------------------------------------- the workflow

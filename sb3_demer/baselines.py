@@ -13,6 +13,7 @@ from typing import Any
 from sb3_demer.config import BCConfig, WorldConfig
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.demer import AdversarialReconstruction
+from sb3_demer.recipes import takes_recipe
 from sb3_demer.reconstruction import Reconstruction
 from sb3_demer.serialization import SavedFile
 from sb3_demer.training import BehaviourCloningTrainer
@@ -44,6 +45,7 @@ class GAIL(AdversarialReconstruction):
     method_name = "GAIL"
     learns_platform_policy = False
 
+    @takes_recipe
     def __init__(self, data: TrajectoryDataset, transition: Transition, **kwargs: Any) -> None:
         super().__init__(data, transition, hidden_dim=0, learn_platform=False, **_response_only(kwargs, "GAIL"))
 
@@ -73,10 +75,13 @@ class SUP(Reconstruction):
     :param device: torch device
     :param verbose: 0 silent, 1 stdout tables
     :param n_threads: torch threads while ``learn`` runs (``None``: torch's setting)
+    :param recipe: a named recipe (:data:`~sb3_demer.recipes.RECIPES`); SUP takes none of their world settings, so
+        every recipe gives the same SUP (accepted so that one call builds any method)
     """
 
     method_name = "SUP"
 
+    @takes_recipe
     def __init__(self, data: TrajectoryDataset, transition: Transition, val_fraction: float = 0.1,
                  patience: int = 10, batch_size: int = 256, learning_rate: float = 1e-3,
                  net_arch: list[int] | None = None, joint_net_arch: list[int] | None = None,

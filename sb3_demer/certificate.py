@@ -204,4 +204,54 @@ def certify(candidate: Callable[[np.ndarray], np.ndarray], data: TrajectoryDatas
     return Certifier(data, worlds, reward_fn, transition, **kwargs)(candidate)
 
 
-__all__ = ["Certificate", "Certifier", "certify", "interval", "logged_rewards"]
+def against_truth(certifier: Certifier, policies: dict[str, Any], true_returns: dict[str, float],
+                  logged_true: float) -> dict[str, dict[str, Any]]:
+    """Where the truth is known (the project's worlds): every policy's certificate beside its true return.
+    ``deployed`` is the true return of what the verdict runs (the candidate, or the logged policy);
+    ``false_accept``: deployed, yet more than 1% below the logged policy in truth; ``refused_gain``: refused, yet
+    more than 1% above it."""
+    out = {}
+    for name, policy in policies.items():
+        cert, value = certifier(policy).to_dict(), true_returns[name]
+        cert.update(true_return=value, deployed=value if cert["deploy"] else logged_true,
+                    false_accept=bool(cert["deploy"] and value < logged_true - 0.01 * abs(logged_true)),
+                    refused_gain=bool(not cert["deploy"] and value > logged_true + 0.01 * abs(logged_true)))
+        out[name] = cert
+    return out
+
+
+def verdict_cell(cert: dict[str, Any] | None) -> str:
+    """A certificate in a report's table cell: the verdict and the certified value."""
+    if cert is None:
+        return "—"
+    value = cert["certified_value"]
+    return ("deploy" if cert["deploy"] else "keep logged") + ("" if value is None else f" ({value:.4g})")
+
+
+def verdict_table(certs: dict[str, dict[str, Any]]) -> str:
+    """A report's section: every policy's verdict and certified value beside its true return."""
+    if not certs:
+        return ""
+    lines = ["## Certificates: deploy only what the logs vouch for", "", verdict_summary(certs), "",
+             "| policy | true return | verdict (certified value) | steps outside the logs' support, worst world |",
+             "|---|---|---|---|"]
+    for name, c in certs.items():
+        worst = max((w["unsupported"] for w in c["worlds"]), default=None)
+        lines.append(f"| {name} | {c['true_return']:.4g} | {verdict_cell(c)} | "
+                     f"{'—' if worst is None else f'{100 * worst:.0f}%'} |")
+    return "\n".join(lines) + "\n"
+
+
+def verdict_summary(certs: dict[str, dict[str, Any]]) -> str:
+    """One line for a report: the logged value the certificates used, their false accepts and refused gains."""
+    if not certs:
+        return ""
+    first = next(iter(certs.values()))
+    line = (f"Certificates (held-out logs, every rebuilt world): logged return from the logs "
+            f"{first['logged_value']['mean']:.4g}; false accepts {sum(c['false_accept'] for c in certs.values())}, "
+            f"refused gains {sum(c['refused_gain'] for c in certs.values())}, of {len(certs)} policies.")
+    return line + (f" {first['reason']}." if first["certified_value"] is None else "")
+
+
+__all__ = ["Certificate", "Certifier", "against_truth", "certify", "interval", "logged_rewards", "verdict_cell",
+           "verdict_summary", "verdict_table"]

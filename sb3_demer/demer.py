@@ -17,6 +17,7 @@ from sb3_demer.config import (
     resolve_algo,
 )
 from sb3_demer.data import TrajectoryDataset
+from sb3_demer.recipes import takes_recipe
 from sb3_demer.reconstruction import Reconstruction
 from sb3_demer.serialization import SavedFile
 from sb3_demer.training import AdversarialTrainer, LikelihoodTrainer
@@ -96,13 +97,19 @@ class AdversarialReconstruction(Reconstruction):
         confounds both sides (``WorldConfig.deconfound``): ``pi_h(o_A, m)`` acts before the platform, the model of
         the logged platform policy reads it, ``pi_a(a_A | o_A, a_H)``, and the response does.  Needs
         ``hidden_memory=True`` and ``trainer="likelihood"``; DEMER only (docs/deconfounding.md)
+    :param recipe: a named recipe (:data:`~sb3_demer.recipes.RECIPES`: ``"paper"``, ``"grounded"``,
+        ``"likelihood"``, ``"recommended"``) whose world settings replace these defaults; the arguments given here
+        win over it.  The defaults are the ``paper`` recipe
     """
 
     #: whether the method learns a platform policy (two agents) or replays the logged one (one agent)
     learns_platform_policy: ClassVar[bool] = True
+    #: whether a recipe's world settings apply to it (:meth:`sb3_demer.recipes.Recipe.world_kwargs`)
+    takes_recipe_world: ClassVar[bool] = True
     #: the likelihood trainer's settings (``trainer="likelihood"``), else ``None``
     likelihood_config: LikelihoodConfig | None = None
 
+    @takes_recipe
     def __init__(
         self,
         data: TrajectoryDataset,
@@ -261,6 +268,7 @@ class MAIL(AdversarialReconstruction):
 
     method_name = "MAIL"
 
+    @takes_recipe
     def __init__(self, data: TrajectoryDataset, transition: Transition, **kwargs: Any) -> None:
         if kwargs.pop("hidden_dim", 0):
             raise ValueError("hidden_dim: MAIL has no hidden confounder; use DEMER for hidden_dim > 0")

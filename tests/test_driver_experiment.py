@@ -131,7 +131,9 @@ def test_cli_refuses_settings_with_a_usage_error(argv, message, capsys):
 def test_cli_refuses_an_unknown_task_and_abbreviated_flags(capsys):
     import train
 
-    for argv, message in ((["fit", "x.parquet", "--act-a", "discount"], "task: expected one of toy, driver"),
+    for argv, message in ((["refit", "x.parquet", "--act-a", "discount"], "task: expected one of toy, driver"),
+                          (["fit", "x.parquet", "--act-a", "discount"], "episode, step, obs, act_b, transition, reward: "
+                                                                        "required"),
                           (["toy", "--act-a", "1"], "unrecognized arguments: --act-a 1"),  # not --act-a-margin
                           (["driver", "--likelihood", "1"], "unrecognized arguments: --likelihood 1")):
         with pytest.raises(SystemExit) as exit_info:

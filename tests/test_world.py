@@ -175,7 +175,10 @@ def test_layout_keeps_classes_small_and_the_method_registry_single():
     assert not long, long
     assert tuple(METHODS) == METHOD_NAMES
     for task in train.TASKS:
-        choices = next(a.choices for a in train.build_parser().task_parsers[task]._actions if a.dest == "method")
+        choices = next((a.choices for a in train.build_parser().task_parsers[task]._actions if a.dest == "method"),
+                       None)
+        if choices is None:  # fit: the recipe names the method
+            continue
         assert {c.upper() for c in choices} - {"ALL", "DEMER-MEM", "DEMER-DC"} == set(METHOD_NAMES)
     assert os.path.exists(ROOT / "docs" / "design.md")
 

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_demer.certificate import Certifier, against_truth, verdict_table
 from sb3_demer.config import AdversarialConfig
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.ensemble import MEMORY_REFUSED, Ensemble, bootstrap_episodes
@@ -536,6 +537,9 @@ def run_driver(cfg: DriverConfig) -> str:
                   "true world (log drivers)": W.TrueResponse(log_world(cfg), test.spec(), "test", seed=cfg.seed)}
     evaluation = evaluate_policies(cfg, policies, evaluators, test)
     evaluation["overrating"] = overrating(evaluation, cfg)
+    certifier = Certifier(test, list(models.values()), W.platform_reward, W.driver_transition, seed=cfg.seed)
+    evaluation["certificates"] = against_truth(certifier, {p: pol for p, pol in policies.items() if p != LOGGED},
+                                               evaluation["true_returns"], evaluation["true_returns"][LOGGED])
     behaviour = behaviour_support(cfg, run_dir) if ensembles and "behaviour" in cfg.penalties else None
     counterfactual = counterfactual_fidelity(cfg, {**models, **{f"{m} ensemble": e for m, e in ensembles.items()}},
                                              test, ensembles, behaviour)
@@ -559,5 +563,5 @@ def run_driver(cfg: DriverConfig) -> str:
     with open(os.path.join(run_dir, "metrics.json"), "w") as f:
         json.dump(metrics, f, indent=2, default=float)
     with open(os.path.join(run_dir, "report.md"), "w") as f:
-        f.write(report_markdown(metrics, DIM_NAMES, TRUTH))
+        f.write(report_markdown(metrics, DIM_NAMES, TRUTH) + "\n" + verdict_table(evaluation["certificates"]))
     return run_dir

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_demer.certificate import Certifier, interval
+from sb3_demer.certificate import Certifier, against_truth, interval, verdict_cell, verdict_summary
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.evaluation.metrics import episode_outcomes
 from sb3_demer.experiments.settings import (
@@ -151,21 +151,11 @@ def _job(cfg: RecommenderConfig, kind: str, name: str, run_dir: str, queue: Any 
 # ---------------------------------------------------------------------------------------------------- evaluation
 def certificates(cfg: RecommenderConfig, acting: dict[str, Any], worlds: dict[str, Any], test: TrajectoryDataset,
                  true: dict[str, dict[str, float]]) -> dict[str, Any]:
-    """Every acting policy's :class:`~sb3_demer.certificate.Certificate` from the held-out logs and every rebuilt
-    world, beside the truth: ``deployed`` (the true value of what the verdict runs: the candidate or the logged
-    policy), ``false_accept`` (deployed, yet more than 1% below the logged policy in truth) and ``refused_gain``
-    (refused, yet more than 1% above it)."""
+    """Every acting policy's certificate from the held-out logs and every rebuilt world, beside the truth
+    (:func:`~sb3_demer.certificate.against_truth`)."""
     certifier = Certifier(test, list(worlds.values()), R.platform_reward, R.RecommenderTransition(cfg.horizon),
                           seed=cfg.seed)
-    logged, out = true[LOGGED]["mean"], {}
-    for name, policy in acting.items():
-        cert = certifier(policy).to_dict()
-        value = true[name]["mean"]
-        cert.update(deployed=value if cert["deploy"] else logged,
-                    false_accept=bool(cert["deploy"] and value < 0.99 * logged),
-                    refused_gain=bool(not cert["deploy"] and value > 1.01 * logged))
-        out[name] = cert
-    return out
+    return against_truth(certifier, acting, {p: t["mean"] for p, t in true.items()}, true[LOGGED]["mean"])
 
 
 def evaluate(cfg: RecommenderConfig, policies: dict[str, Any], worlds: dict[str, Any], train: TrajectoryDataset,
@@ -217,26 +207,14 @@ def report_markdown(metrics: dict[str, Any]) -> str:
         own = ev["promised"].get(p, {}).get(p)
         lines.append(f"| {p} | {t['mean']:.2f} [{t['ci_low']:.2f}, {t['ci_high']:.2f}] | "
                      f"{'—' if share is None else f'{100 * share:.0f}%'} | {'—' if own is None else f'{own:.2f}'} | "
-                     f"{_verdict(certs.get(p))} |")
+                     f"{verdict_cell(certs.get(p))} |")
     if certs:
-        first = next(iter(certs.values()))
-        lines += ["", f"Certificates (held-out logs, every rebuilt world): logged value from the logs "
-                      f"{first['logged_value']['mean']:.2f}; false accepts "
-                      f"{sum(c['false_accept'] for c in certs.values())}, refused gains "
-                      f"{sum(c['refused_gain'] for c in certs.values())} of {len(certs)}. {first['reason'] if first['certified_value'] is None else ''}"]
+        lines += ["", verdict_summary(certs)]
     lines += ["", "Every policy in every rebuilt world (rows: worlds):", "",
               "| world | " + " | ".join(ev["true"]) + " |", "|---|" + "---|" * len(ev["true"])]
     for w, row in ev["promised"].items():
         lines.append(f"| {w} | " + " | ".join(f"{row[p]:.2f}" if p in row else "—" for p in ev["true"]) + " |")
     return "\n".join(lines) + "\n"
-
-
-def _verdict(cert: dict[str, Any] | None) -> str:
-    """A certificate in a table cell: the verdict and the certified value."""
-    if cert is None:
-        return "—"
-    value = cert["certified_value"]
-    return ("deploy" if cert["deploy"] else "keep logged") + ("" if value is None else f" ({value:.2f})")
 
 
 def run_recommender(cfg: RecommenderConfig) -> str:

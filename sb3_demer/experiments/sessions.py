@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_demer.certificate import Certifier, against_truth, verdict_table
 from sb3_demer.config import AdversarialConfig
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.evaluation.ab_test import relative_change
@@ -308,6 +309,9 @@ def run_sessions(cfg: SessionsConfig) -> str:
     policies: dict[str, Any] = {LOGGED: None, **{p: PlatformPolicy.load(_policy_path(run_dir, p))
                                                  for p in [*cfg.methods, ORACLE]}}
     evaluation = evaluate(cfg, policies, models, test)
+    certifier = Certifier(test, list(models.values()), S.platform_reward, S.session_transition, seed=cfg.seed)
+    evaluation["certificates"] = against_truth(certifier, {p: pol for p, pol in policies.items() if p != LOGGED},
+                                               evaluation["true_returns"], evaluation["true_returns"][LOGGED])
     figures = [os.path.basename(save_ab_figure(evaluation, run_dir))]
     metrics = {"config": dataclasses.asdict(cfg), "data": {"train": repr(train), "test": repr(test)},
                "fidelity": fidelity, "evaluation": evaluation, "timings": timings, "figures": figures,
@@ -315,5 +319,5 @@ def run_sessions(cfg: SessionsConfig) -> str:
     with open(os.path.join(run_dir, "metrics.json"), "w") as f:
         json.dump(metrics, f, indent=2, default=float)
     with open(os.path.join(run_dir, "report.md"), "w") as f:
-        f.write(report_markdown(metrics))
+        f.write(report_markdown(metrics) + "\n" + verdict_table(evaluation["certificates"]))
     return run_dir
