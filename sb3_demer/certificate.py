@@ -37,6 +37,7 @@ import numpy as np
 
 from sb3_demer.confounding import ConfoundingTest, confounding_test, fit_behaviour
 from sb3_demer.data import TrajectoryDataset
+from sb3_demer.interfaces import MemberWorlds, World
 from wrappers.common import Transition, check_reward_output
 
 
@@ -126,7 +127,7 @@ class Certifier:
     :param seed: seeds the behaviour model, the test and the worlds' rollouts
     """
 
-    def __init__(self, data: TrajectoryDataset, worlds: Any, reward_fn: Callable, transition: Transition | None = None,
+    def __init__(self, data: TrajectoryDataset, worlds: World | Sequence[World], reward_fn: Callable, transition: Transition | None = None,
                  support_quantile: float = 0.05, reward_floor: float | None = None, margin: float = 0.0,
                  alpha: float = 0.01, confounding: ConfoundingTest | None = None, behaviour: Any = None,
                  seed: int = 0) -> None:
@@ -150,7 +151,7 @@ class Certifier:
             replay = simulate_open_loop(world, data, self._transition(world), seed=seed)
             self.optimism.append(float(logged_rewards(replay, reward_fn).sum(1).mean() - self.logged_value["mean"]))
 
-    def _transition(self, world: Any) -> Transition:
+    def _transition(self, world: World) -> Transition:
         from sb3_demer.world import require_transition
 
         return require_transition(self.transition, getattr(world, "transition", None), "certifier")
@@ -186,18 +187,17 @@ class Certifier:
         return Certificate(bool(deploy), reason, logged, float(lowest), rows, test.to_dict())
 
 
-def _as_worlds(worlds: Any) -> list[Any]:
+def _as_worlds(worlds: World | MemberWorlds | Sequence[World]) -> list[World]:
     """A list of worlds from one world, a sequence or an ensemble."""
-    members = getattr(worlds, "members", None)
-    if members:
-        return list(members)
+    if isinstance(worlds, MemberWorlds):
+        return list(worlds.members)
     out = list(worlds) if isinstance(worlds, Sequence) else [worlds]
     if not out:
         raise ValueError("worlds: expected at least one rebuilt world, found none")
     return out
 
 
-def certify(candidate: Callable[[np.ndarray], np.ndarray], data: TrajectoryDataset, worlds: Any,
+def certify(candidate: Callable[[np.ndarray], np.ndarray], data: TrajectoryDataset, worlds: World | Sequence[World],
             reward_fn: Callable, transition: Transition | None = None, **kwargs: Any) -> Certificate:
     """One candidate's :class:`Certificate` (``Certifier(data, worlds, reward_fn, transition, **kwargs)(candidate)``;
     build the :class:`Certifier` once to check several)."""

@@ -31,6 +31,7 @@ import torch as th
 
 from sb3_demer.config import DiscriminatorConfig, WorldConfig
 from sb3_demer.discriminator import CompatibleDiscriminator
+from sb3_demer.interfaces import DiscriminatorHolder, MemberWorlds, PlatformModel, World
 from wrappers.common import Transition
 
 #: the named uncertainties ``make_vec_env(penalty=...)`` accepts
@@ -51,7 +52,7 @@ class EnsembleDisagreement:
     :param transition: the predefined transition (``None``: the response only)
     """
 
-    def __init__(self, ensemble: Any, transition: Transition | None = None) -> None:
+    def __init__(self, ensemble: MemberWorlds, transition: Transition | None = None) -> None:
         if len(ensemble.members) < 2:
             raise ValueError(f"ensemble: expected at least 2 members to disagree, found {len(ensemble.members)}")
         self.ensemble, self.transition = ensemble, transition
@@ -118,8 +119,8 @@ class PlatformSupport:
     :param world: a world (or reconstruction) with a learned platform policy
     """
 
-    def __init__(self, world: Any) -> None:
-        if not getattr(world, "learns_platform", False):
+    def __init__(self, world: World) -> None:
+        if not (isinstance(world, PlatformModel) and world.learns_platform):
             raise ValueError(f"penalty: 'support' needs a learned platform policy pi_a (DEMER, MAIL), found "
                              f"{getattr(world, 'method', type(world).__name__)}")
         self.world = world
@@ -213,24 +214,24 @@ def mean_score(scores: Sequence[Uncertainty]) -> Uncertainty:
     return lambda obs, act_a: np.mean([s(obs, act_a) for s in scores], axis=0)
 
 
-def resolve_uncertainty(model: Any, penalty: str | Uncertainty | None, transition: Transition | None) -> Uncertainty | None:
+def resolve_uncertainty(model: World, penalty: str | Uncertainty | None, transition: Transition | None
+                        ) -> Uncertainty | None:
     """The score ``make_vec_env(penalty=...)`` names: ``None``, a callable ``(obs, act_a) -> (n,)``, ``"ensemble"``
     (an :class:`~sb3_demer.ensemble.Ensemble`'s disagreement), ``"discriminator"`` (the discriminator score) or
     ``"support"`` (:class:`PlatformSupport`; an ensemble's: the members' mean)."""
     if penalty is None or callable(penalty):
         return penalty
     if penalty == "ensemble":
-        if not hasattr(model, "member_action_b"):
+        if not isinstance(model, MemberWorlds):
             raise ValueError(f"penalty: 'ensemble' needs an Ensemble of reconstructions, found {type(model).__name__} "
                              "(build one with sb3_demer.Ensemble, or use penalty='discriminator')")
         return EnsembleDisagreement(model, transition)
     if penalty == "support":
-        members = getattr(model, "members", None)
-        if members:  # an ensemble: the members' mean
-            return mean_score([PlatformSupport(m) for m in members])
+        if isinstance(model, MemberWorlds):  # an ensemble: the members' mean
+            return mean_score([PlatformSupport(m) for m in model.members])
         return PlatformSupport(model)
     if penalty == "discriminator":
-        if not hasattr(model, "discriminator_score"):
+        if not isinstance(model, DiscriminatorHolder):
             raise ValueError(f"penalty: 'discriminator' needs the reconstruction that holds the discriminator "
                              f"(DEMER, MAIL: model.make_vec_env), found {type(model).__name__}")
         return model.discriminator_score()
@@ -238,7 +239,7 @@ def resolve_uncertainty(model: Any, penalty: str | Uncertainty | None, transitio
                      f"found {penalty!r}")
 
 
-def lower_bound_return(policy: Any, worlds: Sequence[Any], reward_fn: Callable, init_obs: np.ndarray,
+def lower_bound_return(policy: Any, worlds: Sequence[World], reward_fn: Callable, init_obs: np.ndarray,
                        lengths: np.ndarray, transition: Transition, seed: int = 0) -> tuple[float, list[float]]:
     """The policy's smallest mean return over ``worlds`` (each evaluated from the same start states), and all of them.
 
@@ -250,7 +251,7 @@ def lower_bound_return(policy: Any, worlds: Sequence[Any], reward_fn: Callable, 
     return float(min(returns)), returns
 
 
-def select_penalty_coef(policies: Mapping[float, Any], worlds: Sequence[Any], reward_fn: Callable,
+def select_penalty_coef(policies: Mapping[float, Any], worlds: Sequence[World], reward_fn: Callable,
                         init_obs: np.ndarray, lengths: np.ndarray, transition: Transition,
                         seed: int = 0) -> tuple[float, dict[float, dict[str, Any]]]:
     """The penalty weight whose policy has the highest lower-bound return over ``worlds`` (no true world needed).

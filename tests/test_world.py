@@ -215,3 +215,18 @@ def test_a_world_keeps_its_feature_names_checks_new_data_and_reads_dataframes(tm
                   net_arch=[8])
     with pytest.raises(ValueError, match="obs: a DataFrame is read by the feature names"):
         unnamed.predict_action_b(pd.DataFrame(rows), rows)
+
+
+def test_every_kind_of_world_is_a_world_and_says_what_it_offers():
+    from sb3_demer import DEMER, SUP, Ensemble
+    from sb3_demer.interfaces import DiscriminatorHolder, MemberWorlds, PlatformModel, World
+    from sb3_demer.worlds import toy
+
+    data = toy.generate_toy_data(20)[0]
+    demer, sup = DEMER(data, toy.toy_transition, n_envs=4), SUP(data, toy.toy_transition)
+    ensemble = Ensemble.from_members([sup, SUP(data, toy.toy_transition, seed=1)])
+    for world in (demer, demer.world, sup, sup.world, ensemble):
+        assert isinstance(world, World)
+    assert isinstance(demer, PlatformModel) and isinstance(demer, DiscriminatorHolder)
+    assert isinstance(ensemble, MemberWorlds) and not isinstance(demer, MemberWorlds)
+    assert not isinstance(sup.world, DiscriminatorHolder)
