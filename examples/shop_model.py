@@ -2,7 +2,8 @@
 transition and the platform's reward, ``examples/shop.toml`` names them) and, because this shop is simulated, its
 truth (the customers' response with the hidden mood, the shop's logged rule) to check the fitted policy against.
 
-    python examples/shop_model.py             # writes examples/shop_logs.parquet (400 customers x 14 days)
+    python examples/shop_model.py                              # writes examples/shop_logs.parquet (400 x 14 days)
+    python examples/shop_model.py score logs/<run>/policy.zip  # a fitted policy's true return beside the logged rule's
 """
 
 from __future__ import annotations
@@ -89,7 +90,13 @@ def true_return(policy, n_customers: int = 2000, days: int = 14, seed: int = 7) 
 
 
 if __name__ == "__main__":
-    out = sys.argv[1] if len(sys.argv) > 1 else os.path.join(os.path.dirname(os.path.abspath(__file__)),
-                                                             "shop_logs.parquet")
-    write_logs(out, 400, days=14)
-    print(f"wrote {out}")
+    if len(sys.argv) > 2 and sys.argv[1] == "score":
+        from sb3_demer.platform import PlatformPolicy
+
+        policy = PlatformPolicy.load(sys.argv[2])
+        print(f"true 14-day margin per customer: policy {true_return(policy):.2f}, logged rule {true_return(None):.2f}")
+    else:
+        out = sys.argv[1] if len(sys.argv) > 1 else os.path.join(os.path.dirname(os.path.abspath(__file__)),
+                                                                 "shop_logs.parquet")
+        write_logs(out, 400, days=14)
+        print(f"wrote {out}")

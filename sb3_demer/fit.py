@@ -253,6 +253,7 @@ def run_fit(cfg: FitConfig, job: CheckedJob | None = None) -> str:
 
     :param job: the inputs :func:`check_fit` verified (``None``: checked here first)
     """
+    import numpy as np
     import torch as th
 
     from sb3_demer.certificate import Certifier, interval, logged_rewards
@@ -305,14 +306,22 @@ def run_fit(cfg: FitConfig, job: CheckedJob | None = None) -> str:
     if cfg.policy_timesteps is not None:
         policy_cfg["total_timesteps"] = int(cfg.policy_timesteps)
     obs, act_a, _ = train.flat()
-    venv = world.make_vec_env(64, reward, transition, seed=cfg.seed, penalty=policy_cfg.get("penalty"),
-                              penalty_coef=policy_cfg.get("penalty_coef", 1.0))
-    certifier = Certifier(test, worlds, reward, transition, seed=cfg.seed) if recipe.certify else None
-    policy = train_platform_policy(venv, policy_cfg.get("algo", "PPO"), policy_cfg.get("total_timesteps", 100_000),
-                                   seed=cfg.seed, tensorboard_log=tb, tb_log_name="policy",
-                                   progress_bar=cfg.progress_bar,
-                                   warm_start=(obs, act_a) if policy_cfg.get("warm_start") else None,
-                                   certify=certifier)
+    certifier = Certifier(test, worlds, reward, transition, seed=cfg.seed)
+    candidates = {}
+    for coef in policy_cfg.get("support_coefs", (0.0,)):  # one policy per weight of the support penalty
+        venv = world.make_vec_env(64, reward, transition, seed=cfg.seed,
+                                  penalty=certifier.behaviour if coef else None, penalty_coef=float(coef))
+        candidates[float(coef)] = train_platform_policy(
+            venv, policy_cfg.get("algo", "PPO"), policy_cfg.get("total_timesteps", 100_000), seed=cfg.seed,
+            tensorboard_log=tb, tb_log_name=f"policy_support{coef:g}", progress_bar=cfg.progress_bar,
+            warm_start=(obs, act_a) if policy_cfg.get("warm_start") else None,
+            certify=certifier if recipe.certify else None)
+    # the weight is chosen without any truth: the highest certified return (the first weight without a certificate)
+    chosen = max(candidates, key=lambda c: -np.inf if candidates[c].certificate is None or
+                 candidates[c].certificate["certified_value"] is None else candidates[c].certificate["certified_value"])
+    policy = candidates[chosen]
+    selection = {f"{c:g}": None if p.certificate is None else
+                 {k: p.certificate[k] for k in ("deploy", "certified_value")} for c, p in candidates.items()}
     policy.save(os.path.join(run_dir, "policy.zip"))
 
     # the policy's value in every world beside the logged policy's (replayed) and the logs' own
@@ -326,7 +335,8 @@ def run_fit(cfg: FitConfig, job: CheckedJob | None = None) -> str:
     metrics = {"config": dataclasses.asdict(cfg), "recipe": dataclasses.asdict(recipe),
                "data": {"train": repr(train), "test": repr(test)}, "world_seconds": world_seconds,
                "fidelity": fidelity, "logged_value": logged, "values": values,
-               "certificate": policy.certificate, "wall_seconds": time.perf_counter() - t0}
+               "certificate": policy.certificate, "support_coef": chosen, "candidates": selection,
+               "wall_seconds": time.perf_counter() - t0}
     with open(os.path.join(run_dir, "metrics.json"), "w") as f:
         json.dump(metrics, f, indent=2, default=float)
     figure = _value_figure(values, logged, run_dir)
@@ -358,6 +368,17 @@ def _value_figure(values: list[dict[str, Any]], logged: dict[str, float], run_di
     return os.path.basename(path)
 
 
+def _selection_line(metrics: dict[str, Any]) -> str:
+    """How the policy was chosen among the support penalty's weights."""
+    cells = []
+    for coef, v in metrics["candidates"].items():
+        value = None if v is None else v["certified_value"]
+        cells.append(f"weight {coef}: {'—' if value is None else f'{value:.4g}'}")
+    return (f"One policy per weight of the support penalty (the certificate's model of the logged policy); the one "
+            f"with the highest certified return is chosen, without any truth: weight {metrics['support_coef']:g} "
+            f"({', '.join(cells)}).")
+
+
 def report_markdown(metrics: dict[str, Any], figure: str) -> str:
     """The run's ``report.md``."""
     from sb3_demer.confounding import ConfoundingTest
@@ -373,6 +394,7 @@ def report_markdown(metrics: dict[str, Any], figure: str) -> str:
              f"World fitted in {metrics['world_seconds']:.0f} s, whole run {metrics['wall_seconds']:.0f} s.", "",
              "## Is the new policy recommended over the logged one?", "", verdict, "",
              *([] if cert is None else [f"The logs' confounding test: {ConfoundingTest(**cert['confounding'])}.", ""]),
+             _selection_line(metrics), "",
              f"Logged return per episode, from the held-out logs: {logged['mean']:.4g} "
              f"[{logged['ci_low']:.4g}, {logged['ci_high']:.4g}].", "",
              "| world | new policy | logged actions replayed |", "|---|---|---|"]

@@ -35,9 +35,10 @@ class Recipe:
     :param ensemble: members of the world ``fit`` rebuilds (1: one world; >= 2: an
         :class:`~sb3_demer.ensemble.Ensemble` of bootstrap resamples, whose spread the report shows and whose members
         the certificate checks the policy in)
-    :param policy: :func:`~sb3_demer.platform.train_platform_policy` settings ``fit`` uses: ``algo``,
-        ``total_timesteps``, ``warm_start`` (start as the logged policy) and ``penalty`` / ``penalty_coef`` of the
-        world's ``make_vec_env``
+    :param policy: how ``fit`` trains the policy (:func:`~sb3_demer.platform.train_platform_policy`): ``algo``,
+        ``total_timesteps``, ``warm_start`` (start as the logged policy) and ``support_coefs``: one policy per weight
+        of a penalty on the certificate's behaviour score (how far an action is from the logged policy's), the one
+        with the highest certified return kept (no truth needed)
     :param certify: whether ``fit`` certifies the policy against the logged one before recommending it
         (:class:`~sb3_demer.certificate.Certifier`)
     """
@@ -64,7 +65,9 @@ class Recipe:
                 f"Certificate: {'on' if self.certify else 'off'}.")
 
 
-_POLICY = {"algo": "PPO", "total_timesteps": 100_000, "warm_start": True}
+#: every recipe's policy: PPO warm-started as the logged policy, one policy per weight of a support penalty (the
+#: certificate's behaviour score), the one with the highest certified return kept
+_POLICY = {"algo": "PPO", "total_timesteps": 100_000, "warm_start": True, "support_coefs": (0.0, 1.0, 3.0, 10.0)}
 
 RECIPES: dict[str, Recipe] = {r.name: r for r in (
     Recipe("paper", "Algorithm 1 of the paper as published: TRPO agents against one discriminator.",
@@ -76,8 +79,9 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
     Recipe("likelihood", "DEMER's networks fitted by maximum marginal likelihood of the logs alone, with a held-out "
                          "early stop: no simulation, critic or discriminator.",
            world={"trainer": "likelihood"}, policy=_POLICY),
-    Recipe("recommended", "The best measured end to end: likelihood worlds, three of them on bootstrap resamples, a "
-                          "policy warm-started as the logged one and deployed only if certified.",
+    Recipe("recommended", "The best measured end to end: likelihood worlds, three of them on bootstrap resamples, "
+                          "policies kept near the logged one by a support penalty, the best certified one deployed "
+                          "only if it beats the logged policy.",
            world={"trainer": "likelihood"}, ensemble=3, policy=_POLICY),
 )}
 

@@ -143,3 +143,21 @@ def test_bad_settings_are_named(clean):
         Certifier(clean, [], reward, transition)
     with pytest.raises(ValueError, match="alpha"):
         confounding_test(clean, alpha=0.0)
+
+
+def test_train_platform_policy_certifies_logs_and_saves_the_verdict(clean_certifier, clean, tmp_path):
+    from sb3_demer.platform import PlatformPolicy, train_platform_policy
+    from sb3_demer.reconstructed_env import ReconstructedVecEnv
+
+    class World(ActionFollows):  # the true response with the logs' statistics: a simulator SB3 can train in
+        spec = clean.spec()
+
+        def predict_action_b(self, obs, act_a, deterministic=True, generator=None):
+            return self(obs, act_a)
+
+    venv = ReconstructedVecEnv(World(), transition, reward, 8, seed=0)
+    policy = train_platform_policy(venv, "PPO", 256, seed=0, algo_kwargs={"n_steps": 16},
+                                   certify=clean_certifier)
+    assert set(policy.certificate) >= {"deploy", "reason", "certified_value", "logged_value", "worlds"}
+    policy.save(tmp_path / "p.zip")
+    assert PlatformPolicy.load(tmp_path / "p.zip").certificate == policy.certificate
