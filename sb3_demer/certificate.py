@@ -12,12 +12,15 @@ the same logs promises it alike (an ensemble's lower bound then certifies the wo
    verdict is to keep the policy in production, whatever the worlds promise.
 3. **Where the logs are silent, assume the worst** (SPIBB's principle).  The candidate runs in each world from the
    logs' start states; at every step whose action the logs do not support (its score under a model of the logged
-   policy, :class:`~sb3_demer.uncertainty.BehaviourSupport`, beyond the ``1 - support_quantile`` quantile of the
+   policy, :class:`~sb3_demer.uncertainty.BehaviourSupport`, beyond the 99% quantile (``1 - support_quantile``) of the
    logged actions' own scores) the world's reward is replaced by the lowest reward of a logged step.
-4. **Each world pays for its own optimism on the logs**: its return when it replays the logged actions, less the
-   logged return, where positive, is subtracted.
-5. The **certified value** is the smallest corrected value over the worlds, less its sampling half-width; the
-   candidate is deployed only if it exceeds the logged value's upper 95% bound (plus ``margin``).
+4. **Each world judges the change, not the level**: per logged episode, the candidate's (pessimistic) return in a
+   world less that world's return when it replays the episode's logged actions from the same start.  A world that
+   overrates (or underrates) the logs does so on both sides, and the pairing removes the spread of the start states
+   from the comparison.
+5. The **certified improvement** is the smallest, over the worlds, lower 95% bound of the episodes' mean difference;
+   the candidate is deployed only if it exceeds ``margin`` (0).  The **certified value** is the logged return plus
+   the certified improvement.
 
 .. code-block:: python
 
@@ -64,11 +67,12 @@ class Certificate:
     :param deploy: whether the candidate is certified to beat the logged policy
     :param reason: why, in one sentence with the numbers
     :param logged_value: the logged return per episode from the logs, ``{"mean", "ci_low", "ci_high"}``
-    :param certified_value: the candidate's certified (lower-bound) return; ``None`` where nothing was certified
-        because the logs are confounded
-    :param worlds: per world: ``promised`` (its plain value of the candidate), ``pessimistic`` (unsupported steps at
-        the floor), ``optimism`` (its replay of the logs less the logged return), ``corrected`` and
-        ``unsupported`` (the share of the candidate's steps outside the logs' support)
+    :param certified_value: the logged return plus the certified improvement (the smallest over the worlds); ``None``
+        where nothing was certified because the logs are confounded
+    :param worlds: per world: ``promised`` (its plain value of the candidate), ``pessimistic`` (unsupported steps
+        at the floor), ``replayed`` (its value of the logged actions replayed), ``optimism`` (that, less the logged
+        return), ``improvement`` (the lower 95% bound of the paired difference) and ``unsupported`` (the share of the
+        candidate's steps outside the logs' support)
     :param confounding: the logs' confounding test
     """
 
@@ -93,19 +97,28 @@ class Certificate:
         return f"{'deploy' if self.deploy else 'keep the policy in production'}: {self.reason}"
 
 
-class _Pessimism:
-    """``adjust`` of :func:`~sb3_demer.evaluation.metrics.episode_outcomes`: rewards at unsupported steps to the floor,
-    counting them."""
+#: what an unsupported step earns: the lowest logged reward (a bound), or at most the logs' mean reward at that step
+UNSUPPORTED = ("floor", "logged_mean")
 
-    def __init__(self, score: Callable, threshold: float, floor: float) -> None:
+
+class _Pessimism:
+    """``adjust`` of :func:`~sb3_demer.evaluation.metrics.episode_outcomes`: rewards at unsupported steps to the floor
+    (``floor`` a number) or capped by the logs' mean reward at that step (``floor`` a ``(T,)`` array), counting them."""
+
+    def __init__(self, score: Callable, threshold: float, floor: float | np.ndarray) -> None:
         self.score, self.threshold, self.floor = score, threshold, floor
-        self.steps = self.unsupported = 0
+        self.steps = self.unsupported = self.t = 0
 
     def __call__(self, obs: np.ndarray, act_a: np.ndarray, rewards: np.ndarray, alive: np.ndarray) -> np.ndarray:
         outside = np.asarray(self.score(obs, act_a)) > self.threshold
         self.steps += int(alive.sum())
         self.unsupported += int((outside & alive).sum())
-        return np.where(outside, self.floor, rewards)
+        if np.isscalar(self.floor):
+            cap = self.floor
+        else:
+            cap = np.minimum(rewards, self.floor[min(self.t, len(self.floor) - 1)])
+        self.t += 1
+        return np.where(outside, cap, rewards)
 
 
 class Certifier:
@@ -119,8 +132,16 @@ class Certifier:
     :param reward_fn: the platform's reward ``(obs, act_a, act_b) -> (n,)``
     :param transition: the known transition (``None``: each world's own)
     :param support_quantile: the share of the logged actions themselves that the support test calls unsupported
-    :param reward_floor: the reward assumed at unsupported steps (``None``: the lowest reward of a logged step)
-    :param margin: the improvement over the logged value's upper bound that a deployment needs
+        (small: the logged policy must be supported by its own logs; at 0.05 the certificate refused every residual
+        driver policy, all real gains, docs/deconfounding.md)
+    :param unsupported: what a step outside the logs' support earns: ``"floor"`` (the default) the lowest reward of a
+        logged step, or ``reward_floor``: a lower bound on the candidate's return if that is the lowest reward there is;
+        ``"logged_mean"`` its reward in the world but at most the logs' mean reward at that step of an episode (no
+        credit for an improvement the logs don't show, and no catastrophe assumed either: SPIBB's baseline
+        bootstrapping; not a bound where a world errs in the candidate's favour there)
+    :param reward_floor: the reward of an unsupported step with ``"floor"`` (``None``: the lowest reward of a logged
+        step)
+    :param margin: the certified improvement per episode that a deployment needs (0: any)
     :param alpha: the confounding test's level
     :param confounding: a confounding test already run on ``data`` (``None``: run here, a minute at most)
     :param behaviour: a behaviour model fitted to ``data`` (``None``: :func:`~sb3_demer.confounding.fit_behaviour`)
@@ -128,28 +149,36 @@ class Certifier:
     """
 
     def __init__(self, data: TrajectoryDataset, worlds: World | Sequence[World], reward_fn: Callable, transition: Transition | None = None,
-                 support_quantile: float = 0.05, reward_floor: float | None = None, margin: float = 0.0,
+                 support_quantile: float = 0.01, unsupported: str = "floor", reward_floor: float | None = None,
+                 margin: float = 0.0,
                  alpha: float = 0.01, confounding: ConfoundingTest | None = None, behaviour: Any = None,
                  seed: int = 0) -> None:
         from sb3_demer.evaluation.metrics import simulate_open_loop
 
         if not 0.0 < support_quantile < 1.0:
             raise ValueError(f"support_quantile: expected a share in (0, 1), found {support_quantile}")
+        if unsupported not in UNSUPPORTED:
+            raise ValueError(f"unsupported: expected one of {UNSUPPORTED}, found {unsupported!r}")
         self.worlds = _as_worlds(worlds)
         self.data, self.reward_fn, self.transition, self.seed = data, reward_fn, transition, seed
         self.margin = float(margin)
         rewards = logged_rewards(data, reward_fn)
         self.logged_value = interval(rewards.sum(1))
-        self.floor = float(rewards[data.mask].min()) if reward_floor is None else float(reward_floor)
+        if unsupported == "floor":
+            self.floor: float | np.ndarray = float(rewards[data.mask].min()) if reward_floor is None else \
+                float(reward_floor)
+        else:  # the logs' mean reward at each step of an episode
+            self.floor = rewards.sum(0) / np.maximum(data.mask.sum(0), 1)
         self.behaviour = fit_behaviour(data, seed) if behaviour is None else behaviour
         self.confounding = confounding_test(data, alpha, behaviour=self.behaviour, seed=seed) \
             if confounding is None else confounding
         obs, act_a, _ = data.flat()
         self.threshold = float(np.quantile(self.behaviour(obs, act_a), 1.0 - support_quantile))
-        self.optimism = []
+        self.replayed = []  # per world: each episode's return with its logged actions replayed
         for world in self.worlds:
             replay = simulate_open_loop(world, data, self._transition(world), seed=seed)
-            self.optimism.append(float(logged_rewards(replay, reward_fn).sum(1).mean() - self.logged_value["mean"]))
+            self.replayed.append(logged_rewards(replay, reward_fn).sum(1))
+        self.optimism = [float(r.mean() - self.logged_value["mean"]) for r in self.replayed]
 
     def _transition(self, world: World) -> Transition:
         from sb3_demer.world import require_transition
@@ -167,24 +196,25 @@ class Certifier:
                                confounding=test.to_dict())
         init_obs, lengths = self.data.obs[:, 0], self.data.lengths
         rows, lowest = [], math.inf
-        for world, optimism in zip(self.worlds, self.optimism, strict=True):
+        for world, replayed, optimism in zip(self.worlds, self.replayed, self.optimism, strict=True):
             transition = self._transition(world)
             plain = episode_outcomes(world, candidate, self.reward_fn, init_obs, lengths, transition, seed=self.seed)
             pessimism = _Pessimism(self.behaviour, self.threshold, self.floor)
             low = episode_outcomes(world, candidate, self.reward_fn, init_obs, lengths, transition, seed=self.seed,
                                    adjust=pessimism)["returns"]
-            corrected = interval(low)["ci_low"] - max(optimism, 0.0)
-            lowest = min(lowest, corrected)
+            improvement = interval(low - replayed)["ci_low"]  # paired per episode, the same start states
+            lowest = min(lowest, improvement)
             rows.append({"promised": float(plain["returns"].mean()), "pessimistic": float(low.mean()),
-                         "optimism": optimism, "corrected": corrected,
+                         "replayed": float(replayed.mean()), "optimism": optimism, "improvement": improvement,
                          "unsupported": pessimism.unsupported / max(pessimism.steps, 1)})
-        bar = logged["ci_high"] + self.margin
+        deploy = lowest > self.margin
         unsupported = max(r["unsupported"] for r in rows)
-        deploy = lowest > bar
-        reason = (f"certified return {lowest:.4g} {'>' if deploy else '<='} {bar:.4g} (the logged return's upper 95% "
-                  f"bound{f' + margin {self.margin:g}' if self.margin else ''}; logged {logged['mean']:.4g}); "
+        value = logged["mean"] + lowest
+        reason = (f"certified improvement over the logged policy {lowest:+.4g} per episode "
+                  f"{'>' if deploy else '<='} {self.margin:g} (the smallest over {len(rows)} world(s) of the lower "
+                  f"95% bound; certified return {value:.4g}, logged {logged['mean']:.4g} from the logs); "
                   f"{100 * unsupported:.1f}% of the candidate's steps outside the logs' support in the worst world")
-        return Certificate(bool(deploy), reason, logged, float(lowest), rows, test.to_dict())
+        return Certificate(bool(deploy), reason, logged, float(value), rows, test.to_dict())
 
 
 def _as_worlds(worlds: World | MemberWorlds | Sequence[World]) -> list[World]:

@@ -119,6 +119,19 @@ def test_an_action_the_logs_never_showed_earns_the_floor(clean_certifier, clean)
     assert far.worlds[0]["pessimistic"] == pytest.approx(floor * T)
 
 
+def test_the_baseline_cap_credits_an_unsupported_step_with_the_logged_mean_at_most(clean_certifier, clean):
+    capped = Certifier(clean, ActionFollows(), reward, transition, unsupported="logged_mean",
+                       confounding=clean_certifier.confounding, behaviour=clean_certifier.behaviour, seed=0)
+    far = capped(constant(5.0))
+    logged_mean = logged_rewards(clean, reward).sum(0) / clean.mask.sum(0)
+    assert far.worlds[0]["pessimistic"] == pytest.approx(logged_mean.sum(), abs=1e-6)
+    assert not far.deploy  # no credit for an improvement the logs never showed
+    worse = capped(constant(-5.0))  # the world's own (lower) reward is kept where it is below the cap
+    assert worse.worlds[0]["pessimistic"] < -4.0 * T
+    with pytest.raises(ValueError, match="unsupported: expected one of"):
+        Certifier(clean, ActionFollows(), reward, transition, unsupported="mean")
+
+
 def test_a_world_that_overrates_the_logs_pays_for_it(clean):
     fair = Certifier(clean, ActionFollows(), reward, transition, seed=0)
     rosy = Certifier(clean, ActionFollows(bias=0.5), reward, transition, confounding=fair.confounding,

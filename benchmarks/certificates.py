@@ -1,0 +1,109 @@
+"""The certificate's verdicts on finished experiment runs, under other settings: ``python -m benchmarks.certificates
+RUN_DIR [RUN_DIR ...] [--unsupported floor logged_mean] [--support-quantile 0.05]``.
+
+Every policy a run trained (and its references) is certified again from the run's held-out logs and all its rebuilt
+worlds, and compared with the true returns the run measured: false accepts (deployed, yet more than 1% below the
+logged policy in truth) and refused gains (kept the logged policy, yet the candidate is more than 1% above it).
+Recommender, driver and session runs (``python train.py recommender|driver|sessions``).  Prints a markdown table and
+writes ``certificates.json`` beside this file (``--out`` to change).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+from typing import Any
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _config(cls: type, raw: dict[str, Any]) -> Any:
+    """An experiment's config from its ``metrics.json`` (lists back to tuples)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items() if k in names})
+
+
+def load_run(run_dir: str) -> dict[str, Any]:
+    """A finished run's held-out logs, worlds, policies, true returns, reward and transition."""
+    from sb3_demer.experiments.settings import method_class
+    from sb3_demer.platform import PlatformPolicy
+
+    with open(os.path.join(run_dir, "metrics.json")) as f:
+        metrics = json.load(f)
+    raw, ev = metrics["config"], metrics["evaluation"]
+    if "confounding" in raw:
+        from sb3_demer.experiments import recommender as E
+        from sb3_demer.worlds import recommender as R
+
+        cfg = _config(E.RecommenderConfig, raw)
+        transition, reward = R.RecommenderTransition(cfg.horizon), R.platform_reward
+        worlds = [method_class(m).load(E._path(run_dir, "models", m), transition=transition) for m in cfg.methods]
+        policies = {p: PlatformPolicy.load(E._path(run_dir, "policies", p)) for p in [*cfg.methods, E.ORACLE]}
+        policies.update(R.reference_policies(cfg.seed))
+        true = {p: t["mean"] for p, t in ev["true"].items()}
+        test, logged = E.read_logs(os.path.join(run_dir, "data", "test.parquet")), true[E.LOGGED]
+    else:
+        driver = "policy_space" in raw
+        if driver:
+            from sb3_demer.experiments import driver as E
+            from sb3_demer.worlds import driver as W
+
+            cfg = _config(E.DriverConfig, raw)
+            transition, reward, base = W.driver_transition, W.platform_reward, E._base_policy(cfg)
+            worlds = [method_class(m).load(E._model_path(run_dir, m, "train"), transition=transition)
+                      for m in cfg.methods]
+        else:
+            from sb3_demer.experiments import sessions as E
+            from sb3_demer.worlds import sessions as S
+
+            cfg = _config(E.SessionsConfig, raw)
+            transition, reward, base = S.session_transition, S.platform_reward, None
+            worlds = [method_class(m).load(E._model_path(run_dir, m), transition=transition) for m in cfg.methods]
+        policies = {p: PlatformPolicy.load(E._policy_path(run_dir, p), base_policy=base)
+                    for p in [*cfg.methods, E.ORACLE]}
+        true, logged = ev["true_returns"], ev["true_returns"][E.LOGGED]
+        test = E.read_logs(os.path.join(run_dir, "data", "test.parquet"))
+    return {"test": test, "worlds": worlds, "policies": policies, "true": true, "logged": logged,
+            "reward": reward, "transition": transition, "seed": cfg.seed}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    import torch as th
+
+    from sb3_demer.certificate import Certifier, against_truth
+    from sb3_demer.confounding import confounding_test, fit_behaviour
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", nargs="+", help="finished run folders")
+    p.add_argument("--unsupported", nargs="+", default=["floor", "logged_mean"], choices=("floor", "logged_mean"))
+    p.add_argument("--support-quantile", type=float, default=0.01, dest="support_quantile")
+    p.add_argument("--out", default=os.path.join(HERE, "certificates.json"))
+    args = p.parse_args(argv)
+    th.set_num_threads(1)
+    results: dict[str, Any] = {}
+    print("| run | unsupported steps earn | policies deployed | false accepts | refused gains | deployed (true) |\n"
+          "|---|---|---|---|---|---|")
+    for run_dir in args.runs:
+        run = load_run(run_dir)
+        behaviour = fit_behaviour(run["test"], run["seed"])
+        test = confounding_test(run["test"], behaviour=behaviour, seed=run["seed"])
+        for mode in args.unsupported:
+            certifier = Certifier(run["test"], run["worlds"], run["reward"], run["transition"], unsupported=mode,
+                                  support_quantile=args.support_quantile, confounding=test, behaviour=behaviour,
+                                  seed=run["seed"])
+            certs = against_truth(certifier, run["policies"], run["true"], run["logged"])
+            name = os.path.basename(os.path.normpath(run_dir))
+            results[f"{name}/{mode}"] = certs
+            deployed = [f"{p} {c['true_return']:.4g}" for p, c in certs.items() if c["deploy"]]
+            print(f"| {name} | {mode} | {len(deployed)} of {len(certs)} | "
+                  f"{sum(c['false_accept'] for c in certs.values())} | {sum(c['refused_gain'] for c in certs.values())} "
+                  f"| {', '.join(deployed) or '— (logged ' + format(run['logged'], '.4g') + ')'} |", flush=True)
+    with open(args.out, "w") as f:
+        json.dump(results, f, indent=2, default=float)
+    return results
+
+
+if __name__ == "__main__":
+    main()
