@@ -77,7 +77,10 @@ class FitConfig:
     def from_toml(cls, path: str, overrides: dict[str, Any] | None = None) -> FitConfig:
         """Read a configuration file (one table per section), then apply ``overrides`` (``None`` values ignored).
         Relative paths in it (``logs``, a ``.py`` in ``transition`` / ``reward``) are read from the file's folder."""
-        import tomllib
+        try:
+            import tomllib
+        except ModuleNotFoundError:  # Python 3.10
+            import tomli as tomllib
 
         if not os.path.exists(path):
             raise ValueError(f"config: no such file {path!r}")

@@ -90,7 +90,8 @@ RECOMMENDED_BECAUSE = (
     "the likelihood settings are the best world measured on every world of the project and on the held-out ones "
     "(driver world: 85% of the oracle's gain against the paper's 35%, the best held-out likelihood, 8x less time; "
     "docs/likelihood.md); the ensemble is what the certificate needs to check a policy in more than one world "
-    "(docs/deconfounding.md)")
+    "(docs/deconfounding.md); on the example shop it certifies more of the true gain than the paper recipe in a "
+    "quarter of the time (docs/recipes.md)")
 
 
 def get_recipe(name: str | Recipe) -> Recipe:
