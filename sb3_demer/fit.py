@@ -163,7 +163,9 @@ def load_callable(spec: str, what: str) -> Any:
             module = importlib.util.module_from_spec(module_spec)  # type: ignore[arg-type]
             sys.modules[unique] = module
             module_spec.loader.exec_module(module)  # type: ignore[union-attr]
-        else:
+        else:  # as a command-line tool would: modules of the current folder are importable
+            if os.getcwd() not in sys.path:
+                sys.path.insert(0, os.getcwd())
             module = importlib.import_module(module_name)
     except ValueError:
         raise

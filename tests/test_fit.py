@@ -146,3 +146,15 @@ def test_every_task_takes_recipe_and_its_flags_win():
     assert out["likelihood_lr"] == 1e-3 and out["likelihood_steps"] == 2 and out["val_fraction"] == 0.1
     args = parser.parse_args(["driver", "--recipe", "likelihood"])
     assert train._overrides(args, train.SHARED)["trainer"] == "likelihood"
+
+
+def test_a_module_of_the_current_folder_is_importable_by_name(tmp_path, monkeypatch):
+    from sb3_demer.fit import load_callable
+
+    (tmp_path / "my_shop_rules.py").write_text("def reward(obs, act_a, act_b):\n    return act_b[:, 0]\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr("sys.path", [p for p in __import__("sys").path if p != str(tmp_path)])
+    fn = load_callable("my_shop_rules:reward", "reward")
+    assert fn(np.zeros((2, 1)), np.zeros((2, 1)), np.ones((2, 1))).tolist() == [1.0, 1.0]
+    with pytest.raises(ValueError, match="reward: expected MODULE:NAME"):
+        load_callable("my_shop_rules.reward", "reward")
