@@ -87,11 +87,13 @@ def _ridge(x: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
     return np.linalg.solve(gram + ridge * np.trace(gram) / gram.shape[0] * np.eye(gram.shape[0]), x.T @ y)
 
 
-def _nearest_other_episode(x: np.ndarray, ep: np.ndarray, rng: np.random.Generator, chunk: int = 2048
+def _nearest_other_episode(x: np.ndarray, ep: np.ndarray, rng: np.random.Generator, cells: int = 2048 * 40_000
                            ) -> np.ndarray:
-    """For every row of ``x`` the index of its nearest row (Euclidean) in another episode, ties broken at random."""
+    """For every row of ``x`` the index of its nearest row (Euclidean) in another episode, ties broken at random
+    (2,048 rows' distances at a time, fewer beyond 40,000 rows: at most ``cells`` distances in memory)."""
     sq = (x ** 2).sum(1)
     out = np.empty(x.shape[0], np.int64)
+    chunk = min(2048, max(1, cells // max(x.shape[0], 1)))
     for i in range(0, x.shape[0], chunk):
         d = sq[i : i + chunk, None] + sq[None, :] - 2.0 * x[i : i + chunk] @ x.T
         d = np.maximum(d, 0.0) + rng.uniform(0.0, 1e-9, d.shape)
