@@ -1,5 +1,7 @@
 """Your own logs in one command: rebuild a world from long-format logs with a named recipe, train a platform policy
-in it, certify that policy against the logged one and write a report (``python train.py fit``, :func:`run_fit`).
+in it, certify that policy against the logged one and write a report.
+
+``python train.py fit`` runs :func:`run_fit`:
 
 .. code-block:: bash
 

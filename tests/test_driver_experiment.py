@@ -145,7 +145,8 @@ def test_cli_refuses_an_unknown_task_and_abbreviated_flags(capsys):
 def test_cli_help_is_per_task(capsys):
     import train
 
-    for task, has, lacks in (("driver", "--policy-space", "--reward-form"), ("toy", "--reward-form", "--ensemble")):
+    for task, has, lacks in (("driver", "--policy-space", "--reward-form"), ("toy", "--reward-form", "--ensemble"),
+                             ("fit", "--transition", "--preset")):
         with pytest.raises(SystemExit):
             train.main([task, "--help"])
         out = capsys.readouterr().out
