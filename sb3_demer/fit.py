@@ -226,12 +226,13 @@ def check_on_logs(data: Any, transition: Any, reward: Any, cfg: FitConfig) -> No
 # ---------------------------------------------------------------------------------------------------- the job
 @dataclass
 class CheckedJob:
-    """What :func:`check_fit` read and verified: the recipe, the callables and the logs split in two."""
+    """What :func:`check_fit` read and verified: the recipe, the callables, the logs and their two parts."""
 
     recipe: Any
     members: int
     transition: Any
     reward: Any
+    data: Any
     train: Any
     test: Any
 
@@ -252,7 +253,7 @@ def check_fit(cfg: FitConfig) -> CheckedJob:
     data = read_logs(cfg)
     check_on_logs(data, transition, reward, cfg)
     train, test = data.split(test_fraction=cfg.test_fraction, seed=cfg.seed)
-    return CheckedJob(recipe, members, transition, reward, train, test)
+    return CheckedJob(recipe, members, transition, reward, data, train, test)
 
 
 def run_fit(cfg: FitConfig, job: CheckedJob | None = None) -> str:
@@ -264,6 +265,7 @@ def run_fit(cfg: FitConfig, job: CheckedJob | None = None) -> str:
     import torch as th
 
     from sb3_demer.certificate import Certifier, interval, logged_rewards
+    from sb3_demer.confounding import confounding_test
     from sb3_demer.ensemble import Ensemble
     from sb3_demer.evaluation.metrics import episode_outcomes, fidelity_report, simulate_open_loop
     from sb3_demer.methods import METHODS
@@ -313,7 +315,9 @@ def run_fit(cfg: FitConfig, job: CheckedJob | None = None) -> str:
     if cfg.policy_timesteps is not None:
         policy_cfg["total_timesteps"] = int(cfg.policy_timesteps)
     obs, act_a, _ = train.flat()
-    certifier = Certifier(test, worlds, reward, transition, seed=cfg.seed)
+    # the confounding test needs no held-out data (it cross-fits itself): all the logs, for its power
+    confounding = confounding_test(job.data, seed=cfg.seed)
+    certifier = Certifier(test, worlds, reward, transition, confounding=confounding, seed=cfg.seed)
     candidates = {}
     for coef in policy_cfg.get("support_coefs", (0.0,)):  # one policy per weight of the support penalty
         venv = world.make_vec_env(64, reward, transition, seed=cfg.seed,
