@@ -103,14 +103,17 @@ UNSUPPORTED = ("floor", "logged_mean")
 
 class _Pessimism:
     """``adjust`` of :func:`~sb3_demer.evaluation.metrics.episode_outcomes`: rewards at unsupported steps to the floor
-    (``floor`` a number) or capped by the logs' mean reward at that step (``floor`` a ``(T,)`` array), counting them."""
+    (``floor`` a number) or capped by the logs' mean reward at that step (``floor`` a ``(T,)`` array), counting them;
+    ``plain`` keeps each episode's unadjusted return, so one rollout gives both."""
 
-    def __init__(self, score: Callable, threshold: float, floor: float | np.ndarray) -> None:
+    def __init__(self, score: Callable, threshold: float, floor: float | np.ndarray, n: int) -> None:
         self.score, self.threshold, self.floor = score, threshold, floor
         self.steps = self.unsupported = self.t = 0
+        self.plain = np.zeros(n)
 
     def __call__(self, obs: np.ndarray, act_a: np.ndarray, rewards: np.ndarray, alive: np.ndarray) -> np.ndarray:
         outside = np.asarray(self.score(obs, act_a)) > self.threshold
+        self.plain += np.where(alive, rewards, 0.0)
         self.steps += int(alive.sum())
         self.unsupported += int((outside & alive).sum())
         if np.isscalar(self.floor):
@@ -148,11 +151,10 @@ class Certifier:
     :param seed: seeds the behaviour model, the test and the worlds' rollouts
     """
 
-    def __init__(self, data: TrajectoryDataset, worlds: World | Sequence[World], reward_fn: Callable, transition: Transition | None = None,
-                 support_quantile: float = 0.01, unsupported: str = "floor", reward_floor: float | None = None,
-                 margin: float = 0.0,
-                 alpha: float = 0.01, confounding: ConfoundingTest | None = None, behaviour: Any = None,
-                 seed: int = 0) -> None:
+    def __init__(self, data: TrajectoryDataset, worlds: World | Sequence[World], reward_fn: Callable,
+                 transition: Transition | None = None, support_quantile: float = 0.01, unsupported: str = "floor",
+                 reward_floor: float | None = None, margin: float = 0.0, alpha: float = 0.01,
+                 confounding: ConfoundingTest | None = None, behaviour: Any = None, seed: int = 0) -> None:
         from sb3_demer.evaluation.metrics import simulate_open_loop
 
         if not 0.0 < support_quantile < 1.0:
@@ -198,13 +200,12 @@ class Certifier:
         rows, lowest = [], math.inf
         for world, replayed, optimism in zip(self.worlds, self.replayed, self.optimism, strict=True):
             transition = self._transition(world)
-            plain = episode_outcomes(world, candidate, self.reward_fn, init_obs, lengths, transition, seed=self.seed)
-            pessimism = _Pessimism(self.behaviour, self.threshold, self.floor)
+            pessimism = _Pessimism(self.behaviour, self.threshold, self.floor, init_obs.shape[0])
             low = episode_outcomes(world, candidate, self.reward_fn, init_obs, lengths, transition, seed=self.seed,
                                    adjust=pessimism)["returns"]
             improvement = interval(low - replayed)["ci_low"]  # paired per episode, the same start states
             lowest = min(lowest, improvement)
-            rows.append({"promised": float(plain["returns"].mean()), "pessimistic": float(low.mean()),
+            rows.append({"promised": float(pessimism.plain.mean()), "pessimistic": float(low.mean()),
                          "replayed": float(replayed.mean()), "optimism": optimism, "improvement": improvement,
                          "unsupported": pessimism.unsupported / max(pessimism.steps, 1)})
         deploy = lowest > self.margin

@@ -9,15 +9,17 @@ cause the past:
     if ``a_A,t`` depends on ``o_A,t`` and on noise of its own only, it is independent of the previous response
     ``a_B,t-1`` given ``o_A,t``.
 
-So wherever the logged actions predict the previous response beyond what the observation predicts, the logged
-policy read a state that also drove that response (a hidden interest, a mood, a history the observation lost).
-:func:`confounding_test` measures it by cross-fitted partialling out (double machine learning): ``a_B,t-1`` and
-``a_A,t`` are each residualised on quadratic features of ``o_A,t`` (ridge, fitted on the other half of the
-episodes), the residual response is regressed on the residual actions (and their squares) on one half and scored on
-the other, and the episodes' held-out gains give a one-sided z-test.  Under the null hypothesis the expected gain is
-at most zero whatever the policy's dependence on the observation, because the residual actions are then independent
-of the past.  It needs episodes of at least two steps; it says nothing about confounders that leave no trace in the
-previous response (a hidden state drawn afresh every step).
+So wherever the logged actions predict the past responses beyond what the observation predicts, the logged policy
+read a state that also drove them (a hidden interest, a mood, a history the observation lost).
+:func:`confounding_test` pairs every logged step with the nearest observation (and step) in another episode of the
+same half of the episodes, removes a smooth function of the observation (to second order around the pair's
+midpoint) from the pairs' differences, predicts the differences of the past responses (``a_B,t-1`` and the
+episode's running mean of them) from the differences of the actions on one half and scores the prediction on the
+other.  The statistic's null distribution comes from actions drawn from a model of the logged policy given the
+observation alone (a conditional randomisation test: valid whatever the regression, as far as that model is right),
+and the one-sided z-score is the statistic's distance from that null.  It needs episodes of at least two steps; it
+says nothing about confounders that leave no trace in the past responses (a hidden state drawn afresh every step),
+and its power falls where the observation already reveals the hidden state (docs/deconfounding.md).
 """
 
 from __future__ import annotations
@@ -42,7 +44,8 @@ class ConfoundingTest:
 
     :param confounded: whether the logged actions predict the previous response beyond the observation
         (``p_value < alpha``)
-    :param z: the one-sided statistic (the episodes' mean held-out gain over its standard error)
+    :param z: the one-sided statistic: the held-out prediction score of the logged actions, in standard deviations
+        of its null distribution above that distribution's mean
     :param p_value: its one-sided normal p-value
     :param explained: the held-out correlation between the past responses and their prediction from the logged
         actions, beyond the observation (about 0 when the actions know nothing more)
@@ -77,8 +80,9 @@ class ConfoundingTest:
                     f"variation unexplained by it): they carry nothing beyond it, and the logs show no other action")
         verdict = "the logged actions carry information beyond the observation" if self.confounded else \
             "no sign that the logged policy read more than the observation"
-        return (f"{verdict} (they predict the past responses beyond the observation with held-out correlation {self.explained:.3f} "
-                f"on held-out episodes; z = {self.z:.1f}, p = {self.p_value:.2g}, {self.n_pairs} step pairs)")
+        return (f"{verdict} (they predict the past responses beyond the observation with held-out correlation "
+                f"{self.explained:.3f} on held-out episodes; z = {self.z:.1f}, p = {self.p_value:.2g}, {self.n_pairs} "
+                f"step pairs)")
 
 
 def _ridge(x: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:

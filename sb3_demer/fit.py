@@ -264,10 +264,10 @@ def run_fit(cfg: FitConfig, job: CheckedJob | None = None) -> str:
     import numpy as np
     import torch as th
 
-    from sb3_demer.certificate import Certifier, interval, logged_rewards
+    from sb3_demer.certificate import Certifier
     from sb3_demer.confounding import confounding_test
     from sb3_demer.ensemble import Ensemble
-    from sb3_demer.evaluation.metrics import episode_outcomes, fidelity_report, simulate_open_loop
+    from sb3_demer.evaluation.metrics import episode_outcomes, fidelity_report
     from sb3_demer.methods import METHODS
     from sb3_demer.platform import train_platform_policy
 
@@ -336,13 +336,12 @@ def run_fit(cfg: FitConfig, job: CheckedJob | None = None) -> str:
     policy.save(os.path.join(run_dir, "policy.zip"))
 
     # the policy's value in every world beside the logged policy's (replayed) and the logs' own
-    logged = interval(logged_rewards(test, reward).sum(1))
+    logged = certifier.logged_value  # the logged return from the held-out logs
     values = []
-    for i, w in enumerate(worlds):
+    for i, (w, replayed) in enumerate(zip(worlds, certifier.replayed, strict=True)):  # the certifier's replays
         out = episode_outcomes(w, policy, reward, test.obs[:, 0], test.lengths, transition, seed=cfg.seed)
-        replay = simulate_open_loop(w, test, transition, seed=cfg.seed)
         values.append({"world": f"member {i}" if members > 1 else "world", "policy": float(out["returns"].mean()),
-                       "logged_replayed": float(logged_rewards(replay, reward).sum(1).mean())})
+                       "logged_replayed": float(replayed.mean())})
     metrics = {"config": dataclasses.asdict(cfg), "recipe": dataclasses.asdict(recipe),
                "data": {"train": repr(train), "test": repr(test)}, "world_seconds": world_seconds,
                "fidelity": fidelity, "logged_value": logged, "values": values,
