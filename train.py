@@ -23,209 +23,97 @@ import sys
 import time
 
 TASKS = ("toy", "driver", "sessions", "recommender", "sweep", "fit")
-#: the training options beyond the paper both tasks take: sb3_demer.experiments.settings.TRAINING_OPTIONS, copied so
-#: that --help imports nothing heavy (tests/test_driver_experiment.py checks the two agree)
-GROUNDING = ("likelihood_lr", "likelihood_steps", "val_fraction", "bc_warmstart_epochs", "adversarial_updates",
-             "platform_min_std", "replay_fraction", "random_starts", "terminal_at_end", "act_a_margin",
-             "gradient_penalty", "disc_all_rollouts", "trainer")
-PRESETS = {"toy": ("default", "paper", "tiny"), "driver": ("quick", "paper", "tiny"), "sessions": ("quick", "tiny"),
-           "recommender": ("quick", "paper", "tiny")}
-#: settings both tasks take, by their config field names
-SHARED = ("iterations", "n_generator_steps", "n_envs", "out_dir", "run_name", "workers", "engine", "address",
-          *GROUNDING)
-TOY_ONLY = ("eval_every", "reward_form", "disc_learning_rate", "sub_sampling_factor", "act_b_margin")
-DRIVER_ONLY = ("policy_timesteps", "policy_space", "ensemble_size", "worlds_from", "policy_warm_start", "hidden")
-SESSIONS_ONLY = ("policy_timesteps", "n_users", "absorbing")
-RECOMMENDER_ONLY = ("policy_timesteps", "n_users", "confounding", "policy_warm_start")
+#: the experiment behind each experiment task: its module under sb3_demer.experiments and its settings class, whose
+#: fields with a command-line group become the task's flags (sb3_demer.options.add_flags)
+EXPERIMENTS = {"toy": "ToyConfig", "driver": "DriverConfig", "sessions": "SessionsConfig",
+               "recommender": "RecommenderConfig"}
+#: each task's line in the task list, and the description of its --help
+TASK_HELP = {
+    "toy": ("the paper's artificial world (the default task)",
+            "Reconstruct the paper's artificial world (section 5.1) and compare the methods' policy functions with the "
+            "known rules."),
+    "driver": ("the ride-hailing world: worlds, policies, true A/B test",
+               "Reconstruct a ground-truth ride-hailing world from its logs, train a platform policy in every "
+               "reconstruction and A/B-test them in the true world."),
+    "sessions": ("click logs with discrete actions: worlds, policies, A/B test",
+                 "Reconstruct a ground-truth recommendation world from click logs (an item out of five, clicked and "
+                 "left as booleans; sessions end when the user leaves), train a recommender in every reconstruction "
+                 "and A/B-test them in the true world."),
+    "recommender": ("a logged policy that read the users' hidden interest: worlds, policies, the truth",
+                    "Reconstruct a recommender whose logged policy focused slates on the users' hidden interest part "
+                    "of the time (confounding), train a platform policy in every reconstruction and evaluate it in "
+                    "the true world beside the logged policy, random scores, a heuristic and an oracle."),
+    "sweep": ("many trainings as Ray Tune trials: seeds, ensembles, searches ([ray] extra)",
+              "Train one method many times as Ray Tune trials, over seeds, ensemble members and a search space, on "
+              "this machine or a Ray cluster; every trial reports a held-out fidelity score (val_nll) and "
+              "checkpoints. Needs the [ray] extra."),
+    "fit": ("your own logs: a world, a policy, its certificate, a report", None),
+}
+def _settings(task: str) -> tuple[object, type]:
+    """An experiment task's module and settings class (imports the experiment: torch)."""
+    import importlib
+
+    exp = importlib.import_module(f"sb3_demer.experiments.{task}")
+    return exp, getattr(exp, EXPERIMENTS[task])
 
 
-def _light(name: str):
-    """``sb3_demer/<name>.py``, whose top level imports only the standard library, loaded without the package, so
-    that ``--help`` imports no torch (the options it declares are read from it, not copied here)."""
-    import importlib.util
+def _experiment_parser(sub: argparse._SubParsersAction, task: str) -> argparse.ArgumentParser:
+    """An experiment task's flags: one per field of its settings with a command-line group, the field's doc as its
+    help, and the method, recipe and preset choices."""
+    import dataclasses
 
-    key = f"_sb3_demer_light_{name}"
-    if key not in sys.modules:
-        path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "sb3_demer", f"{name}.py")
-        spec = importlib.util.spec_from_file_location(key, path)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[key] = module
-        spec.loader.exec_module(module)
-    return sys.modules[key]
+    from sb3_demer.config import METHOD_NAMES
+    from sb3_demer.experiments.settings import VARIANTS
+    from sb3_demer.options import add_flags, cli_help, field_of
+    from sb3_demer.recipes import RECIPES
+
+    exp, cls = _settings(task)
+    help_, description = TASK_HELP[task]
+    tp = sub.add_parser(task, allow_abbrev=False, help=help_, description=description)
+    groups = {"reconstruction": tp.add_argument_group("reconstruction")}
+    g = groups["reconstruction"]
+    methods = [m.lower() for m in (*METHOD_NAMES, *VARIANTS)]
+    g.add_argument("--method", default=["all"], nargs="+", choices=("all", *methods),
+                   help=cli_help(field_of(cls, "methods").metadata["doc"]) + "; all: the task's default set ("
+                   + " ".join(m.lower() for m in field_of(cls, "methods").default) + "); demer-mem: DEMER whose hidden "
+                   "confounder observes its previous hidden action (hidden_memory); demer-dc: the deconfounding DEMER "
+                   "(a persistent hidden state the logged platform policy reads too; with the likelihood trainer)")
+    g.add_argument("--recipe", default=None, choices=sorted(RECIPES),
+                   help="a named recipe's world settings (sb3_demer/recipes.py; the flags below win over it)")
+    add_flags(tp, cls, groups)  # the other groups in the order of the fields
+    experiment = groups.get("experiment") or tp.add_argument_group("experiment")
+    preset = field_of(cls, "preset")
+    experiment.add_argument("--preset", default=preset.default, choices=tuple(exp.PRESETS),
+                            help=f"{cli_help(preset.metadata['doc'])} (default {preset.default})")
+    if task == "toy":
+        experiment.add_argument("--timesteps", type=_integer(1), default=None,
+                                help="simulated steps per run, all agents together (overrides --iterations)")
+    tp._action_groups.append(tp._action_groups.pop(tp._action_groups.index(groups["run"])))  # "run" shown last
+    tp.set_defaults(settings_fields=[f.name for f in dataclasses.fields(cls) if f.name != "preset"])
+    return tp
 
 
 def _integer(low: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, found {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, found {value}")
-        return value
+    from sb3_demer.options import integer
 
-    return parse
+    return integer(low)
 
 
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, found {text!r}") from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, found {text}")
-    return value
-
-
-def _shared_flags() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    g = p.add_argument_group("reconstruction")
-    g.add_argument("--method", default=["all"], nargs="+",
-                   choices=("all", "demer", "mail", "gail", "sup", "demer-mem", "demer-dc"),
-                   help="reconstruction method(s); all = the task's default set; demer-mem = DEMER whose hidden "
-                        "confounder observes its previous hidden action (hidden_memory); demer-dc = the deconfounding "
-                        "DEMER (a persistent hidden state the logged platform policy reads too; with --likelihood-only)")
-    g.add_argument("--recipe", default=None, choices=sorted(_light("recipes").RECIPES),
-                   help="a named recipe's world settings (sb3_demer/recipes.py; the flags below win over it)")
-    g.add_argument("--algo", default=None, choices=("trpo", "ppo", "a2c"), help="SB3 algorithm of the agents (trpo)")
-    g.add_argument("--iterations", type=_integer(1), default=None,
-                   help="iterations per reconstruction (K generator steps of every agent + 1 discriminator step)")
-    g.add_argument("--K", type=_integer(1), default=None, dest="n_generator_steps",
-                   help="generator steps per discriminator step (3)")
-    g.add_argument("--N", type=_integer(1), default=None, dest="n_envs", help="trajectories per generator step")
-    g = p.add_argument_group("likelihood grounding (adversarial methods; off by default)")
-    g.add_argument("--likelihood-lr", type=_non_negative, default=None, dest="likelihood_lr",
-                   help="weight of the likelihood term (0: the paper's algorithm)")
-    g.add_argument("--likelihood-steps", type=_integer(1), default=None, dest="likelihood_steps",
-                   help="likelihood steps after each policy update (1)")
-    g.add_argument("--val-fraction", type=float, default=None, dest="val_fraction",
-                   help="held-out share of episodes to keep the best iterate (0: the last iterate)")
-    g.add_argument("--bc-warmstart", type=_integer(0), default=None, dest="bc_warmstart_epochs",
-                   help="epochs of the marginal-likelihood warm start (0)")
-    g.add_argument("--likelihood-only", action="store_const", const="likelihood", default=None, dest="trainer",
-                   help="fit DEMER's, MAIL's and GAIL's networks by maximum marginal likelihood of the logs alone: no "
-                        "simulation or discriminator, SUP's epoch budget and early stop (the likelihood trainer)")
-    g.add_argument("--no-adversarial-updates", action="store_const", const=False, default=None,
-                   dest="adversarial_updates",
-                   help="inside Algorithm 1, train by the likelihood term alone, no policy-gradient update (the "
-                        "ablation --likelihood-only meant before the likelihood trainer)")
-    g = p.add_argument_group("more training options (adversarial methods; off by default)")
-    g.add_argument("--platform-min-std", type=_non_negative, default=None, dest="platform_min_std",
-                   help="floor on pi_a's standard deviation in normalised units (0: none)")
-    g.add_argument("--replay-fraction", type=float, default=None, dest="replay_fraction",
-                   help="share of the response agent's trajectories that replay the logged programs (0)")
-    g.add_argument("--random-starts", action="store_const", const=True, default=None, dest="random_starts",
-                   help="simulations start at random logged steps, not only at the episodes' first ones")
-    g.add_argument("--terminal-at-end", action="store_const", const=True, default=None, dest="terminal_at_end",
-                   help="the episodes' last step is terminal (no value bootstrap)")
-    g.add_argument("--act-a-margin", type=_non_negative, default=None, dest="act_a_margin",
-                   help="widen pi_a's training box by this fraction of the logged range on each side (0)")
-    g.add_argument("--gradient-penalty", type=_non_negative, default=None, dest="gradient_penalty",
-                   help="weight of the discriminator's gradient penalty (0: none)")
-    g.add_argument("--disc-all-rollouts", action="store_const", const=True, default=None, dest="disc_all_rollouts",
-                   help="the discriminator learns from all K rollouts since its last step, not only the last")
-    g = p.add_argument_group("run")
-    g.add_argument("--out", default=None, dest="out_dir", help="output folder (default: logs)")
-    g.add_argument("--run-name", default=None, dest="run_name", help="run folder name")
-    g.add_argument("--workers", type=_integer(1), default=None, help="trainings at once in separate processes (2)")
-    g.add_argument("--engine", default=None, choices=("process", "ray"),
-                   help="where the trainings run: worker processes (the default) or Ray tasks (the [ray] extra)")
-    g.add_argument("--address", default=None, help="with --engine ray: an existing Ray cluster (default: local)")
-    g.add_argument("--no-progress", action="store_true", help="hide the progress bars")
-    return p
-
-
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The command line: every task's flags, or with ``only``, that task's flags alone (the other tasks are listed
+    without flags, so that ``--help`` imports no torch: ``only=""``)."""
     p = argparse.ArgumentParser(prog="train.py", description=__doc__, allow_abbrev=False,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="task", metavar="{toy,driver,sessions,recommender,sweep,fit}", required=True)
-    shared = _shared_flags()
-
-    toy = sub.add_parser("toy", allow_abbrev=False, parents=[shared], help="the paper's artificial world (the default task)",
-                         description="Reconstruct the paper's artificial world (section 5.1) and compare the "
-                                     "methods' policy functions with the known rules.")
-    toy.add_argument("--preset", default="default", choices=PRESETS["toy"],
-                     help="default (1 seed x 200 iterations), paper (3 seeds), tiny (a smoke run)")
-    toy.add_argument("--seed", type=int, nargs="+", default=None, dest="seeds", help="training seed(s)")
-    toy.add_argument("--timesteps", type=_integer(1), default=None,
-                     help="simulated steps per run, all agents together (overrides --iterations)")
-    toy.add_argument("--eval-every", type=_integer(1), default=None, dest="eval_every",
-                     help="iterations between evaluations")
-    toy.add_argument("--act-b-margin", type=_non_negative, default=None, dest="act_b_margin",
-                     help="widen every method's a_d box by this fraction of the logged range on each side (0.1)")
-    toy.add_argument("--reward-form", default=None, dest="reward_form", choices=("softplus", "logit"),
-                     help="discriminator reward: -log(1 - D) (softplus, the paper's) or log D - log(1 - D) (logit)")
-    toy.add_argument("--disc-lr", type=float, default=None, dest="disc_learning_rate",
-                     help="Adam learning rate of the discriminator (1e-3)")
-    toy.add_argument("--sub-sampling-factor", type=_integer(1), default=None, dest="sub_sampling_factor",
-                     help="TRPO: Fisher-vector products on every k-th sample of a batch (1: all)")
-
-    drv = sub.add_parser("driver", allow_abbrev=False, parents=[shared], help="the ride-hailing world: worlds, policies, true A/B test",
-                         description="Reconstruct a ground-truth ride-hailing world from its logs, train a platform "
-                                     "policy in every reconstruction and A/B-test them in the true world.")
-    drv.add_argument("--preset", default="quick", choices=PRESETS["driver"],
-                     help="quick (the default, under 20 min), paper (larger logs, longer training), tiny")
-    drv.add_argument("--seed", type=int, default=None, help="seed of the reconstructions, policies and evaluations")
-    drv.add_argument("--hidden", default=None, choices=("daily", "persistent"),
-                     help="the true world's hidden pressure: drawn afresh every day (daily, the default world) or "
-                          "carried from day to day (persistent: multi-day promotions, a lagged reaction)")
-    drv.add_argument("--policy-timesteps", type=_integer(1), default=None, dest="policy_timesteps",
-                     help="steps of every platform policy")
-    drv.add_argument("--policy-space", default=None, dest="policy_space", choices=("free", "residual"),
-                     help="platform policies adjust the logged program by at most twice its exploration noise "
-                          "(residual, the default) or act anywhere in the action box (free)")
-    drv.add_argument("--policy-warm-start", action="store_const", const=True, default=None, dest="policy_warm_start",
-                     help="start every platform policy as the logged one (its actor fitted to the training logs)")
-    drv.add_argument("--policy-algo", default=None, dest="policy_algo", choices=("ppo", "trpo", "a2c"),
-                     help="SB3 algorithm of every platform policy (ppo)")
-    g = drv.add_argument_group("pessimism (ensembles and penalised policies; off by default)")
-    g.add_argument("--ensemble", type=_integer(0), default=None, dest="ensemble_size",
-                   help="members of the SUP and DEMER ensembles (0: none)")
-    g.add_argument("--penalty-coefs", type=_non_negative, nargs="+", default=None, dest="penalty_coefs",
-                   help="penalty weights tried for pessimistic policies (needs --ensemble >= 2); the weight is "
-                        "chosen by the lower-bound return over the ensemble's members")
-    g.add_argument("--penalties", nargs="+", default=None,
-                   choices=("ensemble", "discriminator", "support", "behaviour"),
-                   help="uncertainties of the pessimistic policies (all four)")
-    g.add_argument("--worlds-from", default=None, dest="worlds_from",
-                   help="reuse the logs and reconstructions of this finished run folder (same world settings); "
-                        "only the platform policies are trained")
-    ses = sub.add_parser("sessions", allow_abbrev=False, parents=[shared], help="click logs with discrete actions: worlds, policies, A/B test",
-                         description="Reconstruct a ground-truth recommendation world from click logs (an item out "
-                                     "of five, clicked and left as booleans; sessions end when the user leaves), "
-                                     "train a recommender in every reconstruction and A/B-test them in the true world.")
-    ses.add_argument("--preset", default="quick", choices=PRESETS["sessions"], help="quick (the default), tiny")
-    ses.add_argument("--seed", type=int, default=None, help="seed of the reconstructions, policies and evaluations")
-    ses.add_argument("--users", type=_integer(4), default=None, dest="n_users", help="logged users (3000)")
-    ses.add_argument("--policy-timesteps", type=_integer(1), default=None, dest="policy_timesteps",
-                     help="steps of every platform policy")
-    ses.add_argument("--policy-algo", default=None, dest="policy_algo", choices=("ppo", "trpo", "a2c"),
-                     help="SB3 algorithm of every platform policy (ppo)")
-    ses.add_argument("--absorbing", action="store_const", const=True, default=None,
-                     help="adversarial methods: pad the sessions that end with absorbing states (DAC's remedy for the "
-                          "survival bias of the discriminator's positive reward)")
-    rec = sub.add_parser("recommender", allow_abbrev=False, parents=[shared],
-                         help="a logged policy that read the users' hidden interest: worlds, policies, the truth",
-                         description="Reconstruct a recommender whose logged policy focused slates on the users' "
-                                     "hidden interest part of the time (confounding), train a platform policy in "
-                                     "every reconstruction and evaluate it in the true world beside the logged "
-                                     "policy, random scores, a heuristic and an oracle.")
-    rec.add_argument("--preset", default="quick", choices=PRESETS["recommender"],
-                     help="quick (the default), paper (larger logs, longer policy training), tiny")
-    rec.add_argument("--seed", type=int, default=None, help="seed of the reconstructions, policies and evaluations")
-    rec.add_argument("--confounding", type=float, default=None,
-                     help="the logged policy's probability of focusing on the hidden interest, in [0, 1] (0.2)")
-    rec.add_argument("--users", type=_integer(1), default=None, dest="n_users", help="logged users (1000)")
-    rec.add_argument("--trainer", default=None, choices=("likelihood", "adversarial"), dest="trainer",
-                     help="how DEMER, MAIL and GAIL are trained here (likelihood: maximum marginal likelihood)")
-    rec.add_argument("--policy-timesteps", type=_integer(1), default=None, dest="policy_timesteps",
-                     help="steps of every platform policy")
-    rec.add_argument("--policy-warm-start", action="store_const", const=True, default=None, dest="policy_warm_start",
-                     help="start every platform policy as the logged one (its actor fitted to the training logs)")
-    rec.add_argument("--policy-algo", default=None, dest="policy_algo", choices=("ppo", "trpo", "a2c"),
-                     help="SB3 algorithm of every platform policy (ppo)")
-    p.task_parsers = {"toy": toy, "driver": drv, "sessions": ses,  # type: ignore[attr-defined]
-                      "recommender": rec, "sweep": _sweep_parser(sub), "fit": _fit_parser(sub)}
+    sub = p.add_subparsers(dest="task", metavar="{" + ",".join(TASKS) + "}", required=True)
+    parsers = {}
+    for task in TASKS:
+        if only is not None and task != only:
+            parsers[task] = sub.add_parser(task, help=TASK_HELP[task][0], add_help=False)
+        elif task in EXPERIMENTS:
+            parsers[task] = _experiment_parser(sub, task)
+        else:
+            parsers[task] = {"sweep": _sweep_parser, "fit": _fit_parser}[task](sub)
+    p.task_parsers = parsers  # type: ignore[attr-defined]
     return p
 
 
@@ -233,13 +121,16 @@ def _fit_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """``fit``'s flags, one per field of ``sb3_demer.fit.FitConfig`` (its doc is the help)."""
     import dataclasses
 
-    fit_module = _light("fit")
-    fp = sub.add_parser("fit", allow_abbrev=False, help="your own logs: a world, a policy, its certificate, a report",
+    from sb3_demer import fit as fit_module
+    from sb3_demer.options import cli_help
+    from sb3_demer.recipes import RECIPES
+
+    fp = sub.add_parser("fit", allow_abbrev=False, help=TASK_HELP["fit"][0],
                         description=fit_module.__doc__.split("\n\n")[0])
     fp.add_argument("--config", default=None, help="a TOML file with the same keys, one table per section ("
                     + ", ".join(f"[{t}]" for t in fit_module.FitConfig.sections()) + "); the flags given win over it")
     for f in dataclasses.fields(fit_module.FitConfig):
-        doc, kind = f.metadata["doc"], str(f.type)
+        doc, kind = cli_help(f.metadata["doc"]), str(f.type)
         if f.name == "logs":
             fp.add_argument("logs", nargs="?", default=None, help=doc)
         elif kind == "bool":
@@ -249,7 +140,7 @@ def _fit_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
             fp.add_argument(f"--{f.name.replace('_', '-')}", nargs="+", default=None, metavar="COL", help=doc)
         else:
             typ = int if "int" in kind else float if "float" in kind else str
-            extra = {"choices": sorted(_light("recipes").RECIPES)} if f.name == "recipe" else {}
+            extra = {"choices": sorted(RECIPES)} if f.name == "recipe" else {}
             fp.add_argument(f"--{f.name.replace('_', '-')}", type=typ, default=None, help=doc, **extra)
     return fp
 
@@ -299,16 +190,17 @@ def _param(text: str) -> tuple[str, object]:
 
 
 def _sweep_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    sw = sub.add_parser("sweep", allow_abbrev=False, help="many trainings as Ray Tune trials: seeds, ensembles, searches ([ray] extra)",
-                        description="Train one method many times as Ray Tune trials, over seeds, ensemble members "
-                                    "and a search space, on this machine or a Ray cluster; every trial reports a "
-                                    "held-out fidelity score (val_nll) and checkpoints. Needs the [ray] extra.")
+    sw = sub.add_parser("sweep", allow_abbrev=False, help=TASK_HELP["sweep"][0], description=TASK_HELP["sweep"][1])
     sw.add_argument("--world", default="toy", choices=("toy", "driver"), help="whose logs to train on (toy)")
     sw.add_argument("--method", default="demer", choices=("demer", "mail", "gail", "sup"), help="method (demer)")
     sw.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds of every configuration (0)")
     sw.add_argument("--iterations", type=_integer(1), default=10, help="iterations (SUP: epochs) per trial (10)")
-    sw.add_argument("--N", type=_integer(1), default=100, dest="n_envs", help="trajectories per generator step (100)")
-    sw.add_argument("--K", type=_integer(1), default=3, dest="n_generator_steps", help="K (3)")
+    from sb3_demer.config import AdversarialConfig
+    from sb3_demer.options import cli_help, field_of
+
+    for flag, name, default in (("--N", "n_envs", 100), ("--K", "n_generator_steps", 3)):
+        sw.add_argument(flag, type=_integer(1), default=default, dest=name,
+                        help=cli_help(field_of(AdversarialConfig, name).metadata["doc"]) + f" ({default})")
     sw.add_argument("--param", type=_param, action="append", default=[], metavar="KEY=VALUES",
                     help="a searched constructor argument: KEY=V1,V2 (grid) or KEY=loguniform:LOW:HIGH, "
                          "uniform:LOW:HIGH, randint:LOW:HIGH (with --search optuna); repeatable")
@@ -332,17 +224,18 @@ def _sweep_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and not argv[0].startswith("-") and argv[0] not in TASKS:
-        parser.error(f"task: expected one of {', '.join(TASKS)}, found {argv[0]!r} (no task runs the toy "
-                     "reconstruction)")
+        build_parser(only="").error(f"task: expected one of {', '.join(TASKS)}, found {argv[0]!r} (no task runs "
+                                    "the toy reconstruction)")
     if not argv or argv[0] not in (*TASKS, "-h", "--help"):
         argv = ["toy", *argv]  # the toy reconstruction is the default task
+    parser = build_parser(only=argv[0] if argv[0] in TASKS else "")  # only the task's flags: a fast --help
     args, extra = parser.parse_known_args(argv)
     subparser = parser.task_parsers[args.task]  # type: ignore[attr-defined]
     if extra:  # reported by the task's own parser, naming the task a flag belongs to
-        hints = [f"{flag} is a {task} flag" for flag in extra for task, tp in parser.task_parsers.items()
+        others = build_parser().task_parsers  # type: ignore[attr-defined]
+        hints = [f"{flag} is a {task} flag" for flag in extra for task, tp in others.items()
                  if task != args.task and flag.split("=")[0] in tp._option_string_actions]
         subparser.error(f"unrecognized arguments: {' '.join(extra)}" + (f" ({'; '.join(hints)})" if hints else ""))
     try:
@@ -356,17 +249,17 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
-def _overrides(args: argparse.Namespace, names: tuple[str, ...]) -> dict:
-    out = {k: getattr(args, k) for k in names}
+def _overrides(args: argparse.Namespace) -> dict:
+    """The settings the flags gave (``None``: unset, the preset's), by field name; lists as tuples."""
+    from sb3_demer.recipes import RECIPES
+
+    out = {k: tuple(v) if isinstance(v, list) else v for k, v in vars(args).items() if k in args.settings_fields}
     out["methods"] = None if "all" in args.method else tuple(m.upper() if "-" not in m else
                                                              "DEMER-" + m.split("-", 1)[1] for m in args.method)
-    out["algo"] = args.algo.upper() if args.algo else None
     if args.recipe is not None:  # the recipe's world settings where no flag set them
-        for key, value in _light("recipes").RECIPES[args.recipe].world.items():
+        for key, value in RECIPES[args.recipe].world.items():
             if out.get(key) is None:
                 out[key] = value
-    if args.no_progress:
-        out["progress_bar"] = False
     return out
 
 
@@ -375,10 +268,7 @@ def run_toy_task(args: argparse.Namespace) -> int:
     from sb3_demer.experiments import toy as toy_exp
     from sb3_demer.worlds import toy as toy_world
 
-    overrides = _overrides(args, (*SHARED, *TOY_ONLY))
-    if args.seeds is not None:
-        overrides["seeds"] = tuple(args.seeds)
-    cfg = toy_exp.make_config(args.preset, **overrides)
+    cfg = toy_exp.make_config(args.preset, **_overrides(args))
     if args.timesteps is not None:
         per_iter = DEMER.iteration_steps(cfg.n_generator_steps, cfg.n_envs, toy_world.HORIZON)
         cfg.iterations = max(1, -(-args.timesteps // per_iter))
@@ -402,11 +292,7 @@ def run_driver_task(args: argparse.Namespace) -> int:
     from sb3_demer.evaluation.driver_report import returns_markdown
     from sb3_demer.experiments import driver as driver_exp
 
-    overrides = _overrides(args, (*SHARED, *DRIVER_ONLY))
-    overrides.update(policy_algo=args.policy_algo.upper() if args.policy_algo else None, seed=args.seed,
-                     penalty_coefs=tuple(args.penalty_coefs) if args.penalty_coefs else None,
-                     penalties=tuple(args.penalties) if args.penalties else None)
-    cfg = driver_exp.make_config(args.preset, **overrides)
+    cfg = driver_exp.make_config(args.preset, **_overrides(args))
     t0 = time.perf_counter()
     run_dir = _train(driver_exp.run_driver, cfg)
     with open(os.path.join(run_dir, "metrics.json")) as f:
@@ -475,21 +361,19 @@ def run_sweep_task(args: argparse.Namespace) -> int:
 
 
 def run_sessions_task(args: argparse.Namespace) -> int:
-    return _run_report_task(args, "sessions", SESSIONS_ONLY)
+    return _run_report_task(args, "sessions")
 
 
 def run_recommender_task(args: argparse.Namespace) -> int:
-    return _run_report_task(args, "recommender", RECOMMENDER_ONLY)
+    return _run_report_task(args, "recommender")
 
 
-def _run_report_task(args: argparse.Namespace, task: str, own: tuple[str, ...]) -> int:
+def _run_report_task(args: argparse.Namespace, task: str) -> int:
     """An experiment of ``sb3_demer.experiments.<task>`` with ``make_config`` and ``run_<task>``; prints its report."""
     import importlib
 
     exp = importlib.import_module(f"sb3_demer.experiments.{task}")
-    overrides = _overrides(args, (*SHARED, *own))
-    overrides.update(policy_algo=args.policy_algo.upper() if args.policy_algo else None, seed=args.seed)
-    cfg = exp.make_config(args.preset, **overrides)
+    cfg = exp.make_config(args.preset, **_overrides(args))
     t0 = time.perf_counter()
     run_dir = _train(getattr(exp, f"run_{task}"), cfg)
     with open(os.path.join(run_dir, "report.md")) as f:

@@ -4,28 +4,44 @@ Implements DEMER (Shang et al., KDD 2019) and the baselines MAIL, GAIL and SUP. 
 :class:`ReconstructedWorld`; see ``docs/design.md`` for a map of the modules.
 """
 
+import importlib
+from typing import Any
+
 import gymnasium as gym
 
-from sb3_demer.baselines import GAIL, SUP
-from sb3_demer.config import (
-    AdversarialConfig,
-    BCConfig,
-    DiscriminatorConfig,
-    LikelihoodConfig,
-    WorldConfig,
-)
-from sb3_demer.data import DataSpec, Normalizer, TrajectoryDataset
-from sb3_demer.demer import DEMER, MAIL
-from sb3_demer.discriminator import CompatibleDiscriminator, DiscriminatorCallback
-from sb3_demer.ensemble import Ensemble
-from sb3_demer.fields import CategoricalCoding
-from sb3_demer.policies import ConfounderPolicy
-from sb3_demer.reconstructed_env import ReconstructedEnv, ReconstructedVecEnv
-from sb3_demer.reconstruction import Reconstruction
-from sb3_demer.methods import METHODS, load_any
-from sb3_demer.world import ReconstructedWorld
-
 __version__ = "0.2.0"
+
+#: public name -> the module that defines it; imported on first use (PEP 562), so that the modules that need only the
+#: standard library (``sb3_demer.config``, ``sb3_demer.options``, ``sb3_demer.recipes``, ``sb3_demer.fit``) import
+#: without torch, and ``train.py --help`` stays fast
+_EXPORTS = {
+    "GAIL": "baselines", "SUP": "baselines",
+    "AdversarialConfig": "config", "BCConfig": "config", "DiscriminatorConfig": "config",
+    "LikelihoodConfig": "config", "WorldConfig": "config",
+    "DataSpec": "data", "Normalizer": "data", "TrajectoryDataset": "data",
+    "DEMER": "demer", "MAIL": "demer",
+    "CompatibleDiscriminator": "discriminator", "DiscriminatorCallback": "discriminator",
+    "Ensemble": "ensemble",
+    "CategoricalCoding": "fields",
+    "ConfounderPolicy": "policies",
+    "ReconstructedEnv": "reconstructed_env", "ReconstructedVecEnv": "reconstructed_env",
+    "Reconstruction": "reconstruction",
+    "METHODS": "methods", "load_any": "methods",
+    "ReconstructedWorld": "world",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f"sb3_demer.{_EXPORTS[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'sb3_demer' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_EXPORTS})
+
 
 if "sb3_demer/Reconstructed-v0" not in gym.registry:
     gym.register(id="sb3_demer/Reconstructed-v0", entry_point="sb3_demer.methods:make_reconstructed_env")

@@ -10,10 +10,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from sb3_demer.config import BCConfig, WorldConfig
+from sb3_demer.config import BCConfig, RuntimeConfig, WorldConfig
 from sb3_demer.data import TrajectoryDataset
-from sb3_demer.demer import AdversarialReconstruction
-from sb3_demer.recipes import takes_recipe
+from sb3_demer.demer import OPTIONS, AdversarialReconstruction
+from sb3_demer.options import Options, constructor
+from sb3_demer.recipes import RECIPE_DOC, takes_recipe
 from sb3_demer.reconstruction import Reconstruction
 from sb3_demer.serialization import SavedFile
 from sb3_demer.training import BehaviourCloningTrainer
@@ -28,8 +29,16 @@ def _response_only(kwargs: dict[str, Any], method: str) -> dict[str, Any]:
     if kwargs.pop("learn_platform", False) is not False:
         raise ValueError(f"learn_platform: {method} learns no platform policy")
     net_arch = kwargs.get("net_arch") or [64, 64]
-    kwargs.setdefault("joint_net_arch", list(net_arch) * 2)  # as deep as DEMER's pi_b o pi_h, like MAIL
+    if kwargs.get("joint_net_arch") is None:
+        kwargs["joint_net_arch"] = list(net_arch) * 2  # as deep as DEMER's pi_b o pi_h, like MAIL
     return kwargs
+
+
+#: the keyword options of SUP: its training's, and the response's share of the world's
+SUP_OPTIONS = Options(BCConfig, WorldConfig, RuntimeConfig,
+                      exclude=("method", "hidden_dim", "learn_platform", "act_a_margin", "hidden_memory", "deconfound"),
+                      defaults={"net_arch": (None, "SUP: ``pi_b``'s hidden layers are twice this, as deep as DEMER's "
+                                                   "``pi_b o pi_h``, unless ``joint_net_arch`` says otherwise")})
 
 
 class GAIL(AdversarialReconstruction):
@@ -39,7 +48,8 @@ class GAIL(AdversarialReconstruction):
     logged ``a_A``; the response agent ``pi_b`` acts, the transition moves the state, and the discriminator's
     ``hb`` task rewards it.  This is DEMER's trainer with one agent.
 
-    Parameters: see :class:`~sb3_demer.demer.AdversarialReconstruction`.
+    Its options are :class:`~sb3_demer.demer.AdversarialReconstruction`'s but those of a platform policy and a hidden
+    confounder.
     """
 
     method_name = "GAIL"
@@ -61,49 +71,25 @@ class SUP(Reconstruction):
 
     :param data: logged episodes
     :param transition: the predefined transition (used when the world is simulated)
-    :param val_fraction: share of training episodes held out for early stopping
-    :param patience: epochs without held-out improvement before stopping
-    :param batch_size: minibatch size
-    :param learning_rate: Adam learning rate
-    :param net_arch: hidden layers of ``pi_b`` are twice this (as deep as DEMER's ``pi_b o pi_h``), and of the critic
-    :param joint_net_arch: hidden layers of ``pi_b`` (overrides the above)
-    :param activation_fn: ``"tanh"``, ``"relu"`` or ``"elu"``
-    :param policy_kwargs: extra ``policy_kwargs`` of the policy
-    :param act_b_margin: widen ``a_B``'s box beyond the logged range (see :class:`~sb3_demer.DEMER`)
-    :param seed: seed of the split, the minibatches and the network
-    :param tensorboard_log: folder of TensorBoard runs
-    :param device: torch device
-    :param verbose: 0 silent, 1 stdout tables
-    :param n_threads: torch threads while ``learn`` runs (``None``: torch's setting)
-    :param recipe: a named recipe (:data:`~sb3_demer.recipes.RECIPES`); SUP takes none of their world settings, so
-        every recipe gives the same SUP (accepted so that one call builds any method)
+
+    The keyword options are the fields of :class:`~sb3_demer.config.BCConfig`, the response's of
+    :class:`~sb3_demer.config.WorldConfig` and :class:`~sb3_demer.config.RuntimeConfig`.
     """
 
     method_name = "SUP"
 
     @takes_recipe
-    def __init__(self, data: TrajectoryDataset, transition: Transition, val_fraction: float = 0.1,
-                 patience: int = 10, batch_size: int = 256, learning_rate: float = 1e-3,
-                 net_arch: list[int] | None = None, joint_net_arch: list[int] | None = None,
-                 activation_fn: str = "tanh", policy_kwargs: dict[str, Any] | None = None, act_b_margin: float = 0.0,
-                 seed: int | None = None, tensorboard_log: str | None = None, device: str = "auto", verbose: int = 0,
-                 n_threads: int | None = 1, **kwargs: Any) -> None:
+    def __init__(self, data: TrajectoryDataset, transition: Transition, **options: Any) -> None:
         if not isinstance(data, TrajectoryDataset):
             raise TypeError(f"data: expected a TrajectoryDataset, found {type(data).__name__}")
-        if joint_net_arch is not None:
-            kwargs["joint_net_arch"] = joint_net_arch
-        kwargs = _response_only(dict(kwargs, net_arch=net_arch), "SUP")
-        arch = tuple(kwargs.pop("net_arch") or (64, 64))
-        joint = kwargs.pop("joint_net_arch")
-        if kwargs:
-            raise TypeError(f"SUP: unexpected argument(s) {sorted(kwargs)} (SUP trains by maximum likelihood: no "
-                            "agents, simulators or discriminator)")
-        self.world_config = WorldConfig(method="SUP", hidden_dim=0, net_arch=arch, joint_net_arch=joint,
-                                        activation_fn=activation_fn, policy_kwargs=dict(policy_kwargs or {}),
-                                        learn_platform=False, act_b_margin=act_b_margin)
-        self.config = BCConfig(val_fraction=val_fraction, patience=patience, batch_size=batch_size,
-                               learning_rate=learning_rate, seed=seed)
-        self._init(data, transition, None, tensorboard_log, device, verbose, n_threads)
+        o = SUP_OPTIONS.resolve("SUP (it trains by maximum likelihood: no agents, simulators or discriminator)",
+                                _response_only(dict(options), "SUP"))
+        world = Options.of(WorldConfig, o)
+        world.update(net_arch=WorldConfig.net_arch if o["net_arch"] is None else o["net_arch"],
+                     policy_kwargs=dict(o["policy_kwargs"] or {}))
+        self.world_config = WorldConfig(method="SUP", hidden_dim=0, learn_platform=False, **world)
+        self.config = BCConfig(**Options.of(BCConfig, o))
+        self._init(data, transition, None, **Options.of(RuntimeConfig, o))
         self.world = self.trainer.world
 
     def _make_trainer(self, init: SavedFile | None) -> BehaviourCloningTrainer:
@@ -122,3 +108,8 @@ class SUP(Reconstruction):
     def n_epochs_trained(self) -> int:
         """Epochs of the last ``learn``."""
         return self.trainer.n_epochs_trained
+
+
+constructor(GAIL, OPTIONS.without("hidden_dim", "hidden_memory", "deconfound", "learn_platform"),
+            extra={"recipe": RECIPE_DOC})
+constructor(SUP, SUP_OPTIONS, extra={"recipe": RECIPE_DOC})

@@ -4,7 +4,13 @@
 * :class:`AdversarialConfig` -- the alternating trainer of DEMER, MAIL and GAIL (Algorithm 1);
 * :class:`DiscriminatorConfig` -- the compatible discriminator and its training;
 * :class:`BCConfig` -- SUP's behaviour cloning;
-* :class:`LikelihoodConfig` -- maximum marginal likelihood of DEMER's (MAIL's, GAIL's) networks, no simulation.
+* :class:`LikelihoodConfig` -- maximum marginal likelihood of DEMER's (MAIL's, GAIL's) networks, no simulation;
+* :class:`MethodOptions` -- the adversarial methods' other constructor options (the trainer, the discriminator's and
+  the likelihood trainer's settings as dicts);
+* :class:`RuntimeConfig` -- where a method writes and what it uses while it trains.
+
+Every option is declared here once, as a field with its doc (:func:`~sb3_demer.options.option`); the method
+constructors' signatures and docs, the experiments' settings and ``train.py``'s flags are derived from these fields.
 
 Also here: the method names (:data:`METHOD_NAMES`), the on-policy algorithms the trainer accepts
 (:func:`resolve_algo`, :data:`ALGO_DEFAULTS`) and the one formula of an iteration's simulated steps
@@ -20,6 +26,8 @@ import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
+
+from sb3_demer.options import documented, option
 
 #: the reconstruction methods, in the order tables show them; ``sb3_demer.METHODS`` maps them to classes
 METHOD_NAMES = ("DEMER", "MAIL", "GAIL", "SUP")
@@ -66,6 +74,10 @@ def check_reward_form(form: str) -> None:
         raise ValueError(f"reward_form: expected one of {REWARD_FORMS}, found {form!r}")
 
 
+#: how a DEMER, MAIL or GAIL world is trained: Algorithm 1, or maximum marginal likelihood alone
+TRAINERS = ("adversarial", "likelihood")
+
+
 class _Config:
     """JSON round trip shared by the configurations (values JSON cannot hold are kept as their ``repr``)."""
 
@@ -86,40 +98,51 @@ class _Config:
         return sorted(k for k in a if a[k] != b.get(k))
 
 
+#: ``train.py``'s help groups of the training options every experiment takes (:func:`~sb3_demer.options.option`)
+GROUNDING = "likelihood grounding (adversarial methods; off by default)"
+MORE = "more training options (adversarial methods; off by default)"
+
+
+@documented
 @dataclass(frozen=True)
 class WorldConfig(_Config):
-    """The networks of a rebuilt world: what :meth:`~sb3_demer.world.ReconstructedWorld.load` rebuilds.
+    """The networks of a rebuilt world: what :meth:`~sb3_demer.world.ReconstructedWorld.load` rebuilds."""
 
-    :param method: the method that trained it (``"DEMER"``, ``"MAIL"``, ``"GAIL"``, ``"SUP"``)
-    :param hidden_dim: dimension of the hidden action ``a_H`` (``0``: no confounder)
-    :param net_arch: hidden layers of ``pi_a``, ``pi_h`` and of the critics (paper: ``[64, 64]``)
-    :param joint_net_arch: hidden layers of ``pi_b`` (``None``: ``net_arch``)
-    :param activation_fn: ``"tanh"`` (paper), ``"relu"`` or ``"elu"``
-    :param policy_kwargs: extra ``policy_kwargs`` of both policies (e.g. ``log_std_init``)
-    :param learn_platform: the world has a learned platform policy ``pi_a``
-    :param act_b_margin: ``a_B``'s action box is the logged range widened by this fraction of it on each side
-    :param act_a_margin: ``pi_a``'s action box while it trains is the logged range of ``a_A`` widened by this
-        fraction of it on each side (its predictions stay clipped to the logged range)
-    :param hidden_memory: ``pi_h`` also observes its own previous hidden action (``a_H`` at ``t - 1``, zero at an
-        episode's first step), so the world carries a latent state through time (needs ``hidden_dim > 0``)
-    :param deconfound: the hidden state confounds both sides: it is drawn before the platform acts
-        (``pi_h(o_A, m)``, without ``a_A``), the model of the logged platform policy reads it
-        (``pi_a(a_A | o_A, a_H)``) and ``pi_b`` responds to it (needs ``hidden_memory``; fitted by the likelihood
-        trainer to whole logged episodes).  A new platform policy in the rebuilt world acts on ``o_A`` alone, so its
-        actions carry no information about the hidden state, as in the real world
-    """
-
-    method: str = "DEMER"
-    hidden_dim: int = 0
-    net_arch: tuple[int, ...] = (64, 64)
-    joint_net_arch: tuple[int, ...] | None = None
-    activation_fn: str = "tanh"
-    policy_kwargs: dict[str, Any] = field(default_factory=dict)
-    learn_platform: bool = True
-    act_b_margin: float = 0.0
-    act_a_margin: float = 0.0
-    hidden_memory: bool = False
-    deconfound: bool = False
+    method: str = option("DEMER", "the method that trained it (``\"DEMER\"``, ``\"MAIL\"``, ``\"GAIL\"``, ``\"SUP\"``)")
+    hidden_dim: int = option(0, "dimension of the hidden action ``a_H`` (``0``: no confounder)")
+    net_arch: tuple[int, ...] = option((64, 64), "hidden layers of ``pi_a``, ``pi_h``, ``pi_b`` and of the critics "
+                                                 "(paper: ``[64, 64]``)")
+    joint_net_arch: tuple[int, ...] | None = option(None, "hidden layers of ``pi_b`` (``None``: ``net_arch``)")
+    activation_fn: str = option("tanh", "activation of all networks: ``\"tanh\"`` (paper), ``\"relu\"`` or "
+                                        "``\"elu\"``")
+    policy_kwargs: dict[str, Any] = option(doc="extra ``policy_kwargs`` of the policies (e.g. ``log_std_init``)",
+                                           factory=dict)
+    learn_platform: bool = option(True, "learn the platform policy ``pi_a`` (``False``: replay the logged ``a_A``, as "
+                                        "GAIL does)")
+    act_b_margin: float = option(0.0, "widen ``a_B``'s action box beyond the logged range by this fraction of the "
+                                      "range on each side (``0``: the logged range).  A response often logged exactly "
+                                      "at the edge of its range (a saturated rule) otherwise sits where the joint "
+                                      "policy's samples are clipped; keep ``0`` where the range is physical (counts, "
+                                      "hours)", minimum=0)
+    act_a_margin: float = option(0.0, "widen ``pi_a``'s action box while it trains by this fraction of the logged "
+                                      "range of ``a_A`` on each side (a program often logged exactly at an edge, such "
+                                      "as a clipped target, sits where its samples are clipped); its predictions stay "
+                                      "within the logged range", cli=MORE, minimum=0)
+    hidden_memory: bool = option(False, "beyond the paper: ``pi_h`` also observes its own previous hidden action "
+                                        "(``a_H`` at ``t - 1``, zero at an episode's first step), so the rebuilt world "
+                                        "carries a latent state through time (a promotion that lasts days, boredom "
+                                        "that builds up).  The simulators keep it per trajectory; the likelihood term, "
+                                        "the warm start and model selection then use the episodes' likelihood (a "
+                                        "particle filter); predictions keep it per row (``start_episodes``).  Needs "
+                                        "``hidden_dim > 0``; DEMER only")
+    deconfound: bool = option(False, "beyond the paper, for logs whose platform policy read what the logs don't: the "
+                                     "hidden state confounds both sides: it is drawn before the platform acts "
+                                     "(``pi_h(o_A, m)``, without ``a_A``), the model of the logged platform policy "
+                                     "reads it (``pi_a(a_A | o_A, a_H)``) and ``pi_b`` responds to it.  A new platform "
+                                     "policy in the rebuilt world acts on ``o_A`` alone, so its actions carry no "
+                                     "information about the hidden state, as in the real world.  Needs "
+                                     "``hidden_memory`` and the likelihood trainer; DEMER only "
+                                     "(docs/deconfounding.md)")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_dim", _integer("hidden_dim", self.hidden_dim, 0))
@@ -155,59 +178,53 @@ class WorldConfig(_Config):
         return self.joint_net_arch or self.net_arch
 
 
+@documented
 @dataclass(frozen=True)
 class AdversarialConfig(_Config):
-    """The alternating trainer (Algorithm 1): the agents' algorithm and the simulation budget per step.
+    """The alternating trainer (Algorithm 1): the agents' algorithm and the simulation budget per step."""
 
-    :param algo: name of the SB3 on-policy algorithm of every learning agent (``"TRPO"``, ``"PPO"``, ``"A2C"`` or
-        a class name given as a class to the trainer)
-    :param n_envs: ``N``, trajectories simulated per generator step and agent
-    :param n_generator_steps: ``K``, generator steps per discriminator step
-    :param agent_kwargs: passed to every agent's algorithm (over :data:`ALGO_DEFAULTS`)
-    :param bc_warmstart_epochs: epochs of maximum (marginal) likelihood of the agents' actors before adversarial
-        training
-    :param seed: seed of everything (agents, simulators, discriminator)
-    :param likelihood_lr: Adam step size of the likelihood term: after every policy update the agent's actor takes
-        ``likelihood_steps`` steps on the logged data's negative marginal log-likelihood (``0``: off, the paper's
-        plain adversarial algorithm; :mod:`sb3_demer.training.likelihood`)
-    :param likelihood_steps: Adam steps of the likelihood term after each update
-    :param likelihood_batch_size: logged samples per step of the likelihood term
-    :param likelihood_samples: Monte-Carlo draws of the hidden noise per sample in the marginal likelihood (warm
-        start, likelihood term, model selection)
-    :param val_fraction: share of the training episodes held out for model selection: every ``select_every``
-        iterations ``pi_hb``'s marginal likelihood on them is measured and ``learn`` ends on the best iterate, as
-        SUP does (``0``: no hold-out, the last iterate)
-    :param select_every: iterations between model-selection measurements
-    :param adversarial_updates: the agents' policy-gradient updates on the discriminator's reward (``False`` with
-        ``likelihood_lr > 0``: the likelihood term alone, everything else unchanged; an ablation)
-    :param platform_min_std: a floor on ``pi_a``'s standard deviation (normalised units), put back after every
-        update: the response agent trains on ``pi_a``'s programs, so a collapsing ``pi_a`` narrows the programs it
-        sees below the logged range (``0``: none)
-    :param replay_fraction: share of the response agent's trajectories whose platform actions are replayed from the
-        logged episode they started from instead of drawn from ``pi_a`` (``0``: none; GAIL replays all)
-    :param random_starts: simulated trajectories start at a uniformly drawn step of a logged episode (the rest of
-        it) instead of at its first step
-    :param terminal_at_end: a simulated trajectory's last step is terminal (no value bootstrap), for logs whose
-        episodes really end there; by default the end is a time limit and the value is bootstrapped
-    """
-
-    algo: str = "TRPO"
-    n_envs: int = 200
-    n_generator_steps: int = 3
-    agent_kwargs: dict[str, Any] = field(default_factory=dict)
-    bc_warmstart_epochs: int = 0
-    seed: int | None = None
-    likelihood_lr: float = 0.0
-    likelihood_steps: int = 1
-    likelihood_batch_size: int = 512
-    likelihood_samples: int = 16
-    val_fraction: float = 0.0
-    select_every: int = 5
-    adversarial_updates: bool = True
-    platform_min_std: float = 0.0
-    replay_fraction: float = 0.0
-    random_starts: bool = False
-    terminal_at_end: bool = False
+    algo: str = option("TRPO", "SB3 on-policy algorithm of every learning agent: ``\"TRPO\"`` (paper), ``\"PPO\"``, "
+                               "``\"A2C\"`` or any ``OnPolicyAlgorithm`` class")
+    n_envs: int = option(200, "``N``, trajectories simulated per generator step and agent", minimum=1)
+    n_generator_steps: int = option(3, "``K``, generator steps per discriminator step", minimum=1)
+    agent_kwargs: dict[str, Any] = option(doc="passed to the SB3 algorithm of every agent (over "
+                                              ":data:`~sb3_demer.config.ALGO_DEFAULTS`)", factory=dict)
+    bc_warmstart_epochs: int = option(0, "epochs of maximum (marginal) likelihood of the agents' actors before "
+                                         "adversarial training (0: none)", cli=GROUNDING, flag="--bc-warmstart",
+                                      minimum=0)
+    seed: int | None = option(None, "seed of everything (agents, simulators, discriminator, the likelihood trainer)")
+    likelihood_lr: float = option(0.0, "beyond the paper, off by default: the weight (Adam step size) of a likelihood "
+                                       "term that grounds every agent in the logs, ``likelihood_steps`` steps on the "
+                                       "logged data's negative marginal log-likelihood after each policy update (0: "
+                                       "the paper's plain algorithm; :mod:`sb3_demer.training.likelihood`)",
+                                  cli=GROUNDING, minimum=0)
+    likelihood_steps: int = option(1, "Adam steps of the likelihood term after each policy update", cli=GROUNDING,
+                                   minimum=1)
+    likelihood_batch_size: int = option(512, "logged samples per step of the likelihood term (and per minibatch of "
+                                             "the likelihood trainer)", minimum=1)
+    likelihood_samples: int = option(16, "Monte-Carlo draws of the hidden noise per sample in the marginal "
+                                         "likelihood (warm start, likelihood term, model selection, the likelihood "
+                                         "trainer)", minimum=1)
+    val_fraction: float = option(0.0, "beyond the paper: hold out this share of the training episodes and end "
+                                      "``learn`` on the iterate whose marginal likelihood on them was best, measured "
+                                      "every ``select_every`` iterations, as SUP does (0: no hold-out, the last "
+                                      "iterate; the likelihood trainer: 0 means 0.1)", cli=GROUNDING, minimum=0)
+    select_every: int = option(5, "iterations between those model-selection measurements", minimum=1)
+    adversarial_updates: bool = option(True, "the agents' policy-gradient updates on the discriminator's reward "
+                                             "(``False`` with ``likelihood_lr > 0``: the likelihood term alone inside "
+                                             "Algorithm 1, everything else unchanged; an ablation)", cli=GROUNDING)
+    platform_min_std: float = option(0.0, "beyond the paper: a floor on ``pi_a``'s standard deviation (normalised "
+                                          "units), put back after every update, so that the response agent keeps "
+                                          "training on programs as varied as the logged ones (0: none)", cli=MORE,
+                                     minimum=0)
+    replay_fraction: float = option(0.0, "beyond the paper: share of the response agent's trajectories whose platform "
+                                         "actions are replayed from the logged episode they started from instead of "
+                                         "drawn from ``pi_a`` (0: none; GAIL replays all)", cli=MORE, minimum=0)
+    random_starts: bool = option(False, "beyond the paper: simulated trajectories start at a uniformly drawn step of "
+                                        "a logged episode (the rest of it) instead of at its first step", cli=MORE)
+    terminal_at_end: bool = option(False, "a simulated trajectory's last step is terminal (no value bootstrap), for "
+                                          "logs whose episodes really end there; by default the end is a time limit",
+                                   cli=MORE)
 
     def __post_init__(self) -> None:
         for name, minimum in (("n_envs", 1), ("n_generator_steps", 1), ("bc_warmstart_epochs", 0),
@@ -232,37 +249,35 @@ class AdversarialConfig(_Config):
         object.__setattr__(self, "replay_fraction", fraction)
 
 
+@documented
 @dataclass(frozen=True)
 class DiscriminatorConfig(_Config):
-    """The compatible discriminator (paper §3.2) and its step of Algorithm 1.
+    """The compatible discriminator (paper §3.2) and its step of Algorithm 1."""
 
-    :param net_arch: hidden layers (``None``: the world's ``net_arch``, as the paper)
-    :param n_updates: gradient steps per task per discriminator step
-    :param batch_size: generated (and as many real) samples per gradient step
-    :param learning_rate: Adam learning rate
-    :param max_logit: the logit is clamped to ``[-max_logit, max_logit]`` before the reward (bounded rewards)
-    :param reward_form: ``"softplus"`` (paper: ``-log(1 - D)``) or ``"logit"`` (``log D - log(1 - D)``)
-    :param gradient_penalty: weight of a gradient penalty, ``(||grad_x D(x)|| - 1)^2`` at random interpolations of
-        real and generated samples (WGAN-GP's form, as DAC, Kostrikov et al. 2019, uses it for adversarial
-        imitation): a Lipschitz control that keeps ``D``'s reward smooth (``0``: none, the paper)
-    :param all_rollouts: draw the generated minibatches from all ``K`` rollouts since the last discriminator step
-        (``False``: the last rollout only, the paper's Algorithm 1)
-    :param absorbing: for a transition that states where episodes end (``transition.terminal``): every episode,
-        logged or simulated, that ends before the longest logged length is padded with an *absorbing state* up to
-        that length (DAC's remedy, Kostrikov et al. 2019, for the survival bias of a positive reward); ``D`` learns to
-        tell real from generated absorbing steps (one more input, the absorbing flag), and an agent whose
-        trajectory ends receives the discounted reward of the absorbing steps it will not live (``False``: the paper)
-    """
-
-    net_arch: tuple[int, ...] | None = None
-    n_updates: int = 20
-    batch_size: int = 512
-    learning_rate: float = 1e-3
-    max_logit: float = 20.0
-    reward_form: str = "softplus"
-    gradient_penalty: float = 0.0
-    all_rollouts: bool = False
-    absorbing: bool = False
+    net_arch: tuple[int, ...] | None = option(None, "hidden layers of the discriminator (``None``: the world's "
+                                                    "``net_arch``, as the paper)")
+    n_updates: int = option(20, "gradient steps per task per discriminator step", minimum=1)
+    batch_size: int = option(512, "generated (and as many real) samples per gradient step", minimum=1)
+    learning_rate: float = option(1e-3, "Adam learning rate of the discriminator", minimum=0)
+    max_logit: float = option(20.0, "the logit is clamped to ``[-max_logit, max_logit]`` before the reward (bounded "
+                                    "rewards)", minimum=0)
+    reward_form: str = option("softplus", "the discriminator's reward: ``\"softplus\"`` (paper: ``-log(1 - D)``) or "
+                                          "``\"logit\"`` (``log D - log(1 - D)``)", choices=REWARD_FORMS)
+    gradient_penalty: float = option(0.0, "weight of a gradient penalty, ``(||grad_x D(x)|| - 1)^2`` at random "
+                                          "interpolations of real and generated samples (WGAN-GP's form, as DAC, "
+                                          "Kostrikov et al. 2019, uses it for adversarial imitation): a Lipschitz "
+                                          "control that keeps ``D``'s reward smooth (0: none, the paper)", cli=MORE,
+                                     minimum=0)
+    all_rollouts: bool = option(False, "draw the discriminator's generated minibatches from all ``K`` rollouts since "
+                                       "its last step (``False``: the last rollout only, the paper's Algorithm 1)",
+                                cli=MORE, name="disc_all_rollouts")
+    absorbing: bool = option(False, "for a transition that states where episodes end (``transition.terminal``): "
+                                    "every episode, logged or simulated, that ends before the longest logged length "
+                                    "is padded with an *absorbing state* up to that length (DAC's remedy, Kostrikov "
+                                    "et al. 2019, for the survival bias of a positive reward); ``D`` learns to tell "
+                                    "real from generated absorbing steps, and an agent whose trajectory ends receives "
+                                    "the discounted reward of the absorbing steps it will not live (``False``: the "
+                                    "paper)")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "net_arch", _arch("disc_net_arch", self.net_arch))
@@ -276,22 +291,16 @@ class DiscriminatorConfig(_Config):
         check_reward_form(self.reward_form)
 
 
+@documented
 @dataclass(frozen=True)
 class BCConfig(_Config):
-    """Behaviour cloning of the response (SUP): maximum likelihood with a held-out early stop.
+    """Behaviour cloning of the response (SUP): maximum likelihood with a held-out early stop."""
 
-    :param val_fraction: share of the training episodes held out for early stopping
-    :param patience: epochs without held-out improvement before stopping
-    :param batch_size: minibatch size
-    :param learning_rate: Adam learning rate
-    :param seed: seed of the split, the minibatches and the networks
-    """
-
-    val_fraction: float = 0.1
-    patience: int = 10
-    batch_size: int = 256
-    learning_rate: float = 1e-3
-    seed: int | None = None
+    val_fraction: float = option(0.1, "share of the training episodes held out for early stopping")
+    patience: int = option(10, "epochs without held-out improvement before stopping", minimum=1)
+    batch_size: int = option(256, "minibatch size", minimum=1)
+    learning_rate: float = option(1e-3, "Adam learning rate", minimum=0)
+    seed: int | None = option(None, "seed of the split, the minibatches and the networks")
 
     def __post_init__(self) -> None:
         if not 0.0 < self.val_fraction < 1.0:
@@ -302,39 +311,32 @@ class BCConfig(_Config):
             raise ValueError(f"learning_rate: expected > 0, found {self.learning_rate}")
 
 
+@documented
 @dataclass(frozen=True)
 class LikelihoodConfig(_Config):
     """Fitting a world's networks by maximum marginal likelihood of the logs, no simulation
-    (:class:`~sb3_demer.training.likelihood_trainer.LikelihoodTrainer`, ``trainer="likelihood"``).
+    (:class:`~sb3_demer.training.likelihood_trainer.LikelihoodTrainer`, ``trainer="likelihood"``)."""
 
-    :param val_fraction: share of the training episodes held out; each network keeps its parameters with the best
-        held-out likelihood
-    :param patience: epochs without held-out improvement before a network stops training (all stopped: ``learn``
-        ends)
-    :param batch_size: logged steps per minibatch (with a hidden memory: whole episodes holding about as many)
-    :param learning_rate: Adam learning rate
-    :param n_samples: Monte-Carlo draws of the hidden noise per logged step (particles per episode with a hidden
-        memory), in training and in the held-out score
-    :param lr_decay: a network's learning rate is multiplied by this after ``lr_patience`` epochs without held-out
-        improvement (torch's ``ReduceLROnPlateau``; ``1``: constant)
-    :param lr_patience: epochs without held-out improvement before the learning rate decays
-    :param posterior: with a hidden memory, the particle filter proposes its particles from a learned posterior
-        ``q(a_H | o_A, a_A, a_B, m)`` trained with the networks (:mod:`sb3_demer.training.posterior`), instead of
-        from ``pi_h``; the world still simulates with ``pi_h``.  ``None`` (the default): on for a deconfounding world
-        (``WorldConfig.deconfound``), where it is what makes the hidden state carry what the logged policy read
-        (docs/deconfounding.md), off otherwise
-    :param seed: seed of the split, the minibatches, the noise and the networks
-    """
-
-    val_fraction: float = 0.1
-    patience: int = 6
-    batch_size: int = 512
-    learning_rate: float = 1e-2
-    n_samples: int = 16
-    lr_decay: float = 0.3
-    lr_patience: int = 2
-    posterior: bool | None = None
-    seed: int | None = None
+    val_fraction: float = option(0.1, "share of the training episodes held out; each network keeps its parameters "
+                                      "with the best held-out likelihood")
+    patience: int = option(6, "epochs without held-out improvement before a network stops training (all stopped: "
+                              "``learn`` ends)", minimum=1)
+    batch_size: int = option(512, "logged steps per minibatch (with a hidden memory: whole episodes holding about as "
+                                  "many)", minimum=1)
+    learning_rate: float = option(1e-2, "Adam learning rate", minimum=0)
+    n_samples: int = option(16, "Monte-Carlo draws of the hidden noise per logged step (particles per episode with a "
+                                "hidden memory), in training and in the held-out score", minimum=1)
+    lr_decay: float = option(0.3, "a network's learning rate is multiplied by this after ``lr_patience`` epochs "
+                                  "without held-out improvement (torch's ``ReduceLROnPlateau``; ``1``: constant)")
+    lr_patience: int = option(2, "epochs without held-out improvement before the learning rate decays", minimum=0)
+    posterior: bool | None = option(None, "with a hidden memory, the particle filter proposes its particles from a "
+                                          "learned posterior ``q(a_H | o_A, a_A, a_B, m)`` trained with the networks "
+                                          "(:mod:`sb3_demer.training.posterior`), instead of from ``pi_h``; the world "
+                                          "still simulates with ``pi_h``.  ``None`` (the default): on for a "
+                                          "deconfounding world (``WorldConfig.deconfound``), where it is what makes "
+                                          "the hidden state carry what the logged policy read "
+                                          "(docs/deconfounding.md), off otherwise")
+    seed: int | None = option(None, "seed of the split, the minibatches, the noise and the networks")
 
     def __post_init__(self) -> None:
         if not (isinstance(self.val_fraction, numbers.Real) and 0.0 < self.val_fraction < 1.0):
@@ -352,8 +354,46 @@ class LikelihoodConfig(_Config):
             raise ValueError(f"learning_rate: expected a finite value > 0, found {self.learning_rate!r}")
 
 
-#: how a DEMER, MAIL or GAIL world is trained: Algorithm 1, or maximum marginal likelihood alone
-TRAINERS = ("adversarial", "likelihood")
+
+
+@documented
+@dataclass(frozen=True)
+class MethodOptions(_Config):
+    """The adversarial methods' constructor options that are no component's setting: which trainer fits the world,
+    and the settings of the discriminator and of the likelihood trainer not taken from the other options."""
+
+    trainer: str = option("adversarial", "``\"adversarial\"`` (the paper's Algorithm 1, "
+                                         ":class:`~sb3_demer.training.AdversarialTrainer`) or, beyond the paper, "
+                                         "``\"likelihood\"``: the same networks fitted by maximum marginal likelihood "
+                                         "of the logs alone, with a held-out early stop and no simulation, critic or "
+                                         "discriminator (:class:`~sb3_demer.training.LikelihoodTrainer`; ``learn``'s "
+                                         "``total_timesteps`` then counts logged samples processed, at most; it takes "
+                                         "``val_fraction``, ``likelihood_batch_size``, ``likelihood_samples``, ``seed`` "
+                                         "and ``likelihood_kwargs``, the adversarial trainer's other options do not "
+                                         "apply to it)", cli=GROUNDING, flag="--likelihood-only", const="likelihood",
+                          choices=TRAINERS)
+    disc_net_arch: tuple[int, ...] | None = option(None, "hidden layers of the discriminator (``None``: ``net_arch``, "
+                                                         "as the paper)")
+    disc_kwargs: dict[str, Any] | None = option(None, "settings of :class:`~sb3_demer.config.DiscriminatorConfig` "
+                                                      "(``n_updates``, ``batch_size``, ``learning_rate``, "
+                                                      "``max_logit``, ``reward_form``, ``gradient_penalty``, "
+                                                      "``all_rollouts``, ``absorbing``)")
+    likelihood_kwargs: dict[str, Any] | None = option(None, "settings of :class:`~sb3_demer.config.LikelihoodConfig` "
+                                                            "for ``trainer=\"likelihood\"`` (``patience``, "
+                                                            "``learning_rate``, ...), over those taken from the options "
+                                                            "above")
+
+
+@documented
+@dataclass(frozen=True)
+class RuntimeConfig(_Config):
+    """Where a method writes and what it uses while it trains (not saved with the world)."""
+
+    tensorboard_log: str | None = option(None, "folder of TensorBoard runs (``None``: no TensorBoard)")
+    device: str = option("auto", "torch device (``\"auto\"``: cuda if available)")
+    verbose: int = option(0, "0 silent, 1 SB3's stdout tables")
+    n_threads: int | None = option(1, "torch threads while ``learn`` runs (default 1, safe when other work shares the "
+                                      "cores; ``None`` leaves torch's setting; see docs/design.md)")
 
 
 def iteration_steps(n_agents: int, n_generator_steps: int, n_envs: int, horizon: int) -> int:

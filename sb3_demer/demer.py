@@ -12,16 +12,24 @@ from sb3_demer.config import (
     AdversarialConfig,
     DiscriminatorConfig,
     LikelihoodConfig,
+    MethodOptions,
+    RuntimeConfig,
     WorldConfig,
     iteration_steps,
     resolve_algo,
 )
 from sb3_demer.data import TrajectoryDataset
-from sb3_demer.recipes import takes_recipe
+from sb3_demer.options import Options, constructor
+from sb3_demer.recipes import RECIPE_DOC, takes_recipe
 from sb3_demer.reconstruction import Reconstruction
 from sb3_demer.serialization import SavedFile
 from sb3_demer.training import AdversarialTrainer, LikelihoodTrainer
 from wrappers.common import Transition
+
+
+#: the keyword options of DEMER, MAIL and GAIL, from the fields of their configurations
+OPTIONS = Options(WorldConfig, AdversarialConfig, MethodOptions, RuntimeConfig, exclude=("method",),
+                  defaults={"hidden_dim": (None, "``None``: the dimension of ``a_A``, paper §3")})
 
 
 class AdversarialReconstruction(Reconstruction):
@@ -31,75 +39,10 @@ class AdversarialReconstruction(Reconstruction):
     :param data: logged episodes (``o_A``, ``a_A``, ``a_B``)
     :param transition: the predefined transition ``transition(obs, act_a, act_b) -> next_obs``, batched numpy
         arrays in raw units (``(n, obs_dim)``, ``(n, act_a_dim)``, ``(n, act_b_dim)`` -> ``(n, obs_dim)``)
-    :param algo: ``"TRPO"`` (paper), ``"PPO"``, ``"A2C"`` or any SB3 ``OnPolicyAlgorithm`` class; trains every agent
-    :param hidden_dim: dimension of the hidden action ``a_H`` (``None``: the dimension of ``a_A``, paper §3;
-        ``0``: no confounder)
-    :param n_envs: ``N``, trajectories simulated per generator step and agent
-    :param n_generator_steps: ``K``, generator steps per discriminator step
-    :param net_arch: hidden layers of ``pi_a``, ``pi_h``, ``pi_b`` and of the critics (paper: ``[64, 64]``)
-    :param joint_net_arch: hidden layers of ``pi_b``; ``None`` uses ``net_arch`` (MAIL doubles it)
-    :param disc_net_arch: hidden layers of the discriminator (paper: as the policies)
-    :param activation_fn: activation of all networks (paper: ``"tanh"``)
-    :param disc_kwargs: settings of :class:`~sb3_demer.config.DiscriminatorConfig` (``n_updates``, ``batch_size``,
-        ``learning_rate``, ``max_logit``, ``reward_form``, ``gradient_penalty``, ``all_rollouts``)
-    :param agent_kwargs: passed to the SB3 algorithm of every agent (over :data:`~sb3_demer.config.ALGO_DEFAULTS`)
-    :param policy_kwargs: extra ``policy_kwargs`` of the policies (e.g. ``log_std_init``)
-    :param bc_warmstart_epochs: epochs of behaviour cloning of the agents before adversarial training (0: off)
-    :param learn_platform: learn ``pi_a`` (``False``: replay the logged ``a_A``, as GAIL does)
-    :param act_b_margin: widen ``a_B``'s action box beyond the logged range by this fraction of the range on each
-        side (``0``: the logged range).  A response often logged exactly at the edge of its range (a saturated
-        rule) otherwise sits where the joint policy's samples are clipped; on the toy world ``0.1`` cut DEMER's
-        response error (docs/toy.md).  Keep ``0`` where the range is physical (counts, hours)
-    :param tensorboard_log: folder of TensorBoard runs (``None``: no TensorBoard)
-    :param seed: seed of everything (agents, simulators, discriminator)
-    :param device: torch device (``"auto"``: cuda if available)
-    :param verbose: 0 silent, 1 SB3's stdout tables
-    :param n_threads: torch threads while ``learn`` runs (default 1, safe when other work shares the cores;
-        ``None`` leaves torch's setting; see docs/design.md)
-    :param likelihood_lr: beyond the paper, off by default: the weight (Adam step size) of a likelihood term that
-        grounds every agent in the logs, ``likelihood_steps`` steps on the logged data's negative marginal
-        log-likelihood after each policy update (:mod:`sb3_demer.training.likelihood`)
-    :param likelihood_steps: steps of the likelihood term per update
-    :param likelihood_batch_size: logged samples per step of the likelihood term
-    :param likelihood_samples: hidden-noise draws in the marginal likelihood (warm start, term, selection)
-    :param val_fraction: beyond the paper: hold out this share of the training episodes and end ``learn`` on the
-        iterate whose marginal likelihood on them was best (measured every ``select_every`` iterations)
-    :param select_every: iterations between those measurements
-    :param adversarial_updates: ``False`` (with ``likelihood_lr > 0``) trains by the likelihood term alone, the
-        ablation of the adversarial objective
-    :param platform_min_std: beyond the paper: a floor on ``pi_a``'s standard deviation (normalised units) so that
-        the response agent keeps training on programs as varied as the logged ones (``0``: none)
-    :param replay_fraction: beyond the paper: share of the response agent's trajectories that replay the logged
-        programs instead of ``pi_a``'s (``0``: none)
-    :param random_starts: beyond the paper: simulated trajectories start at random logged steps, not only at the
-        episodes' first ones
-    :param terminal_at_end: the last logged step ends an episode for good (no value bootstrap); by default it is a
-        time limit
-    :param act_a_margin: widen ``pi_a``'s action box while it trains by this fraction of the logged range on each
-        side (a program often logged exactly at an edge, such as a clipped target, sits where its samples are
-        clipped); its predictions stay within the logged range
-    :param hidden_memory: beyond the paper: ``pi_h`` also observes its own previous hidden action (``a_H`` at
-        ``t - 1``, zero at an episode's first step), so the rebuilt world carries a latent state through time (a
-        promotion that lasts days, boredom that builds up).  The simulators keep it per trajectory; the likelihood
-        term, the warm start and model selection then use the episodes' likelihood (a particle filter with
-        ``likelihood_samples`` particles); predictions keep it per row (:meth:`start_episodes`).  A trajectory that
-        starts at a later logged step (``random_starts``) starts from an empty memory too.  DEMER only
-    :param trainer: ``"adversarial"`` (the paper's Algorithm 1, :class:`~sb3_demer.training.AdversarialTrainer`) or,
-        beyond the paper, ``"likelihood"``: the same networks fitted by maximum marginal likelihood of the logs alone,
-        with a held-out early stop and no simulation, critic or discriminator
-        (:class:`~sb3_demer.training.LikelihoodTrainer`; ``learn``'s ``total_timesteps`` then counts logged samples
-        processed, at most).  It takes ``val_fraction`` (``0``: 0.1), ``likelihood_batch_size``,
-        ``likelihood_samples``, ``seed`` and ``likelihood_kwargs``; the adversarial trainer's other options do not
-        apply to it
-    :param likelihood_kwargs: settings of :class:`~sb3_demer.config.LikelihoodConfig` for ``trainer="likelihood"``
-        (``patience``, ``learning_rate``, ...), over those taken from the arguments above
-    :param deconfound: beyond the paper, for logs whose platform policy read what the logs don't: the hidden state
-        confounds both sides (``WorldConfig.deconfound``): ``pi_h(o_A, m)`` acts before the platform, the model of
-        the logged platform policy reads it, ``pi_a(a_A | o_A, a_H)``, and the response does.  Needs
-        ``hidden_memory=True`` and ``trainer="likelihood"``; DEMER only (docs/deconfounding.md)
-    :param recipe: a named recipe (:data:`~sb3_demer.recipes.RECIPES`: ``"paper"``, ``"grounded"``,
-        ``"likelihood"``, ``"recommended"``) whose world settings replace these defaults; the arguments given here
-        win over it.  The defaults are the ``paper`` recipe
+
+    The keyword options below are the fields of :class:`~sb3_demer.config.WorldConfig`,
+    :class:`~sb3_demer.config.AdversarialConfig`, :class:`~sb3_demer.config.MethodOptions` and
+    :class:`~sb3_demer.config.RuntimeConfig`, with their docs (declared once, in :mod:`sb3_demer.config`).
     """
 
     #: whether the method learns a platform policy (two agents) or replays the logged one (one agent)
@@ -110,74 +53,32 @@ class AdversarialReconstruction(Reconstruction):
     likelihood_config: LikelihoodConfig | None = None
 
     @takes_recipe
-    def __init__(
-        self,
-        data: TrajectoryDataset,
-        transition: Transition,
-        algo: str | type = "TRPO",
-        hidden_dim: int | None = None,
-        n_envs: int = 200,
-        n_generator_steps: int = 3,
-        net_arch: list[int] | None = None,
-        joint_net_arch: list[int] | None = None,
-        disc_net_arch: list[int] | None = None,
-        activation_fn: str = "tanh",
-        disc_kwargs: dict[str, Any] | None = None,
-        agent_kwargs: dict[str, Any] | None = None,
-        policy_kwargs: dict[str, Any] | None = None,
-        bc_warmstart_epochs: int = 0,
-        learn_platform: bool = True,
-        act_b_margin: float = 0.0,
-        tensorboard_log: str | None = None,
-        seed: int | None = None,
-        device: str = "auto",
-        verbose: int = 0,
-        n_threads: int | None = 1,
-        likelihood_lr: float = 0.0,
-        likelihood_steps: int = 1,
-        likelihood_batch_size: int = 512,
-        likelihood_samples: int = 16,
-        val_fraction: float = 0.0,
-        select_every: int = 5,
-        adversarial_updates: bool = True,
-        platform_min_std: float = 0.0,
-        replay_fraction: float = 0.0,
-        random_starts: bool = False,
-        terminal_at_end: bool = False,
-        act_a_margin: float = 0.0,
-        hidden_memory: bool = False,
-        trainer: str = "adversarial",
-        likelihood_kwargs: dict[str, Any] | None = None,
-        deconfound: bool = False,
-    ) -> None:
+    def __init__(self, data: TrajectoryDataset, transition: Transition, **options: Any) -> None:
         if not isinstance(data, TrajectoryDataset):
             raise TypeError(f"data: expected a TrajectoryDataset, found {type(data).__name__}")
+        o = OPTIONS.resolve(type(self).__name__, options)
+        trainer = o["trainer"]
         if trainer not in TRAINERS:
             raise ValueError(f"trainer: expected one of {TRAINERS}, found {trainer!r}")
-        if likelihood_kwargs and trainer != "likelihood":
+        if o["likelihood_kwargs"] and trainer != "likelihood":
             raise ValueError(f"likelihood_kwargs: settings of the likelihood trainer, found them with trainer "
                              f"{trainer!r} (use trainer='likelihood')")
-        if deconfound and trainer != "likelihood":
+        if o["deconfound"] and trainer != "likelihood":
             raise ValueError(f"deconfound: a deconfounding world is fitted to whole logged episodes by the likelihood "
                              f"trainer, found trainer {trainer!r} (use trainer='likelihood')")
-        self._algo = algo
-        self.world_config = WorldConfig(
-            method=self.method_name, hidden_dim=data.dims[1] if hidden_dim is None else hidden_dim,
-            net_arch=(64, 64) if net_arch is None else tuple(net_arch), joint_net_arch=joint_net_arch, activation_fn=activation_fn,
-            policy_kwargs=dict(policy_kwargs or {}), learn_platform=learn_platform, act_b_margin=act_b_margin,
-            act_a_margin=act_a_margin, hidden_memory=hidden_memory, deconfound=deconfound)
-        self.config = AdversarialConfig(
-            algo=resolve_algo(algo)[0], n_envs=n_envs, n_generator_steps=n_generator_steps,
-            agent_kwargs=dict(agent_kwargs or {}), bc_warmstart_epochs=bc_warmstart_epochs, seed=seed,
-            likelihood_lr=likelihood_lr, likelihood_steps=likelihood_steps, likelihood_batch_size=likelihood_batch_size,
-            likelihood_samples=likelihood_samples, val_fraction=val_fraction, select_every=select_every,
-            adversarial_updates=adversarial_updates, platform_min_std=platform_min_std,
-            replay_fraction=replay_fraction, random_starts=random_starts, terminal_at_end=terminal_at_end)
-        self.disc_config = DiscriminatorConfig.from_dict({"net_arch": disc_net_arch, **(disc_kwargs or {})})
+        self._algo = o["algo"]
+        world = Options.of(WorldConfig, o)
+        world.update(hidden_dim=data.dims[1] if o["hidden_dim"] is None else o["hidden_dim"],
+                     net_arch=WorldConfig.net_arch if o["net_arch"] is None else o["net_arch"],
+                     policy_kwargs=dict(o["policy_kwargs"] or {}))
+        self.world_config = WorldConfig(**world, method=self.method_name)
+        self.config = AdversarialConfig(**{**Options.of(AdversarialConfig, o), "algo": resolve_algo(o["algo"])[0],
+                                           "agent_kwargs": dict(o["agent_kwargs"] or {})})
+        self.disc_config = DiscriminatorConfig.from_dict({"net_arch": o["disc_net_arch"], **(o["disc_kwargs"] or {})})
         self.likelihood_config = None if trainer != "likelihood" else LikelihoodConfig.from_dict({
-            "val_fraction": val_fraction or LikelihoodConfig.val_fraction, "batch_size": likelihood_batch_size,
-            "n_samples": likelihood_samples, "seed": seed, **(likelihood_kwargs or {})})
-        self._init(data, transition, None, tensorboard_log, device, verbose, n_threads)
+            "val_fraction": o["val_fraction"] or LikelihoodConfig.val_fraction, "batch_size": o["likelihood_batch_size"],
+            "n_samples": o["likelihood_samples"], "seed": o["seed"], **(o["likelihood_kwargs"] or {})})
+        self._init(data, transition, None, **Options.of(RuntimeConfig, o))
         self.world = self.trainer.world
 
     def _make_trainer(self, init: SavedFile | None) -> AdversarialTrainer | LikelihoodTrainer:
@@ -222,6 +123,9 @@ class AdversarialReconstruction(Reconstruction):
         return self.trainer.pretrain_bc(n_epochs, batch_size, learning_rate)
 
 
+constructor(AdversarialReconstruction, OPTIONS, extra={"recipe": RECIPE_DOC})
+
+
 class DEMER(AdversarialReconstruction):
     """Deconfounded multi-agent environment reconstruction.
 
@@ -240,7 +144,7 @@ class DEMER(AdversarialReconstruction):
         a_H = model.predict_hidden(obs, a_A)            # pi_h
         env = model.make_env(reward_fn=my_platform_reward)
 
-    Parameters: see :class:`AdversarialReconstruction`; ``hidden_dim`` defaults to the dimension of ``a_A``
+    Parameters: those of :class:`AdversarialReconstruction`; ``hidden_dim`` defaults to the dimension of ``a_A``
     (paper §3).
     """
 
@@ -277,3 +181,7 @@ class MAIL(AdversarialReconstruction):
         net_arch = kwargs.get("net_arch") or [64, 64]
         kwargs.setdefault("joint_net_arch", list(net_arch) * 2)
         super().__init__(data, transition, hidden_dim=0, **kwargs)
+
+
+constructor(DEMER, OPTIONS, extra={"recipe": RECIPE_DOC})
+constructor(MAIL, OPTIONS.without("hidden_dim", "hidden_memory", "deconfound"), extra={"recipe": RECIPE_DOC})

@@ -16,8 +16,8 @@ recommended over the logged one: :mod:`sb3_demer.certificate`), ``metrics.json``
 configuration: ``--config`` on it reruns the job) and TensorBoard runs (``tb/``).
 
 Every option is declared once, as a field of :class:`FitConfig` with its TOML section and its doc; the command
-line, the configuration file and the written configuration are derived from those fields.  This module imports
-only the standard library at its top, so ``train.py --help`` stays fast.
+line, the configuration file and the written configuration are derived from those fields.  This module imports no
+torch at its top (only :mod:`sb3_demer.config` and :mod:`sb3_demer.options`), so ``train.py --help`` stays fast.
 """
 
 from __future__ import annotations
@@ -29,15 +29,16 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
+from sb3_demer.config import AdversarialConfig
+from sb3_demer.options import derive, option
 
-def _opt(section: str, doc: str, default: Any = dataclasses.MISSING, **kwargs: Any) -> Any:
+
+def _opt(section: str, doc: str, default: Any = dataclasses.MISSING) -> Any:
     """A :class:`FitConfig` field: its TOML section and its one-line doc (the command line's help)."""
-    if default is dataclasses.MISSING and "default_factory" not in kwargs:
-        return field(metadata={"section": section, "doc": doc}, **kwargs)
-    return field(default=default, metadata={"section": section, "doc": doc}, **kwargs)
+    return option(default, doc, section=section)
 
 
 @dataclass
@@ -58,7 +59,7 @@ class FitConfig:
     members: int | None = _opt("recipe", "worlds in the ensemble (default: the recipe's; 1: one world)", None)
     epochs: int = _opt("recipe", "epoch budget of the likelihood trainer and SUP (they stop early)", 200)
     iterations: int = _opt("recipe", "iterations of the adversarial trainer (the paper and grounded recipes)", 100)
-    n_envs: int = _opt("recipe", "simulated trajectories per generator step of the adversarial trainer", 100)
+    n_envs: int = derive(AdversarialConfig, "n_envs", 100, section="recipe")
     policy_timesteps: int | None = _opt("recipe", "environment steps of the platform policy (default: the "
                                                   "recipe's)", None)
     out: str = _opt("run", "output folder", "logs")

@@ -103,6 +103,12 @@ def get_recipe(name: str | Recipe) -> Recipe:
     return RECIPES[name]
 
 
+#: the doc of the ``recipe=`` argument :func:`takes_recipe` gives a method class
+RECIPE_DOC = ("a named recipe (:data:`~sb3_demer.recipes.RECIPES`: ``\"paper\"``, ``\"grounded\"``, "
+              "``\"likelihood\"``, ``\"recommended\"``) whose world settings replace these defaults where the method "
+              "takes them (SUP takes none); the arguments given win over it.  The defaults are the ``paper`` recipe")
+
+
 def takes_recipe(init: Callable[..., None]) -> Callable[..., None]:
     """Give a method class's ``__init__`` a ``recipe=`` argument: the recipe's world settings become the defaults,
     and every argument the caller passes wins over them."""
@@ -116,4 +122,4 @@ def takes_recipe(init: Callable[..., None]) -> Callable[..., None]:
     return wrapper
 
 
-__all__ = ["RECIPES", "RECOMMENDED_BECAUSE", "Recipe", "get_recipe", "takes_recipe"]
+__all__ = ["RECIPES", "RECIPE_DOC", "RECOMMENDED_BECAUSE", "Recipe", "get_recipe", "takes_recipe"]

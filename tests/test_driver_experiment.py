@@ -151,10 +151,33 @@ def test_cli_help_is_per_task(capsys):
             train.main([task, "--help"])
         out = capsys.readouterr().out
         assert has in out and lacks not in out and "``" not in out
-    from sb3_demer.experiments.settings import TRAINING_OPTIONS
 
-    assert train.GROUNDING == TRAINING_OPTIONS  # the CLI's copy (kept import-free for a fast --help) stays in step
 
+def test_cli_flags_are_derived_from_the_settings_and_help_imports_no_torch():
+    import subprocess
+    import sys
+
+    import train
+    from sb3_demer.experiments.settings import TRAINING_FIELDS
+    from sb3_demer.options import cli_help, public_name
+
+    parser = train.build_parser()
+    for task in ("toy", "driver", "sessions", "recommender"):
+        actions = {a.dest: a for a in parser.task_parsers[task]._actions}
+        for cls, f in TRAINING_FIELDS:  # every training option is a flag, the configuration field's doc its help
+            assert public_name(f) in actions, (task, f.name)
+            assert cli_help(f.metadata["doc"]) in actions[public_name(f)].help, (task, f.name)
+    # a flag parses into the settings (any case for a choice) and on into the method's constructor arguments
+    args = parser.parse_args(["driver", "--disc-all-rollouts", "--algo", "ppo", "--policy-algo", "trpo", "--penalties",
+                              "support", "--likelihood-only", "--no-progress"])
+    out = train._overrides(args)
+    assert (out["disc_all_rollouts"], out["algo"], out["policy_algo"], out["penalties"], out["trainer"],
+            out["progress_bar"]) == (True, "PPO", "TRPO", ("support",), "likelihood", False)
+    assert D.make_config("tiny", **out).penalties == ("support",)
+    code = "import sys, train; train.build_parser(only=''); assert 'torch' not in sys.modules, 'torch imported'"
+    done = subprocess.run([sys.executable, "-c", code], cwd=os.path.dirname(os.path.abspath(train.__file__)),
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
 
 def test_pessimistic_policies_are_chosen_without_the_true_world_and_reported(tmp_path):
     # on the persistent variant of the world (its hidden pressure carries over from day to day)

@@ -142,10 +142,11 @@ def test_recipes_set_the_world_and_the_caller_wins():
 def test_every_task_takes_recipe_and_its_flags_win():
     parser = train.build_parser()
     args = parser.parse_args(["toy", "--recipe", "grounded", "--likelihood-steps", "2"])
-    out = train._overrides(args, train.SHARED)
+    out = train._overrides(args)
     assert out["likelihood_lr"] == 1e-3 and out["likelihood_steps"] == 2 and out["val_fraction"] == 0.1
-    args = parser.parse_args(["driver", "--recipe", "likelihood"])
-    assert train._overrides(args, train.SHARED)["trainer"] == "likelihood"
+    for task in ("driver", "sessions", "recommender"):
+        args = parser.parse_args([task, "--recipe", "likelihood"])
+        assert train._overrides(args)["trainer"] == "likelihood"
 
 
 def test_a_module_of_the_current_folder_is_importable_by_name(tmp_path, monkeypatch):

@@ -157,8 +157,33 @@ def test_configurations_are_frozen_and_validated_once():
         DEMER(toy.generate_toy_data(10)[0], toy.toy_transition, disc_kwargs={"n_updates": 0})
     with pytest.raises(ValueError, match=r"DiscriminatorConfig: unknown setting\(s\) \['n_update'\]"):
         DEMER(toy.generate_toy_data(10)[0], toy.toy_transition, disc_kwargs={"n_update": 3})
-    with pytest.raises(TypeError, match=r"SUP: unexpected argument\(s\) \['n_envs'\]"):
+    with pytest.raises(TypeError, match=r"SUP \(it trains by maximum likelihood.*\): unexpected argument\(s\) 'n_envs'"):
         SUP(toy.generate_toy_data(10)[0], toy.toy_transition, n_envs=4)
+    with pytest.raises(TypeError, match=r"'likelihod_lr' \(did you mean 'likelihood_lr'\?\)"):
+        DEMER(toy.generate_toy_data(10)[0], toy.toy_transition, likelihod_lr=1e-3)
+
+
+def test_method_constructors_are_derived_from_the_configuration_fields():
+    import dataclasses
+    import inspect
+
+    from sb3_demer import GAIL, MAIL, BCConfig, DiscriminatorConfig, WorldConfig
+    from sb3_demer.config import MethodOptions, RuntimeConfig
+
+    params = inspect.signature(DEMER).parameters
+    for cls in (WorldConfig, AdversarialConfig, MethodOptions, RuntimeConfig):
+        for f in dataclasses.fields(cls):
+            if f.name == "method":
+                continue
+            assert f.name in params and f.name in DEMER.__doc__, f.name  # a keyword option, documented
+            if f.name != "hidden_dim" and f.default is not dataclasses.MISSING:
+                assert params[f.name].default == f.default, f.name
+    assert params["hidden_dim"].default is None  # the dimension of a_A (paper section 3)
+    assert "hidden_dim" not in inspect.signature(MAIL).parameters and "learn_platform" not in \
+        inspect.signature(GAIL).parameters
+    sup = inspect.signature(SUP).parameters
+    assert {f.name for f in dataclasses.fields(BCConfig)} <= set(sup) and "n_envs" not in sup and "recipe" in sup
+    assert ":param gradient_penalty:" in DiscriminatorConfig.__doc__  # the configurations' docs, from their fields
 
 
 def _classes(path):

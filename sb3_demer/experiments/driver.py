@@ -57,6 +57,7 @@ from sb3_demer.experiments.settings import (
     write_period_logs,
 )
 from sb3_demer.jobs import run_jobs
+from sb3_demer.options import derive, documented, option
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
 from sb3_demer.uncertainty import PENALTIES, BehaviourSupport, select_penalty_coef
 from sb3_demer.worlds import driver as W
@@ -66,47 +67,55 @@ EVAL_METHODS = ("MAIL", "DEMER")
 ORACLE, LOGGED, TRUTH = "oracle", "logged", "true world"
 #: the program dimensions by index, for the dose-response tables
 DIM_NAMES = {"0": "target", "1": "bonus"}
+#: the uncertainties a penalised driver policy may use: the library's and the behaviour model of the training logs
+DRIVER_PENALTIES = (*PENALTIES, "behaviour")
+#: the help group of the pessimism settings
+PESSIMISM = "pessimism (ensembles and penalised policies; off by default)"
 
 
+@documented
 @dataclass
 class DriverConfig(WorldExperimentSettings):
     """Settings of the driver experiment (the shared ones: :class:`WorldExperimentSettings`)."""
 
-    hidden: str = "daily"
-    """the true world's hidden pressure: ``"daily"`` (drawn afresh every day, the default world) or ``"persistent"``
-    (a per-driver state carried from day to day; :class:`~sb3_demer.worlds.driver.DriverWorld`)"""
-    scale: float = 0.2
-    """logged drivers per city x ``scale`` (cities of 3000/2000/1000 drivers at 1.0)"""
-    policy_space: str = "residual"
-    """``"residual"``: every platform policy (oracle included) adjusts the logged heuristic's program by at most
-    ``residual_scale``, staying where the logs were recorded; ``"free"``: it acts anywhere in the logged action box"""
-    residual_scale: tuple[float, float] = (2 * W.LOGGED_NOISE[0], 2 * W.LOGGED_NOISE[1])
-    """largest adjustment of ``(target, bonus)`` of a residual policy: twice the logged exploration noise"""
-    ab_scale: float = 5.0
-    """drivers of the A/B test and the true-world evaluation, as a multiple of the default city sizes (5: 30,000
-    drivers, so that per-city 95% intervals are about +-2%)"""
-    dose_states: int = 4000
-    """test-log states of the dose-response curves (each reconstruction and the truth, 20 samples per state)"""
-    ensemble_size: int = 0
-    """members of each ensemble (0: no ensembles): member 0 is the method's reconstruction from all training logs,
-    members 1.. bootstrap resamples of the training drivers seeded ``seed + i``"""
-    ensemble_methods: tuple[str, ...] = ("SUP", "DEMER")
-    """methods that get an ensemble (and penalised policies)"""
-    penalty_coefs: tuple[float, ...] = ()
-    """penalty weights tried for the penalised policies (empty: none); the weight is chosen per method and penalty by
-    the lower-bound return over the ensemble's members, with the unpenalised policy as the candidate ``0``"""
-    penalties: tuple[str, ...] = ("ensemble", "discriminator", "support", "behaviour")
-    """uncertainties of the penalised policies: ``"ensemble"`` (the members' disagreement, the ensemble as the
-    world), ``"discriminator"`` (DEMER's and MAIL's discriminator score), ``"support"`` (the distance from their
-    learned logged policy ``pi_a``) and ``"behaviour"`` (the distance from a model of the logged policy fitted to the
-    training logs, any method), the last three in the single reconstruction's world"""
-    policy_warm_start: bool = False
-    """start every platform policy (the oracle's too) as the logged policy: its actor fitted to the training logs'
-    programs by maximum likelihood before the RL training (``train_platform_policy(warm_start=...)``)"""
-    worlds_from: str | None = None
-    """a finished run folder whose logs and reconstructions (same world settings) this run reuses: only the
-    platform policies are trained (e.g. the other policy space)"""
-
+    hidden: str = option("daily", "the true world's hidden pressure: ``\"daily\"`` (drawn afresh every day, the default "
+                                  "world) or ``\"persistent\"`` (a per-driver state carried from day to day: multi-day "
+                                  "promotions, a lagged reaction; :class:`~sb3_demer.worlds.driver.DriverWorld`)",
+                         cli="experiment", choices=W.HIDDEN_PROCESSES)
+    scale: float = option(0.2, "logged drivers per city x ``scale`` (cities of 3000/2000/1000 drivers at 1.0)")
+    policy_space: str = option("residual", "``\"residual\"``: every platform policy (oracle included) adjusts the "
+                                           "logged heuristic's program by at most ``residual_scale``, staying where the "
+                                           "logs were recorded; ``\"free\"``: it acts anywhere in the logged action box",
+                               cli="experiment", choices=("free", "residual"))
+    residual_scale: tuple[float, float] = option((2 * W.LOGGED_NOISE[0], 2 * W.LOGGED_NOISE[1]),
+                                                 "largest adjustment of ``(target, bonus)`` of a residual policy: twice "
+                                                 "the logged exploration noise")
+    ab_scale: float = option(5.0, "drivers of the A/B test and the true-world evaluation, as a multiple of the default "
+                                  "city sizes (5: 30,000 drivers, so that per-city 95% intervals are about +-2%)")
+    dose_states: int = option(4000, "test-log states of the dose-response curves (each reconstruction and the truth, "
+                                    "20 samples per state)")
+    policy_warm_start: bool = derive(WorldExperimentSettings, "policy_warm_start", cli="experiment")
+    worlds_from: str | None = option(None, "a finished run folder whose logs and reconstructions (same world settings) "
+                                           "this run reuses: only the platform policies are trained (e.g. the other "
+                                           "policy space)", cli="experiment")
+    ensemble_size: int = option(0, "members of the SUP and DEMER ensembles (0: no ensembles): member 0 is the method's "
+                                   "reconstruction from all training logs, members 1.. bootstrap resamples of the "
+                                   "training drivers seeded ``seed + i``", cli=PESSIMISM, flag="--ensemble", minimum=0)
+    ensemble_methods: tuple[str, ...] = option(("SUP", "DEMER"), "methods that get an ensemble (and penalised "
+                                                                 "policies)")
+    penalty_coefs: tuple[float, ...] = option((), "penalty weights tried for the penalised policies (empty: none; needs "
+                                                  "an ensemble of 2 or more); the weight is chosen per method and "
+                                                  "penalty by the lower-bound return over the ensemble's members, with "
+                                                  "the unpenalised policy as the candidate ``0``", cli=PESSIMISM,
+                                              minimum=0)
+    penalties: tuple[str, ...] = option(DRIVER_PENALTIES, "uncertainties of the penalised policies: ``\"ensemble\"`` (the "
+                                                   "members' disagreement, the ensemble as the world), "
+                                                   "``\"discriminator\"`` (DEMER's and MAIL's discriminator score), "
+                                                   "``\"support\"`` (the distance from their learned logged policy "
+                                                   "``pi_a``) and ``\"behaviour\"`` (the distance from a model of the "
+                                                   "logged policy fitted to the training logs, any method), the last "
+                                                   "three in the single reconstruction's world", cli=PESSIMISM,
+                                        choices=DRIVER_PENALTIES)
 
 PRESETS: dict[str, dict[str, Any]] = {
     "quick": {},
@@ -238,7 +247,6 @@ def _member_path(run_dir: str, method: str, i: int) -> str:
 #: short names of the penalties in policy names (``DEMER+ens``, ``DEMER+disc``)
 PENALTY_TAGS = {"ensemble": "ens", "discriminator": "disc", "support": "support", "behaviour": "behaviour"}
 #: the penalties the experiment tries: the named uncertainties and the fitted logged-policy support
-DRIVER_PENALTIES = (*PENALTIES, "behaviour")
 
 
 def _penalised_name(method: str, penalty: str, coef: float | None = None) -> str:

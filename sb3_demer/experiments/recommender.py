@@ -30,9 +30,11 @@ from typing import Any
 import numpy as np
 
 from sb3_demer.certificate import Certifier, against_truth, interval, verdict_cell, verdict_summary
+from sb3_demer.config import MethodOptions
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.evaluation.metrics import episode_outcomes
 from sb3_demer.experiments.settings import (
+    RunSettings,
     WorldExperimentSettings,
     from_preset,
     job_context,
@@ -43,37 +45,30 @@ from sb3_demer.experiments.settings import (
     write_period_logs,
 )
 from sb3_demer.jobs import run_jobs
+from sb3_demer.options import derive, documented, option
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
 from sb3_demer.worlds import recommender as R
 
 ORACLE, LOGGED = "oracle", "logged"
 
 
+@documented
 @dataclass
 class RecommenderConfig(WorldExperimentSettings):
     """Settings of the recommender experiment (the shared ones: :class:`WorldExperimentSettings`)."""
 
-    methods: tuple[str, ...] = ("SUP", "DEMER", "DEMER-mem", "DEMER-dc")
-    """reconstruction methods compared"""
-    trainer: str = "likelihood"
-    """how the adversarial methods are trained: ``"likelihood"`` (maximum marginal likelihood, the default here) or
-    ``"adversarial"`` (Algorithm 1)"""
-    n_users: int = 1000
-    """logged users (one session per period each)"""
-    horizon: int = 30
-    """slates per session"""
-    confounding: float = 0.2
-    """the logged policy's probability of focusing a slate on the user's hidden interest (0: random logging)"""
-    policy_n_envs: int = 128
-    """parallel trajectories of the platform-policy training worlds"""
-    policy_warm_start: bool = False
-    """start every platform policy (the oracle's too) as the logged policy: its actor fitted to the training logs'
-    scores by maximum likelihood (``train_platform_policy(warm_start=...)``)"""
-    eval_users: int = 4000
-    """fresh users on whom every policy is evaluated in the true world"""
-    ll_samples: int = 64
-    """Monte-Carlo draws of the hidden noise for DEMER's held-out log-likelihood"""
-
+    methods: tuple[str, ...] = derive(RunSettings, "methods", ("SUP", "DEMER", "DEMER-mem", "DEMER-dc"))
+    # maximum marginal likelihood by default here: --trainer adversarial for Algorithm 1
+    trainer: str = derive(MethodOptions, "trainer", "likelihood", cli="experiment", flag="--trainer", const=None)
+    n_users: int = option(1000, "logged users (one session per period each)", cli="experiment", flag="--users",
+                          minimum=1)
+    horizon: int = derive(WorldExperimentSettings, "horizon", 30)
+    confounding: float = option(0.2, "the logged policy's probability of focusing a slate on the user's hidden "
+                                     "interest, in [0, 1] (0: random logging)", cli="experiment", minimum=0)
+    policy_n_envs: int = derive(WorldExperimentSettings, "policy_n_envs", 128)
+    policy_warm_start: bool = derive(WorldExperimentSettings, "policy_warm_start", cli="experiment")
+    eval_users: int = option(4000, "fresh users on whom every policy is evaluated in the true world")
+    ll_samples: int = derive(WorldExperimentSettings, "ll_samples", 64)
 
 PRESETS: dict[str, dict[str, Any]] = {
     "quick": {},

@@ -31,11 +31,12 @@ from typing import Any
 import numpy as np
 
 from sb3_demer.certificate import Certifier, against_truth, verdict_table
-from sb3_demer.config import AdversarialConfig
+from sb3_demer.config import AdversarialConfig, DiscriminatorConfig
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.evaluation.ab_test import relative_change
 from sb3_demer.evaluation.metrics import distribution_error, episode_outcomes, fidelity_report, spearman
 from sb3_demer.experiments.settings import (
+    RunSettings,
     WorldExperimentSettings,
     from_preset,
     grounding_kwargs,
@@ -47,6 +48,7 @@ from sb3_demer.experiments.settings import (
     write_period_logs,
 )
 from sb3_demer.jobs import run_jobs
+from sb3_demer.options import derive, documented, option
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
 from sb3_demer.worlds import sessions as S
 
@@ -55,27 +57,21 @@ ORACLE, LOGGED, TRUTH = "oracle", "logged", "true world"
 OUTCOMES = ("revenue", "clicks", "length")
 
 
+@documented
 @dataclass
 class SessionsConfig(WorldExperimentSettings):
     """Settings of the session experiment (the shared ones: :class:`WorldExperimentSettings`)."""
 
-    n_users: int = 3000
-    """logged users (one session per period each)"""
-    horizon: int = 20
-    """the longest session, in recommendations"""
-    iterations: int = 60
-    """reconstruction iterations (K generator steps of each agent + one discriminator step)"""
-    policy_timesteps: int = 100_000
-    """environment steps of every platform policy (the same in every world)"""
-    policy_n_envs: int = 128
-    """parallel trajectories of the platform-policy training worlds"""
-    ab_users: int = 20_000
-    """users of the A/B test (a fresh population: half treatment, half control)"""
-    ll_samples: int = 64
-    """Monte-Carlo draws of the hidden noise for DEMER's log-likelihood"""
-    absorbing: bool = False
-    """adversarial methods: pad the sessions that end with absorbing states (``DiscriminatorConfig.absorbing``,
-    DAC's remedy for the survival bias of a positive reward; ``False``: the paper)"""
+    n_users: int = option(3000, "logged users (one session per period each)", cli="experiment", flag="--users",
+                          minimum=4)
+    horizon: int = derive(WorldExperimentSettings, "horizon", 20)
+    iterations: int = derive(RunSettings, "iterations", 60)
+    policy_timesteps: int = derive(WorldExperimentSettings, "policy_timesteps", 100_000)
+    policy_n_envs: int = derive(WorldExperimentSettings, "policy_n_envs", 128)
+    ab_users: int = option(20_000, "users of the A/B test (a fresh population: half treatment, half control)")
+    ll_samples: int = derive(WorldExperimentSettings, "ll_samples", 64)
+    absorbing: bool = derive(DiscriminatorConfig, "absorbing", cli="experiment")
+
 
 PRESETS: dict[str, dict[str, Any]] = {
     "quick": {},

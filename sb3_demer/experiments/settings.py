@@ -5,96 +5,88 @@ from __future__ import annotations
 import dataclasses
 import os
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from sb3_demer.config import merge_kwargs  # noqa: F401 (the experiments' constructor arguments are merged by it)
+from sb3_demer.config import (  # noqa: F401 (merge_kwargs: the experiments' constructor arguments are merged by it)
+    TRAINERS,
+    AdversarialConfig,
+    DiscriminatorConfig,
+    MethodOptions,
+    WorldConfig,
+    merge_kwargs,
+)
+from sb3_demer.options import derive, documented, option, public_name
 
 C = TypeVar("C", bound="RunSettings")
 
 
+#: the training options beyond the paper that every experiment and task of ``train.py`` takes: the fields of the
+#: components' configurations with a command-line group (:func:`~sb3_demer.options.option`'s ``cli``), as
+#: ``(configuration, field)``
+TRAINING_FIELDS = tuple((cls, f) for cls in (AdversarialConfig, WorldConfig, DiscriminatorConfig, MethodOptions)
+                        for f in dataclasses.fields(cls) if f.metadata.get("cli"))
+#: their names in the experiments' settings and on the command line
+TRAINING_OPTIONS = tuple(public_name(f) for _, f in TRAINING_FIELDS)
+
+#: the training options as a dataclass of their own (their docs and defaults from the configurations)
+TrainingOptions = dataclasses.make_dataclass(
+    "TrainingOptions", [(public_name(f), f.type, derive(cls, f.name)) for cls, f in TRAINING_FIELDS])
+TrainingOptions.__module__ = __name__
+TrainingOptions.__doc__ = "The training options beyond the paper, off by default (:data:`TRAINING_FIELDS`)."
+
+RUN = "run"
+
+
+@documented
 @dataclass
-class RunSettings:
-    """Where an experiment writes, how it shows progress and how it uses the cores."""
+class RunSettings(TrainingOptions):  # type: ignore[misc,valid-type]
+    """What every experiment's settings share: the reconstructions compared and their budget, the training options
+    beyond the paper (:class:`TrainingOptions`), where the run is written, how it shows progress and how it uses the
+    cores."""
 
-    out_dir: str = "logs"
-    """folder that receives the run folder"""
-    run_name: str | None = None
-    """run folder name (default ``<experiment>__<preset>__<time>``)"""
-    progress_bar: bool = True
-    """show a progress bar"""
-    workers: int = 2
-    """training jobs run at once in separate processes (1: in this process)"""
-    engine: str = "process"
-    """where the jobs run: ``"process"`` (worker processes of this machine) or ``"ray"`` (Ray tasks; the extra)"""
-    address: str | None = None
-    """with ``engine="ray"``: an existing Ray cluster (``None``: Ray starts in-process on this machine)"""
-    torch_threads: int = 1
-    """torch threads per job (0: torch's default); one per process avoids thread oversubscription"""
-    model_kwargs: dict[str, Any] = field(default_factory=dict)
-    """extra keyword arguments of the reconstruction constructors"""
-    likelihood_lr: float = 0.0
-    """adversarial methods: weight (Adam step size) of the likelihood term (0: the paper's plain algorithm)"""
-    likelihood_steps: int = 1
-    """adversarial methods: steps of the likelihood term after each policy update"""
-    val_fraction: float = 0.0
-    """adversarial methods: share of training episodes held out to keep the best iterate (0: the last iterate)"""
-    bc_warmstart_epochs: int = 0
-    """adversarial methods: epochs of the marginal-likelihood warm start (0: none)"""
-    adversarial_updates: bool = True
-    """adversarial methods: ``False`` trains by the likelihood term alone inside Algorithm 1 (an ablation)"""
-    trainer: str = "adversarial"
-    """adversarial methods: ``"likelihood"`` fits their networks by maximum marginal likelihood of the logs alone,
-    no simulation (their budget is then ``sup_epochs`` epochs, with SUP's early stop)"""
-    platform_min_std: float = 0.0
-    """adversarial methods: floor on ``pi_a``'s standard deviation, normalised units (0: none)"""
-    replay_fraction: float = 0.0
-    """adversarial methods: share of the response agent's trajectories replaying the logged programs (0: none)"""
-    random_starts: bool = False
-    """adversarial methods: simulations start at random logged steps, not only the episodes' first ones"""
-    terminal_at_end: bool = False
-    """adversarial methods: the episodes' last step is terminal (no value bootstrap)"""
-    act_a_margin: float = 0.0
-    """DEMER and MAIL: widen ``pi_a``'s training box by this fraction of the logged range on each side"""
-    gradient_penalty: float = 0.0
-    """adversarial methods: weight of the discriminator's gradient penalty (0: none)"""
-    disc_all_rollouts: bool = False
-    """adversarial methods: the discriminator's generated samples from all K rollouts, not only the last"""
+    preset: str = option("quick", "named preset the other fields started from (see the experiment's ``PRESETS``)")
+    methods: tuple[str, ...] = option(("SUP", "GAIL", "MAIL", "DEMER"), "reconstruction methods compared")
+    iterations: int = option(120, "iterations of every adversarial reconstruction (K generator steps of each agent, "
+                                  "then one discriminator step)", cli="reconstruction", minimum=1)
+    algo: str = derive(AdversarialConfig, "algo", cli="reconstruction", choices=("TRPO", "PPO", "A2C"))
+    n_envs: int = derive(AdversarialConfig, "n_envs", 100, cli="reconstruction", flag="--N")
+    n_generator_steps: int = derive(AdversarialConfig, "n_generator_steps", cli="reconstruction", flag="--K")
+    sup_epochs: int = option(200, "epoch budget of SUP and of the likelihood trainer (they stop earlier on their "
+                                  "held-out likelihood)")
+    data_seed: int = option(2019, "seed of the logged data")
+    out_dir: str = option("logs", "folder that receives the run folder", cli=RUN, flag="--out")
+    run_name: str | None = option(None, "run folder name (default ``<experiment>__<preset>__<time>``)", cli=RUN)
+    progress_bar: bool = option(True, "show the progress bars", cli=RUN, flag="--no-progress")
+    workers: int = option(2, "training jobs run at once in separate processes (1: in this process)", cli=RUN,
+                          minimum=1)
+    engine: str = option("process", "where the jobs run: ``\"process\"`` (worker processes of this machine) or "
+                                    "``\"ray\"`` (Ray tasks; the ``[ray]`` extra)", cli=RUN, choices=("process", "ray"))
+    address: str | None = option(None, "with ``engine=\"ray\"``: an existing Ray cluster (``None``: Ray starts "
+                                       "in-process on this machine)", cli=RUN)
+    torch_threads: int = option(1, "torch threads per job (0: torch's default); one per process avoids thread "
+                                   "oversubscription")
+    model_kwargs: dict[str, Any] = option(doc="extra keyword arguments of the reconstruction constructors",
+                                          factory=dict)
 
 
+@documented
 @dataclass
 class WorldExperimentSettings(RunSettings):
-    """What the experiments on a ground-truth world share (driver, sessions): its logs, the reconstructions, and the
-    platform policies trained in every rebuilt world with one algorithm and budget."""
+    """What the experiments on a ground-truth world share (driver, sessions, recommender): its logs, the
+    reconstructions, and the platform policies trained in every rebuilt world with one algorithm and budget."""
 
-    preset: str = "quick"
-    """named preset the other fields started from (see the experiment's ``PRESETS``)"""
-    methods: tuple[str, ...] = ("SUP", "GAIL", "MAIL", "DEMER")
-    """reconstruction methods compared"""
-    seed: int = 0
-    """seed of the reconstructions, the platform policies and the evaluations"""
-    data_seed: int = 2019
-    """seed of the true world's population and of the logs"""
-    horizon: int = 14
-    """the longest episode, in steps"""
-    iterations: int = 120
-    """reconstruction iterations (K generator steps of each agent + one discriminator step)"""
-    algo: str = "TRPO"
-    """SB3 algorithm of the reconstructions' agents"""
-    n_envs: int = 100
-    """N, simulated trajectories per generator step"""
-    n_generator_steps: int = 3
-    """K, generator steps per discriminator step"""
-    sup_epochs: int = 200
-    """SUP's epoch budget (it stops earlier on its held-out likelihood)"""
-    policy_algo: str = "PPO"
-    """SB3 algorithm of every platform policy (the same in every world)"""
-    policy_timesteps: int = 150_000
-    """environment steps of every platform policy (the same in every world)"""
-    policy_n_envs: int = 256
-    """parallel trajectories of the platform-policy training worlds"""
-    ll_samples: int = 256
-    """Monte-Carlo draws of the hidden noise for DEMER's log-likelihood"""
+    seed: int = option(0, "seed of the reconstructions, the platform policies and the evaluations", cli="experiment")
+    horizon: int = option(14, "the longest episode, in steps")
+    policy_algo: str = option("PPO", "SB3 algorithm of every platform policy (the same in every world)",
+                              cli="experiment", choices=("PPO", "TRPO", "A2C"))
+    policy_timesteps: int = option(150_000, "environment steps of every platform policy (the same in every world)",
+                                   cli="experiment", minimum=1)
+    policy_n_envs: int = option(256, "parallel trajectories of the platform-policy training worlds")
+    policy_warm_start: bool = option(False, "start every platform policy (the oracle's too) as the logged policy: its "
+                                            "actor fitted to the training logs' actions by maximum likelihood "
+                                            "(``train_platform_policy(warm_start=...)``)")
+    ll_samples: int = option(256, "Monte-Carlo draws of the hidden noise for DEMER's log-likelihood")
 
 
 def counts_logged_samples(cfg: RunSettings, method: str) -> bool:
@@ -156,52 +148,36 @@ def write_period_logs(world: Any, run_dir: str, seed: int) -> dict[str, str]:
     return paths
 
 
-#: settings of :class:`~sb3_demer.config.AdversarialConfig` an experiment passes on when they are not the default
-GROUNDING_FIELDS = ("likelihood_lr", "likelihood_steps", "val_fraction", "bc_warmstart_epochs", "adversarial_updates",
-                    "platform_min_std", "replay_fraction", "random_starts", "terminal_at_end")
-#: every training option beyond the paper an experiment takes: those, the world's and the discriminator's
-TRAINING_OPTIONS = (*GROUNDING_FIELDS, "act_a_margin", "gradient_penalty", "disc_all_rollouts", "trainer")
-#: the discriminator's options, experiment field -> :class:`~sb3_demer.config.DiscriminatorConfig` field
-_DISC_OPTIONS = {"gradient_penalty": "gradient_penalty", "disc_all_rollouts": "all_rollouts"}
-
-
-def _changed(cfg: RunSettings, names: Iterable[str]) -> dict[str, Any]:
-    defaults = {f.name: f.default for f in dataclasses.fields(RunSettings)}
-    return {k: getattr(cfg, k) for k in names if getattr(cfg, k) != defaults[k]}
+def _changed(cfg: RunSettings) -> list[tuple[type, str, Any]]:
+    """The training options that differ from their defaults: ``(configuration, field name, value)``."""
+    return [(cls, f.name, getattr(cfg, public_name(f))) for cls, f in TRAINING_FIELDS
+            if getattr(cfg, public_name(f)) != f.default]
 
 
 def grounding_kwargs(cfg: RunSettings) -> dict[str, Any]:
-    """The trainer's settings beyond the paper that are on, as :class:`~sb3_demer.config.AdversarialConfig`
+    """The adversarial trainer's settings beyond the paper that are on, as :class:`~sb3_demer.config.AdversarialConfig`
     arguments (the likelihood grounding, the replay, the starts, the std floor, the terminal end)."""
-    return _changed(cfg, GROUNDING_FIELDS)
+    return {name: value for cls, name, value in _changed(cfg) if cls is AdversarialConfig}
 
 
 def training_kwargs(cfg: RunSettings) -> dict[str, Any]:
     """Every training option beyond the paper that is on, as constructor arguments of the adversarial methods
     (the discriminator's under ``disc_kwargs``); the configurations refuse bad values here, before training."""
-    from sb3_demer.config import AdversarialConfig, DiscriminatorConfig, WorldConfig
-
+    changed = _changed(cfg)
     out = grounding_kwargs(cfg)
     AdversarialConfig(**out)
-    out.update(_changed(cfg, ("act_a_margin", "trainer")))
-    WorldConfig(act_a_margin=cfg.act_a_margin)
-    from sb3_demer.config import TRAINERS
-
-    if cfg.trainer not in TRAINERS:
-        raise ValueError(f"trainer: expected one of {TRAINERS}, found {cfg.trainer!r}")
-    disc = {_DISC_OPTIONS[k]: v for k, v in _changed(cfg, _DISC_OPTIONS).items()}
+    world = {name: value for cls, name, value in changed if cls is WorldConfig}
+    WorldConfig(**world)
+    disc = {name: value for cls, name, value in changed if cls is DiscriminatorConfig}
     DiscriminatorConfig(**disc)
+    method = {name: value for cls, name, value in changed if cls is MethodOptions}
+    if method.get("trainer", TRAINERS[0]) not in TRAINERS:
+        raise ValueError(f"trainer: expected one of {TRAINERS}, found {method['trainer']!r}")
+    out.update(world)
+    out.update(method)
     if disc:
         out["disc_kwargs"] = disc
     return out
-
-
-#: constructor arguments only the adversarial methods take (SUP trains by maximum likelihood)
-ADVERSARIAL_ONLY = ("algo", "n_envs", "n_generator_steps", "disc_kwargs", "disc_net_arch", "agent_kwargs",
-                    "bc_warmstart_epochs", "likelihood_lr", "likelihood_steps", "likelihood_batch_size",
-                    "likelihood_samples", "val_fraction", "select_every", "adversarial_updates", "platform_min_std",
-                    "replay_fraction", "random_starts", "terminal_at_end", "act_a_margin", "trainer",
-                    "likelihood_kwargs")
 
 
 #: variants the experiments compare beside the four methods: name -> (method, its constructor arguments)
@@ -228,12 +204,13 @@ def method_class(name: str) -> Any:
 def method_kwargs(method: str, kwargs: Mapping[str, Any]) -> dict[str, Any]:
     """An experiment's shared constructor arguments for a method or variant: less those its class does not take,
     plus the variant's own."""
-    from sb3_demer.demer import AdversarialReconstruction
+    from sb3_demer.demer import OPTIONS
 
     own = VARIANTS[method][1] if method in VARIANTS else {}
-    if issubclass(method_class(method), AdversarialReconstruction):
-        return {**kwargs, **own}
-    return {k: v for k, v in kwargs.items() if k not in ADVERSARIAL_ONLY}
+    takes = method_class(method).options.fields
+    # drop the adversarial methods' options a method does not take (SUP trains by maximum likelihood); any other
+    # name goes through, for the constructor to refuse
+    return {k: v for k, v in {**kwargs, **own}.items() if k in takes or k not in OPTIONS.fields}
 
 
 def from_preset(cls: type[C], presets: Mapping[str, Mapping[str, Any]], preset: str, overrides: Mapping[str, Any],

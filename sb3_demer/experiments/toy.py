@@ -34,52 +34,37 @@ from sb3_demer.experiments.settings import (
     training_kwargs,
 )
 from sb3_demer.jobs import ProgressReporter, run_jobs
+from sb3_demer.options import derive, documented, option
 from sb3_demer.worlds import toy
 
 #: Targets of the default run, averaged over seeds.
 TARGETS = {"pi_p_error": ("<=", 0.01), "pi_d_error": ("<=", 0.01), "hidden_abs_corr": (">=", 0.95)}
 
 
+@documented
 @dataclass
 class ToyConfig(RunSettings):
     """Settings of the toy experiment (paper §5.1 implementation details as defaults)."""
 
-    preset: str = "default"
-    """named preset the other fields started from (see ``PRESETS``)"""
-    methods: tuple[str, ...] = ("DEMER", "MAIL", "GAIL", "SUP")
-    """reconstruction methods to compare"""
-    seeds: tuple[int, ...] = (0,)
-    """training seeds"""
-    iterations: int = 200
-    """DEMER iterations per run (each: K generator steps of both agents, then one discriminator step)"""
-    algo: str = "TRPO"
-    """SB3 on-policy algorithm of both agents"""
-    n_envs: int = 200
-    """N, simulated trajectories per generator step"""
-    n_generator_steps: int = 3
-    """K, generator steps per discriminator step"""
-    n_train_episodes: int = 1000
-    """logged training episodes"""
-    n_test_episodes: int = 200
-    """held-out logged episodes for the metrics"""
-    data_seed: int = 1234
-    """seed of the logged data (train and test drawn independently)"""
-    sup_epochs: int = 300
-    """SUP's epoch budget (it stops earlier on its held-out likelihood)"""
-    eval_every: int = 20
-    """iterations between learning-curve evaluations"""
-    act_b_margin: float = 0.1
-    """every method's ``a_B`` box: the logged range widened by this fraction of it on each side (the logged
-    ``a_d`` has a point mass exactly at its maximum, where clipping at the logged range biases the adversarial
-    methods; docs/toy.md)"""
-    disc_learning_rate: float = 1e-3
-    """Adam learning rate of the discriminator"""
-    reward_form: str = "softplus"
-    """discriminator reward: ``"softplus"`` (paper, ``-log(1 - D)``) or ``"logit"`` (``log D - log(1 - D)``)"""
-    sub_sampling_factor: int = 4
-    """TRPO only: its Fisher-vector products use every k-th sample of a batch (sb3-contrib's ``sub_sampling_factor``;
-    4 makes an iteration 1.8x faster with one torch thread, so 200 iterations fit the default run's 10 minutes)"""
-
+    preset: str = derive(RunSettings, "preset", "default")
+    methods: tuple[str, ...] = derive(RunSettings, "methods", ("DEMER", "MAIL", "GAIL", "SUP"))
+    seeds: tuple[int, ...] = option((0,), "training seed(s)", cli="experiment", flag="--seed")
+    iterations: int = derive(RunSettings, "iterations", 200)
+    n_envs: int = derive(RunSettings, "n_envs", 200)
+    data_seed: int = derive(RunSettings, "data_seed", 1234)
+    sup_epochs: int = derive(RunSettings, "sup_epochs", 300)
+    n_train_episodes: int = option(1000, "logged training episodes")
+    n_test_episodes: int = option(200, "held-out logged episodes for the metrics")
+    eval_every: int = option(20, "iterations between learning-curve evaluations", cli="experiment", minimum=1)
+    # the logged a_d has a point mass exactly at its maximum, where clipping at the logged range biases the
+    # adversarial methods (docs/toy.md): every method's a_B box is widened by 10%
+    act_b_margin: float = derive(WorldConfig, "act_b_margin", 0.1, cli="experiment")
+    disc_learning_rate: float = derive(DiscriminatorConfig, "learning_rate", cli="experiment", flag="--disc-lr")
+    reward_form: str = derive(DiscriminatorConfig, "reward_form", cli="experiment")
+    sub_sampling_factor: int = option(4, "TRPO only: its Fisher-vector products use every k-th sample of a batch "
+                                         "(sb3-contrib's ``sub_sampling_factor``; 4 makes an iteration 1.8x faster "
+                                         "with one torch thread, so 200 iterations fit the default run's 10 minutes)",
+                                      cli="experiment", minimum=1)
 
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
