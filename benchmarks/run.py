@@ -148,6 +148,41 @@ def bench_floor(repeats: int) -> dict[str, float]:
     return {"seconds_per_iteration": sec, "env_steps_per_second": world.steps_per_iteration / sec}
 
 
+def bench_floor_ratio(repeats: int) -> dict[str, Any]:
+    """The TRPO iteration (paper settings) with the library's TRPO and with sb3-contrib's own class, beside the
+    bare-torch floor, the three timed in turn (median of ``repeats`` each, after one warm-up): what the one-pass
+    actor gradients (``sb3_demer/training/trpo.py``) save, and the floor ratio."""
+    import statistics
+
+    from sb3_contrib import TRPO as ContribTRPO
+
+    from benchmarks.floor import FloorDEMER
+
+    ours, contrib = _world(), _world(algo=ContribTRPO)
+    floor = FloorDEMER(_world())
+    runs = {"sb3_demer TRPO": lambda: ours.learn(ours.steps_per_iteration, reset_num_timesteps=False),
+            "sb3-contrib TRPO": lambda: contrib.learn(contrib.steps_per_iteration, reset_num_timesteps=False),
+            "floor": floor.iteration}
+    times: dict[str, list[float]] = {k: [] for k in runs}
+    for i in range(repeats + 1):
+        for k, fn in runs.items():
+            t0 = time.perf_counter()
+            fn()
+            if i:
+                times[k].append(time.perf_counter() - t0)
+    out: dict[str, Any] = {k: statistics.median(v) for k, v in times.items()}
+    out["floor_over_ours"] = out["floor"] / out["sb3_demer TRPO"]
+    out["floor_over_contrib"] = out["floor"] / out["sb3-contrib TRPO"]
+    out["repeats"], out["torch_threads"] = repeats, th.get_num_threads()
+    return out
+
+
+def floor_row(d: dict[str, Any]) -> str:
+    return (f"| TRPO iteration ({d['torch_threads']} thread(s)): sb3-demer's TRPO / sb3-contrib's / the floor | "
+            f"{d['sb3_demer TRPO']:.2f} s / {d['sb3-contrib TRPO']:.2f} s / {d['floor']:.2f} s -> "
+            f"**{d['floor_over_ours']:.2f}x** the floor's speed (sb3-contrib's class: {d['floor_over_contrib']:.2f}x) |")
+
+
 LOAD_PROCESS = """
 from sb3_demer import DEMER
 from sb3_demer.worlds import toy
@@ -229,18 +264,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--out", default=os.path.join(HERE, "results.json"), help="where to write the JSON")
-    p.add_argument("--only", choices=("discrete",), default=None,
+    p.add_argument("--only", choices=("discrete", "floor"), default=None,
                    help="run this section alone and update its entry of the JSON (the others are kept)")
     args = p.parse_args(argv)
     if args.threads:
         th.set_num_threads(args.threads)
     q = args.quick
-    if args.only == "discrete":
+    if args.only is not None:
         old = json.load(open(args.out)) if os.path.exists(args.out) else {}
-        old["discrete"] = bench_discrete(1 if q else 7)
+        key, bench, row = {"discrete": ("discrete", bench_discrete, discrete_row),
+                           "floor": ("floor_ratio", bench_floor_ratio, floor_row)}[args.only]
+        old[key] = bench(1 if q else 7)
         with open(args.out, "w") as f:
             json.dump(old, f, indent=2)
-        print(discrete_row(old["discrete"]))
+        print(row(old[key]))
         return old
     res: dict[str, Any] = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
                                        "cpus": os.cpu_count(), "torch": th.__version__,
@@ -267,6 +304,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     res["time_to_quality"] = bench_time_to_quality(5 if q else 120)
     res["threads_under_load"] = bench_threads_under_load(1 if q else 2)
     res["discrete"] = bench_discrete(1 if q else 7)
+    res["floor_ratio"] = bench_floor_ratio(1 if q else 5)
     with open(args.out, "w") as f:
         json.dump(res, f, indent=2)
     print(table(res))
@@ -314,6 +352,8 @@ def table(res: dict[str, Any]) -> str:
                      f"is {tl['torch_default_slowdown']:.1f}x slower |")
     if "discrete" in res:
         lines.append(discrete_row(res["discrete"]))
+    if "floor_ratio" in res:
+        lines.append(floor_row(res["floor_ratio"]))
     return "\n".join(lines)
 
 

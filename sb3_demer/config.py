@@ -329,10 +329,13 @@ class LikelihoodConfig(_Config):
     lr_decay: float = option(0.3, "a network's learning rate is multiplied by this after ``lr_patience`` epochs "
                                   "without held-out improvement (torch's ``ReduceLROnPlateau``; ``1``: constant)")
     lr_patience: int = option(2, "epochs without held-out improvement before the learning rate decays", minimum=0)
-    posterior: bool | None = option(None, "with a hidden memory, the particle filter proposes its particles from a "
-                                          "learned posterior ``q(a_H | o_A, a_A, a_B, m)`` trained with the networks "
-                                          "(:mod:`sb3_demer.training.posterior`), instead of from ``pi_h``; the world "
-                                          "still simulates with ``pi_h``.  ``None`` (the default): on for a "
+    posterior: bool | None = option(None, "the hidden action's draws come from a learned posterior "
+                                          "``q(a_H | o_A, a_A, a_B, m)`` trained with the networks "
+                                          "(:mod:`sb3_demer.training.posterior`) instead of from ``pi_h``, each "
+                                          "weighed by ``pi_h``'s density over ``q``'s: with a hidden memory the "
+                                          "particle filter's proposal, without one the importance-weighted bound "
+                                          "(IWAE) of each step's marginal likelihood; the world still simulates "
+                                          "with ``pi_h``.  ``None`` (the default): on for a "
                                           "deconfounding world (``WorldConfig.deconfound``), where it is what makes "
                                           "the hidden state carry what the logged policy read "
                                           "(docs/deconfounding.md), off otherwise")
@@ -413,8 +416,8 @@ def resolve_algo(algo: Any) -> tuple[str, type]:
             raise TypeError(f"algo: expected an SB3 OnPolicyAlgorithm subclass, found {algo.__name__}")
         return algo.__name__, algo
     name = str(algo).upper()
-    if name == "TRPO":
-        from sb3_contrib import TRPO
+    if name == "TRPO":  # sb3-contrib's, its actor gradients in one backward pass (sb3_demer/training/trpo.py)
+        from sb3_demer.training.trpo import TRPO
 
         return name, TRPO
     if name in ("PPO", "A2C"):

@@ -342,3 +342,42 @@ def test_one_shape_rule_for_every_prediction(toy_data):
     with pytest.raises(ValueError, match=r"act_a: expected shape \(4, 1\) for 4 observations \(or a scalar\), "
                                          r"found \(3,\)"):
         model.predict_action_b(four, np.full(3, 0.5))
+
+
+def test_trpo_takes_its_actor_gradients_in_one_pass_with_sb3_contribs_results():
+    import gymnasium as gym
+    from sb3_contrib import TRPO as ContribTRPO
+    from stable_baselines3.common.distributions import kl_divergence
+
+    from sb3_demer.config import resolve_algo
+    from sb3_demer.training.trpo import TRPO
+
+    assert resolve_algo("trpo")[1] is TRPO and issubclass(TRPO, ContribTRPO)
+    env = gym.make("Pendulum-v1")
+    ours, theirs = (cls("MlpPolicy", env, n_steps=64, batch_size=32, seed=0) for cls in (TRPO, ContribTRPO))
+    theirs.policy.load_state_dict(ours.policy.state_dict())
+    gen = th.Generator().manual_seed(0)
+    obs, act, adv = th.randn(64, 3, generator=gen), th.randn(64, 1, generator=gen), th.randn(64, generator=gen)
+    vector = None
+    results = []
+    for model in (ours, theirs):
+        with th.no_grad():
+            old = model.policy.get_distribution(obs + 0.1)  # another policy's distribution: a non-zero KL gradient
+        dist = model.policy.get_distribution(obs)
+        objective = (adv * th.exp(dist.log_prob(act) - old.log_prob(act))).mean()
+        kl = kl_divergence(dist, old).mean()
+        params, grad_objective, grad_kl, shapes = model._compute_actor_grad(kl, objective)
+        vector = th.randn(grad_kl.numel(), generator=gen) if vector is None else vector
+        results.append(([id(p) for p in params], grad_objective, grad_kl,
+                        model.hessian_vector_product(params, grad_kl, vector), shapes))
+    (p1, g1, k1, h1, s1), (p2, g2, k2, h2, s2) = results
+    theirs_ids = {id(p): n for n, p in theirs.policy.named_parameters()}
+    ours_names = {id(p): n for n, p in ours.policy.named_parameters()}
+    assert [ours_names[i] for i in p1] == [theirs_ids[i] for i in p2] and s1 == s2  # the same parameters
+    for a, b in ((g1, g2), (k1, k2), (h1, h2)):
+        th.testing.assert_close(a.detach(), b.detach(), rtol=1e-5, atol=1e-7)
+    for model in (ours, theirs):  # a short training gives the same policy
+        model.set_random_seed(1)
+        model.learn(128)
+    for a, b in zip(ours.policy.parameters(), theirs.policy.parameters(), strict=True):
+        th.testing.assert_close(a.detach(), b.detach(), rtol=1e-4, atol=1e-5)
