@@ -16,17 +16,22 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def logs(quick: bool) -> dict[str, tuple[object, bool]]:
-    """``{name: (logs, truly confounded)}``."""
+def logs(quick: bool, both_periods: bool = False) -> dict[str, tuple[object, bool]]:
+    """``{name: (logs, truly confounded)}``; with ``both_periods``, the recommender's logs of both periods joined
+    (what its experiment tests: twice the sessions) instead of every world's training period."""
     import gymnasium as gym
 
-    from sb3_demer.data import TrajectoryDataset
+    from sb3_demer.data import TrajectoryDataset, concat
     from sb3_demer.worlds import driver, recommender, sessions, toy
 
     def arrays(run, lengths=None, **kwargs):
         return TrajectoryDataset.from_arrays(run["obs"], run["act_a"], run["act_b"], lengths=lengths, **kwargs)
 
     users = 200 if quick else 1000
+    if both_periods:
+        return {f"recommender, confounding {c:g}, both periods": (concat(
+            *(arrays(recommender.RecommenderWorld(users, 30, c, seed=0).rollout(None, period, 0))
+              for period in ("train", "test"))), c > 0) for c in (0.0, 0.1, 0.2, 0.5, 1.0)}
     out = {f"recommender, confounding {c:g}": (arrays(recommender.RecommenderWorld(users, 30, c, seed=0)
                                                       .rollout(None, "train", 0)), c > 0)
            for c in (0.0, 0.1, 0.2, 0.5, 1.0)}
@@ -46,12 +51,15 @@ def main(argv: list[str] | None = None) -> dict:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="smaller logs (a smoke run)")
+    p.add_argument("--both-periods", action="store_true",
+                   help="the recommender's logs of both periods joined, as its experiment tests them (the rows are "
+                        "added to the JSON)")
     p.add_argument("--out", default=os.path.join(HERE, "confounding.json"), help="the JSON written")
     args = p.parse_args(argv)
     th.set_num_threads(1)
-    rows = {}
+    rows = json.load(open(args.out)) if args.both_periods and os.path.exists(args.out) else {}
     print("| logs | truly confounded | z | p | held-out correlation | verdict | seconds |\n|---|---|---|---|---|---|---|")
-    for name, (data, truth) in logs(args.quick).items():
+    for name, (data, truth) in logs(args.quick, args.both_periods).items():
         t0 = time.perf_counter()
         result = confounding_test(data)
         rows[name] = {**result.to_dict(), "truly_confounded": truth, "seconds": time.perf_counter() - t0}

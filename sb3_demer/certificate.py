@@ -146,7 +146,9 @@ class Certifier:
         step)
     :param margin: the certified improvement per episode that a deployment needs (0: any)
     :param alpha: the confounding test's level
-    :param confounding: a confounding test already run on ``data`` (``None``: run here, a minute at most)
+    :param confounding: a confounding test already run on these logs or on more of the same logged policy's (``None``:
+        run on ``data`` here, a minute at most; its power grows with the logs, so give it all of them where the
+        certificate's own logs are a held-out part: ``fit`` and the experiments do)
     :param behaviour: a behaviour model fitted to ``data`` (``None``: :func:`~sb3_demer.confounding.fit_behaviour`)
     :param seed: seeds the behaviour model, the test and the worlds' rollouts
     """

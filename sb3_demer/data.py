@@ -684,3 +684,27 @@ class TrajectoryDataset:
             f"TrajectoryDataset(n_episodes={self.n_episodes}, horizon={self.horizon}, n_steps={self.n_steps}, "
             f"obs_dim={d_o}, act_a_dim={d_a}, act_b_dim={d_b}{kinds})"
         )
+
+
+def concat(*datasets: TrajectoryDataset) -> TrajectoryDataset:
+    """The episodes of several datasets with the same fields (two logged periods, the parts of a split) as one,
+    in order, padded to the longest; episode ids are kept where every part has them."""
+    if not datasets or not all(isinstance(d, TrajectoryDataset) for d in datasets):
+        raise TypeError("datasets: expected one or more TrajectoryDatasets")
+    first = datasets[0]
+    for k, d in enumerate(datasets[1:], 1):
+        for what, a, b in (("dims", first.dims, d.dims), ("feature_names", first.feature_names, d.feature_names),
+                           *((f"{f}_space", first.spaces[f], d.spaces[f]) for f in ACTION_FIELDS)):
+            if a != b:
+                raise ValueError(f"{what}: dataset {k} has {b!r}, dataset 0 {a!r}; only datasets with the same "
+                                 "fields can be joined")
+    horizon = max(d.horizon for d in datasets)
+
+    def padded(x: np.ndarray) -> np.ndarray:
+        return np.pad(x, ((0, 0), (0, horizon - x.shape[1]), (0, 0)))
+
+    arrays = [np.concatenate([padded(getattr(d, f)) for d in datasets]) for f in ("obs", "act_a", "act_b")]
+    ids = (np.concatenate([d.episode_ids for d in datasets])
+           if all(d.episode_ids is not None for d in datasets) else None)
+    return TrajectoryDataset(*arrays, np.concatenate([d.lengths for d in datasets]), ids, first.feature_names,
+                             **{f"{f}_space": first.spaces[f] for f in ACTION_FIELDS})

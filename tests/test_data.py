@@ -3,6 +3,7 @@ import pandas as pd
 import pytest
 
 from sb3_demer import DataSpec, TrajectoryDataset
+from sb3_demer.data import concat
 from tests.conftest import ragged_arrays
 
 
@@ -61,6 +62,24 @@ def test_split_is_episode_level_and_seeded():
     assert not set(train.episode_ids) & set(test.episode_ids)
     train2, _ = data.split(0.25, seed=3)
     np.testing.assert_array_equal(train.episode_ids, train2.episode_ids)
+
+
+def test_concat_joins_episodes_of_the_same_fields_and_refuses_others():
+    obs, act_a, act_b, lengths = ragged_arrays(n=20)
+    data = TrajectoryDataset.from_arrays(obs, act_a, act_b, lengths=lengths, episode_ids=np.arange(20))
+    train, test = data.split(0.25, seed=3)
+    short = test.subset(np.argsort(test.lengths)[:2])  # a part whose longest episode is shorter: padded
+    joined = concat(train, short)
+    assert joined.n_episodes == train.n_episodes + 2 and joined.horizon == max(train.horizon, short.horizon)
+    np.testing.assert_array_equal(joined.episode_ids, np.concatenate([train.episode_ids, short.episode_ids]))
+    for a, b in zip(joined.flat(), (np.concatenate(x) for x in zip(train.flat(), short.flat(), strict=True)),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)  # every valid step, in order
+    other = TrajectoryDataset.from_arrays(obs[..., :1], act_a, act_b, lengths=lengths)
+    with pytest.raises(ValueError, match="dims: dataset 1 has"):
+        concat(train, other)
+    with pytest.raises(TypeError, match="datasets: expected one or more"):
+        concat()
 
 
 def _arrays():

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_demer.certificate import Certifier, against_truth, verdict_table
+from sb3_demer.certificate import against_truth, verdict_table
 from sb3_demer.config import AdversarialConfig
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.ensemble import MEMORY_REFUSED, Ensemble, bootstrap_episodes
@@ -46,6 +46,7 @@ from sb3_demer.evaluation.metrics import fidelity_report, policy_return, spearma
 from sb3_demer.experiments.settings import (
     TRAINING_OPTIONS,
     WorldExperimentSettings,
+    certifier as make_certifier,
     experiment_methods,
     from_preset,
     grounding_kwargs,
@@ -545,7 +546,7 @@ def run_driver(cfg: DriverConfig) -> str:
                   "true world (log drivers)": W.TrueResponse(log_world(cfg), test.spec(), "test", seed=cfg.seed)}
     evaluation = evaluate_policies(cfg, policies, evaluators, test)
     evaluation["overrating"] = overrating(evaluation, cfg)
-    certifier = Certifier(test, list(models.values()), W.platform_reward, W.driver_transition, seed=cfg.seed)
+    certifier = make_certifier(train, test, list(models.values()), W.platform_reward, W.driver_transition, cfg.seed)
     evaluation["certificates"] = against_truth(certifier, {p: pol for p, pol in policies.items() if p != LOGGED},
                                                evaluation["true_returns"], evaluation["true_returns"][LOGGED])
     behaviour = behaviour_support(cfg, run_dir) if ensembles and "behaviour" in cfg.penalties else None

@@ -29,13 +29,14 @@ from typing import Any
 
 import numpy as np
 
-from sb3_demer.certificate import Certifier, against_truth, interval, verdict_cell, verdict_summary
+from sb3_demer.certificate import against_truth, interval, verdict_cell, verdict_summary
 from sb3_demer.config import MethodOptions
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.evaluation.metrics import episode_outcomes
 from sb3_demer.experiments.settings import (
     RunSettings,
     WorldExperimentSettings,
+    certifier as make_certifier,
     from_preset,
     job_context,
     method_class,
@@ -144,12 +145,12 @@ def _job(cfg: RecommenderConfig, kind: str, name: str, run_dir: str, queue: Any 
 
 
 # ---------------------------------------------------------------------------------------------------- evaluation
-def certificates(cfg: RecommenderConfig, acting: dict[str, Any], worlds: dict[str, Any], test: TrajectoryDataset,
-                 true: dict[str, dict[str, float]]) -> dict[str, Any]:
-    """Every acting policy's certificate from the held-out logs and every rebuilt world, beside the truth
-    (:func:`~sb3_demer.certificate.against_truth`)."""
-    certifier = Certifier(test, list(worlds.values()), R.platform_reward, R.RecommenderTransition(cfg.horizon),
-                          seed=cfg.seed)
+def certificates(cfg: RecommenderConfig, acting: dict[str, Any], worlds: dict[str, Any], train: TrajectoryDataset,
+                 test: TrajectoryDataset, true: dict[str, dict[str, float]]) -> dict[str, Any]:
+    """Every acting policy's certificate from the held-out logs and every rebuilt world (the confounding test on all
+    the logs), beside the truth (:func:`~sb3_demer.certificate.against_truth`)."""
+    certifier = make_certifier(train, test, list(worlds.values()), R.platform_reward, R.RecommenderTransition(cfg.horizon),
+                               cfg.seed)
     return against_truth(certifier, acting, {p: t["mean"] for p, t in true.items()}, true[LOGGED]["mean"])
 
 
@@ -169,7 +170,7 @@ def evaluate(cfg: RecommenderConfig, policies: dict[str, Any], worlds: dict[str,
     return {"true": true, "promised": promised, "logged_in_logs": float(train.act_b.sum(axis=(1, 2)).mean()),
             "oracle_share": {p: (true[p]["mean"] - true[LOGGED]["mean"]) / gain if gain > 0 else None
                              for p in acting if p != ORACLE},
-            "certificates": certificates(cfg, acting, worlds, test, true)}
+            "certificates": certificates(cfg, acting, worlds, train, test, true)}
 
 
 def held_out_log_likelihood(models: dict[str, Any], test: TrajectoryDataset, n_samples: int, seed: int

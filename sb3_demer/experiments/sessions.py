@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_demer.certificate import Certifier, against_truth, verdict_table
+from sb3_demer.certificate import against_truth, verdict_table
 from sb3_demer.config import AdversarialConfig, DiscriminatorConfig
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.evaluation.ab_test import relative_change
@@ -38,6 +38,7 @@ from sb3_demer.evaluation.metrics import distribution_error, episode_outcomes, f
 from sb3_demer.experiments.settings import (
     RunSettings,
     WorldExperimentSettings,
+    certifier as make_certifier,
     from_preset,
     grounding_kwargs,
     job_context,
@@ -305,7 +306,7 @@ def run_sessions(cfg: SessionsConfig) -> str:
     policies: dict[str, Any] = {LOGGED: None, **{p: PlatformPolicy.load(_policy_path(run_dir, p))
                                                  for p in [*cfg.methods, ORACLE]}}
     evaluation = evaluate(cfg, policies, models, test)
-    certifier = Certifier(test, list(models.values()), S.platform_reward, S.session_transition, seed=cfg.seed)
+    certifier = make_certifier(train, test, list(models.values()), S.platform_reward, S.session_transition, cfg.seed)
     evaluation["certificates"] = against_truth(certifier, {p: pol for p, pol in policies.items() if p != LOGGED},
                                                evaluation["true_returns"], evaluation["true_returns"][LOGGED])
     figures = [os.path.basename(save_ab_figure(evaluation, run_dir))]

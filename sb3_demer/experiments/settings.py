@@ -137,6 +137,17 @@ def train_reconstruction(cfg: WorldExperimentSettings, method: str, data: Any, t
     return {"train_seconds": time.perf_counter() - t0, "num_timesteps": int(model.num_timesteps), "budget": budget}
 
 
+def certifier(train: Any, test: Any, worlds: list[Any], reward_fn: Any, transition: Any, seed: int) -> Any:
+    """An experiment's certificate: every rebuilt world checked on the held-out logs, the confounding test run on all
+    the logs (both periods of the same logged policy, as ``fit`` runs it: its power grows with the logs)."""
+    from sb3_demer.certificate import Certifier
+    from sb3_demer.confounding import confounding_test
+    from sb3_demer.data import concat
+
+    test_of_all = confounding_test(concat(train, test), seed=seed)
+    return Certifier(test, worlds, reward_fn, transition, confounding=test_of_all, seed=seed)
+
+
 def write_period_logs(world: Any, run_dir: str, seed: int) -> dict[str, str]:
     """A ground-truth world's training- and test-period logs (``world.generate_logs(period, seed)``) written as
     long-format parquet, ``<run_dir>/data/<period>.parquet``; returns their paths."""
