@@ -224,3 +224,22 @@ def test_pessimism_settings_are_checked_up_front():
         D.make_config("tiny", methods=("MAIL", "DEMER"), ensemble_size=2)
     with pytest.raises(ValueError, match="worlds_from: expected a finished driver run folder"):
         D.make_config("tiny", worlds_from="/nonexistent")
+
+
+def test_experiment_settings_take_the_components_options_with_their_docs_not_copies():
+    import dataclasses
+
+    from sb3_demer.config import AdversarialConfig, DiscriminatorConfig, MethodOptions, WorldConfig
+    from sb3_demer.experiments import recommender, sessions, toy
+    from sb3_demer.options import public_name
+
+    components = {public_name(f): f for cls in (AdversarialConfig, WorldConfig, DiscriminatorConfig, MethodOptions)
+                  for f in dataclasses.fields(cls)}
+    components["disc_learning_rate"] = next(f for f in dataclasses.fields(DiscriminatorConfig)
+                                            if f.name == "learning_rate")
+    for cls in (toy.ToyConfig, D.DriverConfig, sessions.SessionsConfig, recommender.RecommenderConfig):
+        for f in dataclasses.fields(cls):
+            # a component's option in an experiment: its doc, derived (an experiment's seed is its own: it seeds the
+            # reconstructions, the policies and the evaluations)
+            if f.name in components and f.name != "seed":
+                assert f.metadata["doc"] == components[f.name].metadata["doc"], (cls.__name__, f.name)
