@@ -10,6 +10,8 @@ Recipes (DEMER's networks unless named otherwise):
 
 * ``SUP``: behaviour cloning of the response (``SUP``);
 * ``likelihood``: maximum marginal likelihood alone, no simulation (``trainer="likelihood"``);
+* ``likelihood+posterior``: the same with the importance-weighted bound, the hidden action's draws from a learned
+  posterior ``q(a_H | o_A, a_A, a_B)`` (``likelihood_kwargs={"posterior": True}``);
 * ``grounded``: Algorithm 1 with the likelihood term, model selection and the warm start (``likelihood_lr=1e-3,
   likelihood_steps=5, val_fraction=0.1, bc_warmstart_epochs=30``);
 * ``paper``: Algorithm 1 as published (the class defaults).
@@ -32,7 +34,7 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-RECIPES = ("SUP", "likelihood", "grounded", "paper")
+RECIPES = ("SUP", "likelihood", "likelihood+posterior", "grounded", "paper")
 GROUNDED = {"likelihood_lr": 1e-3, "likelihood_steps": 5, "val_fraction": 0.1, "bc_warmstart_epochs": 30}
 
 
@@ -60,8 +62,9 @@ def _model(recipe: str, w: dict[str, Any], seed: int) -> Any:
 
     if recipe == "SUP":
         return SUP(w["train"], w["transition"], seed=seed)
-    if recipe == "likelihood":
-        return DEMER(w["train"], w["transition"], trainer="likelihood", seed=seed)
+    if recipe.startswith("likelihood"):
+        kwargs = {"likelihood_kwargs": {"posterior": True}} if recipe.endswith("+posterior") else {}
+        return DEMER(w["train"], w["transition"], trainer="likelihood", seed=seed, **kwargs)
     extra = GROUNDED if recipe == "grounded" else {}
     return DEMER(w["train"], w["transition"], n_envs=w["n_envs"], seed=seed, **extra)
 

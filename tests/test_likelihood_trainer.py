@@ -114,8 +114,9 @@ def test_bad_settings_are_refused_before_training(toy_data):
         DEMER(train, toy.toy_transition, likelihood_kwargs={"patience": 0}, **LIK)
     with pytest.raises(ValueError, match="LikelihoodConfig: unknown setting"):
         DEMER(train, toy.toy_transition, likelihood_kwargs={"epochs": 3}, **LIK)
-    with pytest.raises(ValueError, match="posterior: a learned posterior proposes the particle filter"):
-        DEMER(train, toy.toy_transition, likelihood_kwargs={"posterior": True}, **LIK)
+    with pytest.raises(ValueError, match="posterior: a learned posterior proposes the hidden action's draws; it needs "
+                                         "a hidden confounder, found hidden_dim=0"):
+        MAIL(train, toy.toy_transition, likelihood_kwargs={"posterior": True}, **LIK)
     with pytest.raises(ValueError, match=r"val_fraction: expected a value in \(0, 1\)"):
         LikelihoodConfig(val_fraction=1.0)
     model = DEMER(train, toy.toy_transition, **LIK)
@@ -228,3 +229,35 @@ def test_a_proposal_that_is_the_prior_changes_nothing_and_a_learned_one_estimate
         assert th.allclose(a, b, atol=0.02), (a, b)
         q = HiddenPosterior(ext.obs_act_dim, model.spec.act_b_width, ext.memory_dim, model.hidden_dim, [8], nn.Tanh)
         assert th.isfinite(run(q)).all() and (run(q) <= 0).all()  # binary clicks: log-probabilities
+
+
+def test_without_a_memory_a_proposal_that_is_the_prior_changes_nothing_and_another_estimates_the_same_likelihood(
+        toy_data):
+    from torch import nn
+
+    model = DEMER(toy_data[0], toy.toy_transition, **LIK)
+    joint = model.world.joint_policy
+    ext = joint.mlp_extractor
+    obs, act_a, act_b = (th.as_tensor(x[:64]) for x in normalised_steps(model.spec, toy_data[0]))
+
+    class Prior(nn.Module):  # q = pi_h: the plain Monte-Carlo average again
+        def forward(self, obs_act, act_b, memory):
+            return ext.confounder.gaussian(ext.hidden_context(obs_act))
+
+    class Wider(Prior):  # shifted and wider than the prior: importance weights of finite variance
+        def forward(self, obs_act, act_b, memory):
+            mean, log_std = super().forward(obs_act, act_b, memory)
+            return mean + 0.3, log_std + 0.5
+
+    run = lambda q, s=7: marginal_nll(joint, "hb", obs, act_a, act_b, model.hidden_dim, s,  # noqa: E731
+                                      th.Generator().manual_seed(1), q)
+    with th.no_grad():
+        th.testing.assert_close(run(Prior()), run(None))
+        assert abs(run(None, 20000).item() - run(Wider(), 20000).item()) < 0.02
+    # trained with the learned posterior (the importance-weighted bound), saved with the trainer's state
+    model = DEMER(toy_data[0], toy.toy_transition, **{**LIK, "likelihood_kwargs": {"posterior": True}})
+    assert model.trainer._proposal is not None and model.trainer._proposal.net[0].in_features == \
+        ext.obs_act_dim + model.spec.act_b_width
+    before = model.trainer._val_nll("pi_hb")
+    model.learn(3 * toy_data[0].n_steps)
+    assert model.best_val_nll < before

@@ -183,7 +183,8 @@ def minibatches(name: str, role: str, policy: ActorCriticPolicy, samples: tuple[
                 lambda idx: sequence_nll(policy, episodes.subset(idx), n_samples, generator, platform, proposal))
     n = samples[0].shape[0]
     return (n, min(batch_size, n),
-            lambda idx: marginal_nll(policy, role, *(x[idx] for x in samples), hidden_dim, n_samples, generator))
+            lambda idx: marginal_nll(policy, role, *(x[idx] for x in samples), hidden_dim, n_samples, generator,
+                                     proposal))
 
 
 def fit_actors(policies: dict[str, tuple[str, ActorCriticPolicy]], samples: tuple[np.ndarray, ...], hidden_dim: int,
@@ -212,11 +213,15 @@ def fit_actors(policies: dict[str, tuple[str, ActorCriticPolicy]], samples: tupl
 
 
 def marginal_nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th.Tensor, act_b: th.Tensor,
-                 hidden_dim: int, n_samples: int, generator: th.Generator | None = None) -> th.Tensor:
+                 hidden_dim: int, n_samples: int, generator: th.Generator | None = None,
+                 proposal: nn.Module | None = None) -> th.Tensor:
     """Mean negative log-likelihood of logged (normalised) actions, ``pi_hb``'s hidden action marginalised.
 
     :param role: ``"a"`` (``pi_a``, exact) or ``"hb"`` (``pi_hb``; exact without a confounder, otherwise the
         log-mean-exp over ``n_samples`` draws of ``eps`` per row, one batched forward pass of ``n_samples * n`` rows)
+    :param proposal: a learned ``q(a_H | o_A, a_A, a_B)`` (:class:`~sb3_demer.training.posterior.HiddenPosterior`,
+        no memory): the draws of ``a_H`` come from it and each is weighed by ``pi_h``'s density over ``q``'s, the
+        importance-weighted bound (IWAE), tighter than drawing from ``pi_h`` for the same number of draws
     """
     if role == "hb" and memory_dim(policy):
         raise ValueError("hidden_memory: this joint policy's likelihood depends on each episode's past; use "
@@ -225,9 +230,18 @@ def marginal_nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th
         return nll(policy, role, obs, act_a, act_b, hidden_dim, generator)
     m, s = obs.shape[0], n_samples
     eps = th.randn(s, m, hidden_dim, generator=generator).to(obs.device)
-    latent, _ = policy.mlp_extractor.actor_and_hidden_draws(th.cat([obs, act_a], dim=1), eps)
+    obs_act, correction = th.cat([obs, act_a], dim=1), 0.0
+    if proposal is None:
+        latent, _ = policy.mlp_extractor.actor_and_hidden_draws(obs_act, eps)
+    else:
+        ext = policy.mlp_extractor
+        q_mean, q_log_std = proposal(obs_act, act_b, obs_act[:, :0])
+        hidden = q_mean + q_log_std.exp() * eps  # (s, m, hidden_dim)
+        p_mean, p_log_std = ext.confounder.gaussian(ext.hidden_context(obs_act))
+        correction = gaussian_log_prob(hidden, p_mean, p_log_std) - gaussian_log_prob(hidden, q_mean, q_log_std)
+        latent = ext.actor_given_hidden(obs_act.expand(s, m, -1).reshape(s * m, -1), hidden.reshape(s * m, -1))
     log_prob = policy._get_action_dist_from_latent(latent).log_prob(
-        agent_actions(policy.action_space, act_b.repeat(s, 1))).reshape(s, m)
+        agent_actions(policy.action_space, act_b.repeat(s, 1))).reshape(s, m) + correction
     return -(th.logsumexp(log_prob, dim=0) - math.log(s)).mean()
 
 
@@ -249,7 +263,7 @@ def validation_nll(policy: ActorCriticPolicy, samples: tuple[th.Tensor, ...] | L
     total = 0.0
     for i in range(0, n, chunk):
         part = tuple(x[i : i + chunk] for x in samples)
-        total += float(marginal_nll(policy, "hb", *part, hidden_dim, n_samples, gen)) * part[0].shape[0]
+        total += float(marginal_nll(policy, "hb", *part, hidden_dim, n_samples, gen, proposal)) * part[0].shape[0]
     return total / max(n, 1)
 
 

@@ -117,13 +117,14 @@ class LikelihoodTrainer(TrainerBase):
             self._load_training_state(init)
 
     def _build_proposal(self, spec: Any, world_config: WorldConfig, config: Any) -> HiddenPosterior | None:
-        """The particle filter's learned proposal (``config.posterior``), or ``None``."""
+        """The learned proposal of the hidden action's draws (``config.posterior``: the particle filter's with a hidden
+        memory, the importance-weighted bound's without), or ``None``."""
         posterior = getattr(config, "posterior", False)
         if not (world_config.deconfound if posterior is None else posterior):
             return None
-        if not world_config.hidden_memory:
-            raise ValueError("posterior: a learned posterior proposes the particle filter's hidden states; it needs "
-                             "hidden_memory=True, found hidden_memory=False")
+        if world_config.hidden_dim == 0:
+            raise ValueError("posterior: a learned posterior proposes the hidden action's draws; it needs a hidden "
+                             "confounder, found hidden_dim=0")
         return HiddenPosterior(spec.obs_dim + spec.act_a_width, spec.act_b_width, world_config.memory_dim,
                                world_config.hidden_dim, list(world_config.net_arch),
                                getattr(nn, ACTIVATIONS[world_config.activation_fn])).to(self.device)
