@@ -27,8 +27,6 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from sb3_demer.certificate import against_truth, interval, verdict_cell, verdict_summary
 from sb3_demer.config import MethodOptions
 from sb3_demer.data import TrajectoryDataset
