@@ -110,22 +110,14 @@ def discrete_toy(n_episodes: int = 1000, n_bins: int = 5) -> tuple[Any, Quantise
 def bench_discrete(repeats: int, n_envs: int = 200, algos: tuple[str, ...] = ("TRPO", "PPO")) -> dict[str, Any]:
     """Seconds per iteration of each algorithm on the continuous toy world and on its discrete twin, the four
     worlds timed in turn (median of ``repeats`` each, after one warm-up)."""
-    import statistics
-
     data, transition = discrete_toy()
     models = {(algo, kind): _world(n_envs, algo=algo) if kind == "continuous" else
               DEMER(data, transition, algo=algo, n_envs=n_envs, seed=0, n_threads=PROCESS_THREADS)
               for algo in algos for kind in ("continuous", "discrete")}
-    times: dict[tuple[str, str], list[float]] = {k: [] for k in models}
-    for i in range(repeats + 1):
-        for k, m in models.items():
-            t0 = time.perf_counter()
-            m.learn(m.steps_per_iteration, reset_num_timesteps=i == 0)
-            if i:
-                times[k].append(time.perf_counter() - t0)
+    times = _interleaved({k: _one_iteration(m) for k, m in models.items()}, repeats)
     out: dict[str, Any] = {"spaces": f"{data.act_a_space} / {data.act_b_space}", "repeats": repeats}
     for algo in algos:
-        cont, disc = (statistics.median(times[(algo, k)]) for k in ("continuous", "discrete"))
+        cont, disc = (times[(algo, k)] for k in ("continuous", "discrete"))
         out[algo] = {"continuous": cont, "discrete": disc, "ratio": disc / cont}
     return out
 
@@ -148,29 +140,38 @@ def bench_floor(repeats: int) -> dict[str, float]:
     return {"seconds_per_iteration": sec, "env_steps_per_second": world.steps_per_iteration / sec}
 
 
-def bench_floor_ratio(repeats: int) -> dict[str, Any]:
-    """The TRPO iteration (paper settings) with the library's TRPO and with sb3-contrib's own class, beside the
-    bare-torch floor, the three timed in turn (median of ``repeats`` each, after one warm-up): what the one-pass
-    actor gradients (``sb3_demer/training/trpo.py``) save, and the floor ratio."""
+def _one_iteration(model: Any) -> Any:
+    """A call that trains ``model`` for one more iteration."""
+    return lambda: model.learn(model.steps_per_iteration, reset_num_timesteps=False)
+
+
+def _interleaved(runs: dict[Any, Any], repeats: int) -> dict[Any, float]:
+    """Median seconds of each call in ``runs``, the calls timed in turn ``repeats`` times after one warm-up round (so
+    that the machine's drift falls on all of them alike)."""
     import statistics
 
-    from sb3_contrib import TRPO as ContribTRPO
-
-    from benchmarks.floor import FloorDEMER
-
-    ours, contrib = _world(), _world(algo=ContribTRPO)
-    floor = FloorDEMER(_world())
-    runs = {"sb3_demer TRPO": lambda: ours.learn(ours.steps_per_iteration, reset_num_timesteps=False),
-            "sb3-contrib TRPO": lambda: contrib.learn(contrib.steps_per_iteration, reset_num_timesteps=False),
-            "floor": floor.iteration}
-    times: dict[str, list[float]] = {k: [] for k in runs}
+    times: dict[Any, list[float]] = {k: [] for k in runs}
     for i in range(repeats + 1):
         for k, fn in runs.items():
             t0 = time.perf_counter()
             fn()
             if i:
                 times[k].append(time.perf_counter() - t0)
-    out: dict[str, Any] = {k: statistics.median(v) for k, v in times.items()}
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def bench_floor_ratio(repeats: int) -> dict[str, Any]:
+    """The TRPO iteration (paper settings) with the library's TRPO and with sb3-contrib's own class, beside the
+    bare-torch floor, the three timed in turn (median of ``repeats`` each, after one warm-up): what the one-pass
+    actor gradients (``sb3_demer/training/trpo.py``) save, and the floor ratio."""
+    from sb3_contrib import TRPO as ContribTRPO
+
+    from benchmarks.floor import FloorDEMER
+
+    floor = FloorDEMER(_world())
+    out: dict[str, Any] = _interleaved({"sb3_demer TRPO": _one_iteration(_world()),
+                                        "sb3-contrib TRPO": _one_iteration(_world(algo=ContribTRPO)),
+                                        "floor": floor.iteration}, repeats)
     out["floor_over_ours"] = out["floor"] / out["sb3_demer TRPO"]
     out["floor_over_contrib"] = out["floor"] / out["sb3-contrib TRPO"]
     out["repeats"], out["torch_threads"] = repeats, th.get_num_threads()

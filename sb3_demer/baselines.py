@@ -12,7 +12,7 @@ from typing import Any
 
 from sb3_demer.config import BCConfig, RuntimeConfig, WorldConfig
 from sb3_demer.data import TrajectoryDataset
-from sb3_demer.demer import OPTIONS, AdversarialReconstruction
+from sb3_demer.demer import OPTIONS, AdversarialReconstruction, world_fields
 from sb3_demer.options import Options, constructor
 from sb3_demer.recipes import RECIPE_DOC, takes_recipe
 from sb3_demer.reconstruction import Reconstruction
@@ -84,10 +84,7 @@ class SUP(Reconstruction):
             raise TypeError(f"data: expected a TrajectoryDataset, found {type(data).__name__}")
         o = SUP_OPTIONS.resolve("SUP (it trains by maximum likelihood: no agents, simulators or discriminator)",
                                 _response_only(dict(options), "SUP"))
-        world = Options.of(WorldConfig, o)
-        world.update(net_arch=WorldConfig.net_arch if o["net_arch"] is None else o["net_arch"],
-                     policy_kwargs=dict(o["policy_kwargs"] or {}))
-        self.world_config = WorldConfig(method="SUP", hidden_dim=0, learn_platform=False, **world)
+        self.world_config = WorldConfig(method="SUP", hidden_dim=0, learn_platform=False, **world_fields(o))
         self.config = BCConfig(**Options.of(BCConfig, o))
         self._init(data, transition, None, **Options.of(RuntimeConfig, o))
         self.world = self.trainer.world

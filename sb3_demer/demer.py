@@ -32,6 +32,15 @@ OPTIONS = Options(WorldConfig, AdversarialConfig, MethodOptions, RuntimeConfig, 
                   defaults={"hidden_dim": (None, "``None``: the dimension of ``a_A``, paper §3")})
 
 
+def world_fields(options: dict[str, Any]) -> dict[str, Any]:
+    """The :class:`~sb3_demer.config.WorldConfig` fields among a constructor's resolved options: ``net_arch=None`` is
+    the default layers, ``policy_kwargs`` a copy (what the caller gave is not modified)."""
+    world = Options.of(WorldConfig, options)
+    world.update(net_arch=WorldConfig.net_arch if options["net_arch"] is None else options["net_arch"],
+                 policy_kwargs=dict(options["policy_kwargs"] or {}))
+    return world
+
+
 class AdversarialReconstruction(Reconstruction):
     """Base of :class:`DEMER`, :class:`MAIL` and :class:`~sb3_demer.GAIL`: a world trained by
     :class:`~sb3_demer.training.AdversarialTrainer`.
@@ -67,10 +76,8 @@ class AdversarialReconstruction(Reconstruction):
             raise ValueError(f"deconfound: a deconfounding world is fitted to whole logged episodes by the likelihood "
                              f"trainer, found trainer {trainer!r} (use trainer='likelihood')")
         self._algo = o["algo"]
-        world = Options.of(WorldConfig, o)
-        world.update(hidden_dim=data.dims[1] if o["hidden_dim"] is None else o["hidden_dim"],
-                     net_arch=WorldConfig.net_arch if o["net_arch"] is None else o["net_arch"],
-                     policy_kwargs=dict(o["policy_kwargs"] or {}))
+        world = world_fields(o)
+        world["hidden_dim"] = data.dims[1] if o["hidden_dim"] is None else o["hidden_dim"]
         self.world_config = WorldConfig(**world, method=self.method_name)
         self.config = AdversarialConfig(**{**Options.of(AdversarialConfig, o), "algo": resolve_algo(o["algo"])[0],
                                            "agent_kwargs": dict(o["agent_kwargs"] or {})})

@@ -159,35 +159,33 @@ def write_period_logs(world: Any, run_dir: str, seed: int) -> dict[str, str]:
     return paths
 
 
-def _changed(cfg: RunSettings) -> list[tuple[type, str, Any]]:
-    """The training options that differ from their defaults: ``(configuration, field name, value)``."""
-    return [(cls, f.name, getattr(cfg, public_name(f))) for cls, f in TRAINING_FIELDS
-            if getattr(cfg, public_name(f)) != f.default]
+def _changed(cfg: RunSettings) -> dict[type, dict[str, Any]]:
+    """The training options that differ from their defaults, by the configuration that owns them (field names)."""
+    out: dict[type, dict[str, Any]] = {cls: {} for cls, _ in TRAINING_FIELDS}
+    for cls, f in TRAINING_FIELDS:
+        if getattr(cfg, public_name(f)) != f.default:
+            out[cls][f.name] = getattr(cfg, public_name(f))
+    return out
 
 
 def grounding_kwargs(cfg: RunSettings) -> dict[str, Any]:
     """The adversarial trainer's settings beyond the paper that are on, as :class:`~sb3_demer.config.AdversarialConfig`
     arguments (the likelihood grounding, the replay, the starts, the std floor, the terminal end)."""
-    return {name: value for cls, name, value in _changed(cfg) if cls is AdversarialConfig}
+    return _changed(cfg)[AdversarialConfig]
 
 
 def training_kwargs(cfg: RunSettings) -> dict[str, Any]:
     """Every training option beyond the paper that is on, as constructor arguments of the adversarial methods
     (the discriminator's under ``disc_kwargs``); the configurations refuse bad values here, before training."""
     changed = _changed(cfg)
-    out = grounding_kwargs(cfg)
-    AdversarialConfig(**out)
-    world = {name: value for cls, name, value in changed if cls is WorldConfig}
-    WorldConfig(**world)
-    disc = {name: value for cls, name, value in changed if cls is DiscriminatorConfig}
-    DiscriminatorConfig(**disc)
-    method = {name: value for cls, name, value in changed if cls is MethodOptions}
+    for cls in (AdversarialConfig, WorldConfig, DiscriminatorConfig):
+        cls(**changed[cls])
+    method = changed[MethodOptions]
     if method.get("trainer", TRAINERS[0]) not in TRAINERS:
         raise ValueError(f"trainer: expected one of {TRAINERS}, found {method['trainer']!r}")
-    out.update(world)
-    out.update(method)
-    if disc:
-        out["disc_kwargs"] = disc
+    out = {**changed[AdversarialConfig], **changed[WorldConfig], **method}
+    if changed[DiscriminatorConfig]:
+        out["disc_kwargs"] = changed[DiscriminatorConfig]
     return out
 
 
