@@ -6,10 +6,18 @@ the same logs promises it alike (an ensemble's lower bound then certifies the wo
 
 1. **The logged policy's value comes from the logs**, not from a model: the mean logged return per episode and its
    95% interval.
-2. **Confounded logs certify nothing.**  If the logged actions carry information about the users beyond the
-   observation (:func:`~sb3_demer.confounding.confounding_test`: they predict the *past* responses, which no action
-   can cause), every world rebuilt from them mistakes what the logged policy knew for what its actions did; the
-   verdict is to keep the policy in production, whatever the worlds promise.
+2. **Confounded logs certify nothing a world cannot account for.**  If the logged actions carry information about
+   the users beyond the observation (:func:`~sb3_demer.confounding.confounding_test`: they predict the *past*
+   responses, which no action can cause), a world that models the response given the action mistakes what the
+   logged policy knew for what its actions did; by default (``on_confounded="refuse"``) the verdict is to keep the
+   policy in production, whatever the worlds promise.  With ``on_confounded="check"`` a world may still judge if it
+   accounts for the confounding the logs show (:func:`logged_process_check`): a deconfounding world
+   (``DEMER(deconfound=True)``), whose own model of the logged policy reads its hidden state, writes logs from the
+   same start states; they must show at least the real logs' confounding (the same test, its z scaled to their
+   size, one-sided at 1%) and earn the logged return (two-sided at 5%).  Such a world is then asked what its
+   logged-policy model earns instead of replaying the logged actions (which, aimed at a hidden state the world
+   draws afresh, would miss it).  Worlds that fail are left out, with their numbers; if none is left, nothing is
+   certified.
 3. **Where the logs are silent, assume the worst** (SPIBB's principle).  The candidate runs in each world from the
    logs' start states; at every step whose action the logs do not support (its score under a model of the logged
    policy, :class:`~sb3_demer.uncertainty.BehaviourSupport`, beyond the 99% quantile (``1 - support_quantile``) of the
@@ -40,6 +48,7 @@ import numpy as np
 
 from sb3_demer.confounding import ConfoundingTest, confounding_test, fit_behaviour
 from sb3_demer.data import TrajectoryDataset
+from sb3_demer.episodes import simulate_logged
 from sb3_demer.interfaces import MemberWorlds, World
 from wrappers.common import Transition, check_reward_output
 
@@ -74,6 +83,7 @@ class Certificate:
         return), ``improvement`` (the lower 95% bound of the paired difference) and ``unsupported`` (the share of the
         candidate's steps outside the logs' support)
     :param confounding: the logs' confounding test
+    :param checks: on confounded logs with ``on_confounded="check"``, every world's :func:`logged_process_check`
     """
 
     deploy: bool
@@ -82,6 +92,7 @@ class Certificate:
     certified_value: float | None
     worlds: list[dict[str, float]] = field(default_factory=list)
     confounding: dict[str, Any] = field(default_factory=dict)
+    checks: list[dict[str, Any]] = field(default_factory=list)
 
     def __bool__(self) -> bool:
         return self.deploy
@@ -99,6 +110,48 @@ class Certificate:
 
 #: what an unsupported step earns: the lowest logged reward (a bound), or at most the logs' mean reward at that step
 UNSUPPORTED = ("floor", "logged_mean")
+#: what confounded logs allow: nothing, or the worlds that pass :func:`logged_process_check`
+ON_CONFOUNDED = ("refuse", "check")
+#: one-sided normal quantile of the confounding check (1%) and two-sided one of the value check (5%)
+_Z_CONFOUNDING, _Z_VALUE = 2.326, 1.96
+
+
+def logged_process_check(world: World, data: TrajectoryDataset, confounding: ConfoundingTest, logged: dict[str, float],
+                         reward_fn: Callable, transition: Transition, alpha: float = 0.01, seed: int = 0
+                         ) -> dict[str, Any]:
+    """Does ``world`` account for the confounding of the logs?  Its own model of the logged policy writes logs from
+    ``data``'s start states (:func:`~sb3_demer.episodes.simulate_logged`; in a deconfounding world it reads the
+    hidden state the response reads), and the logs' own checks are asked of them:
+
+    * **confounding**: the simulated logs' confounding test must show at least the real logs' (``confounding``, run
+      on ``n_pairs`` step pairs): ``z_sim >= z_real sqrt(n_sim / n_real) - 2.326 sqrt(2)``, the real z scaled to
+      the simulated logs' size, each z with unit spread (one-sided, 1%).  A world whose logged-policy model carries
+      less about its hidden state than the logs show takes the rest of the targeting for an effect of the actions;
+    * **value**: the simulated logs' mean return must match the logged return (``logged``, from the logs) within
+      ``1.96`` standard errors of their difference.
+
+    :return: ``{"passed", "reason", "z", "z_needed", "value" (the simulated return's interval), "returns"}``; a world
+        without a deconfounding hidden state (its ``pi_a`` reads the observation only) cannot carry the confounding
+        and fails without simulating
+    """
+    inner = getattr(world, "world", world)
+    if not getattr(getattr(inner, "config", None), "deconfound", False):
+        return {"passed": False, "z": None, "z_needed": None, "value": None, "returns": None,
+                "reason": "its model of the logged policy reads the observation only, so it cannot carry what the "
+                          "logged policy knew (not a deconfounding world)"}
+    sim = simulate_logged(inner, data, transition, seed=seed)
+    test = confounding_test(sim, alpha, seed=seed)
+    returns = logged_rewards(sim, reward_fn).sum(1)
+    value = interval(returns)
+    needed = confounding.z * math.sqrt(test.n_pairs / max(confounding.n_pairs, 1)) - _Z_CONFOUNDING * math.sqrt(2.0)
+    se = math.hypot((value["ci_high"] - value["mean"]) / 1.96, (logged["ci_high"] - logged["mean"]) / 1.96)
+    gap = value["mean"] - logged["mean"]
+    shows, earns = bool(test.z >= needed), bool(abs(gap) <= _Z_VALUE * se)
+    reason = (f"its logged-policy model's logs show confounding z = {test.z:.1f} ({'>=' if shows else '<'} "
+              f"{needed:.1f} needed) and earn {value['mean']:.4g} against the logged {logged['mean']:.4g} "
+              f"({'within' if earns else 'beyond'} {_Z_VALUE * se:.2g})")
+    return {"passed": shows and earns, "reason": reason, "z": test.z, "z_needed": needed, "value": value,
+            "returns": returns}
 
 
 class _Pessimism:
@@ -151,18 +204,24 @@ class Certifier:
         certificate's own logs are a held-out part: ``fit`` and the experiments do)
     :param behaviour: a behaviour model fitted to ``data`` (``None``: :func:`~sb3_demer.confounding.fit_behaviour`)
     :param seed: seeds the behaviour model, the test and the worlds' rollouts
+    :param on_confounded: where the logs are confounded: ``"refuse"`` (the default) certifies nothing; ``"check"``
+        lets the worlds that pass :func:`logged_process_check` judge, each against its own logged-policy model's
+        return (the module docstring, point 2)
     """
 
     def __init__(self, data: TrajectoryDataset, worlds: World | Sequence[World], reward_fn: Callable,
                  transition: Transition | None = None, support_quantile: float = 0.01, unsupported: str = "floor",
                  reward_floor: float | None = None, margin: float = 0.0, alpha: float = 0.01,
-                 confounding: ConfoundingTest | None = None, behaviour: Any = None, seed: int = 0) -> None:
+                 confounding: ConfoundingTest | None = None, behaviour: Any = None, seed: int = 0,
+                 on_confounded: str = "refuse") -> None:
         from sb3_demer.evaluation.metrics import simulate_open_loop
 
         if not 0.0 < support_quantile < 1.0:
             raise ValueError(f"support_quantile: expected a share in (0, 1), found {support_quantile}")
         if unsupported not in UNSUPPORTED:
             raise ValueError(f"unsupported: expected one of {UNSUPPORTED}, found {unsupported!r}")
+        if on_confounded not in ON_CONFOUNDED:
+            raise ValueError(f"on_confounded: expected one of {ON_CONFOUNDED}, found {on_confounded!r}")
         self.worlds = _as_worlds(worlds)
         self.data, self.reward_fn, self.transition, self.seed = data, reward_fn, transition, seed
         self.margin = float(margin)
@@ -182,6 +241,18 @@ class Certifier:
         for world in self.worlds:
             replay = simulate_open_loop(world, data, self._transition(world), seed=seed)
             self.replayed.append(logged_rewards(replay, reward_fn).sum(1))
+        self.checks: list[dict[str, Any]] = []  # on confounded logs with "check": every world's logged-process check
+        self.judges = list(range(len(self.worlds)))  # the worlds that judge a candidate
+        if self.confounding.confounded:
+            self.judges = []
+            for i, world in enumerate(self.worlds if on_confounded == "check" else []):
+                check = logged_process_check(world, data, self.confounding, self.logged_value, reward_fn,
+                                             self._transition(world), alpha, seed)
+                returns = check.pop("returns")
+                if check["passed"]:  # judged against its own logged-policy model, which reads its hidden state
+                    self.judges.append(i)
+                    self.replayed[i] = returns
+                self.checks.append(check)
         self.optimism = [float(r.mean() - self.logged_value["mean"]) for r in self.replayed]
 
     def _transition(self, world: World) -> Transition:
@@ -194,13 +265,16 @@ class Certifier:
         from sb3_demer.evaluation.metrics import episode_outcomes
 
         logged, test = self.logged_value, self.confounding
-        if test.confounded:
+        if not self.judges:
+            why = "; ".join(f"world {i}: {c['reason']}" for i, c in enumerate(self.checks))
             return Certificate(False, f"{test}: the worlds rebuilt from these logs take what the logged policy knew for "
-                                      f"what its actions did, so no change can be certified", logged, None,
-                               confounding=test.to_dict())
+                                      f"what its actions did, so no change can be certified"
+                                      + (f" (no world accounts for it: {why})" if why else ""), logged, None,
+                               confounding=test.to_dict(), checks=self.checks)
         init_obs, lengths = self.data.obs[:, 0], self.data.lengths
         rows, lowest = [], math.inf
-        for world, replayed, optimism in zip(self.worlds, self.replayed, self.optimism, strict=True):
+        for i in self.judges:
+            world, replayed, optimism = self.worlds[i], self.replayed[i], self.optimism[i]
             transition = self._transition(world)
             pessimism = _Pessimism(self.behaviour, self.threshold, self.floor, init_obs.shape[0])
             low = episode_outcomes(world, candidate, self.reward_fn, init_obs, lengths, transition, seed=self.seed,
@@ -217,7 +291,10 @@ class Certifier:
                   f"{'>' if deploy else '<='} {self.margin:g} (the smallest over {len(rows)} world(s) of the lower "
                   f"95% bound; certified return {value:.4g}, logged {logged['mean']:.4g} from the logs); "
                   f"{100 * unsupported:.1f}% of the candidate's steps outside the logs' support in the worst world")
-        return Certificate(bool(deploy), reason, logged, float(value), rows, test.to_dict())
+        if test.confounded:
+            reason += (f"; the logs are confounded ({test}), and {len(rows)} of {len(self.worlds)} world(s) account "
+                       f"for it")
+        return Certificate(bool(deploy), reason, logged, float(value), rows, test.to_dict(), self.checks)
 
 
 def _as_worlds(worlds: World | MemberWorlds | Sequence[World]) -> list[World]:
@@ -286,5 +363,5 @@ def verdict_summary(certs: dict[str, dict[str, Any]]) -> str:
     return line + (f" {first['reason']}." if first["certified_value"] is None else "")
 
 
-__all__ = ["Certificate", "Certifier", "against_truth", "certify", "interval", "logged_rewards", "verdict_cell",
-           "verdict_summary", "verdict_table"]
+__all__ = ["Certificate", "Certifier", "against_truth", "certify", "interval", "logged_process_check", "logged_rewards",
+           "verdict_cell", "verdict_summary", "verdict_table"]

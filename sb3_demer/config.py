@@ -144,13 +144,33 @@ class WorldConfig(_Config):
                                      "``hidden_memory`` and the likelihood trainer; DEMER only "
                                      "(docs/deconfounding.md)")
 
+    episode_latent: int | bool = option(0, "beyond the paper, with ``hidden_memory``: how many of ``a_H``'s "
+                                           "dimensions (its first ones) ``pi_h`` draws at an episode's first step "
+                                           "only and keeps for the whole episode (a user's taste, a driver's type); "
+                                           "the others it draws afresh at every step (a mood).  A kept dimension "
+                                           "cannot be drawn afresh to explain one step: in a deconfounding world it "
+                                           "must account for the logged policy's targeting over the whole episode "
+                                           "(docs/deconfounding.md).  The likelihood is then an importance-weighted "
+                                           "bound per episode (no resampling), the proposal of the kept dimensions "
+                                           "seeing all the episode's steps (``LikelihoodConfig.posterior``).  "
+                                           "``True``: every dimension; 0: none")
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_dim", _integer("hidden_dim", self.hidden_dim, 0))
+        if isinstance(self.episode_latent, bool):  # True: every dimension of a_H
+            object.__setattr__(self, "episode_latent", self.hidden_dim if self.episode_latent else 0)
+        object.__setattr__(self, "episode_latent", _integer("episode_latent", self.episode_latent, 0))
         for name in ("hidden_memory", "deconfound"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected True or False, found {getattr(self, name)!r}")
         if self.hidden_memory and self.hidden_dim == 0:
             raise ValueError("hidden_memory: a hidden memory needs a hidden confounder, found hidden_dim = 0")
+        if self.episode_latent and not self.hidden_memory:
+            raise ValueError("episode_latent: a hidden state kept for the whole episode is carried in the hidden "
+                             f"memory: it needs hidden_memory=True, found episode_latent={self.episode_latent}")
+        if self.episode_latent > self.hidden_dim and self.hidden_dim:
+            raise ValueError(f"episode_latent: expected at most hidden_dim = {self.hidden_dim} kept dimensions, found "
+                             f"{self.episode_latent}")
         if self.deconfound and not (self.hidden_memory and self.learn_platform):
             raise ValueError("deconfound: a hidden state that both the logged platform policy and the response read "
                              "is identified by its persistence over an episode: it needs hidden_memory=True and a "

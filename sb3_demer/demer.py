@@ -191,4 +191,4 @@ class MAIL(AdversarialReconstruction):
 
 
 constructor(DEMER, OPTIONS, extra={"recipe": RECIPE_DOC})
-constructor(MAIL, OPTIONS.without("hidden_dim", "hidden_memory", "deconfound"), extra={"recipe": RECIPE_DOC})
+constructor(MAIL, OPTIONS.without("hidden_dim", "hidden_memory", "deconfound", "episode_latent"), extra={"recipe": RECIPE_DOC})

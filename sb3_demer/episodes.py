@@ -81,3 +81,49 @@ def sequence_log_prob_b(world: Any, episodes: TrajectoryDataset, n_samples: int 
     lp = np.concatenate(parts) - world.spec.act_b_norm.log_scale()
     out[episodes.mask] = lp[episodes.mask]
     return out
+
+
+@th.no_grad()
+def simulate_logged(world: Any, data: TrajectoryDataset, transition: Any, seed: int = 0) -> TrajectoryDataset:
+    """The logs that the world's own model of the logged platform policy would write from ``data``'s start states
+    (same lengths; one batched call per step for all episodes): ``a_A`` from the learned ``pi_a``, ``a_B`` from
+    ``pi_hb``, the observation moved by ``transition``, the hidden memory carried.
+
+    In a deconfounding world the hidden state is drawn first (``pi_h(o_A, m)``), and the logged policy's model
+    (``pi_a(a_A | o_A, a_H)``) and the response read **the same draw**: the world's account of how the logs came
+    about, confounding included, which the logs can check (:class:`~sb3_demer.certificate.Certifier` runs the
+    confounding test on these and on the real logs).  Elsewhere ``pi_a(a_A | o_A)`` acts as any platform policy.
+
+    :raises ValueError: for a world without a learned platform policy (GAIL)
+    """
+    from wrappers.common import PolicySampler
+    from wrappers.simulated import platform_action_space
+
+    data = _check(data)
+    policy, spec = world._require_platform(), world.spec
+    n, horizon, hid = data.n_episodes, data.horizon, world.hidden_dim
+    gen = th.Generator().manual_seed(seed)
+    sampler = PolicySampler(policy, platform_action_space(spec))
+    memory = np.zeros((n, world.config.memory_dim), np.float32) if world.hidden_memory else None
+    obs, act_a, act_b = np.zeros_like(data.obs), np.zeros_like(data.act_a), np.zeros_like(data.act_b)
+    o = data.obs[:, 0].astype(np.float32)
+    for t in range(horizon):
+        obs[:, t] = o
+        obs_n = spec.obs_norm.normalize(o).astype(np.float32)
+        eps = th.randn((n, hid), generator=gen).numpy()
+        x_a = obs_n
+        if world.config.deconfound:  # pi_h acts first: it reads <o_A, m> (a_A's columns are not read)
+            feats = np.concatenate([obs_n, np.zeros((n, spec.act_a_width), np.float32), memory, eps], axis=1)
+            hidden = world.joint_policy.mlp_extractor.hidden_action(th.as_tensor(feats, device=world.device))
+            x_a = np.concatenate([obs_n, hidden.cpu().numpy()], axis=1).astype(np.float32)
+        a = np.asarray(spec.act_a_norm.denormalize(sampler(x_a, gen, False)), np.float32).reshape(n, -1)
+        if spec.act_a_space is None:  # the logged policy's model acts within the logged range, as the logs do
+            a = np.clip(a, spec.act_a_low, spec.act_a_high)
+        x, _ = world._joint_input(o, a)
+        b, memory = world._respond(x, memory, False, gen, eps=eps)
+        act_a[:, t], act_b[:, t] = a, np.asarray(b, np.float32).reshape(n, -1)
+        if t + 1 < horizon:
+            o = np.asarray(transition(o.copy(), a.copy(), act_b[:, t].copy()), np.float32)
+    return TrajectoryDataset(obs, act_a, act_b, lengths=data.lengths, episode_ids=data.episode_ids,
+                             feature_names=data.feature_names, act_a_space=data.act_a_space,
+                             act_b_space=data.act_b_space)

@@ -25,7 +25,9 @@ before, 1>`` (``m = 0`` at an episode's first step, so the flag tells the first 
 observation is ``<o_A, a_A, m, eps>``.  Its spread depends on the state too: a persistent process has small daily
 innovations around a wide first-day spread.  The simulator keeps ``m`` per trajectory (an exogenous part of the
 state, as ``eps`` is), so log-probabilities, entropy and KL stay exact given the observation; ``pi_b`` still sees
-``<o_A, a_A, a_H>``.  The rebuilt world then carries a latent state through time.
+``<o_A, a_A, a_H>``.  The rebuilt world then carries a latent state through time.  With an **episode latent**
+(``episode_latent = k``) the first ``k`` dimensions of ``a_H`` are drawn at an episode's first step only and copied
+from the memory afterwards: a hidden state that persists for the whole episode by construction.
 """
 
 from __future__ import annotations
@@ -90,8 +92,15 @@ class ConfounderExtractor(nn.Module):
 
     def __init__(self, feature_dim: int, obs_act_dim: int, hidden_dim: int, hidden_net_arch: list[int],
                  pi_net_arch: list[int], vf_net_arch: list[int], activation_fn: type[nn.Module],
-                 hidden_log_std_init: float, memory_dim: int = 0, hidden_obs_dim: int | None = None) -> None:
+                 hidden_log_std_init: float, memory_dim: int = 0, hidden_obs_dim: int | None = None,
+                 episode_latent: int = 0) -> None:
         super().__init__()
+        if episode_latent and not (memory_dim and 0 < episode_latent <= hidden_dim):
+            raise ValueError(f"episode_latent: expected 0 .. hidden_dim = {hidden_dim} dimensions kept in the hidden "
+                             f"memory (memory_dim = {memory_dim}), found {episode_latent}")
+        #: the first dimensions of ``a_H`` that ``pi_h`` draws at an episode's first step only and later steps keep
+        #: (``m``'s flag is 1 after the first step)
+        self.episode_latent = int(episode_latent)
         if memory_dim not in (0, hidden_dim + 1) or (memory_dim and not hidden_dim):
             raise ValueError(f"memory_dim: expected 0 or hidden_dim + 1 = {hidden_dim + 1} (hidden_dim > 0), found "
                              f"{memory_dim}")
@@ -130,7 +139,17 @@ class ConfounderExtractor(nn.Module):
         """``a_H`` ``(n, hidden_dim)`` for features ``<o_A, a_A, [m,] eps>`` ``(n, feature_dim)``."""
         if self.confounder is None:
             raise ValueError("hidden_dim: this policy has no hidden confounder (hidden_dim = 0)")
-        return self.confounder(self.hidden_context(features), features[:, self.context_dim :])
+        hidden = self.confounder(self.hidden_context(features), features[:, self.context_dim :])
+        return self.keep(hidden, features[:, self.obs_act_dim : self.context_dim])
+
+    def keep(self, hidden: th.Tensor, memory: th.Tensor) -> th.Tensor:
+        """Hidden actions ``(n, hidden_dim)`` with the first :attr:`episode_latent` dimensions taken from the memory
+        ``<a_H of the step before, flag>`` wherever its flag is 1 (after an episode's first step)."""
+        k = self.episode_latent
+        if not k:
+            return hidden
+        flag = memory[:, -1:]
+        return th.cat([flag * memory[:, :k] + (1.0 - flag) * hidden[:, :k], hidden[:, k:]], dim=1)
 
     def actor_given_hidden(self, obs_act: th.Tensor, hidden: th.Tensor) -> th.Tensor:
         """``pi_b``'s latent for rows ``<o_A, a_A>`` and hidden actions ``a_H`` drawn elsewhere (a proposal)."""
@@ -184,6 +203,8 @@ class ConfounderPolicy(ActorCriticPolicy):
     :param memory_dim: ``hidden_dim + 1``: ``pi_h`` observes the previous hidden action (a hidden memory); 0: not
     :param hidden_obs_dim: the observation's width when ``pi_h`` acts *before* the platform (it reads ``<o_A, m>``
         and never ``a_A``: the deconfounding world, ``WorldConfig.deconfound``); ``None``: ``pi_h(o_A, a_A, m)``
+    :param episode_latent: how many of ``a_H``'s first dimensions ``pi_h`` draws at an episode's first step only;
+        later steps keep them from the memory (``WorldConfig.episode_latent``); 0: none
     :param kwargs: passed to ``ActorCriticPolicy``
     """
 
@@ -200,8 +221,10 @@ class ConfounderPolicy(ActorCriticPolicy):
         hidden_log_std_init: float = 0.0,
         memory_dim: int = 0,
         hidden_obs_dim: int | None = None,
+        episode_latent: int = 0,
         **kwargs: Any,
     ) -> None:
+        self.episode_latent = episode_latent
         self.obs_act_dim = obs_act_dim
         self.hidden_dim = hidden_dim
         self.memory_dim = memory_dim
@@ -216,14 +239,14 @@ class ConfounderPolicy(ActorCriticPolicy):
         pi_arch, vf_arch = (arch.get("pi", []), arch.get("vf", [])) if isinstance(arch, dict) else (arch, arch)
         self.mlp_extractor = ConfounderExtractor(
             self.features_dim, self.obs_act_dim, self.hidden_dim, self.hidden_net_arch, list(pi_arch), list(vf_arch),
-            self.activation_fn, self.hidden_log_std_init, self.memory_dim, self.hidden_obs_dim,
+            self.activation_fn, self.hidden_log_std_init, self.memory_dim, self.hidden_obs_dim, self.episode_latent,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(obs_act_dim=self.obs_act_dim, hidden_dim=self.hidden_dim, hidden_net_arch=self.hidden_net_arch,
                     hidden_log_std_init=self.hidden_log_std_init, memory_dim=self.memory_dim,
-                    hidden_obs_dim=self.hidden_obs_dim)
+                    hidden_obs_dim=self.hidden_obs_dim, episode_latent=self.episode_latent)
         return data
 
     @property
@@ -270,3 +293,4 @@ class ConfounderPolicy(ActorCriticPolicy):
         ``<o_A, a_A, m, eps>`` ``(n, feature_dim)``: what a simulator with a hidden memory carries to the next step."""
         x = th.as_tensor(np.asarray(obs, np.float32), device=self.device)
         return self.memory_of(self.mlp_extractor.hidden_action(x).cpu().numpy())  # type: ignore[return-value]
+

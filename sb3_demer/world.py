@@ -50,6 +50,7 @@ def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
         "hidden_dim": config.hidden_dim,
         "memory_dim": config.memory_dim,
         "hidden_obs_dim": spec.obs_dim if config.deconfound else None,
+        "episode_latent": config.episode_latent,
         "hidden_net_arch": list(config.net_arch),
         "net_arch": {"pi": list(config.joint_arch), "vf": list(config.net_arch)},
         "activation_fn": getattr(nn, ACTIVATIONS[config.activation_fn]),
@@ -333,12 +334,12 @@ class ReconstructedWorld:
         return out[0] if single else out
 
     def _respond(self, x: np.ndarray, memory: np.ndarray | None, deterministic: bool,
-                 generator: th.Generator | None) -> tuple[np.ndarray, np.ndarray | None]:
-        """One step of ``pi_hb`` for checked, normalised ``<o_A, a_A>`` rows and their memories (``None`` without a
-        hidden memory): the raw responses and the memories the step leaves."""
-        eps = np.zeros((x.shape[0], self.hidden_dim), np.float32)
-        if not deterministic:
-            eps = th.randn(eps.shape, generator=generator).numpy()
+                 generator: th.Generator | None, eps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """One step of ``pi_hb`` for checked, normalised ``<o_A, a_A>`` rows, their memories (``None``: none) and the
+        hidden noise ``eps`` if drawn already (a joint simulation): the raw responses and the memories it leaves."""
+        if eps is None:
+            shape = (x.shape[0], self.hidden_dim)
+            eps = np.zeros(shape, np.float32) if deterministic else th.randn(shape, generator=generator).numpy()
         joint_obs = np.concatenate([x, eps] if memory is None else [x, memory, eps], axis=1)
         sampler = PolicySampler(self.joint_policy, response_action_space(self.spec))
         out = self.spec.act_b_norm.denormalize(sampler(joint_obs, generator, deterministic))

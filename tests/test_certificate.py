@@ -24,9 +24,9 @@ def transition(obs, act_a, act_b):
     return np.concatenate([obs[:, :1] + 1.0, act_b], axis=1).astype(np.float32)  # step counter, last response
 
 
-def logs(confounded: bool, seed: int = 0) -> TrajectoryDataset:
-    """``T``-step episodes: ``b = a + noise`` (unconfounded) or ``b = h + noise`` with ``a = h + noise`` (confounded:
-    the action only looks effective because it was aimed at the hidden ``h``)."""
+def logs(confounded: bool, seed: int = 0, effect: float = 0.0) -> TrajectoryDataset:
+    """``T``-step episodes: ``b = a + noise`` (unconfounded) or ``b = h + effect a + noise`` with ``a = h + noise``
+    (confounded: the action looks more effective than it is because it was aimed at the hidden ``h``)."""
     rng = np.random.default_rng(seed)
     h = rng.normal(0.0, 1.0, N)
     obs = np.zeros((N, T, 2), np.float32)
@@ -34,7 +34,7 @@ def logs(confounded: bool, seed: int = 0) -> TrajectoryDataset:
     o = np.zeros((N, 2), np.float32)
     for t in range(T):
         a = (h if confounded else 0.0) + rng.normal(0.0, 0.5, N)
-        b = (h if confounded else a) + rng.normal(0.0, 0.3, N)
+        b = (h + effect * a if confounded else a) + rng.normal(0.0, 0.3, N)
         obs[:, t], act_a[:, t, 0], act_b[:, t, 0] = o, a, b
         o = transition(o, a[:, None], b[:, None])
     return TrajectoryDataset.from_arrays(obs, act_a, act_b)
@@ -149,7 +149,53 @@ def test_confounded_logs_certify_nothing_whatever_the_world_promises():
     assert cert.confounding["confounded"] and "no change can be certified" in cert.reason
 
 
+@pytest.fixture(scope="module")
+def deconfounded():
+    """Confounded logs whose action does have an effect (``b = h + 0.5 a + noise``, ``a = h + noise``) and a
+    deconfounding world with an episode latent fitted to them (seconds)."""
+    from sb3_demer import DEMER
+
+    data = logs(confounded=True, effect=0.5)
+    world = DEMER(data, transition, deconfound=True, hidden_memory=True, episode_latent=2, hidden_dim=2,
+                  net_arch=[32, 32], trainer="likelihood", seed=0).learn(400 * data.n_steps)
+    return data, world
+
+
+def test_a_deconfounding_world_writes_logs_with_the_logged_policys_targeting(deconfounded):
+    from sb3_demer.episodes import simulate_logged
+
+    data, world = deconfounded
+
+    def persistence(d):  # a_t on the previous response and on the mean of the earlier ones
+        a, b = d.act_a[:, :, 0], d.act_b[:, :, 0]
+        x = np.concatenate([np.stack([np.ones(N), b[:, t - 1], b[:, : t - 1].mean(1)], 1) for t in range(2, T)])
+        return np.linalg.lstsq(x, np.concatenate([a[:, t] for t in range(2, T)]), rcond=None)[0]
+
+    real, sim = persistence(data), persistence(simulate_logged(world.world, data, transition, seed=0))
+    assert real[2] > 0.25 and sim[2] > 0.6 * real[2]  # the hidden state that the logged policy aimed at persists
+    assert np.allclose(simulate_logged(world.world, data, transition, seed=3).act_b,
+                       simulate_logged(world.world, data, transition, seed=3).act_b)
+
+
+def test_on_confounded_logs_only_a_world_that_accounts_for_the_confounding_judges(deconfounded):
+    data, world = deconfounded
+    certifier = Certifier(data, [world, ActionFollows()], reward, transition, seed=0, on_confounded="check")
+    passed = [c["passed"] for c in certifier.checks]
+    assert passed == [True, False] and "not a deconfounding world" in certifier.checks[1]["reason"]
+    truth = {1.5: 0.5 * 1.5 * T, 0.0: 0.0, -1.5: -0.5 * 1.5 * T}  # each constant's true gain over the logged policy
+    certs = {v: certifier(constant(v)) for v in truth}
+    assert certs[1.5].deploy and 0.5 * truth[1.5] < certs[1.5].worlds[0]["improvement"] < truth[1.5] + 0.5
+    assert not certs[0.0].deploy and not certs[-1.5].deploy
+    assert len(certs[1.5].worlds) == 1 and "1 of 2 world(s) account for it" in certs[1.5].reason
+    # the confounded world alone: nothing passes, nothing is certified, and the reason says why
+    alone = Certifier(data, ActionFollows(), reward, transition, seed=0, on_confounded="check",
+                      confounding=certifier.confounding)(constant(1.5))
+    assert not alone.deploy and alone.certified_value is None and "no world accounts for it" in alone.reason
+
+
 def test_bad_settings_are_named(clean):
+    with pytest.raises(ValueError, match="on_confounded: expected one of"):
+        Certifier(clean, ActionFollows(), reward, transition, on_confounded="trust")
     with pytest.raises(ValueError, match="support_quantile"):
         Certifier(clean, ActionFollows(), reward, transition, support_quantile=1.5)
     with pytest.raises(ValueError, match="worlds: expected at least one"):

@@ -261,3 +261,30 @@ def test_without_a_memory_a_proposal_that_is_the_prior_changes_nothing_and_anoth
     before = model.trainer._val_nll("pi_hb")
     model.learn(3 * toy_data[0].n_steps)
     assert model.best_val_nll < before
+
+
+def test_an_episode_latent_keeps_the_first_steps_hidden_action_in_its_dimensions_only():
+    data, transition = _recommender_logs()
+    model = DEMER(data, transition, deconfound=True, hidden_memory=True, episode_latent=3, **LIK)
+    ext, hid, width = model.world.joint_policy.mlp_extractor, model.hidden_dim, data.dims[0] + model.spec.act_a_width
+    assert hid == 5  # the kept dimensions 0-2, the others drawn at every step
+    gen = th.Generator().manual_seed(0)
+    x, before = th.randn(6, width, generator=gen), th.randn(6, hid, generator=gen)
+    later = th.cat([before, th.ones(6, 1)], 1)  # the memory after a first step
+    draws = [ext.hidden_action(th.cat([th.randn(6, width, generator=gen), later, th.randn(6, hid, generator=gen)], 1))
+             for _ in range(2)]  # whatever the observation and the noise
+    for h in draws:
+        th.testing.assert_close(h[:, :3], before[:, :3])
+    assert not th.allclose(draws[0][:, 3:], draws[1][:, 3:])
+    first = [ext.hidden_action(th.cat([x, th.zeros(6, hid + 1), th.randn(6, hid, generator=gen)], 1)) for _ in range(2)]
+    assert not th.allclose(first[0][:, :3], first[1][:, :3])  # drawn from pi_h at the first step
+    # along logged episodes, sampled: the first step's draw (its mean is reported there) stays for the episode
+    _, hidden = model.world.predict_episodes(data, deterministic=False, generator=th.Generator().manual_seed(1))
+    later = data.mask[:, 1:]
+    kept = hidden[:, 1:, :3]
+    assert np.allclose(kept[later], np.repeat(hidden[:, 1:2, :3], data.horizon - 1, 1)[later])
+    assert hidden[:, 1, :3].std(0).min() > 1e-3 and hidden[:, 1:, 3:][later].std(0).min() > 1e-3
+    with pytest.raises(ValueError, match="episode_latent: .* needs hidden_memory=True"):
+        DEMER(data, transition, episode_latent=2, **LIK)
+    with pytest.raises(ValueError, match="episode_latent: expected at most hidden_dim = 5"):
+        DEMER(data, transition, hidden_memory=True, episode_latent=6, **LIK)

@@ -195,6 +195,7 @@ def test_layout_keeps_classes_small_and_the_method_registry_single():
     import train
     from sb3_demer import METHODS
     from sb3_demer.config import METHOD_NAMES
+    from sb3_demer.experiments.settings import VARIANTS
 
     long = [(p.name, c, n) for p in (ROOT / "sb3_demer").rglob("*.py") for c, n in _classes(p) if n > 350]
     assert not long, long
@@ -204,7 +205,7 @@ def test_layout_keeps_classes_small_and_the_method_registry_single():
                        None)
         if choices is None:  # fit: the recipe names the method
             continue
-        assert {c.upper() for c in choices} - {"ALL", "DEMER-MEM", "DEMER-DC"} == set(METHOD_NAMES)
+        assert {c.upper() for c in choices} - {"ALL", *(v.upper() for v in VARIANTS)} == set(METHOD_NAMES)
     assert os.path.exists(ROOT / "docs" / "design.md")
 
 

@@ -139,13 +139,14 @@ def train_reconstruction(cfg: WorldExperimentSettings, method: str, data: Any, t
 
 def certifier(train: Any, test: Any, worlds: list[Any], reward_fn: Any, transition: Any, seed: int) -> Any:
     """An experiment's certificate: every rebuilt world checked on the held-out logs, the confounding test run on all
-    the logs (both periods of the same logged policy, as ``fit`` runs it: its power grows with the logs)."""
+    the logs (both periods of the same logged policy, as ``fit`` runs it: its power grows with the logs); on
+    confounded logs a deconfounding world that accounts for the confounding may judge (``on_confounded="check"``)."""
     from sb3_demer.certificate import Certifier
     from sb3_demer.confounding import confounding_test
     from sb3_demer.data import concat
 
     test_of_all = confounding_test(concat(train, test), seed=seed)
-    return Certifier(test, worlds, reward_fn, transition, confounding=test_of_all, seed=seed)
+    return Certifier(test, worlds, reward_fn, transition, confounding=test_of_all, seed=seed, on_confounded="check")
 
 
 def write_period_logs(world: Any, run_dir: str, seed: int) -> dict[str, str]:
@@ -193,6 +194,8 @@ def training_kwargs(cfg: RunSettings) -> dict[str, Any]:
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "DEMER-mem": ("DEMER", {"hidden_memory": True}),
     "DEMER-dc": ("DEMER", {"hidden_memory": True, "deconfound": True}),  # the deconfounding world (likelihood trainer)
+    # the same, its hidden state kept for the whole episode
+    "DEMER-ep": ("DEMER", {"hidden_memory": True, "deconfound": True, "episode_latent": True}),
 }
 
 

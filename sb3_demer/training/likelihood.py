@@ -77,6 +77,19 @@ def memory_dim(policy: nn.Module) -> int:
     return int(getattr(policy, "memory_dim", 0))
 
 
+def episode_proposal(proposal: nn.Module, episodes: LoggedEpisodes) -> tuple[th.Tensor, th.Tensor]:
+    """``(mean, log sigma)`` ``(n_episodes, hidden_dim)`` of a proposal for the hidden action kept for an episode
+    (``WorldConfig.episode_latent``): the proposal's outputs at every valid step (from a zero memory) averaged over
+    the episode, so it sees all of it."""
+    n_ep, horizon, _ = episodes.obs.shape
+    x = th.cat([episodes.obs, episodes.act_a], dim=2).reshape(n_ep * horizon, -1)
+    memory = th.zeros(n_ep * horizon, proposal.memory_dim, device=x.device)
+    mean, log_std = (q.reshape(n_ep, horizon, -1) for q in proposal(x, episodes.act_b.reshape(n_ep * horizon, -1),
+                                                                      memory))
+    w = episodes.mask[:, :, None] / episodes.mask.sum(1).clamp(min=1)[:, None, None]
+    return (mean * w).sum(1), (log_std * w).sum(1)
+
+
 def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes, n_particles: int,
                             generator: th.Generator | None = None, platform: ActorCriticPolicy | None = None,
                             conditional: bool = False, proposal: nn.Module | None = None) -> th.Tensor:
@@ -84,7 +97,10 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
     memory, by a particle filter with ``n_particles`` particles per episode (one batched forward pass per step).
 
     Particles start from the memory's initial value (zero), are moved by ``pi_h``, weighted by ``pi_b``'s density
-    of the logged ``a_B_t`` and resampled (multinomial, not differentiated) after every valid step.
+    of the logged ``a_B_t`` and resampled (multinomial, not differentiated) after every valid step.  With an episode
+    latent (``WorldConfig.episode_latent``: ``pi_h`` acts at the first step only) the particles are drawn once and
+    never resampled, each weighed by its whole episode so far: an importance-weighted bound per episode, whose
+    ``proposal`` sees all the episode's steps (:func:`episode_proposal`).
 
     :param platform: a deconfounding world's ``pi_a(a_A | o_A, a_H)`` (its ``pi_h`` acts before the platform): the
         particles are weighted by the density of both logged actions, and each step's term is
@@ -97,7 +113,11 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
     """
     n_ep, horizon, _ = episodes.obs.shape
     hid, s, dev = policy.hidden_dim, n_particles, episodes.obs.device
+    ext = policy.mlp_extractor
+    kept = int(getattr(ext, "episode_latent", 0))  # a_H's first dimensions: one draw per episode
+    pooled = None if proposal is None or not kept else [q.repeat(s, 1) for q in episode_proposal(proposal, episodes)]
     memory = th.zeros(s, n_ep, memory_dim(policy), device=dev)
+    log_weights = th.full((s, n_ep), -math.log(s), device=dev)  # the particles' normalised weights
     out = []
     for t in range(horizon):
         x = th.cat([episodes.obs[:, t], episodes.act_a[:, t]], dim=1).expand(s, n_ep, -1)
@@ -105,14 +125,20 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         feats = th.cat([x, memory, eps], dim=2).reshape(s * n_ep, -1)
         correction = 0.0
         if proposal is None:  # one pass of pi_h for the weights and the move
-            latent, hidden = policy.mlp_extractor.actor_and_hidden(feats)
+            latent, hidden = ext.actor_and_hidden(feats)
         else:  # the particles proposed given the step's logged response, reweighed by the prior pi_h
-            ext, x_flat, m_flat = policy.mlp_extractor, x.reshape(s * n_ep, -1), memory.reshape(s * n_ep, -1)
+            x_flat, m_flat = x.reshape(s * n_ep, -1), memory.reshape(s * n_ep, -1)
             q_mean, q_log_std = proposal(x_flat, episodes.act_b[:, t].repeat(s, 1), m_flat)
+            if pooled is not None:  # the kept dimensions proposed from all the episode's steps
+                q_mean, q_log_std = (th.cat([whole[:, :kept], step[:, kept:]], dim=1)
+                                     for whole, step in zip(pooled, (q_mean, q_log_std), strict=True))
             hidden = q_mean + q_log_std.exp() * eps.reshape(s * n_ep, -1)
             p_mean, p_log_std = ext.confounder.gaussian(ext.hidden_context(feats))
-            correction = (gaussian_log_prob(hidden, p_mean, p_log_std)
-                          - gaussian_log_prob(hidden, q_mean, q_log_std)).reshape(s, n_ep)
+            drawn = 0 if t == 0 else kept  # after the first step the kept dimensions are not drawn again
+            hidden = ext.keep(hidden, m_flat)
+            correction = (gaussian_log_prob(hidden[:, drawn:], p_mean[:, drawn:], p_log_std[:, drawn:])
+                          - gaussian_log_prob(hidden[:, drawn:], q_mean[:, drawn:], q_log_std[:, drawn:])
+                          ).reshape(s, n_ep)
             latent = ext.actor_given_hidden(x_flat, hidden)
         dist = policy._get_action_dist_from_latent(latent)
         log_w = dist.log_prob(agent_actions(policy.action_space, episodes.act_b[:, t].repeat(s, 1))).reshape(s, n_ep)
@@ -122,17 +148,22 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
             log_a = platform.get_distribution(obs_h).log_prob(
                 agent_actions(platform.action_space, episodes.act_a[:, t].repeat(s, 1))).reshape(s, n_ep)
             log_w = log_w + log_a
-        step = th.logsumexp(log_w, dim=0) - math.log(s)
+        joint = th.logsumexp(log_weights + log_w, dim=0)
+        step = joint
         if platform is not None and conditional:
-            step = step - (th.logsumexp(log_a + correction, dim=0) - math.log(s))
+            step = joint - th.logsumexp(log_weights + log_a + correction, dim=0)
         out.append(step)
         if t + 1 < horizon:
+            alive = episodes.mask[:, t].bool()
             hidden = hidden.reshape(s, n_ep, hid)
-            with th.no_grad():
-                ancestors = th.multinomial(th.softmax(log_w, dim=0).T.cpu(), s, replacement=True,
-                                           generator=generator).T.to(dev)
-            moved = policy.memory_of(th.gather(hidden, 0, ancestors[..., None].expand(s, n_ep, hid)))
-            memory = th.where(episodes.mask[:, t].bool()[None, :, None], moved, memory)
+            if kept:  # no resampling: a particle's weight is its whole episode's so far (an importance-weighted bound)
+                log_weights = th.where(alive[None], log_weights + log_w - joint, log_weights)
+            else:
+                with th.no_grad():
+                    ancestors = th.multinomial(th.softmax(log_w, dim=0).T.cpu(), s, replacement=True,
+                                               generator=generator).T.to(dev)
+                hidden = th.gather(hidden, 0, ancestors[..., None].expand(s, n_ep, hid))
+            memory = th.where(alive[None, :, None], policy.memory_of(hidden), memory)
     return th.stack(out, dim=1) * episodes.mask
 
 

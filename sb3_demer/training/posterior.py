@@ -38,6 +38,7 @@ class HiddenPosterior(nn.Module):
                  activation_fn: type[nn.Module]) -> None:
         super().__init__()
         self.hidden_dim = hidden_dim
+        self.memory_dim = memory_dim
         self.net = nn.Sequential(*create_mlp(obs_act_dim + act_b_width + memory_dim, 2 * hidden_dim, list(net_arch),
                                              activation_fn))
 
