@@ -1,8 +1,8 @@
 """The confounding test on logs and the certificate that decides whether a candidate policy may replace the logged one.
 
-Small synthetic logs whose truth is known: a response that follows the action (``b = a + noise``), logged by a
-policy that explores around 0 from the observation alone, or by one that reads a hidden per-episode state that also
-drives the response while the action does nothing (confounded).
+Small synthetic logs whose truth is known (:mod:`sb3_demer.worlds.typed`): a response that follows the action
+(``b = a + noise``), logged by a policy that explores around 0 from the observation alone, or by one that reads a
+hidden per-episode type that also drives the response while the action does little or nothing (confounded).
 """
 
 import numpy as np
@@ -12,32 +12,15 @@ from sb3_demer import TrajectoryDataset
 from sb3_demer.certificate import Certificate, Certifier, logged_rewards
 from sb3_demer.confounding import confounding_test
 from sb3_demer.worlds import recommender as R
+from sb3_demer.worlds.typed import persistence, reward, transition, typed_logs
 
 N, T = 300, 6
-
-
-def reward(obs, act_a, act_b):
-    return act_b[:, 0]
-
-
-def transition(obs, act_a, act_b):
-    return np.concatenate([obs[:, :1] + 1.0, act_b], axis=1).astype(np.float32)  # step counter, last response
 
 
 def logs(confounded: bool, seed: int = 0, effect: float = 0.0) -> TrajectoryDataset:
     """``T``-step episodes: ``b = a + noise`` (unconfounded) or ``b = h + effect a + noise`` with ``a = h + noise``
     (confounded: the action looks more effective than it is because it was aimed at the hidden ``h``)."""
-    rng = np.random.default_rng(seed)
-    h = rng.normal(0.0, 1.0, N)
-    obs = np.zeros((N, T, 2), np.float32)
-    act_a, act_b = np.zeros((N, T, 1), np.float32), np.zeros((N, T, 1), np.float32)
-    o = np.zeros((N, 2), np.float32)
-    for t in range(T):
-        a = (h if confounded else 0.0) + rng.normal(0.0, 0.5, N)
-        b = (h + effect * a if confounded else a) + rng.normal(0.0, 0.3, N)
-        obs[:, t], act_a[:, t, 0], act_b[:, t, 0] = o, a, b
-        o = transition(o, a[:, None], b[:, None])
-    return TrajectoryDataset.from_arrays(obs, act_a, act_b)
+    return typed_logs(N, T, confounded, effect, seed)[0]
 
 
 class ActionFollows:
@@ -166,13 +149,8 @@ def test_a_deconfounding_world_writes_logs_with_the_logged_policys_targeting(dec
 
     data, world = deconfounded
 
-    def persistence(d):  # a_t on the previous response and on the mean of the earlier ones
-        a, b = d.act_a[:, :, 0], d.act_b[:, :, 0]
-        x = np.concatenate([np.stack([np.ones(N), b[:, t - 1], b[:, : t - 1].mean(1)], 1) for t in range(2, T)])
-        return np.linalg.lstsq(x, np.concatenate([a[:, t] for t in range(2, T)]), rcond=None)[0]
-
     real, sim = persistence(data), persistence(simulate_logged(world.world, data, transition, seed=0))
-    assert real[2] > 0.25 and sim[2] > 0.6 * real[2]  # the hidden state that the logged policy aimed at persists
+    assert real > 0.25 and sim > 0.6 * real  # the hidden state that the logged policy aimed at persists
     assert np.allclose(simulate_logged(world.world, data, transition, seed=3).act_b,
                        simulate_logged(world.world, data, transition, seed=3).act_b)
 
@@ -220,3 +198,12 @@ def test_train_platform_policy_certifies_logs_and_saves_the_verdict(clean_certif
     assert set(policy.certificate) >= {"deploy", "reason", "certified_value", "logged_value", "worlds"}
     policy.save(tmp_path / "p.zip")
     assert PlatformPolicy.load(tmp_path / "p.zip").certificate == policy.certificate
+
+
+def test_the_typed_worlds_exact_likelihood_prefers_the_true_effect():
+    from sb3_demer.worlds.typed import exact_log_likelihood
+
+    data = logs(confounded=True, effect=0.5, seed=4)
+    ll = {e: exact_log_likelihood(data, e) for e in (0.0, 0.5, 1.0)}
+    assert ll[0.5] > ll[0.0] + 0.05 and ll[0.5] > ll[1.0] + 0.05
+    assert persistence(data) > 0.25 and abs(persistence(logs(confounded=False, seed=4))) < 0.1

@@ -7,8 +7,8 @@ policy read the users' hidden interest):
    (``data/train.parquet``, ``data/test.parquet``: continuous topic scores, boolean clicks, so ``a_B`` is
    ``MultiBinary(5)``);
 2. each method rebuilds the world from the training logs (by default SUP, DEMER, DEMER with a hidden memory and the
-   deconfounding DEMER, ``DEMER-dc``, all fitted by maximum likelihood, ``trainer="likelihood"``); their held-out
-   log-likelihood of the test logs' clicks;
+   deconfounding DEMER whose hidden state is kept for the episode, ``DEMER-ep`` (``DEMER-dc``: not kept), all fitted
+   by maximum likelihood, ``trainer="likelihood"``); their held-out log-likelihood of the test logs' clicks;
 3. a platform policy is trained in each rebuilt world with the same SB3 algorithm and budget, and an **oracle** in
    the true world;
 4. every policy is evaluated in the true world on fresh users (clicks per session, 95% interval) and in its own
@@ -56,7 +56,7 @@ ORACLE, LOGGED = "oracle", "logged"
 class RecommenderConfig(WorldExperimentSettings):
     """Settings of the recommender experiment (the shared ones: :class:`WorldExperimentSettings`)."""
 
-    methods: tuple[str, ...] = derive(RunSettings, "methods", ("SUP", "DEMER", "DEMER-mem", "DEMER-dc"))
+    methods: tuple[str, ...] = derive(RunSettings, "methods", ("SUP", "DEMER", "DEMER-mem", "DEMER-ep"))
     # maximum marginal likelihood by default here: --trainer adversarial for Algorithm 1
     trainer: str = derive(MethodOptions, "trainer", "likelihood", cli="experiment", flag="--trainer", const=None)
     n_users: int = option(1000, "logged users (one session per period each)", cli="experiment", flag="--users",

@@ -1,0 +1,92 @@
+"""Does a deconfounding world account for the confounding, and can the certificate then judge in it?
+``python -m benchmarks.deconfounding [--seeds 0 1 2] [--epochs 400]``.
+
+Synthetic logs whose truth is known exactly (:mod:`sb3_demer.worlds.typed`): each episode (user) has a hidden type
+``h ~ N(0, 1)`` that persists; the logged policy aims at it, ``a = h + N(0, 0.5^2)``, and the response is
+``b = h + effect a + N(0, 0.3^2)`` (``effect`` 0.5); the observation is the step and the last response; 300 episodes
+of 6 steps.  Every model of the
+response given the action sees a slope of about 1.3 where the truth is 0.5.  Per seed (the logs' and the fit's):
+
+* the held-out conditional log-likelihood of ``b`` per step of the deconfounding DEMER without and with the
+  episode latent (``episode_latent=True``), beside the exact one (a Kalman filter of the true model);
+* whether the world's own logged-policy model reproduces the logs' persistence: the coefficient of ``a_t`` on the
+  mean of the responses before ``t - 1`` (the truth's is clearly positive; a world whose hidden state does not
+  persist gives about 0);
+* :func:`~sb3_demer.certificate.logged_process_check` and the certificate with ``on_confounded="check"`` for
+  constant policies, beside their true gain over the logged policy (``effect * value * T`` per episode).
+
+Prints a markdown table and writes ``deconfounding.json`` beside this file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+N, T, EFFECT = 300, 6, 0.5
+CANDIDATES = (1.5, 0.5, 0.0, -1.5)
+
+
+def one_seed(seed: int, epochs: int) -> dict[str, Any]:
+    from sb3_demer import DEMER
+    from sb3_demer.certificate import Certifier
+    from sb3_demer.confounding import confounding_test
+    from sb3_demer.episodes import simulate_logged
+    from sb3_demer.worlds.typed import exact_log_likelihood, persistence, reward, transition, typed_logs
+
+    train, _ = typed_logs(N, T, True, EFFECT, seed)
+    test, _ = typed_logs(N, T, True, EFFECT, seed + 1000)
+    conf = confounding_test(train, seed=seed)
+    out: dict[str, Any] = {"exact_ll": exact_log_likelihood(test, EFFECT), "persistence_logs": persistence(test),
+                           "confounding_z": conf.z}
+    for name, extra in (("DEMER-dc", {}), ("DEMER-ep", {"episode_latent": True})):
+        t0 = time.perf_counter()
+        world = DEMER(train, transition, deconfound=True, hidden_memory=True, hidden_dim=2, net_arch=[32, 32],
+                      trainer="likelihood", seed=seed, **extra).learn(epochs * train.n_steps)
+        seconds = time.perf_counter() - t0
+        ll = world.sequence_log_prob_b(test, n_samples=256, seed=seed)
+        certifier = Certifier(test, world, reward, transition, seed=seed, on_confounded="check")
+        certs = {v: certifier(lambda o, v=v: np.full((o.shape[0], 1), v, np.float32)) for v in CANDIDATES}
+        out[name] = {"seconds": seconds, "test_ll": float(ll[test.mask].mean()),
+                     "persistence_sim": persistence(simulate_logged(world.world, test, transition, seed=seed)),
+                     "check": certifier.checks[0],
+                     "certificates": {str(v): {"true_gain": EFFECT * v * T, "deploy": c.deploy,
+                                               "improvement": c.worlds[0]["improvement"] if c.worlds else None}
+                                      for v, c in certs.items()}}
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    import torch as th
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--epochs", type=int, default=400, help="the likelihood trainer's budget, in passes over the logs")
+    p.add_argument("--out", default=os.path.join(HERE, "deconfounding.json"))
+    args = p.parse_args(argv)
+    th.set_num_threads(1)
+    results = {str(s): one_seed(s, args.epochs) for s in args.seeds}
+    print("| seed | world | held-out LL (exact) | persistence sim (logs) | check | certified gain for a = "
+          + " / ".join(f"{v:g}" for v in CANDIDATES) + " (truth) |\n|---|---|---|---|---|---|")
+    for s, r in results.items():
+        for name in ("DEMER-dc", "DEMER-ep"):
+            w = r[name]
+            gains = " / ".join("refused" if not c["deploy"] else f"{c['improvement']:.2f}"
+                               for c in w["certificates"].values())
+            truth = " / ".join(f"{c['true_gain']:g}" for c in w["certificates"].values())
+            print(f"| {s} | {name} | {w['test_ll']:.3f} ({r['exact_ll']:.3f}) | {w['persistence_sim']:.2f} "
+                  f"({r['persistence_logs']:.2f}) | {'passes' if w['check']['passed'] else 'fails'} | {gains} "
+                  f"({truth}) |", flush=True)
+    with open(args.out, "w") as f:
+        json.dump(results, f, indent=2, default=float)
+    return results
+
+
+if __name__ == "__main__":
+    main()
