@@ -124,7 +124,7 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         eps = th.randn(s, n_ep, hid, generator=generator).to(dev)
         feats = th.cat([x, memory, eps], dim=2).reshape(s * n_ep, -1)
         correction = 0.0
-        if proposal is None:  # one pass of pi_h for the weights and the move
+        if proposal is None or (t > 0 and kept == hid):  # one pass of pi_h (or the kept draw) for weights and move
             latent, hidden = ext.actor_and_hidden(feats)
         else:  # the particles proposed given the step's logged response, reweighed by the prior pi_h
             x_flat, m_flat = x.reshape(s * n_ep, -1), memory.reshape(s * n_ep, -1)
