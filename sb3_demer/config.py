@@ -168,7 +168,7 @@ class WorldConfig(_Config):
         if self.episode_latent and not self.hidden_memory:
             raise ValueError("episode_latent: a hidden state kept for the whole episode is carried in the hidden "
                              f"memory: it needs hidden_memory=True, found episode_latent={self.episode_latent}")
-        if self.episode_latent > self.hidden_dim and self.hidden_dim:
+        if self.episode_latent > self.hidden_dim:  # a hidden memory has hidden_dim > 0 (above)
             raise ValueError(f"episode_latent: expected at most hidden_dim = {self.hidden_dim} kept dimensions, found "
                              f"{self.episode_latent}")
         if self.deconfound and not (self.hidden_memory and self.learn_platform):

@@ -293,4 +293,3 @@ class ConfounderPolicy(ActorCriticPolicy):
         ``<o_A, a_A, m, eps>`` ``(n, feature_dim)``: what a simulator with a hidden memory carries to the next step."""
         x = th.as_tensor(np.asarray(obs, np.float32), device=self.device)
         return self.memory_of(self.mlp_extractor.hidden_action(x).cpu().numpy())  # type: ignore[return-value]
-
