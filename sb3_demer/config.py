@@ -154,12 +154,21 @@ class WorldConfig(_Config):
                                            "bound per episode (no resampling), the proposal of the kept dimensions "
                                            "seeing all the episode's steps (``LikelihoodConfig.posterior``).  "
                                            "``True``: every dimension; 0: none")
+    platform_components: int = option(1, "beyond the paper, in a deconfounding world: the model of the logged "
+                                         "platform policy ``pi_a(a_A | o_A, a_H)`` is a mixture of this many "
+                                         "diagonal Gaussians whose weights, means and spreads read its input "
+                                         "(:class:`~sb3_demer.mixture.MixturePolicy`), so a logged policy that aims "
+                                         "at the hidden state at some steps and explores at the others is one of "
+                                         "its members; one Gaussian cannot be both, and a world whose logged policy "
+                                         "cannot replay the logs fails ``Certifier(on_confounded=\"check\")``.  1: "
+                                         "one Gaussian (SB3's).  Needs ``deconfound``", minimum=1)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_dim", _integer("hidden_dim", self.hidden_dim, 0))
         if isinstance(self.episode_latent, bool):  # True: every dimension of a_H
             object.__setattr__(self, "episode_latent", self.hidden_dim if self.episode_latent else 0)
         object.__setattr__(self, "episode_latent", _integer("episode_latent", self.episode_latent, 0))
+        object.__setattr__(self, "platform_components", _integer("platform_components", self.platform_components, 1))
         for name in ("hidden_memory", "deconfound"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected True or False, found {getattr(self, name)!r}")
@@ -176,6 +185,10 @@ class WorldConfig(_Config):
                              "is identified by its persistence over an episode: it needs hidden_memory=True and a "
                              f"learned platform policy, found hidden_memory={self.hidden_memory}, "
                              f"learn_platform={self.learn_platform}")
+        if self.platform_components > 1 and not self.deconfound:
+            raise ValueError("platform_components: a mixture models the logged platform policy of a deconfounding "
+                             "world (fitted by likelihood; TRPO's platform agent needs one Gaussian): it needs "
+                             f"deconfound=True, found platform_components={self.platform_components}")
         object.__setattr__(self, "net_arch", _arch("net_arch", self.net_arch, allow_none=False))
         object.__setattr__(self, "joint_net_arch", _arch("joint_net_arch", self.joint_net_arch))
         if self.activation_fn not in ACTIVATIONS:

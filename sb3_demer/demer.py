@@ -191,4 +191,5 @@ class MAIL(AdversarialReconstruction):
 
 
 constructor(DEMER, OPTIONS, extra={"recipe": RECIPE_DOC})
-constructor(MAIL, OPTIONS.without("hidden_dim", "hidden_memory", "deconfound", "episode_latent"), extra={"recipe": RECIPE_DOC})
+constructor(MAIL, OPTIONS.without("hidden_dim", "hidden_memory", "deconfound", "episode_latent",
+                                   "platform_components"), extra={"recipe": RECIPE_DOC})

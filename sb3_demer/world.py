@@ -29,6 +29,7 @@ from torch import nn
 
 from sb3_demer.config import ACTIVATIONS, WorldConfig
 from sb3_demer.data import DataSpec, TrajectoryDataset
+from sb3_demer.mixture import MixturePolicy
 from sb3_demer.policies import ConfounderPolicy
 from sb3_demer.serialization import SavedFile, read_file, write_file
 from wrappers.common import (
@@ -65,10 +66,16 @@ def platform_spaces(spec: DataSpec, config: WorldConfig) -> tuple[Any, Any]:
     return unbounded_box(width), platform_action_space(spec, config.act_a_margin)
 
 
+def platform_policy_class(config: WorldConfig) -> type[ActorCriticPolicy]:
+    """The class of ``pi_a``: SB3's ``MlpPolicy``, or a Gaussian mixture (``platform_components > 1``)."""
+    return MixturePolicy if config.platform_components > 1 else ActorCriticPolicy
+
+
 def platform_policy_kwargs(config: WorldConfig) -> dict[str, Any]:
-    """Constructor arguments of the platform policy ``pi_a`` (an SB3 ``MlpPolicy``)."""
+    """Constructor arguments of the platform policy ``pi_a`` (an SB3 ``MlpPolicy`` or a :class:`MixturePolicy`)."""
+    mixture = {"n_components": config.platform_components} if config.platform_components > 1 else {}
     return {"net_arch": {"pi": list(config.net_arch), "vf": list(config.net_arch)},
-            "activation_fn": getattr(nn, ACTIVATIONS[config.activation_fn]), **config.policy_kwargs}
+            "activation_fn": getattr(nn, ACTIVATIONS[config.activation_fn]), **mixture, **config.policy_kwargs}
 
 
 def platform_input(world: ReconstructedWorld, obs_n: np.ndarray, deterministic: bool,
@@ -229,8 +236,8 @@ class ReconstructedWorld:
         if config.learn_platform:
             if seed is not None:
                 set_random_seed(seed + 1, using_cuda=device.type == "cuda")
-            platform = ActorCriticPolicy(*platform_spaces(spec, config), schedule,
-                                         **platform_policy_kwargs(config)).to(device)
+            platform = platform_policy_class(config)(*platform_spaces(spec, config), schedule,
+                                                     **platform_policy_kwargs(config)).to(device)
         return cls(spec, config, joint, platform, transition)
 
     @property
@@ -535,4 +542,4 @@ class ReconstructedWorld:
 
 
 __all__ = ["ExtrapolationWarning", "RangeMonitor", "ReconstructedWorld", "columns_of", "joint_policy_kwargs",
-           "platform_policy_kwargs", "require_transition"]
+           "platform_policy_class", "platform_policy_kwargs", "require_transition"]

@@ -218,8 +218,9 @@ class PolicySampler:
     Sampling with an explicit generator keeps a seeded env reproducible whatever else uses torch's global RNG
     (``generator=None`` uses the global one).  An instance is a :data:`Sampler`.
 
-    :param policy: an SB3 policy with a diagonal Gaussian action distribution (a ``Box`` ``action_space``) or
-        a categorical / Bernoulli one (a discrete ``action_space``)
+    :param policy: an SB3 policy with a diagonal Gaussian action distribution (a ``Box`` ``action_space``; or a
+        distribution with a ``draw(generator, deterministic)`` method, such as a Gaussian mixture) or a categorical /
+        Bernoulli one (a discrete ``action_space``)
     :param action_space: a ``Box``: actions are clipped to it, as SB3 does before ``env.step``; a discrete space:
         actions are returned one-hot (:func:`to_features`), the mode where ``deterministic``
     """
@@ -234,7 +235,10 @@ class PolicySampler:
     def __call__(self, obs: np.ndarray, generator: th.Generator | None, deterministic: bool = False) -> np.ndarray:
         """:param obs: normalised observations ``(n, obs_dim)`` -> actions ``(n, act_dim)`` (one-hot ``(n, width)``
         for a discrete space)"""
-        dist = self.policy.get_distribution(th.as_tensor(obs, device=self.policy.device)).distribution
+        wrapper = self.policy.get_distribution(th.as_tensor(obs, device=self.policy.device))
+        if hasattr(wrapper, "draw"):  # a distribution that draws its own samples (sb3_demer.mixture)
+            return th.clamp(wrapper.draw(generator, deterministic), self.low, self.high).numpy()
+        dist = wrapper.distribution
         if is_discrete(self.space):
             return to_features(self.space, self._discrete(dist, generator, deterministic).numpy())
         action = dist.mean.cpu()
