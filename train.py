@@ -75,10 +75,8 @@ def _experiment_parser(sub: argparse._SubParsersAction, task: str) -> argparse.A
     methods = [m.lower() for m in (*METHOD_NAMES, *VARIANTS)]
     g.add_argument("--method", default=["all"], nargs="+", choices=("all", *methods),
                    help=cli_help(field_of(cls, "methods").metadata["doc"]) + "; all: the task's default set ("
-                   + " ".join(m.lower() for m in field_of(cls, "methods").default) + "); demer-mem: DEMER whose hidden "
-                   "confounder observes its previous hidden action (hidden_memory); demer-dc: the deconfounding DEMER "
-                   "(a persistent hidden state the logged platform policy reads too; with the likelihood trainer); "
-                   "demer-ep: the same, its hidden state kept for the whole episode (episode_latent)")
+                   + " ".join(m.lower() for m in field_of(cls, "methods").default) + "); "
+                   + "; ".join(f"{name.lower()}: {v.doc}" for name, v in VARIANTS.items()))
     g.add_argument("--recipe", default=None, choices=sorted(RECIPES),
                    help="a named recipe's world settings (sb3_demer/recipes.py; the flags below win over it)")
     add_flags(tp, cls, groups)  # the other groups in the order of the fields

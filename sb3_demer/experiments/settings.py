@@ -6,7 +6,7 @@ import dataclasses
 import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, NamedTuple, TypeVar
 
 from sb3_demer.config import (  # noqa: F401 (merge_kwargs: the experiments' constructor arguments are merged by it)
     TRAINERS,
@@ -190,12 +190,26 @@ def training_kwargs(cfg: RunSettings) -> dict[str, Any]:
     return out
 
 
-#: variants the experiments compare beside the four methods: name -> (method, its constructor arguments)
-VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
-    "DEMER-mem": ("DEMER", {"hidden_memory": True}),
-    "DEMER-dc": ("DEMER", {"hidden_memory": True, "deconfound": True}),  # the deconfounding world (likelihood trainer)
-    # the same, its hidden state kept for the whole episode
-    "DEMER-ep": ("DEMER", {"hidden_memory": True, "deconfound": True, "episode_latent": True}),
+class Variant(NamedTuple):
+    """A variant an experiment compares beside the four methods: the method, its constructor arguments, its help."""
+
+    method: str
+    kwargs: dict[str, Any]
+    doc: str
+
+
+#: variants the experiments compare beside the four methods, by name
+VARIANTS: dict[str, Variant] = {
+    "DEMER-mem": Variant("DEMER", {"hidden_memory": True},
+                         "DEMER whose hidden confounder observes its previous hidden action (hidden_memory)"),
+    "DEMER-dc": Variant("DEMER", {"hidden_memory": True, "deconfound": True},
+                        "the deconfounding DEMER (a persistent hidden state the logged platform policy reads too; "
+                        "with the likelihood trainer)"),
+    "DEMER-ep": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "episode_latent": True},
+                        "the same, its hidden state kept for the whole episode (episode_latent)"),
+    "DEMER-mix": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "episode_latent": True,
+                                   "platform_components": 2},
+                         "the same, its model of the logged policy a mixture of two Gaussians (platform_components)"),
 }
 
 
