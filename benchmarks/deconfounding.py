@@ -8,7 +8,9 @@ of 6 steps.  Every model of the
 response given the action sees a slope of about 1.3 where the truth is 0.5.  Per seed (the logs' and the fit's):
 
 * the held-out conditional log-likelihood of ``b`` per step of the deconfounding DEMER without and with the
-  episode latent (``episode_latent=True``), beside the exact one (a Kalman filter of the true model);
+  episode latent (``episode_latent=True``), and with it and a two-component mixture as the model of the logged
+  policy (``platform_components=2``; the logged policy here is one Gaussian), beside the exact one (a Kalman filter
+  of the true model);
 * whether the world's own logged-policy model reproduces the logs' persistence: the coefficient of ``a_t`` on the
   mean of the responses before ``t - 1`` (the truth's is clearly positive; a world whose hidden state does not
   persist gives about 0);
@@ -31,6 +33,9 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 N, T, EFFECT = 300, 6, 0.5
 CANDIDATES = (1.5, 0.5, 0.0, -1.5)
+#: the deconfounding worlds compared, by their variant's name (sb3_demer.experiments.settings.VARIANTS)
+WORLDS = {"DEMER-dc": {}, "DEMER-ep": {"episode_latent": True},
+          "DEMER-mix": {"episode_latent": True, "platform_components": 2}}
 
 
 def one_seed(seed: int, epochs: int) -> dict[str, Any]:
@@ -45,7 +50,7 @@ def one_seed(seed: int, epochs: int) -> dict[str, Any]:
     conf = confounding_test(train, seed=seed)
     out: dict[str, Any] = {"exact_ll": exact_log_likelihood(test, EFFECT), "persistence_logs": persistence(test),
                            "confounding_z": conf.z}
-    for name, extra in (("DEMER-dc", {}), ("DEMER-ep", {"episode_latent": True})):
+    for name, extra in WORLDS.items():
         t0 = time.perf_counter()
         world = DEMER(train, transition, deconfound=True, hidden_memory=True, hidden_dim=2, net_arch=[32, 32],
                       trainer="likelihood", seed=seed, **extra).learn(epochs * train.n_steps)
@@ -75,7 +80,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print("| seed | world | held-out LL (exact) | persistence sim (logs) | check | certified gain for a = "
           + " / ".join(f"{v:g}" for v in CANDIDATES) + " (truth) |\n|---|---|---|---|---|---|")
     for s, r in results.items():
-        for name in ("DEMER-dc", "DEMER-ep"):
+        for name in WORLDS:
             w = r[name]
             gains = " / ".join("refused" if not c["deploy"] else f"{c['improvement']:.2f}"
                                for c in w["certificates"].values())

@@ -160,8 +160,11 @@ class WorldConfig(_Config):
                                          "(:class:`~sb3_demer.mixture.MixturePolicy`), so a logged policy that aims "
                                          "at the hidden state at some steps and explores at the others is one of "
                                          "its members; one Gaussian cannot be both, and a world whose logged policy "
-                                         "cannot replay the logs fails ``Certifier(on_confounded=\"check\")``.  1: "
-                                         "one Gaussian (SB3's).  Needs ``deconfound``", minimum=1)
+                                         "cannot replay the logs fails ``Certifier(on_confounded=\"check\")``.  "
+                                         "Measured, it does not deconfound: which component acts is a latent drawn "
+                                         "afresh at every step, which can explain the aim instead of the kept "
+                                         "hidden state (docs/deconfounding.md).  1: one Gaussian (SB3's).  Needs "
+                                         "``deconfound``", minimum=1)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_dim", _integer("hidden_dim", self.hidden_dim, 0))

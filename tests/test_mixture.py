@@ -86,6 +86,9 @@ def test_a_deconfounding_world_with_a_mixture_saves_loads_and_is_refused_elsewhe
     obs, act_a, _ = data.flat()
     assert isinstance(back.world.platform_policy, MixturePolicy)
     assert np.array_equal(back.log_prob_a(obs, act_a), model.log_prob_a(obs, act_a))
+    for deterministic in (True, False):  # the logged policy's model acts within the logged range
+        pred = back.predict_action_a(obs, deterministic=deterministic, generator=th.Generator().manual_seed(0))
+        assert pred.shape == act_a.shape and act_a.min() - 1e-6 <= pred.min() <= pred.max() <= act_a.max() + 1e-6
     with pytest.raises(ValueError, match="platform_components: .* needs deconfound=True, found platform_components=2"):
         DEMER(data, transition, hidden_memory=True, platform_components=2, **kw)
     with pytest.raises(ValueError, match="platform_components: .* needs deconfound=True"):
