@@ -43,6 +43,7 @@ from sb3_demer.experiments.settings import (
     training_kwargs,
     write_period_logs,
 )
+from sb3_demer.experiments.sessions import SessionsConfig
 from sb3_demer.jobs import run_jobs
 from sb3_demer.options import derive, documented, option
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
@@ -59,8 +60,7 @@ class RecommenderConfig(WorldExperimentSettings):
     methods: tuple[str, ...] = derive(RunSettings, "methods", ("SUP", "DEMER", "DEMER-mem", "DEMER-ep"))
     # maximum marginal likelihood by default here: --trainer adversarial for Algorithm 1
     trainer: str = derive(MethodOptions, "trainer", "likelihood", cli="experiment", flag="--trainer", const=None)
-    n_users: int = option(1000, "logged users (one session per period each)", cli="experiment", flag="--users",
-                          minimum=1)
+    n_users: int = derive(SessionsConfig, "n_users", 1000, minimum=1)
     horizon: int = derive(WorldExperimentSettings, "horizon", 30)
     confounding: float = option(0.2, "the logged policy's probability of focusing a slate on the user's hidden "
                                      "interest, in [0, 1] (0: random logging)", cli="experiment", minimum=0)
