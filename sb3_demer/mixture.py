@@ -44,7 +44,6 @@ class GaussianMixtureDistribution(Distribution):
     def __init__(self, action_dim: int, n_components: int) -> None:
         super().__init__()
         self.action_dim, self.n_components = int(action_dim), int(n_components)
-        self.logits: th.Tensor | None = None
         self.probs: th.Tensor | None = None
         self.means: th.Tensor | None = None
         self.stds: th.Tensor | None = None
@@ -71,8 +70,7 @@ class GaussianMixtureDistribution(Distribution):
 
     def proba_distribution(self, params: th.Tensor) -> GaussianMixtureDistribution:
         k, d = self.n_components, self.action_dim
-        self.logits = params[:, :k]
-        self.probs = WEIGHT_FLOOR + (1.0 - k * WEIGHT_FLOOR) * th.softmax(self.logits, dim=1)
+        self.probs = WEIGHT_FLOOR + (1.0 - k * WEIGHT_FLOOR) * th.softmax(params[:, :k], dim=1)
         self.means = params[:, k : k + k * d].reshape(-1, k, d)
         self.stds = params[:, k + k * d :].reshape(-1, k, d).clamp(*LOG_STD_RANGE).exp()
         self.distribution = MixtureSameFamily(Categorical(probs=self.probs),
