@@ -33,9 +33,8 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 N, T, EFFECT = 300, 6, 0.5
 CANDIDATES = (1.5, 0.5, 0.0, -1.5)
-#: the deconfounding worlds compared, by their variant's name (sb3_demer.experiments.settings.VARIANTS)
-WORLDS = {"DEMER-dc": {}, "DEMER-ep": {"episode_latent": True},
-          "DEMER-mix": {"episode_latent": True, "platform_components": 2}}
+#: the deconfounding worlds compared: variants of sb3_demer.experiments.settings.VARIANTS
+WORLDS = ("DEMER-dc", "DEMER-ep", "DEMER-mix")
 
 
 def one_seed(seed: int, epochs: int) -> dict[str, Any]:
@@ -43,6 +42,7 @@ def one_seed(seed: int, epochs: int) -> dict[str, Any]:
     from sb3_demer.certificate import Certifier
     from sb3_demer.confounding import confounding_test
     from sb3_demer.episodes import simulate_logged
+    from sb3_demer.experiments.settings import VARIANTS
     from sb3_demer.worlds.typed import exact_log_likelihood, persistence, reward, transition, typed_logs
 
     train, _ = typed_logs(N, T, True, EFFECT, seed)
@@ -50,10 +50,10 @@ def one_seed(seed: int, epochs: int) -> dict[str, Any]:
     conf = confounding_test(train, seed=seed)
     out: dict[str, Any] = {"exact_ll": exact_log_likelihood(test, EFFECT), "persistence_logs": persistence(test),
                            "confounding_z": conf.z}
-    for name, extra in WORLDS.items():
+    for name in WORLDS:
         t0 = time.perf_counter()
-        world = DEMER(train, transition, deconfound=True, hidden_memory=True, hidden_dim=2, net_arch=[32, 32],
-                      trainer="likelihood", seed=seed, **extra).learn(epochs * train.n_steps)
+        world = DEMER(train, transition, hidden_dim=2, net_arch=[32, 32], trainer="likelihood", seed=seed,
+                      **VARIANTS[name].kwargs).learn(epochs * train.n_steps)
         seconds = time.perf_counter() - t0
         ll = world.sequence_log_prob_b(test, n_samples=256, seed=seed)
         certifier = Certifier(test, world, reward, transition, seed=seed, on_confounded="check")
