@@ -34,10 +34,10 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 N, T, EFFECT = 300, 6, 0.5
 CANDIDATES = (1.5, 0.5, 0.0, -1.5)
 #: the deconfounding worlds compared: variants of sb3_demer.experiments.settings.VARIANTS
-WORLDS = ("DEMER-dc", "DEMER-ep", "DEMER-mix")
+WORLDS = ("DEMER-dc", "DEMER-ep", "DEMER-mix", "DEMER-types")
 
 
-def one_seed(seed: int, epochs: int) -> dict[str, Any]:
+def one_seed(seed: int, epochs: int, worlds: tuple[str, ...] = WORLDS) -> dict[str, Any]:
     from sb3_demer import DEMER
     from sb3_demer.certificate import Certifier
     from sb3_demer.confounding import confounding_test
@@ -50,10 +50,11 @@ def one_seed(seed: int, epochs: int) -> dict[str, Any]:
     conf = confounding_test(train, seed=seed)
     out: dict[str, Any] = {"exact_ll": exact_log_likelihood(test, EFFECT), "persistence_logs": persistence(test),
                            "confounding_z": conf.z}
-    for name in WORLDS:
+    for name in worlds:
         t0 = time.perf_counter()
-        world = DEMER(train, transition, hidden_dim=2, net_arch=[32, 32], trainer="likelihood", seed=seed,
-                      **VARIANTS[name].kwargs).learn(epochs * train.n_steps)
+        kwargs = VARIANTS[name].kwargs  # a_H of 2 dimensions, or the types' one-hot code
+        world = DEMER(train, transition, hidden_dim=kwargs.get("hidden_types", 2), net_arch=[32, 32],
+                      trainer="likelihood", seed=seed, **kwargs).learn(epochs * train.n_steps)
         seconds = time.perf_counter() - t0
         ll = world.sequence_log_prob_b(test, n_samples=256, seed=seed)
         certifier = Certifier(test, world, reward, transition, seed=seed, on_confounded="check")
@@ -73,14 +74,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--epochs", type=int, default=400, help="the likelihood trainer's budget, in passes over the logs")
+    p.add_argument("--worlds", nargs="+", choices=WORLDS, default=list(WORLDS),
+                   help="the worlds to fit; the others' rows already in --out are kept")
     p.add_argument("--out", default=os.path.join(HERE, "deconfounding.json"))
     args = p.parse_args(argv)
     th.set_num_threads(1)
-    results = {str(s): one_seed(s, args.epochs) for s in args.seeds}
+    results = {}
+    if os.path.exists(args.out) and set(args.worlds) != set(WORLDS):
+        with open(args.out) as f:
+            results = json.load(f)
+    for s in args.seeds:
+        results[str(s)] = {**results.get(str(s), {}), **one_seed(s, args.epochs, tuple(args.worlds))}
     print("| seed | world | held-out LL (exact) | persistence sim (logs) | check | certified gain for a = "
           + " / ".join(f"{v:g}" for v in CANDIDATES) + " (truth) |\n|---|---|---|---|---|---|")
     for s, r in results.items():
-        for name in WORLDS:
+        for name in (w for w in WORLDS if w in r):
             w = r[name]
             gains = " / ".join("refused" if not c["deploy"] else f"{c['improvement']:.2f}"
                                for c in w["certificates"].values())

@@ -107,7 +107,7 @@ class SUP(Reconstruction):
         return self.trainer.n_epochs_trained
 
 
-constructor(GAIL, OPTIONS.without("hidden_dim", "hidden_memory", "deconfound", "episode_latent", "platform_components",
-                                   "learn_platform"),
+constructor(GAIL, OPTIONS.without("hidden_dim", "hidden_memory", "deconfound", "episode_latent", "hidden_types",
+                                   "platform_components", "learn_platform"),
             extra={"recipe": RECIPE_DOC})
 constructor(SUP, SUP_OPTIONS, extra={"recipe": RECIPE_DOC})

@@ -154,6 +154,14 @@ class WorldConfig(_Config):
                                            "bound per episode (no resampling), the proposal of the kept dimensions "
                                            "seeing all the episode's steps (``LikelihoodConfig.posterior``).  "
                                            "``True``: every dimension; 0: none")
+    hidden_types: int = option(0, "beyond the paper, with ``hidden_memory``: the hidden state kept for the episode "
+                                  "is one of this many types (a user's taste among a few, a driver's kind): "
+                                  "``a_H`` is the type's one-hot code, drawn at an episode's first step from "
+                                  "``pi_h(o_A)``'s categorical distribution and kept (``hidden_dim`` and "
+                                  "``episode_latent`` are then this number).  The likelihood sums over the types, "
+                                  "exactly: no particles, no learned posterior; a finite mixture of whole episodes "
+                                  "is identified by their length (docs/deconfounding.md).  Needs the likelihood "
+                                  "trainer; 0: a Gaussian ``a_H``", minimum=0)
     platform_components: int = option(1, "beyond the paper, in a deconfounding world: the model of the logged "
                                          "platform policy ``pi_a(a_A | o_A, a_H)`` is a mixture of this many "
                                          "diagonal Gaussians whose weights, means and spreads read its input "
@@ -168,6 +176,9 @@ class WorldConfig(_Config):
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_dim", _integer("hidden_dim", self.hidden_dim, 0))
+        object.__setattr__(self, "hidden_types", _integer("hidden_types", self.hidden_types, 0))
+        if self.hidden_types:
+            self._check_types()
         if isinstance(self.episode_latent, bool):  # True: every dimension of a_H
             object.__setattr__(self, "episode_latent", self.hidden_dim if self.episode_latent else 0)
         object.__setattr__(self, "episode_latent", _integer("episode_latent", self.episode_latent, 0))
@@ -201,6 +212,22 @@ class WorldConfig(_Config):
         object.__setattr__(self, "policy_kwargs", dict(self.policy_kwargs))
         for name in ("act_b_margin", "act_a_margin"):
             object.__setattr__(self, name, _non_negative(name, getattr(self, name)))
+
+    def _check_types(self) -> None:
+        """``hidden_types``: a one-hot ``a_H`` of that width, all of it kept for the episode in the hidden memory."""
+        k = self.hidden_types
+        if k < 2:
+            raise ValueError(f"hidden_types: expected 0 (a Gaussian a_H) or at least 2 types, found {k}")
+        if not self.hidden_memory:
+            raise ValueError("hidden_types: the type is kept for the episode in the hidden memory: it needs "
+                             f"hidden_memory=True, found hidden_types={k}")
+        if self.hidden_dim != k:
+            raise ValueError(f"hidden_dim: a_H is the type's one-hot code: expected hidden_dim = hidden_types = {k}, "
+                             f"found {self.hidden_dim}")
+        if not (isinstance(self.episode_latent, bool) or self.episode_latent in (0, k)):
+            raise ValueError(f"episode_latent: the type is kept for the whole episode: expected True or {k} "
+                             f"(hidden_types), found {self.episode_latent}")
+        object.__setattr__(self, "episode_latent", k)
 
     @property
     def memory_dim(self) -> int:
@@ -375,6 +402,11 @@ class LikelihoodConfig(_Config):
                                           "deconfounding world (``WorldConfig.deconfound``), where it is what makes "
                                           "the hidden state carry what the logged policy read "
                                           "(docs/deconfounding.md), off otherwise")
+    type_init_epochs: int = option(10, "with hidden types (``WorldConfig.hidden_types``): epochs fitting the "
+                                       "networks to a k-means clustering of the training episodes (by their mean "
+                                       "logged actions) before the exact likelihood, without which the types start "
+                                       "alike and one ends with all the weight (:mod:`sb3_demer.training.types`); "
+                                       "0: none", minimum=0)
     seed: int | None = option(None, "seed of the split, the minibatches, the noise and the networks")
 
     def __post_init__(self) -> None:
@@ -385,6 +417,7 @@ class LikelihoodConfig(_Config):
         for name in ("patience", "batch_size", "n_samples"):
             object.__setattr__(self, name, _integer(name, getattr(self, name), 1))
         object.__setattr__(self, "lr_patience", _integer("lr_patience", self.lr_patience, 0))
+        object.__setattr__(self, "type_init_epochs", _integer("type_init_epochs", self.type_init_epochs, 0))
         if self.posterior not in (None, True, False):
             raise ValueError(f"posterior: expected True, False or None (on for a deconfounding world), found "
                              f"{self.posterior!r}")

@@ -77,7 +77,11 @@ class AdversarialReconstruction(Reconstruction):
                              f"trainer, found trainer {trainer!r} (use trainer='likelihood')")
         self._algo = o["algo"]
         world = world_fields(o)
-        world["hidden_dim"] = data.dims[1] if o["hidden_dim"] is None else o["hidden_dim"]
+        if o["hidden_types"] and trainer != "likelihood":
+            raise ValueError(f"hidden_types: the likelihood sums over the types (pi_h's draw of one has no gradient),"
+                             f" found trainer {trainer!r} (use trainer='likelihood')")
+        default_dim = o["hidden_types"] or data.dims[1]  # a one-hot type, else the dimension of a_A (paper)
+        world["hidden_dim"] = default_dim if o["hidden_dim"] is None else o["hidden_dim"]
         self.world_config = WorldConfig(**world, method=self.method_name)
         self.config = AdversarialConfig(**{**Options.of(AdversarialConfig, o), "algo": resolve_algo(o["algo"])[0],
                                            "agent_kwargs": dict(o["agent_kwargs"] or {})})
@@ -185,6 +189,8 @@ class MAIL(AdversarialReconstruction):
             raise ValueError("hidden_dim: MAIL has no hidden confounder; use DEMER for hidden_dim > 0")
         if kwargs.pop("hidden_memory", False):
             raise ValueError("hidden_memory: MAIL has no hidden confounder to keep a memory; use DEMER")
+        if kwargs.pop("hidden_types", 0):
+            raise ValueError("hidden_types: MAIL has no hidden confounder to be one of some types; use DEMER")
         net_arch = kwargs.get("net_arch") or [64, 64]
         kwargs.setdefault("joint_net_arch", list(net_arch) * 2)
         super().__init__(data, transition, hidden_dim=0, **kwargs)
@@ -192,4 +198,4 @@ class MAIL(AdversarialReconstruction):
 
 constructor(DEMER, OPTIONS, extra={"recipe": RECIPE_DOC})
 constructor(MAIL, OPTIONS.without("hidden_dim", "hidden_memory", "deconfound", "episode_latent",
-                                   "platform_components"), extra={"recipe": RECIPE_DOC})
+                                   "hidden_types", "platform_components"), extra={"recipe": RECIPE_DOC})

@@ -27,11 +27,15 @@ innovations around a wide first-day spread.  The simulator keeps ``m`` per traje
 state, as ``eps`` is), so log-probabilities, entropy and KL stay exact given the observation; ``pi_b`` still sees
 ``<o_A, a_A, a_H>``.  The rebuilt world then carries a latent state through time.  With an **episode latent**
 (``episode_latent = k``) the first ``k`` dimensions of ``a_H`` are drawn at an episode's first step only and copied
-from the memory afterwards: a hidden state that persists for the whole episode by construction.
+from the memory afterwards: a hidden state that persists for the whole episode by construction.  With **hidden
+types** (``hidden_types = K``) the kept hidden state is one of ``K`` types, ``a_H`` the type's one-hot code, drawn
+at an episode's first step from ``pi_h``'s categorical distribution (:class:`HiddenTypes`; the exogenous ``eps``
+picks it by the inverse CDF) and kept: the episodes' likelihood is then a sum over ``K`` types, exact.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -80,6 +84,43 @@ class HiddenConfounder(nn.Module):
         return out[:, : self.hidden_dim], (self.log_std + out[:, self.hidden_dim :]).clamp(*LOG_STD_RANGE)
 
 
+class HiddenTypes(nn.Module):
+    """``pi_h`` of a world whose kept hidden state is one of ``K`` types: ``a_H`` is the one-hot code of a type drawn
+    from ``softmax(logits(o_A, m))`` (``WorldConfig.hidden_types``).
+
+    The draw is a function of the exogenous noise, as :class:`HiddenConfounder`'s is: the type is the inverse CDF
+    of the categorical distribution at ``Phi(eps_1)`` (the standard normal CDF of ``eps``'s first coordinate), so a
+    simulator that draws ``eps ~ N(0, I)`` draws the type with its probability; ``eps = 0`` (SB3's deterministic
+    action) gives the most probable type.  It is not differentiable in the logits: the likelihood sums over the
+    types instead (:func:`~sb3_demer.training.likelihood.filtered_log_likelihood`).
+
+    :param input_dim: ``pi_h``'s input width (``<o_A, m>``)
+    :param n_types: ``K``, also ``a_H``'s dimension
+    :param net_arch: hidden layers of the logits network
+    :param activation_fn: activation of the hidden layers
+    """
+
+    def __init__(self, input_dim: int, n_types: int, net_arch: list[int], activation_fn: type[nn.Module]) -> None:
+        super().__init__()
+        if n_types < 2:
+            raise ValueError(f"hidden_types: expected at least 2 types, found {n_types}")
+        self.hidden_dim = self.n_types = n_types
+        self.logits_net = nn.Sequential(*create_mlp(input_dim, n_types, list(net_arch), activation_fn))
+
+    def log_probs(self, context: th.Tensor) -> th.Tensor:
+        """``log p(type | context)`` ``(n, K)``."""
+        return th.log_softmax(self.logits_net(context), dim=-1)
+
+    def forward(self, context: th.Tensor, eps: th.Tensor) -> th.Tensor:
+        """:param context: ``(n, input_dim)``; :param eps: ``(n, K)`` or ``(S, n, K)`` -> one-hot ``a_H`` of
+        ``eps``'s shape"""
+        probs = self.log_probs(context).exp().expand(*eps.shape)
+        u = 0.5 * (1.0 + th.erf(eps[..., :1] / math.sqrt(2.0)))
+        drawn = (probs.cumsum(-1) < u).sum(-1).clamp(max=self.n_types - 1)
+        index = th.where((eps == 0).all(-1), probs.argmax(-1), drawn)
+        return nn.functional.one_hot(index, self.n_types).to(eps.dtype)
+
+
 class ConfounderExtractor(nn.Module):
     """SB3 ``mlp_extractor`` of :class:`ConfounderPolicy`: ``forward_actor`` runs ``pi_h`` then ``pi_b``'s body.
 
@@ -93,11 +134,16 @@ class ConfounderExtractor(nn.Module):
     def __init__(self, feature_dim: int, obs_act_dim: int, hidden_dim: int, hidden_net_arch: list[int],
                  pi_net_arch: list[int], vf_net_arch: list[int], activation_fn: type[nn.Module],
                  hidden_log_std_init: float, memory_dim: int = 0, hidden_obs_dim: int | None = None,
-                 episode_latent: int = 0) -> None:
+                 episode_latent: int = 0, hidden_types: int = 0) -> None:
         super().__init__()
         if episode_latent and not (memory_dim and 0 < episode_latent <= hidden_dim):
             raise ValueError(f"episode_latent: expected 0 .. hidden_dim = {hidden_dim} dimensions kept in the hidden "
                              f"memory (memory_dim = {memory_dim}), found {episode_latent}")
+        if hidden_types and not (hidden_types == hidden_dim == episode_latent):
+            raise ValueError(f"hidden_types: the one-hot type is all of a_H and kept for the episode: expected "
+                             f"hidden_dim = episode_latent = {hidden_types}, found {hidden_dim} and {episode_latent}")
+        #: ``K`` where the kept hidden state is one of ``K`` types (:class:`HiddenTypes`), else 0
+        self.hidden_types = int(hidden_types)
         #: the first dimensions of ``a_H`` that ``pi_h`` draws at an episode's first step only and later steps keep
         #: (``m``'s flag is 1 after the first step)
         self.episode_latent = int(episode_latent)
@@ -117,11 +163,12 @@ class ConfounderExtractor(nn.Module):
         self.context_dim = obs_act_dim + memory_dim
         #: ``pi_h``'s input width: the context, less ``a_A`` where ``pi_h`` acts before the platform
         in_dim = self.context_dim if hidden_obs_dim is None else hidden_obs_dim + memory_dim
-        self.confounder = (
-            HiddenConfounder(in_dim, hidden_dim, hidden_net_arch, activation_fn, hidden_log_std_init,
-                             state_dependent_std=memory_dim > 0)
-            if hidden_dim > 0 else None
-        )
+        self.confounder: HiddenConfounder | HiddenTypes | None = None
+        if hidden_types:
+            self.confounder = HiddenTypes(in_dim, hidden_types, hidden_net_arch, activation_fn)
+        elif hidden_dim > 0:
+            self.confounder = HiddenConfounder(in_dim, hidden_dim, hidden_net_arch, activation_fn,
+                                               hidden_log_std_init, state_dependent_std=memory_dim > 0)
         self.policy_net = nn.Sequential(*create_mlp(obs_act_dim + hidden_dim, -1, list(pi_net_arch), activation_fn))
         self.value_net = nn.Sequential(*create_mlp(feature_dim, -1, list(vf_net_arch), activation_fn))
         self.latent_dim_pi = pi_net_arch[-1] if pi_net_arch else obs_act_dim + hidden_dim
@@ -205,6 +252,8 @@ class ConfounderPolicy(ActorCriticPolicy):
         and never ``a_A``: the deconfounding world, ``WorldConfig.deconfound``); ``None``: ``pi_h(o_A, a_A, m)``
     :param episode_latent: how many of ``a_H``'s first dimensions ``pi_h`` draws at an episode's first step only;
         later steps keep them from the memory (``WorldConfig.episode_latent``); 0: none
+    :param hidden_types: ``K``: the kept ``a_H`` is the one-hot code of one of ``K`` types (:class:`HiddenTypes`;
+        ``hidden_dim = episode_latent = K``); 0: a Gaussian ``a_H``
     :param kwargs: passed to ``ActorCriticPolicy``
     """
 
@@ -222,9 +271,10 @@ class ConfounderPolicy(ActorCriticPolicy):
         memory_dim: int = 0,
         hidden_obs_dim: int | None = None,
         episode_latent: int = 0,
+        hidden_types: int = 0,
         **kwargs: Any,
     ) -> None:
-        self.episode_latent = episode_latent
+        self.episode_latent, self.hidden_types = episode_latent, hidden_types
         self.obs_act_dim = obs_act_dim
         self.hidden_dim = hidden_dim
         self.memory_dim = memory_dim
@@ -240,17 +290,19 @@ class ConfounderPolicy(ActorCriticPolicy):
         self.mlp_extractor = ConfounderExtractor(
             self.features_dim, self.obs_act_dim, self.hidden_dim, self.hidden_net_arch, list(pi_arch), list(vf_arch),
             self.activation_fn, self.hidden_log_std_init, self.memory_dim, self.hidden_obs_dim, self.episode_latent,
+            self.hidden_types,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(obs_act_dim=self.obs_act_dim, hidden_dim=self.hidden_dim, hidden_net_arch=self.hidden_net_arch,
                     hidden_log_std_init=self.hidden_log_std_init, memory_dim=self.memory_dim,
-                    hidden_obs_dim=self.hidden_obs_dim, episode_latent=self.episode_latent)
+                    hidden_obs_dim=self.hidden_obs_dim, episode_latent=self.episode_latent,
+                    hidden_types=self.hidden_types)
         return data
 
     @property
-    def pi_h(self) -> HiddenConfounder | None:
+    def pi_h(self) -> HiddenConfounder | HiddenTypes | None:
         """The hidden confounder submodule (``None`` when ``hidden_dim == 0``)."""
         return self.mlp_extractor.confounder
 

@@ -52,6 +52,7 @@ def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
         "memory_dim": config.memory_dim,
         "hidden_obs_dim": spec.obs_dim if config.deconfound else None,
         "episode_latent": config.episode_latent,
+        "hidden_types": config.hidden_types,
         "hidden_net_arch": list(config.net_arch),
         "net_arch": {"pi": list(config.joint_arch), "vf": list(config.net_arch)},
         "activation_fn": getattr(nn, ACTIVATIONS[config.activation_fn]),

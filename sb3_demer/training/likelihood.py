@@ -92,7 +92,8 @@ def episode_proposal(proposal: nn.Module, episodes: LoggedEpisodes) -> tuple[th.
 
 def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes, n_particles: int,
                             generator: th.Generator | None = None, platform: ActorCriticPolicy | None = None,
-                            conditional: bool = False, proposal: nn.Module | None = None) -> th.Tensor:
+                            conditional: bool = False, proposal: nn.Module | None = None,
+                            type_prior: th.Tensor | None = None) -> th.Tensor:
     """Per-step ``log p(a_B_t | a_B_<t, o, a_A)`` ``(n_episodes, T)`` (0 at padding) of a joint policy with a hidden
     memory, by a particle filter with ``n_particles`` particles per episode (one batched forward pass per step).
 
@@ -100,7 +101,9 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
     of the logged ``a_B_t`` and resampled (multinomial, not differentiated) after every valid step.  With an episode
     latent (``WorldConfig.episode_latent``: ``pi_h`` acts at the first step only) the particles are drawn once and
     never resampled, each weighed by its whole episode so far: an importance-weighted bound per episode, whose
-    ``proposal`` sees all the episode's steps (:func:`episode_proposal`).
+    ``proposal`` sees all the episode's steps (:func:`episode_proposal`).  With hidden types
+    (``WorldConfig.hidden_types = K``) the particles are the ``K`` types themselves, weighted by ``pi_h``'s
+    probabilities of them at the first step: the likelihood is exact (``n_particles`` is not used).
 
     :param platform: a deconfounding world's ``pi_a(a_A | o_A, a_H)`` (its ``pi_h`` acts before the platform): the
         particles are weighted by the density of both logged actions, and each step's term is
@@ -110,10 +113,15 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         less ``log p(a_A_t | past)``): the response's likelihood, comparable with a world without ``platform``
     :param proposal: a learned ``q(a_H | o_A, a_A, a_B, m)`` (:class:`~sb3_demer.training.posterior.HiddenPosterior`)
         that proposes the particles instead of ``pi_h``; each weight gains ``log p(a_H | o_A, m) - log q(a_H | ...)``
+    :param type_prior: with hidden types, log-probabilities ``(n_episodes, K)`` of each episode's type used instead
+        of ``pi_h``'s (:func:`~sb3_demer.training.types.type_warm_start`)
     """
     n_ep, horizon, _ = episodes.obs.shape
-    hid, s, dev = policy.hidden_dim, n_particles, episodes.obs.device
     ext = policy.mlp_extractor
+    types = int(getattr(ext, "hidden_types", 0))  # K types: one particle per type, the sum over them exact
+    if types and proposal is not None:
+        raise ValueError("proposal: a world of hidden types sums its likelihood over the types; it takes none")
+    hid, s, dev = policy.hidden_dim, types or n_particles, episodes.obs.device
     kept = int(getattr(ext, "episode_latent", 0))  # a_H's first dimensions: one draw per episode
     pooled = None if proposal is None or not kept else [q.repeat(s, 1) for q in episode_proposal(proposal, episodes)]
     memory = th.zeros(s, n_ep, memory_dim(policy), device=dev)
@@ -124,7 +132,12 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         eps = th.randn(s, n_ep, hid, generator=generator).to(dev)
         feats = th.cat([x, memory, eps], dim=2).reshape(s * n_ep, -1)
         correction = 0.0
-        if proposal is None or (t > 0 and kept == hid):  # one pass of pi_h (or the kept draw) for weights and move
+        if types and t == 0:  # particle k is type k, weighted by its prior probability pi_h(k | o_A)
+            hidden = th.eye(types, device=dev).repeat_interleave(n_ep, dim=0)
+            log_weights = (ext.confounder.log_probs(ext.hidden_context(feats)).reshape(s, n_ep, types)[0]
+                           if type_prior is None else type_prior).T
+            latent = ext.actor_given_hidden(x.reshape(s * n_ep, -1), hidden)
+        elif proposal is None or (t > 0 and kept == hid):  # one pass of pi_h (or the kept draw) for weights and move
             latent, hidden = ext.actor_and_hidden(feats)
         else:  # the particles proposed given the step's logged response, reweighed by the prior pi_h
             x_flat, m_flat = x.reshape(s * n_ep, -1), memory.reshape(s * n_ep, -1)

@@ -48,6 +48,7 @@ from sb3_demer.training.likelihood import (
     validation_nll,
 )
 from sb3_demer.training.posterior import HiddenPosterior
+from sb3_demer.training.types import type_warm_start
 from sb3_demer.world import ReconstructedWorld
 from wrappers.common import Transition
 
@@ -104,6 +105,7 @@ class LikelihoodTrainer(TrainerBase):
         self._fit, self._val = to_t(fit), to_t(val)
         memory = world_config.hidden_memory  # pi_hb's likelihood is then that of whole episodes
         fit_episodes = normalised_episodes(spec, fit, self.device) if memory else None
+        self._fit_episodes = fit_episodes
         self._val_episodes = normalised_episodes(spec, val, self.device) if memory else None
         n_samples = getattr(config, "n_samples", 1)
         self._batches = {name: minibatches(name, role, policy, self._fit, fit_episodes, config.batch_size,
@@ -120,6 +122,11 @@ class LikelihoodTrainer(TrainerBase):
         """The learned proposal of the hidden action's draws (``config.posterior``: the particle filter's with a hidden
         memory, the importance-weighted bound's without), or ``None``."""
         posterior = getattr(config, "posterior", False)
+        if world_config.hidden_types:  # the likelihood sums over the types: nothing to propose
+            if posterior:
+                raise ValueError(f"posterior: a world of hidden_types={world_config.hidden_types} sums its likelihood "
+                                 "over the types exactly; a learned posterior has nothing to propose (leave it None)")
+            return None
         if not (world_config.deconfound if posterior is None else posterior):
             return None
         if world_config.hidden_dim == 0:
@@ -177,6 +184,8 @@ class LikelihoodTrainer(TrainerBase):
         if checkpoint_every < 1:
             raise ValueError(f"checkpoint_every: expected >= 1, found {checkpoint_every}")
         names = list(self.policies)
+        if resume_from is None and self.world_config.hidden_types and self.n_epochs_trained == 0:
+            self._start_types()  # a fresh world of hidden types
         run: dict[str, Any] = {
             "target": int(total_timesteps), "processed": 0, "epoch": 0, "log_dir": None,
             "stale": dict.fromkeys(names, 0), "best_val": dict.fromkeys(names, float("inf")),
@@ -236,6 +245,15 @@ class LikelihoodTrainer(TrainerBase):
             callback.on_training_end()
         if self.logger.name_to_value:  # what callbacks recorded at the end (an empty dump warns on stdout)
             self.logger.dump(self.num_timesteps)
+
+    def _start_types(self) -> None:
+        """Start a world of hidden types from a clustering of its training episodes (``config.type_init_epochs``
+        epochs of :func:`~sb3_demer.training.types.type_warm_start`); its best parameters are then these."""
+        epochs = getattr(self.config, "type_init_epochs", 0)
+        if epochs and self._fit_episodes is not None:
+            with torch_threads(self.n_threads):
+                type_warm_start(self.world.joint_policy, self._platform, self._fit_episodes, epochs,
+                                self.config.batch_size, self.config.learning_rate, self.generators["pi_hb"])
 
     def _epoch(self, name: str) -> float:
         """One pass of minibatch Adam over the training units of network ``name``; its mean minibatch loss."""

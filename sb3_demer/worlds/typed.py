@@ -28,13 +28,15 @@ def reward(obs: np.ndarray, act_a: np.ndarray, act_b: np.ndarray) -> np.ndarray:
     return np.asarray(act_b[:, 0], np.float64)
 
 
-def typed_logs(n: int, horizon: int, confounded: bool, effect: float = 0.0, seed: int = 0) -> tuple[Any, np.ndarray]:
+def typed_logs(n: int, horizon: int, confounded: bool, effect: float = 0.0, seed: int = 0,
+               binary: bool = False) -> tuple[Any, np.ndarray]:
     """``n`` logged episodes of ``horizon`` steps (a :class:`~sb3_demer.data.TrajectoryDataset`) and the hidden types
-    behind them ``(n,)``."""
+    behind them ``(n,)``; ``binary``: the type is -1 or 1 with equal probability instead of ``N(0, 1)`` (same mean
+    and variance; :func:`exact_log_likelihood` is then not the truth's)."""
     from sb3_demer.data import TrajectoryDataset
 
     rng = np.random.default_rng(seed)
-    h = rng.normal(0.0, 1.0, n)
+    h = rng.choice([-1.0, 1.0], n) if binary else rng.normal(0.0, 1.0, n)
     obs = np.zeros((n, horizon, 2), np.float32)
     act_a, act_b = np.zeros((n, horizon, 1), np.float32), np.zeros((n, horizon, 1), np.float32)
     o = np.zeros((n, 2), np.float32)
