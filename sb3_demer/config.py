@@ -154,14 +154,15 @@ class WorldConfig(_Config):
                                            "bound per episode (no resampling), the proposal of the kept dimensions "
                                            "seeing all the episode's steps (``LikelihoodConfig.posterior``).  "
                                            "``True``: every dimension; 0: none")
-    hidden_types: int = option(0, "beyond the paper, with ``hidden_memory``: the hidden state kept for the episode "
-                                  "is one of this many types (a user's taste among a few, a driver's kind): "
-                                  "``a_H`` is the type's one-hot code, drawn at an episode's first step from "
-                                  "``pi_h(o_A)``'s categorical distribution and kept (``hidden_dim`` and "
-                                  "``episode_latent`` are then this number).  The likelihood sums over the types, "
-                                  "exactly: no particles, no learned posterior; a finite mixture of whole episodes "
-                                  "is identified by their length (docs/deconfounding.md).  Needs the likelihood "
-                                  "trainer; 0: a Gaussian ``a_H``", minimum=0)
+    hidden_types: int = option(0, "beyond the paper, with ``hidden_memory``: the hidden state is one of this many "
+                                  "types (a user's taste among a few, a driver's kind): ``a_H`` is the type's "
+                                  "one-hot code, drawn from ``pi_h(o_A, m)``'s categorical distribution, at an "
+                                  "episode's first step from ``pi_h(o_A)`` and later from the previous type (a chain "
+                                  "of types that persists as long as ``pi_h`` learns; with ``episode_latent=True`` "
+                                  "the first type is kept for the episode).  The likelihood sums over the types, "
+                                  "exactly (the forward algorithm of a hidden Markov model): no particles, no "
+                                  "learned posterior (docs/deconfounding.md).  ``hidden_dim`` is this number.  Needs "
+                                  "the likelihood trainer; 0: a Gaussian ``a_H``", minimum=0)
     platform_components: int = option(1, "beyond the paper, in a deconfounding world: the model of the logged "
                                          "platform policy ``pi_a(a_A | o_A, a_H)`` is a mixture of this many "
                                          "diagonal Gaussians whose weights, means and spreads read its input "
@@ -214,20 +215,20 @@ class WorldConfig(_Config):
             object.__setattr__(self, name, _non_negative(name, getattr(self, name)))
 
     def _check_types(self) -> None:
-        """``hidden_types``: a one-hot ``a_H`` of that width, all of it kept for the episode in the hidden memory."""
+        """``hidden_types``: a one-hot ``a_H`` of that width, carried in the hidden memory (kept whole, or not)."""
         k = self.hidden_types
         if k < 2:
             raise ValueError(f"hidden_types: expected 0 (a Gaussian a_H) or at least 2 types, found {k}")
         if not self.hidden_memory:
-            raise ValueError("hidden_types: the type is kept for the episode in the hidden memory: it needs "
+            raise ValueError("hidden_types: the type is carried from step to step in the hidden memory: it needs "
                              f"hidden_memory=True, found hidden_types={k}")
         if self.hidden_dim != k:
             raise ValueError(f"hidden_dim: a_H is the type's one-hot code: expected hidden_dim = hidden_types = {k}, "
                              f"found {self.hidden_dim}")
         if not (isinstance(self.episode_latent, bool) or self.episode_latent in (0, k)):
-            raise ValueError(f"episode_latent: the type is kept for the whole episode: expected True or {k} "
+            raise ValueError(f"episode_latent: the type is kept whole or not at all: expected True, False, 0 or {k} "
                              f"(hidden_types), found {self.episode_latent}")
-        object.__setattr__(self, "episode_latent", k)
+        object.__setattr__(self, "episode_latent", k if self.episode_latent else 0)
 
     @property
     def memory_dim(self) -> int:

@@ -28,9 +28,10 @@ state, as ``eps`` is), so log-probabilities, entropy and KL stay exact given the
 ``<o_A, a_A, a_H>``.  The rebuilt world then carries a latent state through time.  With an **episode latent**
 (``episode_latent = k``) the first ``k`` dimensions of ``a_H`` are drawn at an episode's first step only and copied
 from the memory afterwards: a hidden state that persists for the whole episode by construction.  With **hidden
-types** (``hidden_types = K``) the kept hidden state is one of ``K`` types, ``a_H`` the type's one-hot code, drawn
-at an episode's first step from ``pi_h``'s categorical distribution (:class:`HiddenTypes`; the exogenous ``eps``
-picks it by the inverse CDF) and kept: the episodes' likelihood is then a sum over ``K`` types, exact.
+types** (``hidden_types = K``) the hidden state is one of ``K`` types, ``a_H`` the type's one-hot code, drawn from
+``pi_h``'s categorical distribution given the observation and the previous type (:class:`HiddenTypes`; the exogenous
+``eps`` picks it by the inverse CDF), or kept from the first step with an episode latent: the episodes' likelihood is
+then a sum over the types' paths, exact (the forward algorithm).
 """
 
 from __future__ import annotations
@@ -139,9 +140,10 @@ class ConfounderExtractor(nn.Module):
         if episode_latent and not (memory_dim and 0 < episode_latent <= hidden_dim):
             raise ValueError(f"episode_latent: expected 0 .. hidden_dim = {hidden_dim} dimensions kept in the hidden "
                              f"memory (memory_dim = {memory_dim}), found {episode_latent}")
-        if hidden_types and not (hidden_types == hidden_dim == episode_latent):
-            raise ValueError(f"hidden_types: the one-hot type is all of a_H and kept for the episode: expected "
-                             f"hidden_dim = episode_latent = {hidden_types}, found {hidden_dim} and {episode_latent}")
+        if hidden_types and not (hidden_types == hidden_dim and episode_latent in (0, hidden_types) and memory_dim):
+            raise ValueError(f"hidden_types: the one-hot type is all of a_H, kept whole or not, in a hidden memory: "
+                             f"expected hidden_dim = {hidden_types}, episode_latent 0 or {hidden_types} and a memory, "
+                             f"found {hidden_dim}, {episode_latent} and memory_dim {memory_dim}")
         #: ``K`` where the kept hidden state is one of ``K`` types (:class:`HiddenTypes`), else 0
         self.hidden_types = int(hidden_types)
         #: the first dimensions of ``a_H`` that ``pi_h`` draws at an episode's first step only and later steps keep
@@ -252,8 +254,8 @@ class ConfounderPolicy(ActorCriticPolicy):
         and never ``a_A``: the deconfounding world, ``WorldConfig.deconfound``); ``None``: ``pi_h(o_A, a_A, m)``
     :param episode_latent: how many of ``a_H``'s first dimensions ``pi_h`` draws at an episode's first step only;
         later steps keep them from the memory (``WorldConfig.episode_latent``); 0: none
-    :param hidden_types: ``K``: the kept ``a_H`` is the one-hot code of one of ``K`` types (:class:`HiddenTypes`;
-        ``hidden_dim = episode_latent = K``); 0: a Gaussian ``a_H``
+    :param hidden_types: ``K``: ``a_H`` is the one-hot code of one of ``K`` types (:class:`HiddenTypes`;
+        ``hidden_dim = K``, ``episode_latent`` 0 or ``K``); 0: a Gaussian ``a_H``
     :param kwargs: passed to ``ActorCriticPolicy``
     """
 

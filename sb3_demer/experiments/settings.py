@@ -210,9 +210,13 @@ VARIANTS: dict[str, Variant] = {
     "DEMER-mix": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "episode_latent": True,
                                    "platform_components": 2},
                          "the same, its model of the logged policy a mixture of two Gaussians (platform_components)"),
-    "DEMER-types": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8},
+    "DEMER-types": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8,
+                                     "episode_latent": True},
                            "the deconfounding DEMER whose kept hidden state is one of 8 types, its likelihood summed "
                            "over them exactly (hidden_types)"),
+    "DEMER-hmm": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8},
+                         "the same, its type a chain that may change from step to step (a hidden Markov model, its "
+                         "likelihood exact by the forward algorithm)"),
 }
 
 

@@ -103,7 +103,9 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
     never resampled, each weighed by its whole episode so far: an importance-weighted bound per episode, whose
     ``proposal`` sees all the episode's steps (:func:`episode_proposal`).  With hidden types
     (``WorldConfig.hidden_types = K``) the particles are the ``K`` types themselves, weighted by ``pi_h``'s
-    probabilities of them at the first step: the likelihood is exact (``n_particles`` is not used).
+    probabilities of them at the first step and, unless the type is kept, moved at every later step by ``pi_h``'s
+    probabilities of the next type given the previous one (the forward algorithm of a hidden Markov model): the
+    likelihood is exact (``n_particles`` is not used).
 
     :param platform: a deconfounding world's ``pi_a(a_A | o_A, a_H)`` (its ``pi_h`` acts before the platform): the
         particles are weighted by the density of both logged actions, and each step's term is
@@ -132,10 +134,13 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         eps = th.randn(s, n_ep, hid, generator=generator).to(dev)
         feats = th.cat([x, memory, eps], dim=2).reshape(s * n_ep, -1)
         correction = 0.0
-        if types and t == 0:  # particle k is type k, weighted by its prior probability pi_h(k | o_A)
+        if types and (t == 0 or not kept):  # particle k is type k, weighted by its probability given the past
             hidden = th.eye(types, device=dev).repeat_interleave(n_ep, dim=0)
-            log_weights = (ext.confounder.log_probs(ext.hidden_context(feats)).reshape(s, n_ep, types)[0]
-                           if type_prior is None else type_prior).T
+            step_probs = ext.confounder.log_probs(ext.hidden_context(feats)).reshape(s, n_ep, types)  # [from, ep, to]
+            if t == 0:  # pi_h(k | o_A), or the given prior
+                log_weights = (step_probs[0] if type_prior is None else type_prior).T
+            else:  # the forward algorithm: the previous step's posterior moved by pi_h(k | o_A, previous type)
+                log_weights = th.logsumexp(log_weights[:, :, None] + step_probs, dim=0).T
             latent = ext.actor_given_hidden(x.reshape(s * n_ep, -1), hidden)
         elif proposal is None or (t > 0 and kept == hid):  # one pass of pi_h (or the kept draw) for weights and move
             latent, hidden = ext.actor_and_hidden(feats)
@@ -169,7 +174,8 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         if t + 1 < horizon:
             alive = episodes.mask[:, t].bool()
             hidden = hidden.reshape(s, n_ep, hid)
-            if kept:  # no resampling: a particle's weight is its whole episode's so far (an importance-weighted bound)
+            if kept or types:  # no resampling: a particle's weight is its whole episode's so far (an importance-
+                # weighted bound; with types, the posterior probability of the type)
                 log_weights = th.where(alive[None], log_weights + log_w - joint, log_weights)
             else:
                 with th.no_grad():

@@ -61,8 +61,9 @@ def type_warm_start(policy: Any, platform: nn.Module | None, episodes: LoggedEpi
                     batch_size: int, learning_rate: float, generator: th.Generator) -> th.Tensor:
     """Fit a world of hidden types to a k-means clustering of its logged episodes (:func:`kmeans` of
     :func:`episode_summaries`): ``n_epochs`` of minibatch Adam on the episodes' likelihood with each episode's type
-    distribution fixed to its cluster (``1 - SMOOTHING``), plus ``pi_h``'s cross-entropy of the clusters at the
-    first step.  Returns the labels ``(n_episodes,)``.
+    distribution fixed to its cluster (``1 - SMOOTHING``) at the first step, plus ``pi_h``'s cross-entropy of the
+    clusters at the first step (and, for a chain of types, at every step after a step in the cluster, so that it
+    starts persistent).  Returns the labels ``(n_episodes,)``.
 
     :param policy: the joint policy (a :class:`~sb3_demer.policies.ConfounderPolicy` with ``hidden_types``)
     :param platform: a deconfounding world's ``pi_a(a_A | o_A, a_H)``, fitted with it; ``None``: none
@@ -74,17 +75,23 @@ def type_warm_start(policy: Any, platform: nn.Module | None, episodes: LoggedEpi
     prior[th.arange(labels.shape[0]), labels] = 1.0 - SMOOTHING
     modules = [policy] if platform is None else [policy, platform]
     opt = th.optim.Adam([p for m in modules for p in actor_parameters(m)], lr=learning_rate)
-    n, size = episodes.obs.shape[0], episode_batch(episodes, batch_size)
-    first = th.zeros(n, ext.memory_dim, device=labels.device)
+    n, horizon = episodes.obs.shape[:2]
+    size = episode_batch(episodes, batch_size)
+    steps = 1 if ext.episode_latent else horizon  # a chain of types: its steps learn to stay in the cluster too
     for _ in range(n_epochs):
         perm = th.randperm(n, generator=generator).to(labels.device)
         for i in range(0, n, size):
             idx = perm[i : i + size]
             part = episodes.subset(idx)
             ll = filtered_log_likelihood(policy, part, k, generator, platform, type_prior=prior[idx].log())
-            context = ext.hidden_context(th.cat([part.obs[:, 0], part.act_a[:, 0], first[idx]], dim=1))
-            loss = (-ll.sum() / part.mask.sum().clamp(min=1)
-                    + nn.functional.nll_loss(ext.confounder.log_probs(context), labels[idx]))
+            loss = -ll.sum() / part.mask.sum().clamp(min=1)
+            code = nn.functional.one_hot(labels[idx], k).to(part.obs.dtype)
+            for t in range(steps):
+                memory = th.zeros(idx.shape[0], ext.memory_dim, device=code.device) if t == 0 else \
+                    policy.memory_of(code)
+                context = ext.hidden_context(th.cat([part.obs[:, t], part.act_a[:, t], memory], dim=1))
+                ce = nn.functional.nll_loss(ext.confounder.log_probs(context), labels[idx], reduction="none")
+                loss = loss + (ce * part.mask[:, t]).sum() / part.mask[:, t].sum().clamp(min=1) / steps
             opt.zero_grad()
             loss.backward()
             opt.step()
