@@ -9,8 +9,9 @@ response given the action sees a slope of about 1.3 where the truth is 0.5.  Per
 
 * the held-out conditional log-likelihood of ``b`` per step of the deconfounding DEMER without and with the
   episode latent (``episode_latent=True``), and with it and a two-component mixture as the model of the logged
-  policy (``platform_components=2``; the logged policy here is one Gaussian), beside the exact one (a Kalman filter
-  of the true model);
+  policy (``platform_components=2``; the logged policy here is one Gaussian), and with 8 hidden types kept for the
+  episode or forming a chain (``hidden_types=8``; the type here is continuous), beside the exact one (a Kalman
+  filter of the true model);
 * whether the world's own logged-policy model reproduces the logs' persistence: the coefficient of ``a_t`` on the
   mean of the responses before ``t - 1`` (the truth's is clearly positive; a world whose hidden state does not
   persist gives about 0);
@@ -34,7 +35,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 N, T, EFFECT = 300, 6, 0.5
 CANDIDATES = (1.5, 0.5, 0.0, -1.5)
 #: the deconfounding worlds compared: variants of sb3_demer.experiments.settings.VARIANTS
-WORLDS = ("DEMER-dc", "DEMER-ep", "DEMER-mix", "DEMER-types")
+WORLDS = ("DEMER-dc", "DEMER-ep", "DEMER-mix", "DEMER-types", "DEMER-hmm")
 
 
 def one_seed(seed: int, epochs: int, worlds: tuple[str, ...] = WORLDS) -> dict[str, Any]:
