@@ -118,5 +118,7 @@ def test_bad_settings_of_hidden_types_are_refused_with_the_field_named():
         DEMER(data, transition, hidden_types=3, likelihood_kwargs={"posterior": True}, **TYPES)
     with pytest.raises(ValueError, match="hidden_types: the likelihood sums over the types"):
         DEMER(data, transition, hidden_types=3, hidden_memory=True, trainer="adversarial", seed=0)
+    with pytest.raises(ValueError, match="hidden_types: the types start from a clustering .* at least 12"):
+        DEMER(data, transition, hidden_types=12, **TYPES)
     with pytest.raises(ValueError, match="hidden_types: MAIL has no hidden confounder"):
         MAIL(data, transition, hidden_types=3)

@@ -106,6 +106,10 @@ class LikelihoodTrainer(TrainerBase):
         memory = world_config.hidden_memory  # pi_hb's likelihood is then that of whole episodes
         fit_episodes = normalised_episodes(spec, fit, self.device) if memory else None
         self._fit_episodes = fit_episodes
+        if world_config.hidden_types and fit.n_episodes < world_config.hidden_types:
+            raise ValueError(f"hidden_types: the types start from a clustering of the training episodes: expected at "
+                             f"least {world_config.hidden_types} of them after the held-out split, found "
+                             f"{fit.n_episodes}")
         self._val_episodes = normalised_episodes(spec, val, self.device) if memory else None
         n_samples = getattr(config, "n_samples", 1)
         self._batches = {name: minibatches(name, role, policy, self._fit, fit_episodes, config.batch_size,
