@@ -86,8 +86,8 @@ class HiddenConfounder(nn.Module):
 
 
 class HiddenTypes(nn.Module):
-    """``pi_h`` of a world whose kept hidden state is one of ``K`` types: ``a_H`` is the one-hot code of a type drawn
-    from ``softmax(logits(o_A, m))`` (``WorldConfig.hidden_types``).
+    """``pi_h`` of a world whose hidden state is one of ``K`` types: ``a_H`` is the one-hot code of a type drawn from
+    ``softmax(logits(o_A, m))``, given the previous type in the memory ``m`` (``WorldConfig.hidden_types``).
 
     The draw is a function of the exogenous noise, as :class:`HiddenConfounder`'s is: the type is the inverse CDF
     of the categorical distribution at ``Phi(eps_1)`` (the standard normal CDF of ``eps``'s first coordinate), so a
@@ -144,7 +144,7 @@ class ConfounderExtractor(nn.Module):
             raise ValueError(f"hidden_types: the one-hot type is all of a_H, kept whole or not, in a hidden memory: "
                              f"expected hidden_dim = {hidden_types}, episode_latent 0 or {hidden_types} and a memory, "
                              f"found {hidden_dim}, {episode_latent} and memory_dim {memory_dim}")
-        #: ``K`` where the kept hidden state is one of ``K`` types (:class:`HiddenTypes`), else 0
+        #: ``K`` where the hidden state is one of ``K`` types (:class:`HiddenTypes`), else 0
         self.hidden_types = int(hidden_types)
         #: the first dimensions of ``a_H`` that ``pi_h`` draws at an episode's first step only and later steps keep
         #: (``m``'s flag is 1 after the first step)

@@ -252,7 +252,7 @@ class LikelihoodTrainer(TrainerBase):
 
     def _start_types(self) -> None:
         """Start a world of hidden types from a clustering of its training episodes (``config.type_init_epochs``
-        epochs of :func:`~sb3_demer.training.types.type_warm_start`); its best parameters are then these."""
+        epochs of :func:`~sb3_demer.training.types.type_warm_start`), before the exact likelihood's epochs."""
         epochs = getattr(self.config, "type_init_epochs", 0)
         if epochs and self._fit_episodes is not None:
             with torch_threads(self.n_threads):
