@@ -73,6 +73,7 @@ def type_warm_start(policy: Any, platform: nn.Module | None, episodes: LoggedEpi
     labels = kmeans(episode_summaries(episodes), k, generator).to(episodes.obs.device)
     prior = th.full((labels.shape[0], k), SMOOTHING / max(k - 1, 1), device=labels.device)
     prior[th.arange(labels.shape[0]), labels] = 1.0 - SMOOTHING
+    log_prior = prior.log()
     modules = [policy] if platform is None else [policy, platform]
     opt = th.optim.Adam([p for m in modules for p in actor_parameters(m)], lr=learning_rate)
     n, horizon = episodes.obs.shape[:2]
@@ -83,7 +84,7 @@ def type_warm_start(policy: Any, platform: nn.Module | None, episodes: LoggedEpi
         for i in range(0, n, size):
             idx = perm[i : i + size]
             part = episodes.subset(idx)
-            ll = filtered_log_likelihood(policy, part, k, generator, platform, type_prior=prior[idx].log())
+            ll = filtered_log_likelihood(policy, part, k, generator, platform, type_prior=log_prior[idx])
             loss = -ll.sum() / part.mask.sum().clamp(min=1)
             code = nn.functional.one_hot(labels[idx], k).to(part.obs.dtype)
             for t in range(steps):
