@@ -253,8 +253,10 @@ def _overrides(args: argparse.Namespace) -> dict:
     from sb3_demer.recipes import RECIPES
 
     out = {k: tuple(v) if isinstance(v, list) else v for k, v in vars(args).items() if k in args.settings_fields}
-    out["methods"] = None if "all" in args.method else tuple(m.upper() if "-" not in m else
-                                                             "DEMER-" + m.split("-", 1)[1] for m in args.method)
+    from sb3_demer.experiments.settings import experiment_methods
+
+    canonical = {m.lower(): m for m in experiment_methods()}  # the flag takes them in lower case
+    out["methods"] = None if "all" in args.method else tuple(canonical[m] for m in args.method)
     if args.recipe is not None:  # the recipe's world settings where no flag set them
         for key, value in RECIPES[args.recipe].world.items():
             if out.get(key) is None:
