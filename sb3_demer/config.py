@@ -74,6 +74,9 @@ def check_reward_form(form: str) -> None:
         raise ValueError(f"reward_form: expected one of {REWARD_FORMS}, found {form!r}")
 
 
+#: how ``pi_b`` reads the platform's action (``WorldConfig.action_effect``)
+ACTION_EFFECTS = ("mlp", "linear")
+
 #: how a DEMER, MAIL or GAIL world is trained: Algorithm 1, or maximum marginal likelihood alone
 TRAINERS = ("adversarial", "likelihood")
 
@@ -174,6 +177,16 @@ class WorldConfig(_Config):
                                          "afresh at every step, which can explain the aim instead of the kept "
                                          "hidden state (docs/deconfounding.md).  1: one Gaussian (SB3's).  Needs "
                                          "``deconfound``", minimum=1)
+    action_effect: str = option("mlp", "how ``pi_b`` reads the platform's action ``a_A``: ``\"mlp\"``, with the rest "
+                                       "of its input (any function); ``\"linear\"``, beyond the paper: its logits "
+                                       "(or Gaussian mean) are ``c + W a_A``, intercept and coefficients any function "
+                                       "of ``o_A`` and ``a_H`` (a varying-coefficient model, "
+                                       ":class:`~sb3_demer.policies.VaryingCoefficients`).  Where the logged policy "
+                                       "aimed some actions at a hidden state, a network of ``a_A`` learns that a kind "
+                                       "of action (a focused slate, whatever its topic) earns the response; a response "
+                                       "linear in ``a_A`` cannot express that kind apart from its coordinates, so "
+                                       "each coordinate's effect is learned from all the logged actions, the exploring "
+                                       "ones included (docs/deconfounding.md)", choices=ACTION_EFFECTS)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_dim", _integer("hidden_dim", self.hidden_dim, 0))
@@ -206,6 +219,8 @@ class WorldConfig(_Config):
                              f"deconfound=True, found platform_components={self.platform_components}")
         object.__setattr__(self, "net_arch", _arch("net_arch", self.net_arch, allow_none=False))
         object.__setattr__(self, "joint_net_arch", _arch("joint_net_arch", self.joint_net_arch))
+        if self.action_effect not in ACTION_EFFECTS:
+            raise ValueError(f"action_effect: expected one of {ACTION_EFFECTS}, found {self.action_effect!r}")
         if self.activation_fn not in ACTIVATIONS:
             raise ValueError(f"activation_fn: expected one of {sorted(ACTIVATIONS)}, found {self.activation_fn!r}")
         if not isinstance(self.policy_kwargs, dict):
@@ -355,9 +370,33 @@ class DiscriminatorConfig(_Config):
         check_reward_form(self.reward_form)
 
 
+#: which logged steps a response is fitted on (``response_steps``)
+RESPONSE_STEPS = ("all", "unaimed")
+
+
+@dataclass(frozen=True)
+class _ResponseSteps:
+    """The option both likelihood fits share: which logged steps the response learns from."""
+
+    response_steps: str = option("all", "which logged steps the response ``pi_b`` is fitted on: ``\"all\"``; "
+                                        "``\"unaimed\"``, beyond the paper, for logs whose platform policy aimed "
+                                        "some actions at what the logs don't hold: only the steps whose action tells "
+                                        "no more about the episode's other responses than the observation does "
+                                        "(:func:`~sb3_demer.aimed.find_aimed_actions`, before training), where the "
+                                        "logged action is independent of the hidden state and the response shown is "
+                                        "the action's own effect; at the aimed steps a hidden state still reads the "
+                                        "platform's action, not the response.  Pair it with "
+                                        "``WorldConfig(action_effect=\"linear\")``, which extrapolates to the "
+                                        "aimed region linearly (docs/deconfounding.md)", choices=RESPONSE_STEPS)
+
+    def _check_response_steps(self) -> None:
+        if self.response_steps not in RESPONSE_STEPS:
+            raise ValueError(f"response_steps: expected one of {RESPONSE_STEPS}, found {self.response_steps!r}")
+
+
 @documented
 @dataclass(frozen=True)
-class BCConfig(_Config):
+class BCConfig(_ResponseSteps, _Config):
     """Behaviour cloning of the response (SUP): maximum likelihood with a held-out early stop."""
 
     val_fraction: float = option(0.1, "share of the training episodes held out for early stopping")
@@ -373,11 +412,12 @@ class BCConfig(_Config):
             object.__setattr__(self, name, _integer(name, getattr(self, name), 1))
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate: expected > 0, found {self.learning_rate}")
+        self._check_response_steps()
 
 
 @documented
 @dataclass(frozen=True)
-class LikelihoodConfig(_Config):
+class LikelihoodConfig(_ResponseSteps, _Config):
     """Fitting a world's networks by maximum marginal likelihood of the logs, no simulation
     (:class:`~sb3_demer.training.likelihood_trainer.LikelihoodTrainer`, ``trainer="likelihood"``)."""
 
@@ -425,6 +465,7 @@ class LikelihoodConfig(_Config):
         if not (isinstance(self.learning_rate, numbers.Real) and math.isfinite(self.learning_rate)
                 and self.learning_rate > 0):
             raise ValueError(f"learning_rate: expected a finite value > 0, found {self.learning_rate!r}")
+        self._check_response_steps()
 
 
 

@@ -91,7 +91,7 @@ def _ridge(x: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
     return np.linalg.solve(gram + ridge * np.trace(gram) / gram.shape[0] * np.eye(gram.shape[0]), x.T @ y)
 
 
-def _nearest_other_episode(x: np.ndarray, ep: np.ndarray, rng: np.random.Generator, cells: int = 2048 * 40_000
+def nearest_other_episode(x: np.ndarray, ep: np.ndarray, rng: np.random.Generator, cells: int = 2048 * 40_000
                            ) -> np.ndarray:
     """For every row of ``x`` the index of its nearest row (Euclidean) in another episode, ties broken at random
     (2,048 rows' distances at a time, fewer beyond 40,000 rows: at most ``cells`` distances in memory)."""
@@ -106,7 +106,7 @@ def _nearest_other_episode(x: np.ndarray, ep: np.ndarray, rng: np.random.Generat
     return out
 
 
-def _features(space: Any, x: np.ndarray) -> np.ndarray:
+def action_features(space: Any, x: np.ndarray) -> np.ndarray:
     """Logged actions as regression features: the values, or one-hot categories for a discrete space."""
     return np.asarray(x if space is None else to_features(space, x), np.float64)
 
@@ -119,7 +119,7 @@ def _pairs(obs: np.ndarray, ep: np.ndarray, fold: np.ndarray, rng: np.random.Gen
     """Each row's partner: its nearest observation in another episode of the same half."""
     partner = np.empty(ep.size, np.int64)
     for rows in (np.flatnonzero(fold), np.flatnonzero(~fold)):  # no row is in both halves' regressions
-        partner[rows] = rows[_nearest_other_episode(obs[rows], ep[rows], rng)]
+        partner[rows] = rows[nearest_other_episode(obs[rows], ep[rows], rng)]
     return partner
 
 
@@ -198,8 +198,8 @@ def confounding_test(data: TrajectoryDataset, alpha: float = 0.01, n_draws: int 
     obs_n = spec.obs_norm.normalize(data.obs[ep, t]).astype(np.float32)
     obs = _standardise(np.concatenate([obs_n, (t / max(data.horizon - 1, 1))[:, None]], axis=1))
     obs = obs[:, obs.std(0) > 1e-8]
-    b = _features(spec.act_b_space, data.act_b.reshape(-1, data.act_b.shape[2])).reshape(*data.act_b.shape[:2], -1)
-    a = _features(spec.act_a_space, data.act_a.reshape(-1, data.act_a.shape[2])).reshape(*data.act_a.shape[:2], -1)
+    b = action_features(spec.act_b_space, data.act_b.reshape(-1, data.act_b.shape[2])).reshape(*data.act_b.shape[:2], -1)
+    a = action_features(spec.act_a_space, data.act_a.reshape(-1, data.act_a.shape[2])).reshape(*data.act_a.shape[:2], -1)
     run_b, run_a = (np.cumsum(x * data.mask[:, :, None], axis=1) / np.arange(1, data.horizon + 1)[None, :, None]
                     for x in (b, a))
     past = _standardise(np.concatenate([b[ep, t - 1], run_b[ep, t - 1]], axis=1))

@@ -644,13 +644,18 @@ class TrajectoryDataset:
 
     def split(self, test_fraction: float = 0.2, seed: int | None = 0) -> tuple[TrajectoryDataset, TrajectoryDataset]:
         """Episode-level random split into ``(train, test)``; both keep at least one episode."""
+        train, test = self.split_index(test_fraction, seed)
+        return self.subset(train), self.subset(test)
+
+    def split_index(self, test_fraction: float = 0.2, seed: int | None = 0) -> tuple[np.ndarray, np.ndarray]:
+        """The episodes of :meth:`split`'s ``(train, test)``, each sorted."""
         if not 0.0 < test_fraction < 1.0:
             raise ValueError(f"test_fraction: expected a value in (0, 1), found {test_fraction}")
         if self.n_episodes < 2:
             raise ValueError(f"n_episodes: expected at least 2 episodes to split, found {self.n_episodes}")
         perm = np.random.default_rng(seed).permutation(self.n_episodes)
         n_test = min(max(1, int(round(test_fraction * self.n_episodes))), self.n_episodes - 1)
-        return self.subset(np.sort(perm[n_test:])), self.subset(np.sort(perm[:n_test]))
+        return np.sort(perm[n_test:]), np.sort(perm[:n_test])
 
     def spec(self) -> DataSpec:
         """Normalisers, action ranges, start states and lengths: what a reconstruction keeps of the data."""

@@ -122,6 +122,35 @@ class HiddenTypes(nn.Module):
         return nn.functional.one_hot(index, self.n_types).to(eps.dtype)
 
 
+class VaryingCoefficients(nn.Module):
+    """``pi_b``'s body for a response linear in the platform's action: from rows ``<o_A, a_A, a_H>`` it returns
+    ``<phi, phi (x) a_A>``, ``phi = body(<o_A, a_H>)``, so SB3's linear action head makes the logits (or the
+    Gaussian mean) ``c(o_A, a_H) + W(o_A, a_H) a_A``: a varying-coefficient model.  It cannot express an effect of
+    a *kind* of action (a focused slate, whatever its topic) apart from its coordinates: every effect of ``a_A`` is
+    a coefficient on one of them, for the state and the hidden state (``WorldConfig.action_effect``).
+
+    :param obs_dim: width of ``o_A``, the rows' first columns
+    :param act_dim: width of ``a_A``, the columns after them
+    :param body: the network of ``<o_A, a_H>`` (``nn.Identity()`` for none)
+    :param body_dim: its output width
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, body: nn.Module, body_dim: int) -> None:
+        super().__init__()
+        if obs_dim < 0 or act_dim < 1:
+            raise ValueError(f"act_dim: expected a platform action of width >= 1 after {obs_dim} observation columns, "
+                             f"found {act_dim}")
+        self.obs_dim, self.act_dim, self.body = obs_dim, act_dim, body
+        #: ``(1 + act_dim) * body_dim``
+        self.latent_dim = (1 + act_dim) * body_dim
+
+    def forward(self, rows: th.Tensor) -> th.Tensor:
+        cut = self.obs_dim + self.act_dim
+        act = rows[:, self.obs_dim : cut]
+        phi = self.body(th.cat([rows[:, : self.obs_dim], rows[:, cut:]], dim=1))
+        return th.cat([phi, (phi[:, :, None] * act[:, None, :]).flatten(1)], dim=1)
+
+
 class ConfounderExtractor(nn.Module):
     """SB3 ``mlp_extractor`` of :class:`ConfounderPolicy`: ``forward_actor`` runs ``pi_h`` then ``pi_b``'s body.
 
@@ -130,13 +159,17 @@ class ConfounderExtractor(nn.Module):
 
     :param feature_dim: ``obs_dim + act_a_dim + memory_dim + hidden_dim`` (the flattened observation)
     :param memory_dim: ``hidden_dim + 1`` with a hidden memory (the previous ``a_H`` and a flag), else 0
+    :param linear_act_dim: ``a_A``'s width where ``pi_b`` is linear in it (:class:`VaryingCoefficients`), else 0
     """
 
     def __init__(self, feature_dim: int, obs_act_dim: int, hidden_dim: int, hidden_net_arch: list[int],
                  pi_net_arch: list[int], vf_net_arch: list[int], activation_fn: type[nn.Module],
                  hidden_log_std_init: float, memory_dim: int = 0, hidden_obs_dim: int | None = None,
-                 episode_latent: int = 0, hidden_types: int = 0) -> None:
+                 episode_latent: int = 0, hidden_types: int = 0, linear_act_dim: int = 0) -> None:
         super().__init__()
+        if not 0 <= linear_act_dim < obs_act_dim:
+            raise ValueError(f"linear_act_dim: expected 0 (pi_b any function of a_A) or a_A's width, below "
+                             f"obs_dim + act_a_dim = {obs_act_dim}, found {linear_act_dim}")
         if episode_latent and not (memory_dim and 0 < episode_latent <= hidden_dim):
             raise ValueError(f"episode_latent: expected 0 .. hidden_dim = {hidden_dim} dimensions kept in the hidden "
                              f"memory (memory_dim = {memory_dim}), found {episode_latent}")
@@ -171,9 +204,15 @@ class ConfounderExtractor(nn.Module):
         elif hidden_dim > 0:
             self.confounder = HiddenConfounder(in_dim, hidden_dim, hidden_net_arch, activation_fn,
                                                hidden_log_std_init, state_dependent_std=memory_dim > 0)
-        self.policy_net = nn.Sequential(*create_mlp(obs_act_dim + hidden_dim, -1, list(pi_net_arch), activation_fn))
+        body_in = obs_act_dim - linear_act_dim + hidden_dim  # pi_b's body reads a_A unless it is linear in it
+        body = nn.Sequential(*create_mlp(body_in, -1, list(pi_net_arch), activation_fn))
+        self.latent_dim_pi = pi_net_arch[-1] if pi_net_arch else body_in
+        self.policy_net: nn.Module = body
+        if linear_act_dim:
+            self.policy_net = VaryingCoefficients(obs_act_dim - linear_act_dim, linear_act_dim, body,
+                                                  self.latent_dim_pi)
+            self.latent_dim_pi = self.policy_net.latent_dim
         self.value_net = nn.Sequential(*create_mlp(feature_dim, -1, list(vf_net_arch), activation_fn))
-        self.latent_dim_pi = pi_net_arch[-1] if pi_net_arch else obs_act_dim + hidden_dim
         self.latent_dim_vf = vf_net_arch[-1] if vf_net_arch else feature_dim
 
     def hidden_context(self, features: th.Tensor) -> th.Tensor:
@@ -256,6 +295,8 @@ class ConfounderPolicy(ActorCriticPolicy):
         later steps keep them from the memory (``WorldConfig.episode_latent``); 0: none
     :param hidden_types: ``K``: ``a_H`` is the one-hot code of one of ``K`` types (:class:`HiddenTypes`;
         ``hidden_dim = K``, ``episode_latent`` 0 or ``K``); 0: a Gaussian ``a_H``
+    :param linear_act_dim: ``a_A``'s width (the last columns of ``<o_A, a_A>``) where ``pi_b`` is linear in it
+        (:class:`VaryingCoefficients`, ``WorldConfig.action_effect="linear"``); 0: any function of it
     :param kwargs: passed to ``ActorCriticPolicy``
     """
 
@@ -274,9 +315,10 @@ class ConfounderPolicy(ActorCriticPolicy):
         hidden_obs_dim: int | None = None,
         episode_latent: int = 0,
         hidden_types: int = 0,
+        linear_act_dim: int = 0,
         **kwargs: Any,
     ) -> None:
-        self.episode_latent, self.hidden_types = episode_latent, hidden_types
+        self.episode_latent, self.hidden_types, self.linear_act_dim = episode_latent, hidden_types, linear_act_dim
         self.obs_act_dim = obs_act_dim
         self.hidden_dim = hidden_dim
         self.memory_dim = memory_dim
@@ -292,7 +334,7 @@ class ConfounderPolicy(ActorCriticPolicy):
         self.mlp_extractor = ConfounderExtractor(
             self.features_dim, self.obs_act_dim, self.hidden_dim, self.hidden_net_arch, list(pi_arch), list(vf_arch),
             self.activation_fn, self.hidden_log_std_init, self.memory_dim, self.hidden_obs_dim, self.episode_latent,
-            self.hidden_types,
+            self.hidden_types, self.linear_act_dim,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -300,7 +342,7 @@ class ConfounderPolicy(ActorCriticPolicy):
         data.update(obs_act_dim=self.obs_act_dim, hidden_dim=self.hidden_dim, hidden_net_arch=self.hidden_net_arch,
                     hidden_log_std_init=self.hidden_log_std_init, memory_dim=self.memory_dim,
                     hidden_obs_dim=self.hidden_obs_dim, episode_latent=self.episode_latent,
-                    hidden_types=self.hidden_types)
+                    hidden_types=self.hidden_types, linear_act_dim=self.linear_act_dim)
         return data
 
     @property

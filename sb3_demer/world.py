@@ -53,6 +53,7 @@ def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
         "hidden_obs_dim": spec.obs_dim if config.deconfound else None,
         "episode_latent": config.episode_latent,
         "hidden_types": config.hidden_types,
+        "linear_act_dim": spec.act_a_width if config.action_effect == "linear" else 0,
         "hidden_net_arch": list(config.net_arch),
         "net_arch": {"pi": list(config.joint_arch), "vf": list(config.net_arch)},
         "activation_fn": getattr(nn, ACTIVATIONS[config.activation_fn]),

@@ -74,7 +74,8 @@ def test_the_particle_filter_matches_the_kalman_filter_of_a_linear_gaussian_worl
         gain = pp / s
         m, p = mp + gain * (b[:, t] - mp), (1 - gain) * pp
     zeros = th.zeros(n, horizon, 1)
-    episodes = LoggedEpisodes(zeros, zeros, th.as_tensor(b[..., None], dtype=th.float32), th.ones(n, horizon))
+    episodes = LoggedEpisodes(zeros, zeros, th.as_tensor(b[..., None], dtype=th.float32), th.ones(n, horizon),
+                              th.ones(n, horizon))
     with th.no_grad():
         ours = filtered_log_likelihood(policy, episodes, 4000, th.Generator().manual_seed(0)).numpy()
     np.testing.assert_allclose(ours.mean(axis=0), kalman.mean(axis=0), atol=0.03)

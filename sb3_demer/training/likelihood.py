@@ -53,22 +53,28 @@ def normalised_steps(spec: DataSpec, data: TrajectoryDataset) -> tuple[np.ndarra
 
 
 class LoggedEpisodes(NamedTuple):
-    """Logged episodes as normalised tensors: ``obs``, ``act_a``, ``act_b`` ``(n_episodes, T, dim)`` and ``mask``
-    ``(n_episodes, T)`` (1 at valid steps, 0 at padding)."""
+    """Logged episodes as normalised tensors: ``obs``, ``act_a``, ``act_b`` ``(n_episodes, T, dim)``, ``mask``
+    ``(n_episodes, T)`` (1 at valid steps, 0 at padding) and ``response`` ``(n_episodes, T)`` (1 where the logged
+    response is evidence, 0 where it is treated as unobserved: padding, and aimed steps with
+    ``response_steps="unaimed"``)."""
 
     obs: th.Tensor
     act_a: th.Tensor
     act_b: th.Tensor
     mask: th.Tensor
+    response: th.Tensor
 
     def subset(self, idx: th.Tensor) -> LoggedEpisodes:
         return LoggedEpisodes(*(x[idx] for x in self))
 
 
-def normalised_episodes(spec: DataSpec, data: TrajectoryDataset, device: th.device | str = "cpu") -> LoggedEpisodes:
-    """``data``'s episodes in the agents' normalised units (padding normalised too, and masked)."""
+def normalised_episodes(spec: DataSpec, data: TrajectoryDataset, device: th.device | str = "cpu",
+                        response: np.ndarray | None = None) -> LoggedEpisodes:
+    """``data``'s episodes in the agents' normalised units (padding normalised too, and masked); ``response``: the
+    steps ``(n_episodes, T)`` whose logged response is evidence (``None``: every valid step)."""
+    counts = data.mask if response is None else data.mask & response
     parts = (spec.obs_norm.normalize(data.obs), spec.act_a_norm.normalize(data.act_a),
-             spec.act_b_norm.normalize(data.act_b), data.mask.astype(np.float32))
+             spec.act_b_norm.normalize(data.act_b), data.mask.astype(np.float32), counts.astype(np.float32))
     return LoggedEpisodes(*(th.as_tensor(np.asarray(x, np.float32), device=device) for x in parts))
 
 
@@ -160,7 +166,7 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
             latent = ext.actor_given_hidden(x_flat, hidden)
         dist = policy._get_action_dist_from_latent(latent)
         log_w = dist.log_prob(agent_actions(policy.action_space, episodes.act_b[:, t].repeat(s, 1))).reshape(s, n_ep)
-        log_w = log_w + correction
+        log_w = log_w * episodes.response[:, t] + correction  # an unobserved response weighs nothing
         if platform is not None:  # the logged platform action is evidence about the hidden state as well
             obs_h = th.cat([episodes.obs[:, t].repeat(s, 1), hidden], dim=1)
             log_a = platform.get_distribution(obs_h).log_prob(

@@ -33,6 +33,7 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from torch import nn
 
+from sb3_demer.aimed import find_aimed_actions
 from sb3_demer.config import ACTIVATIONS, LikelihoodConfig, WorldConfig
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.progress import progress_bar as progress_bar_for
@@ -51,6 +52,15 @@ from sb3_demer.training.posterior import HiddenPosterior
 from sb3_demer.training.types import type_warm_start
 from sb3_demer.world import ReconstructedWorld
 from wrappers.common import Transition
+
+
+def _steps_where(steps: tuple[th.Tensor, ...], data: TrajectoryDataset, where: np.ndarray | None,
+                 device: th.device) -> tuple[th.Tensor, ...]:
+    """The rows of ``data``'s valid steps ``steps`` where ``where`` ``(n_episodes, horizon)`` holds (all: ``None``)."""
+    if where is None:
+        return steps
+    rows = th.as_tensor(where[data.mask], device=device)
+    return tuple(x[rows] for x in steps)
 
 
 class LikelihoodTrainer(TrainerBase):
@@ -100,20 +110,27 @@ class LikelihoodTrainer(TrainerBase):
         #: random streams as they were
         self.generators = {name: th.Generator().manual_seed((0 if seed is None else seed) + i)
                            for i, name in enumerate(self.policies)}
-        fit, val = data.split(config.val_fraction, seed=seed)
+        fit_idx, val_idx = data.split_index(config.val_fraction, seed=seed)
+        fit, val = data.subset(fit_idx), data.subset(val_idx)
         to_t = lambda d: tuple(th.as_tensor(x, device=self.device) for x in normalised_steps(spec, d))  # noqa: E731
         self._fit, self._val = to_t(fit), to_t(val)
+        #: the detector of the aimed steps (``response_steps="unaimed"``), else None
+        counts, self.aimed = self._response_steps(data, config)
+        fit_counts, val_counts = (None, None) if counts is None else (counts[fit_idx], counts[val_idx])
+        #: the response's logged steps (all of them unless ``response_steps="unaimed"``)
+        self._fit_b, self._val_b = (_steps_where(self._fit, fit, fit_counts, self.device),
+                                    _steps_where(self._val, val, val_counts, self.device))
         memory = world_config.hidden_memory  # pi_hb's likelihood is then that of whole episodes
-        fit_episodes = normalised_episodes(spec, fit, self.device) if memory else None
+        fit_episodes = normalised_episodes(spec, fit, self.device, fit_counts) if memory else None
         self._fit_episodes = fit_episodes
         if world_config.hidden_types and fit.n_episodes < world_config.hidden_types:
             raise ValueError(f"hidden_types: the types start from a clustering of the training episodes: expected at "
                              f"least {world_config.hidden_types} of them after the held-out split, found "
                              f"{fit.n_episodes}")
-        self._val_episodes = normalised_episodes(spec, val, self.device) if memory else None
+        self._val_episodes = normalised_episodes(spec, val, self.device, val_counts) if memory else None
         n_samples = getattr(config, "n_samples", 1)
-        self._batches = {name: minibatches(name, role, policy, self._fit, fit_episodes, config.batch_size,
-                                           self.world.hidden_dim, n_samples, self.generators[name],
+        self._batches = {name: minibatches(name, role, policy, self._fit if role == "a" else self._fit_b, fit_episodes,
+                                           config.batch_size, self.world.hidden_dim, n_samples, self.generators[name],
                                            self._platform if role == "hb" else None,
                                            self._proposal if role == "hb" else None)
                          for name, (role, policy) in self.policies.items()}
@@ -121,6 +138,21 @@ class LikelihoodTrainer(TrainerBase):
         self.best_val_nll = float("inf")  # pi_hb's, the response model's
         if init is not None:
             self._load_training_state(init)
+
+    def _response_steps(self, data: TrajectoryDataset, config: Any) -> tuple[np.ndarray | None, Any]:
+        """``(steps, detector)``: where the response is fitted (``config.response_steps``), ``(n_episodes, horizon)``
+        booleans of ``data``, and the :class:`~sb3_demer.aimed.AimedActions` that found the others; ``(None, None)``
+        for every step."""
+        if getattr(config, "response_steps", "all") == "all":
+            return None, None
+        aimed = find_aimed_actions(data, seed=0 if config.seed is None else config.seed)
+        if self.verbose:
+            print(f"response_steps='unaimed': {aimed}")
+        counts = data.mask & ~aimed.aimed(data, own=True)
+        if not counts.any():
+            raise ValueError(f"response_steps: every logged step's action is aimed ({aimed}): no step is left to fit "
+                             f"the response on; use response_steps='all'")
+        return counts, aimed
 
     def _build_proposal(self, spec: Any, world_config: WorldConfig, config: Any) -> HiddenPosterior | None:
         """The learned proposal of the hidden action's draws (``config.posterior``: the particle filter's with a hidden
@@ -168,7 +200,7 @@ class LikelihoodTrainer(TrainerBase):
         if role == "a":
             with th.no_grad():
                 return nll(policy, "a", *self._val, 0).item()
-        samples = self._val_episodes if self._val_episodes is not None else self._val
+        samples = self._val_episodes if self._val_episodes is not None else self._val_b
         return validation_nll(policy, samples, self.world.hidden_dim, getattr(self.config, "n_samples", 1), seed,
                               platform=self._platform, proposal=self._proposal)
 

@@ -1,0 +1,109 @@
+"""Aimed logged actions (``sb3_demer.aimed``), a response fitted without them and a response linear in the action."""
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_demer import DEMER, SUP
+from sb3_demer.aimed import find_aimed_actions
+from sb3_demer.config import BCConfig, LikelihoodConfig, WorldConfig
+from sb3_demer.data import TrajectoryDataset
+from sb3_demer.world import ReconstructedWorld
+
+CORNERS = np.array([[1.0, -1.0], [-1.0, 1.0]], np.float32)
+EFFECT = 0.3  # the response's true slope in the first score
+
+
+def transition(obs, act_a, act_b):
+    return np.concatenate([obs[:, :1] + 1.0, np.zeros_like(obs[:, 1:])], axis=1).astype(np.float32)
+
+
+def aim_or_explore_logs(n: int, horizon: int, aim: float, seed: int = 0):
+    """Users of one of two kept types; the logged policy aims at the type's corner of the score box with probability
+    ``aim``, else scores uniformly at random; the response is ``+1`` for the first type and ``-1`` for the second, plus ``EFFECT`` times the first
+    score.  Returns the logs and which steps were aimed."""
+    rng = np.random.default_rng(seed)
+    h = rng.integers(0, 2, n)
+    aimed = rng.random((n, horizon)) < aim
+    explore = rng.uniform(-1, 1, (n, horizon, 2))
+    target = np.clip(CORNERS[h][:, None] + rng.normal(0, 0.05, (n, horizon, 2)), -1, 1)
+    act_a = np.where(aimed[..., None], target, explore).astype(np.float32)
+    act_b = ((1.0 - 2.0 * h)[:, None] + EFFECT * act_a[..., 0] + rng.normal(0, 0.3, (n, horizon)))[..., None]
+    obs = np.stack([np.broadcast_to(np.arange(horizon, dtype=np.float32), (n, horizon)), np.zeros((n, horizon))], -1)
+    return TrajectoryDataset.from_arrays(obs.astype(np.float32), act_a, act_b.astype(np.float32)), aimed
+
+
+def test_the_aimed_actions_are_found_and_logs_without_aim_have_almost_none():
+    data, truth = aim_or_explore_logs(300, 10, 0.3, seed=0)
+    found = find_aimed_actions(data, seed=0).aimed(data, own=True)
+    recall, precision = (found & truth).sum() / truth.sum(), (found & truth).sum() / found.sum()
+    assert recall > 0.8 and precision > 0.8, (recall, precision)
+    clean, _ = aim_or_explore_logs(300, 10, 0.0, seed=1)
+    detector = find_aimed_actions(clean, seed=0)
+    assert detector.aimed(clean, own=True).mean() < 0.03
+    assert "aimed" in str(detector) and detector.null_share == pytest.approx(0.01, abs=0.005)
+
+
+def _slope(model) -> float:
+    """The world's mean response at the first type's corner less the second's: ``2 EFFECT`` in truth."""
+    obs = np.zeros((2, 2), np.float32)
+    mean = model.world.predict_action_b(obs, CORNERS, deterministic=True)[:, 0]
+    return float(mean[0] - mean[1])
+
+
+def test_the_response_fitted_on_the_unaimed_steps_and_linear_in_the_action_is_not_confounded():
+    """Every aimed corner comes with its type, so a response fitted on all the steps credits the corner with the
+    type's response (a difference near 2.6 where the truth is 0.6); fitted on the unaimed steps and linear in the
+    action it is close to the truth."""
+    data, _ = aim_or_explore_logs(400, 10, 0.3, seed=2)
+    common = {"net_arch": [32, 32], "seed": 0, "patience": 5}
+    confounded = SUP(data, transition, **common)
+    confounded.learn(40 * data.n_steps)
+    assert _slope(confounded) > 1.6
+    model = SUP(data, transition, response_steps="unaimed", action_effect="linear", **common)
+    model.learn(40 * data.n_steps)
+    assert model.trainer.aimed is not None and 0.2 < model.trainer.aimed.share < 0.4
+    assert abs(_slope(model) - 2 * EFFECT) < 0.35
+
+
+def test_a_response_linear_in_the_action_is_affine_in_it_and_survives_save_and_load(tmp_path):
+    data, _ = aim_or_explore_logs(20, 5, 0.3)
+    world = ReconstructedWorld.build(data.spec(), WorldConfig(hidden_dim=2, action_effect="linear"), transition,
+                                     seed=0)
+    policy = world.joint_policy
+    obs, eps = th.zeros(3, 2), th.randn(3, 2)
+    a1, a2 = th.rand(3, 2), th.rand(3, 2)
+
+    def mean(a):
+        with th.no_grad():
+            return policy.get_distribution(th.cat([obs, a, eps], 1)).distribution.mean
+
+    th.testing.assert_close(mean(0.5 * (a1 + a2)), 0.5 * (mean(a1) + mean(a2)), rtol=1e-4, atol=1e-4)
+    world.save(tmp_path / "w.zip")
+    loaded = ReconstructedWorld.load(tmp_path / "w.zip", transition=transition)
+    assert loaded.joint_policy.linear_act_dim == 2
+    x = th.cat([obs, a1, eps], 1)
+    with th.no_grad():
+        th.testing.assert_close(loaded.joint_policy.get_distribution(x).distribution.mean,
+                                policy.get_distribution(x).distribution.mean)
+
+
+def test_a_world_with_a_hidden_memory_treats_the_aimed_responses_as_unobserved():
+    data, truth = aim_or_explore_logs(60, 8, 0.3, seed=3)
+    model = DEMER(data, transition, trainer="likelihood", hidden_dim=2, hidden_memory=True, deconfound=True,
+                  episode_latent=True, net_arch=[16, 16], seed=0, likelihood_kwargs={"response_steps": "unaimed"})
+    episodes = model.trainer._fit_episodes
+    assert 0 < float(episodes.response.sum()) < float(episodes.mask.sum())
+    assert th.all(episodes.response <= episodes.mask)
+    model.learn(2 * data.n_steps)
+    assert np.isfinite(model.trainer.best_val_nll)
+
+
+@pytest.mark.parametrize("make, field", [
+    (lambda: WorldConfig(action_effect="quadratic"), "action_effect"),
+    (lambda: LikelihoodConfig(response_steps="some"), "response_steps"),
+    (lambda: BCConfig(response_steps="aimed"), "response_steps"),
+])
+def test_bad_settings_are_refused_naming_the_field(make, field):
+    with pytest.raises(ValueError, match=field):
+        make()
