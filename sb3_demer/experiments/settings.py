@@ -214,6 +214,12 @@ VARIANTS: dict[str, Variant] = {
                                      "episode_latent": True},
                            "the deconfounding DEMER whose kept hidden state is one of 8 types, its likelihood summed "
                            "over them exactly (hidden_types)"),
+    "SUP-unaimed": Variant("SUP", {"response_steps": "unaimed", "action_effect": "linear"},
+                           "SUP fitted on the logged steps whose action was not aimed at the hidden state "
+                           "(response_steps), its response linear in the action (action_effect)"),
+    "DEMER-unaimed": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "episode_latent": True,
+                                       "likelihood_kwargs": {"response_steps": "unaimed"}, "action_effect": "linear"},
+                             "DEMER-ep, its response fitted on the unaimed steps and linear in the action"),
     "DEMER-hmm": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8},
                          "the same, its type a chain that may change from step to step (a hidden Markov model, its "
                          "likelihood exact by the forward algorithm)"),
@@ -243,7 +249,7 @@ def method_kwargs(method: str, kwargs: Mapping[str, Any]) -> dict[str, Any]:
     takes = method_class(method).options.fields
     # drop the adversarial methods' options a method does not take (SUP trains by maximum likelihood); any other
     # name goes through, for the constructor to refuse
-    return {k: v for k, v in {**kwargs, **own}.items() if k in takes or k not in OPTIONS.fields}
+    return {k: v for k, v in merge_kwargs(kwargs, own).items() if k in takes or k not in OPTIONS.fields}
 
 
 def from_preset(cls: type[C], presets: Mapping[str, Mapping[str, Any]], preset: str, overrides: Mapping[str, Any],
