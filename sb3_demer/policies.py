@@ -137,9 +137,8 @@ class VaryingCoefficients(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, body: nn.Module, body_dim: int) -> None:
         super().__init__()
-        if obs_dim < 0 or act_dim < 1:
-            raise ValueError(f"act_dim: expected a platform action of width >= 1 after {obs_dim} observation columns, "
-                             f"found {act_dim}")
+        if act_dim < 1:
+            raise ValueError(f"act_dim: expected a platform action of width >= 1, found {act_dim}")
         self.obs_dim, self.act_dim, self.body = obs_dim, act_dim, body
         #: ``(1 + act_dim) * body_dim``
         self.latent_dim = (1 + act_dim) * body_dim
