@@ -64,12 +64,14 @@ class AimedActions:
     :param share: the share of the logged steps found aimed
     :param null_share: the share of the swapped logs' steps above the threshold (``1 - quantile``)
     :param n_neighbours: neighbours of each prediction
+    :param logged: which steps of the logs it was found on are aimed, ``(n_episodes, horizon)`` (False at padding)
     """
 
     threshold: float
     share: float
     null_share: float
     n_neighbours: int
+    logged: np.ndarray = field(repr=False)
     _ref_act: np.ndarray = field(repr=False)  # the neighbours' standardised actions, residuals and episodes
     _ref_residual: np.ndarray = field(repr=False)
     _ref_ep: np.ndarray = field(repr=False)
@@ -82,12 +84,12 @@ class AimedActions:
         beyond = _neighbour_mean(x, self._ref_act, self._ref_residual, self.n_neighbours, episode, self._ref_ep)
         return (beyond ** 2).sum(1)
 
-    def aimed(self, data: TrajectoryDataset, own: bool = False) -> np.ndarray:
-        """Which steps of ``data`` are aimed: ``(n_episodes, horizon)`` booleans, False at padding.  ``own``: ``data``
-        is the logs the detector was found on (their steps' own episodes are not their neighbours)."""
+    def aimed(self, data: TrajectoryDataset) -> np.ndarray:
+        """Which steps of other logs ``data`` are aimed: ``(n_episodes, horizon)`` booleans, False at padding (for the
+        logs it was found on: :attr:`logged`)."""
         _, act, ep, t = _rows(data)
         out = np.zeros(data.mask.shape, bool)
-        out[ep, t] = self.scores(act, ep if own else None) > self.threshold
+        out[ep, t] = self.scores(act) > self.threshold
         return out
 
     def __str__(self) -> str:
@@ -145,17 +147,19 @@ def find_aimed_actions(data: TrajectoryDataset, n_neighbours: int | None = None,
     o = _standardise(obs, obs.mean(0), np.maximum(obs.std(0), 1e-8))
     residual = z[ref] - _neighbour_mean(o[ref], o[ref], z[ref], n_neighbours, ep[ref], ep[ref])
 
-    def detector(acts: np.ndarray, threshold: float = np.inf, share: float = 0.0, null_share: float = 0.0
-                 ) -> AimedActions:
-        return AimedActions(threshold, share, null_share, n_neighbours, _standardise(acts[ref], mean, std), residual,
-                            ep[ref], (mean, std))
+    def detector(acts: np.ndarray, threshold: float = np.inf, share: float = 0.0, null_share: float = 0.0,
+                 logged: np.ndarray | None = None) -> AimedActions:
+        return AimedActions(threshold, share, null_share, n_neighbours, logged, _standardise(acts[ref], mean, std),
+                            residual, ep[ref], (mean, std))
 
     # the null: each step's action swapped with that of the step nearest in observation in another episode
     swapped = act[nearest_other_episode(o, ep, rng)]
     null = detector(swapped).scores(swapped, ep)
     threshold = float(np.quantile(null, quantile))
-    share = float((detector(act).scores(act, ep) > threshold).mean())
-    return detector(act, threshold, share, float((null > threshold).mean()))
+    flags = detector(act).scores(act, ep) > threshold
+    logged = np.zeros(data.mask.shape, bool)
+    logged[ep, t] = flags
+    return detector(act, threshold, float(flags.mean()), float((null > threshold).mean()), logged)
 
 
 __all__ = ["AimedActions", "find_aimed_actions"]

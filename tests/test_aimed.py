@@ -35,12 +35,14 @@ def aim_or_explore_logs(n: int, horizon: int, aim: float, seed: int = 0):
 
 def test_the_aimed_actions_are_found_and_logs_without_aim_have_almost_none():
     data, truth = aim_or_explore_logs(300, 10, 0.3, seed=0)
-    found = find_aimed_actions(data, seed=0).aimed(data, own=True)
-    recall, precision = (found & truth).sum() / truth.sum(), (found & truth).sum() / found.sum()
-    assert recall > 0.8 and precision > 0.8, (recall, precision)
+    detector = find_aimed_actions(data, seed=0)
+    fresh, fresh_truth = aim_or_explore_logs(100, 10, 0.3, seed=5)
+    for found, aimed in ((detector.logged, truth), (detector.aimed(fresh), fresh_truth)):  # its logs, and new ones
+        recall, precision = (found & aimed).sum() / aimed.sum(), (found & aimed).sum() / found.sum()
+        assert recall > 0.8 and precision > 0.8, (recall, precision)
     clean, _ = aim_or_explore_logs(300, 10, 0.0, seed=1)
     detector = find_aimed_actions(clean, seed=0)
-    assert detector.aimed(clean, own=True).mean() < 0.03
+    assert detector.logged.mean() < 0.03
     assert "aimed" in str(detector) and detector.null_share == pytest.approx(0.01, abs=0.005)
 
 

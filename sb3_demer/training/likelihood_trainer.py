@@ -148,7 +148,7 @@ class LikelihoodTrainer(TrainerBase):
         aimed = find_aimed_actions(data, seed=0 if config.seed is None else config.seed)
         if self.verbose:
             print(f"response_steps='unaimed': {aimed}")
-        counts = data.mask & ~aimed.aimed(data, own=True)
+        counts = data.mask & ~aimed.logged
         if not counts.any():
             raise ValueError(f"response_steps: every logged step's action is aimed ({aimed}): no step is left to fit "
                              f"the response on; use response_steps='all'")
