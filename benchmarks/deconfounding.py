@@ -35,7 +35,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 N, T, EFFECT = 300, 6, 0.5
 CANDIDATES = (1.5, 0.5, 0.0, -1.5)
 #: the deconfounding worlds compared: variants of sb3_demer.experiments.settings.VARIANTS
-WORLDS = ("DEMER-dc", "DEMER-ep", "DEMER-mix", "DEMER-types", "DEMER-hmm")
+WORLDS = ("DEMER-dc", "DEMER-ep", "DEMER-mix", "DEMER-types", "DEMER-hmm", "DEMER-unaimed")
 
 
 def one_seed(seed: int, epochs: int, worlds: tuple[str, ...] = WORLDS) -> dict[str, Any]:
