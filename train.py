@@ -62,8 +62,7 @@ def _experiment_parser(sub: argparse._SubParsersAction, task: str) -> argparse.A
     help, and the method, recipe and preset choices."""
     import dataclasses
 
-    from sb3_demer.config import METHOD_NAMES
-    from sb3_demer.experiments.settings import VARIANTS
+    from sb3_demer.experiments.settings import VARIANTS, experiment_methods
     from sb3_demer.options import add_flags, cli_help, field_of
     from sb3_demer.recipes import RECIPES
 
@@ -72,7 +71,7 @@ def _experiment_parser(sub: argparse._SubParsersAction, task: str) -> argparse.A
     tp = sub.add_parser(task, allow_abbrev=False, help=help_, description=description)
     groups = {"reconstruction": tp.add_argument_group("reconstruction")}
     g = groups["reconstruction"]
-    methods = [m.lower() for m in (*METHOD_NAMES, *VARIANTS)]
+    methods = [m.lower() for m in experiment_methods()]
     g.add_argument("--method", default=["all"], nargs="+", choices=("all", *methods),
                    help=cli_help(field_of(cls, "methods").metadata["doc"]) + "; all: the task's default set ("
                    + " ".join(m.lower() for m in field_of(cls, "methods").default) + "); "
