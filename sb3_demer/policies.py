@@ -131,17 +131,15 @@ class VaryingCoefficients(nn.Module):
 
     :param obs_dim: width of ``o_A``, the rows' first columns
     :param act_dim: width of ``a_A``, the columns after them
-    :param body: the network of ``<o_A, a_H>`` (``nn.Identity()`` for none)
-    :param body_dim: its output width
+    :param body: the network of ``<o_A, a_H>`` (``nn.Identity()`` for none), of output width ``body_dim``: the
+        output's is ``(1 + act_dim) body_dim``
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, body: nn.Module, body_dim: int) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, body: nn.Module) -> None:
         super().__init__()
         if act_dim < 1:
             raise ValueError(f"act_dim: expected a platform action of width >= 1, found {act_dim}")
         self.obs_dim, self.act_dim, self.body = obs_dim, act_dim, body
-        #: ``(1 + act_dim) * body_dim``
-        self.latent_dim = (1 + act_dim) * body_dim
 
     def forward(self, rows: th.Tensor) -> th.Tensor:
         cut = self.obs_dim + self.act_dim
@@ -205,12 +203,10 @@ class ConfounderExtractor(nn.Module):
                                                hidden_log_std_init, state_dependent_std=memory_dim > 0)
         body_in = obs_act_dim - linear_act_dim + hidden_dim  # pi_b's body reads a_A unless it is linear in it
         body = nn.Sequential(*create_mlp(body_in, -1, list(pi_net_arch), activation_fn))
-        self.latent_dim_pi = pi_net_arch[-1] if pi_net_arch else body_in
-        self.policy_net: nn.Module = body
-        if linear_act_dim:
-            self.policy_net = VaryingCoefficients(obs_act_dim - linear_act_dim, linear_act_dim, body,
-                                                  self.latent_dim_pi)
-            self.latent_dim_pi = self.policy_net.latent_dim
+        body_dim = pi_net_arch[-1] if pi_net_arch else body_in
+        self.policy_net: nn.Module = body if not linear_act_dim else VaryingCoefficients(
+            obs_act_dim - linear_act_dim, linear_act_dim, body)
+        self.latent_dim_pi = (1 + linear_act_dim) * body_dim
         self.value_net = nn.Sequential(*create_mlp(feature_dim, -1, list(vf_net_arch), activation_fn))
         self.latent_dim_vf = vf_net_arch[-1] if vf_net_arch else feature_dim
 
