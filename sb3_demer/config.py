@@ -76,6 +76,8 @@ def check_reward_form(form: str) -> None:
 
 #: how ``pi_b`` reads the platform's action (``WorldConfig.action_effect``)
 ACTION_EFFECTS = ("mlp", "linear")
+#: which observation columns ``pi_h`` and ``pi_b`` read (``WorldConfig.response_obs``)
+RESPONSE_OBS = ("all", "exogenous")
 
 #: how a DEMER, MAIL or GAIL world is trained: Algorithm 1, or maximum marginal likelihood alone
 TRAINERS = ("adversarial", "likelihood")
@@ -188,6 +190,18 @@ class WorldConfig(_Config):
                                        "each coordinate's effect is learned from all the logged actions, the exploring "
                                        "ones included (docs/deconfounding.md)", choices=ACTION_EFFECTS)
 
+    response_obs: str = option("all", "which observation columns the hidden agent ``pi_h`` and the response "
+                                      "``pi_b`` read: ``\"all\"``; ``\"exogenous\"``, beyond the paper, with "
+                                      "``hidden_memory``: only those the transition computes without the responses "
+                                      "(found by probing it on the logs before training, "
+                                      ":func:`~sb3_demer.exogenous.endogenous_columns`).  Where the observation holds "
+                                      "the responses' history, a response that reads it learns that past responses "
+                                      "predict the next, which in simulation feeds on itself (a chance click raises "
+                                      "the next ones); with this the past responses act only through the hidden "
+                                      "state they are evidence of.  It assumes they do not cause the next responses "
+                                      "themselves.  The model of the logged policy still reads the whole observation "
+                                      "(docs/deconfounding.md)", choices=RESPONSE_OBS)
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_dim", _integer("hidden_dim", self.hidden_dim, 0))
         object.__setattr__(self, "hidden_types", _integer("hidden_types", self.hidden_types, 0))
@@ -221,6 +235,11 @@ class WorldConfig(_Config):
         object.__setattr__(self, "joint_net_arch", _arch("joint_net_arch", self.joint_net_arch))
         if self.action_effect not in ACTION_EFFECTS:
             raise ValueError(f"action_effect: expected one of {ACTION_EFFECTS}, found {self.action_effect!r}")
+        if self.response_obs not in RESPONSE_OBS:
+            raise ValueError(f"response_obs: expected one of {RESPONSE_OBS}, found {self.response_obs!r}")
+        if self.response_obs == "exogenous" and not self.hidden_memory:
+            raise ValueError("response_obs: a response that does not read the responses' history needs a hidden state "
+                             "that carries what it tells: expected hidden_memory=True, found hidden_memory=False")
         if self.activation_fn not in ACTIVATIONS:
             raise ValueError(f"activation_fn: expected one of {sorted(ACTIVATIONS)}, found {self.activation_fn!r}")
         if not isinstance(self.policy_kwargs, dict):
@@ -443,6 +462,17 @@ class LikelihoodConfig(_ResponseSteps, _Config):
                                           "deconfounding world (``WorldConfig.deconfound``), where it is what makes "
                                           "the hidden state carry what the logged policy read "
                                           "(docs/deconfounding.md), off otherwise")
+    aimed_component: bool = option(False, "with ``response_steps=\"unaimed\"`` and a mixture of two Gaussians as "
+                                          "the deconfounding world's model of the logged policy "
+                                          "(``WorldConfig.platform_components=2``): the detector's flags name each "
+                                          "logged step's component, the second (the narrower at the start) for the "
+                                          "aimed steps and the first for the others, and ``pi_a`` is fitted to the "
+                                          "complete-data likelihood ``log w_z + log N_z(a_A)`` instead of the "
+                                          "mixture's marginal one.  Which component acts is then evidence, not a "
+                                          "latent drawn afresh at every step, so only the kept hidden state can "
+                                          "explain where the aimed actions point; the world still draws the "
+                                          "component from the weights when it replays the logged policy "
+                                          "(docs/deconfounding.md)")
     type_init_epochs: int = option(10, "with hidden types (``WorldConfig.hidden_types``): epochs fitting the "
                                        "networks to a k-means clustering of the training episodes (by their mean "
                                        "logged actions) before the exact likelihood, without which the types start "
@@ -466,6 +496,11 @@ class LikelihoodConfig(_ResponseSteps, _Config):
                 and self.learning_rate > 0):
             raise ValueError(f"learning_rate: expected a finite value > 0, found {self.learning_rate!r}")
         self._check_response_steps()
+        if not isinstance(self.aimed_component, bool):
+            raise ValueError(f"aimed_component: expected True or False, found {self.aimed_component!r}")
+        if self.aimed_component and self.response_steps != "unaimed":
+            raise ValueError(f"aimed_component: the components are named by the aimed steps' detector, which runs "
+                             f"with response_steps='unaimed', found response_steps={self.response_steps!r}")
 
 
 

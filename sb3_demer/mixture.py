@@ -80,6 +80,16 @@ class GaussianMixtureDistribution(Distribution):
     def log_prob(self, actions: th.Tensor) -> th.Tensor:
         return self.distribution.log_prob(actions)
 
+    def labelled_log_prob(self, actions: th.Tensor, component: th.Tensor) -> th.Tensor:
+        """``log w_z + log N_z(a)``, the density of the action *and* its component ``z`` (``component`` ``(n,)``,
+        integers), where ``z`` is known (``LikelihoodConfig.aimed_component``); the marginal :meth:`log_prob` at
+        rows where ``component`` is negative."""
+        z = component.long().clamp(min=0)
+        rows = th.arange(actions.shape[0], device=actions.device)
+        means, stds = self.means[rows, z], self.stds[rows, z]
+        joint = self.probs[rows, z].log() + Normal(means, stds).log_prob(actions).sum(dim=1)
+        return th.where(component >= 0, joint, self.log_prob(actions))
+
     def entropy(self) -> th.Tensor | None:
         return None  # no closed form
 

@@ -157,12 +157,16 @@ class ConfounderExtractor(nn.Module):
     :param feature_dim: ``obs_dim + act_a_dim + memory_dim + hidden_dim`` (the flattened observation)
     :param memory_dim: ``hidden_dim + 1`` with a hidden memory (the previous ``a_H`` and a flag), else 0
     :param linear_act_dim: ``a_A``'s width where ``pi_b`` is linear in it (:class:`VaryingCoefficients`), else 0
+    :param masked_obs: ``pi_h`` and ``pi_b`` read the observation through the buffer ``obs_keep`` (1 where a column
+        of ``<o_A, a_A>`` is read, 0 where it is not; all ones until :meth:`read_only` sets it, and saved with the
+        weights; ``WorldConfig.response_obs="exogenous"``)
     """
 
     def __init__(self, feature_dim: int, obs_act_dim: int, hidden_dim: int, hidden_net_arch: list[int],
                  pi_net_arch: list[int], vf_net_arch: list[int], activation_fn: type[nn.Module],
                  hidden_log_std_init: float, memory_dim: int = 0, hidden_obs_dim: int | None = None,
-                 episode_latent: int = 0, hidden_types: int = 0, linear_act_dim: int = 0) -> None:
+                 episode_latent: int = 0, hidden_types: int = 0, linear_act_dim: int = 0,
+                 masked_obs: bool = False) -> None:
         super().__init__()
         if not 0 <= linear_act_dim < obs_act_dim:
             raise ValueError(f"linear_act_dim: expected 0 (pi_b any function of a_A) or a_A's width, below "
@@ -190,6 +194,7 @@ class ConfounderExtractor(nn.Module):
             raise ValueError(f"hidden_obs_dim: expected 1 .. {obs_act_dim} (the observation's width), found "
                              f"{hidden_obs_dim}")
         self.obs_act_dim, self.memory_dim = obs_act_dim, memory_dim
+        self.register_buffer("obs_keep", th.ones(obs_act_dim) if masked_obs else None)
         self.hidden_dim, self.hidden_obs_dim = hidden_dim, hidden_obs_dim
         #: end of ``pi_h``'s context in the features: ``<o_A, a_A>`` or, with a memory, ``<o_A, a_A, m>``
         self.context_dim = obs_act_dim + memory_dim
@@ -210,10 +215,28 @@ class ConfounderExtractor(nn.Module):
         self.value_net = nn.Sequential(*create_mlp(feature_dim, -1, list(vf_net_arch), activation_fn))
         self.latent_dim_vf = vf_net_arch[-1] if vf_net_arch else feature_dim
 
+    def read_only(self, columns: np.ndarray) -> None:
+        """Make ``pi_h`` and ``pi_b`` read only the observation's ``columns`` (booleans ``(obs_dim,)``); ``a_A`` is
+        always read.  Needs ``masked_obs=True``."""
+        if self.obs_keep is None:
+            raise ValueError("masked_obs: this extractor reads the whole observation (built with masked_obs=False)")
+        columns = np.asarray(columns, bool)
+        if columns.ndim != 1 or not 0 < columns.size < self.obs_act_dim:
+            raise ValueError(f"columns: expected one boolean per observation column (fewer than obs_dim + act_a_dim "
+                             f"= {self.obs_act_dim}), found shape {columns.shape}")
+        keep = np.concatenate([columns, np.ones(self.obs_act_dim - columns.size, bool)]).astype(np.float32)
+        self.obs_keep.copy_(th.as_tensor(keep, device=self.obs_keep.device))
+
+    def _read(self, obs_act: th.Tensor) -> th.Tensor:
+        """``<o_A, a_A>`` as ``pi_h`` and ``pi_b`` read it: the columns :meth:`read_only` left out are zero."""
+        return obs_act if self.obs_keep is None else obs_act * self.obs_keep
+
     def hidden_context(self, features: th.Tensor) -> th.Tensor:
         """What ``pi_h`` reads of features ``<o_A, a_A, [m,] ...>``: ``<o_A, a_A, [m]>``, or ``<o_A, [m]>`` where it
         acts before the platform."""
         context = features[:, : self.context_dim]
+        if self.obs_keep is not None:
+            context = th.cat([self._read(context[:, : self.obs_act_dim]), context[:, self.obs_act_dim :]], dim=1)
         if self.hidden_obs_dim is not None:  # pi_h acts before the platform: it never sees a_A
             context = th.cat([context[:, : self.hidden_obs_dim], context[:, self.obs_act_dim :]], dim=1)
         return context
@@ -236,7 +259,7 @@ class ConfounderExtractor(nn.Module):
 
     def actor_given_hidden(self, obs_act: th.Tensor, hidden: th.Tensor) -> th.Tensor:
         """``pi_b``'s latent for rows ``<o_A, a_A>`` and hidden actions ``a_H`` drawn elsewhere (a proposal)."""
-        return self.policy_net(th.cat([obs_act, hidden], dim=1))
+        return self.policy_net(th.cat([self._read(obs_act), hidden], dim=1))
 
     def actor_and_hidden_draws(self, obs_act: th.Tensor, eps: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """``pi_b``'s latent ``(S * n, latent)`` and ``a_H`` ``(S * n, hidden_dim)`` for ``S`` draws of the noise
@@ -245,6 +268,7 @@ class ConfounderExtractor(nn.Module):
         if self.confounder is None or self.memory_dim:
             raise ValueError("actor_and_hidden_draws: needs a hidden confounder without a memory")
         s, n = eps.shape[:2]
+        obs_act = self._read(obs_act)
         context = obs_act if self.hidden_obs_dim is None else obs_act[:, : self.hidden_obs_dim]
         hidden = self.confounder(context, eps).reshape(s * n, -1)
         x = obs_act.expand(s, n, -1).reshape(s * n, -1)
@@ -252,7 +276,7 @@ class ConfounderExtractor(nn.Module):
 
     def actor_and_hidden(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
         """``pi_b``'s latent and the hidden action ``a_H`` behind it (``None`` without a confounder), one pass."""
-        x = features[:, : self.obs_act_dim]
+        x = self._read(features[:, : self.obs_act_dim])
         if self.confounder is None:
             return self.policy_net(x), None
         hidden = self.hidden_action(features)
@@ -292,6 +316,8 @@ class ConfounderPolicy(ActorCriticPolicy):
         ``hidden_dim = K``, ``episode_latent`` 0 or ``K``); 0: a Gaussian ``a_H``
     :param linear_act_dim: ``a_A``'s width (the last columns of ``<o_A, a_A>``) where ``pi_b`` is linear in it
         (:class:`VaryingCoefficients`, ``WorldConfig.action_effect="linear"``); 0: any function of it
+    :param masked_obs: ``pi_h`` and ``pi_b`` read only the observation's columns set by
+        ``mlp_extractor.read_only`` (``WorldConfig.response_obs="exogenous"``); False: all of them
     :param kwargs: passed to ``ActorCriticPolicy``
     """
 
@@ -311,9 +337,11 @@ class ConfounderPolicy(ActorCriticPolicy):
         episode_latent: int = 0,
         hidden_types: int = 0,
         linear_act_dim: int = 0,
+        masked_obs: bool = False,
         **kwargs: Any,
     ) -> None:
         self.episode_latent, self.hidden_types, self.linear_act_dim = episode_latent, hidden_types, linear_act_dim
+        self.masked_obs = bool(masked_obs)
         self.obs_act_dim = obs_act_dim
         self.hidden_dim = hidden_dim
         self.memory_dim = memory_dim
@@ -329,7 +357,7 @@ class ConfounderPolicy(ActorCriticPolicy):
         self.mlp_extractor = ConfounderExtractor(
             self.features_dim, self.obs_act_dim, self.hidden_dim, self.hidden_net_arch, list(pi_arch), list(vf_arch),
             self.activation_fn, self.hidden_log_std_init, self.memory_dim, self.hidden_obs_dim, self.episode_latent,
-            self.hidden_types, self.linear_act_dim,
+            self.hidden_types, self.linear_act_dim, self.masked_obs,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -337,7 +365,7 @@ class ConfounderPolicy(ActorCriticPolicy):
         data.update(obs_act_dim=self.obs_act_dim, hidden_dim=self.hidden_dim, hidden_net_arch=self.hidden_net_arch,
                     hidden_log_std_init=self.hidden_log_std_init, memory_dim=self.memory_dim,
                     hidden_obs_dim=self.hidden_obs_dim, episode_latent=self.episode_latent,
-                    hidden_types=self.hidden_types, linear_act_dim=self.linear_act_dim)
+                    hidden_types=self.hidden_types, linear_act_dim=self.linear_act_dim, masked_obs=self.masked_obs)
         return data
 
     @property

@@ -8,7 +8,7 @@ from sb3_demer import DEMER, SUP
 from sb3_demer.aimed import find_aimed_actions
 from sb3_demer.config import BCConfig, LikelihoodConfig, WorldConfig
 from sb3_demer.data import TrajectoryDataset
-from sb3_demer.world import ReconstructedWorld
+from sb3_demer.world import ReconstructedWorld, platform_input
 
 CORNERS = np.array([[1.0, -1.0], [-1.0, 1.0]], np.float32)
 EFFECT = 0.3  # the response's true slope in the first score
@@ -101,10 +101,41 @@ def test_a_world_with_a_hidden_memory_treats_the_aimed_responses_as_unobserved()
     assert np.isfinite(model.trainer.best_val_nll)
 
 
+def test_named_components_make_the_aiming_one_point_where_the_kept_hidden_state_says():
+    """With the detector's flags naming the components, the second component of the world's model of the logged
+    policy is the aim: its weight is the share of the steps found aimed, its mean lies at a corner of the score box
+    for most draws of the hidden state,
+    and which corner depends on the draw of the kept hidden state: both types' corners are aimed at."""
+    data, _ = aim_or_explore_logs(300, 10, 0.3, seed=2)
+    model = DEMER(data, transition, trainer="likelihood", hidden_dim=2, hidden_memory=True, deconfound=True,
+                  episode_latent=True, platform_components=2, action_effect="linear", net_arch=[32, 32], seed=0,
+                  likelihood_kwargs={"response_steps": "unaimed", "aimed_component": True, "patience": 5})
+    assert th.equal(model.trainer._fit_episodes.component.bool(),
+                    (model.trainer._fit_episodes.mask - model.trainer._fit_episodes.response).bool())
+    model.learn(60 * data.n_steps)
+    world, spec = model.world, model.spec
+    first = spec.obs_norm.normalize(np.zeros((400, 2), np.float32)).astype(np.float32)  # users at their first step
+    x = platform_input(world, first, deterministic=False, generator=th.Generator().manual_seed(0))
+    with th.no_grad():
+        dist = world.platform_policy.get_distribution(th.as_tensor(x))
+    aim = spec.act_a_norm.denormalize(dist.means[:, 1].numpy())
+    weight = float(dist.probs[:, 1].mean())
+    assert abs(weight - model.trainer.aimed.share) < 0.1, (weight, model.trainer.aimed.share)
+    corner = np.abs(aim[:, None, :] - CORNERS[None]).max(axis=2)
+    assert (corner.min(axis=1) < 0.3).mean() > 0.6  # a continuous hidden state: some draws lie between the types
+    assert 0.2 < (corner[:, 0] < corner[:, 1]).mean() < 0.8  # both corners, as both types
+
+
 @pytest.mark.parametrize("make, field", [
     (lambda: WorldConfig(action_effect="quadratic"), "action_effect"),
     (lambda: LikelihoodConfig(response_steps="some"), "response_steps"),
     (lambda: BCConfig(response_steps="aimed"), "response_steps"),
+    (lambda: LikelihoodConfig(aimed_component=True), "aimed_component: .* found response_steps='all'"),
+    (lambda: LikelihoodConfig(response_steps="unaimed", aimed_component=1), "aimed_component: expected True or "
+                                                                             "False, found 1"),
+    (lambda: DEMER(*aim_or_explore_logs(20, 4, 0.3)[:1], transition, trainer="likelihood", hidden_memory=True,
+                   deconfound=True, likelihood_kwargs={"response_steps": "unaimed", "aimed_component": True}),
+     "aimed_component: .* found deconfound=True, hidden_memory=True, platform_components=1"),
 ])
 def test_bad_settings_are_refused_naming_the_field(make, field):
     with pytest.raises(ValueError, match=field):

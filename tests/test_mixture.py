@@ -32,6 +32,21 @@ def test_its_density_is_the_weighted_sum_of_its_components_by_hand():
     assert dist.entropy() is None
 
 
+def test_the_density_of_an_action_and_its_known_component_by_hand():
+    dist = GaussianMixtureDistribution(2, 2)
+    gen = th.Generator().manual_seed(1)
+    params = th.randn(5, dist.n_params, generator=gen)
+    x = th.randn(5, 2, generator=gen)
+    dist.proba_distribution(params)
+    means, log_std = params[:, 2:6].reshape(5, 2, 2), params[:, 6:].reshape(5, 2, 2)
+    weights = WEIGHT_FLOOR + (1 - 2 * WEIGHT_FLOOR) * th.softmax(params[:, :2], 1)
+    comp = (-0.5 * ((x[:, None] - means) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+    known = th.tensor([0, 1, 1, 0, -1])  # the last row's component unknown: the marginal density
+    expected = (weights.log() + comp)[th.arange(5), known.clamp(min=0)]
+    expected[4] = th.logsumexp(weights.log() + comp, dim=1)[4]
+    th.testing.assert_close(dist.labelled_log_prob(x, known), expected)
+
+
 def _aim_or_explore(n, seed):
     """A logged policy that aims at the corner its input names with probability 0.2, else explores uniformly."""
     rng = np.random.default_rng(seed)

@@ -220,6 +220,22 @@ VARIANTS: dict[str, Variant] = {
     "DEMER-unaimed": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "episode_latent": True,
                                        "likelihood_kwargs": {"response_steps": "unaimed"}, "action_effect": "linear"},
                              "DEMER-ep, its response fitted on the unaimed steps and linear in the action"),
+    "DEMER-unaimed-mix": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "episode_latent": True,
+                                           "platform_components": 2, "action_effect": "linear",
+                                           "likelihood_kwargs": {"response_steps": "unaimed",
+                                                                 "aimed_component": True}},
+                                 "DEMER-unaimed, its model of the logged policy a mixture of an exploring and an "
+                                 "aiming Gaussian, each logged step's component named by the detector "
+                                 "(aimed_component)"),
+    "DEMER-exo": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "episode_latent": True,
+                                   "platform_components": 2, "action_effect": "linear", "response_obs": "exogenous",
+                                   "likelihood_kwargs": {"response_steps": "unaimed", "aimed_component": True}},
+                         "DEMER-unaimed-mix whose hidden agent and response do not read the responses' history in "
+                         "the observation (response_obs)"),
+    "DEMER-types-unaimed": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8,
+                                             "episode_latent": True, "action_effect": "linear",
+                                             "likelihood_kwargs": {"response_steps": "unaimed"}},
+                                   "DEMER-types, its response fitted on the unaimed steps and linear in the action"),
     "DEMER-hmm": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8},
                          "the same, its type a chain that may change from step to step (a hidden Markov model, its "
                          "likelihood exact by the forward algorithm)"),

@@ -138,6 +138,7 @@ class AdversarialTrainer(TrainerBase):
         # The networks, seeded as SB3 seeds its algorithms' policies (pi_hb: seed, pi_a: seed + 1), then D.
         lr = algo_kwargs.get("learning_rate", params["learning_rate"].default)
         self.world = ReconstructedWorld.build(spec, world_config, transition, lr, seed, self.device)
+        self.world.read_exogenous(data)
         disc = CompatibleDiscriminator.build(spec, world_config, disc_config)
         rng_after_networks = th.get_rng_state()
         tasks = ("hb", "a") if world_config.learn_platform else ("hb",)

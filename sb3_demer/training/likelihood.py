@@ -56,26 +56,31 @@ class LoggedEpisodes(NamedTuple):
     """Logged episodes as normalised tensors: ``obs``, ``act_a``, ``act_b`` ``(n_episodes, T, dim)``, ``mask``
     ``(n_episodes, T)`` (1 at valid steps, 0 at padding) and ``response`` ``(n_episodes, T)`` (1 where the logged
     response is evidence, 0 where it is treated as unobserved: padding, and aimed steps with
-    ``response_steps="unaimed"``)."""
+    ``response_steps="unaimed"``); ``component`` ``(n_episodes, T)``, where known, the index of the mixture
+    component of the logged policy's model that chose each logged action (``LikelihoodConfig.aimed_component``;
+    ``None``: unknown everywhere)."""
 
     obs: th.Tensor
     act_a: th.Tensor
     act_b: th.Tensor
     mask: th.Tensor
     response: th.Tensor
+    component: th.Tensor | None = None
 
     def subset(self, idx: th.Tensor) -> LoggedEpisodes:
-        return LoggedEpisodes(*(x[idx] for x in self))
+        return LoggedEpisodes(*(None if x is None else x[idx] for x in self))
 
 
 def normalised_episodes(spec: DataSpec, data: TrajectoryDataset, device: th.device | str = "cpu",
-                        response: np.ndarray | None = None) -> LoggedEpisodes:
+                        response: np.ndarray | None = None, component: np.ndarray | None = None) -> LoggedEpisodes:
     """``data``'s episodes in the agents' normalised units (padding normalised too, and masked); ``response``: the
-    steps ``(n_episodes, T)`` whose logged response is evidence (``None``: every valid step)."""
+    steps ``(n_episodes, T)`` whose logged response is evidence (``None``: every valid step); ``component``: the
+    logged actions' known mixture components ``(n_episodes, T)`` (``None``: unknown)."""
     counts = data.mask if response is None else data.mask & response
     parts = (spec.obs_norm.normalize(data.obs), spec.act_a_norm.normalize(data.act_a),
              spec.act_b_norm.normalize(data.act_b), data.mask.astype(np.float32), counts.astype(np.float32))
-    return LoggedEpisodes(*(th.as_tensor(np.asarray(x, np.float32), device=device) for x in parts))
+    known = None if component is None else th.as_tensor(np.asarray(component, np.int64), device=device)
+    return LoggedEpisodes(*(th.as_tensor(np.asarray(x, np.float32), device=device) for x in parts), known)
 
 
 def memory_dim(policy: nn.Module) -> int:
@@ -169,8 +174,10 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         log_w = log_w * episodes.response[:, t] + correction  # an unobserved response weighs nothing
         if platform is not None:  # the logged platform action is evidence about the hidden state as well
             obs_h = th.cat([episodes.obs[:, t].repeat(s, 1), hidden], dim=1)
-            log_a = platform.get_distribution(obs_h).log_prob(
-                agent_actions(platform.action_space, episodes.act_a[:, t].repeat(s, 1))).reshape(s, n_ep)
+            dist_a = platform.get_distribution(obs_h)
+            act_a = agent_actions(platform.action_space, episodes.act_a[:, t].repeat(s, 1))
+            log_a = (dist_a.log_prob(act_a) if episodes.component is None else
+                     dist_a.labelled_log_prob(act_a, episodes.component[:, t].repeat(s))).reshape(s, n_ep)
             log_w = log_w + log_a
         joint = th.logsumexp(log_weights + log_w, dim=0)
         step = joint

@@ -63,6 +63,17 @@ def _steps_where(steps: tuple[th.Tensor, ...], data: TrajectoryDataset, where: n
     return tuple(x[rows] for x in steps)
 
 
+def _check_aimed_component(world_config: WorldConfig, config: Any) -> None:
+    """``config.aimed_component`` names the components of a deconfounding world's mixture of two Gaussians: refused
+    for any other world, before the detector runs."""
+    if getattr(config, "aimed_component", False) and not (
+            world_config.deconfound and world_config.hidden_memory and world_config.platform_components == 2):
+        raise ValueError(f"aimed_component: names the components of a deconfounding world's mixture of two "
+                         f"Gaussians, expected deconfound=True, hidden_memory=True and platform_components=2, found "
+                         f"deconfound={world_config.deconfound}, hidden_memory={world_config.hidden_memory}, "
+                         f"platform_components={world_config.platform_components}")
+
+
 class LikelihoodTrainer(TrainerBase):
     """Fits a world's ``pi_hb`` (and ``pi_a``) by maximum marginal likelihood with a held-out early stop.
 
@@ -84,10 +95,14 @@ class LikelihoodTrainer(TrainerBase):
                  init: SavedFile | None = None, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         check_transition(data, transition)
+        _check_aimed_component(world_config, config)
         self.data, self.world_config, self.config = data, world_config, config
         spec = data.spec().with_act_b_margin(world_config.act_b_margin)
         self.world = ReconstructedWorld.build(spec, world_config, transition, config.learning_rate, config.seed,
                                               self.device)
+        read = self.world.read_exogenous(data)
+        if read is not None and self.verbose:
+            print(f"response_obs='exogenous': pi_h and pi_b read the observation columns {np.flatnonzero(read).tolist()}")
         self.policies = {"pi_hb": ("hb", self.world.joint_policy)}
         #: a deconfounding world's pi_a reads the hidden state: it is fitted with pi_hb, to the episodes' likelihood
         #: of both logged actions, and kept with it
@@ -121,13 +136,14 @@ class LikelihoodTrainer(TrainerBase):
         self._fit_b, self._val_b = (_steps_where(self._fit, fit, fit_counts, self.device),
                                     _steps_where(self._val, val, val_counts, self.device))
         memory = world_config.hidden_memory  # pi_hb's likelihood is then that of whole episodes
-        fit_episodes = normalised_episodes(spec, fit, self.device, fit_counts) if memory else None
+        fit_labels, val_labels = self._components(config, counts, fit_idx, val_idx)
+        fit_episodes = normalised_episodes(spec, fit, self.device, fit_counts, fit_labels) if memory else None
         self._fit_episodes = fit_episodes
         if world_config.hidden_types and fit.n_episodes < world_config.hidden_types:
             raise ValueError(f"hidden_types: the types start from a clustering of the training episodes: expected at "
                              f"least {world_config.hidden_types} of them after the held-out split, found "
                              f"{fit.n_episodes}")
-        self._val_episodes = normalised_episodes(spec, val, self.device, val_counts) if memory else None
+        self._val_episodes = normalised_episodes(spec, val, self.device, val_counts, val_labels) if memory else None
         n_samples = getattr(config, "n_samples", 1)
         self._batches = {name: minibatches(name, role, policy, self._fit if role == "a" else self._fit_b, fit_episodes,
                                            config.batch_size, self.world.hidden_dim, n_samples, self.generators[name],
@@ -153,6 +169,16 @@ class LikelihoodTrainer(TrainerBase):
             raise ValueError(f"response_steps: every logged step's action is aimed ({aimed}): no step is left to fit "
                              f"the response on; use response_steps='all'")
         return counts, aimed
+
+    def _components(self, config: Any, counts: np.ndarray | None, fit_idx: np.ndarray,
+                    val_idx: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The logged actions' components of the mixture model of the logged policy, ``(n_episodes, horizon)`` for
+        the training and the held-out episodes (``config.aimed_component``: 1 at the steps found aimed, 0 at the
+        others), or ``(None, None)``."""
+        if not getattr(config, "aimed_component", False):
+            return None, None
+        aimed = (self.data.mask & ~counts).astype(np.int64)  # the valid steps left out of the response's fit
+        return aimed[fit_idx], aimed[val_idx]
 
     def _build_proposal(self, spec: Any, world_config: WorldConfig, config: Any) -> HiddenPosterior | None:
         """The learned proposal of the hidden action's draws (``config.posterior``: the particle filter's with a hidden
