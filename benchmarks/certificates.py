@@ -19,7 +19,7 @@ from typing import Any
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def _config(cls: type, raw: dict[str, Any]) -> Any:
+def run_config(cls: type, raw: dict[str, Any]) -> Any:
     """An experiment's config from its ``metrics.json`` (lists back to tuples)."""
     names = {f.name for f in dataclasses.fields(cls)}
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items() if k in names})
@@ -37,7 +37,7 @@ def load_run(run_dir: str) -> dict[str, Any]:
         from sb3_demer.experiments import recommender as E
         from sb3_demer.worlds import recommender as R
 
-        cfg = _config(E.RecommenderConfig, raw)
+        cfg = run_config(E.RecommenderConfig, raw)
         transition, reward = R.RecommenderTransition(cfg.horizon), R.platform_reward
         worlds = [method_class(m).load(E._path(run_dir, "models", m), transition=transition) for m in cfg.methods]
         policies = {p: PlatformPolicy.load(E._path(run_dir, "policies", p)) for p in [*cfg.methods, E.ORACLE]}
@@ -50,7 +50,7 @@ def load_run(run_dir: str) -> dict[str, Any]:
             from sb3_demer.experiments import driver as E
             from sb3_demer.worlds import driver as W
 
-            cfg = _config(E.DriverConfig, raw)
+            cfg = run_config(E.DriverConfig, raw)
             transition, reward, base = W.driver_transition, W.platform_reward, E._base_policy(cfg)
             worlds = [method_class(m).load(E._model_path(run_dir, m, "train"), transition=transition)
                       for m in cfg.methods]
@@ -58,7 +58,7 @@ def load_run(run_dir: str) -> dict[str, Any]:
             from sb3_demer.experiments import sessions as E
             from sb3_demer.worlds import sessions as S
 
-            cfg = _config(E.SessionsConfig, raw)
+            cfg = run_config(E.SessionsConfig, raw)
             transition, reward, base = S.session_transition, S.platform_reward, None
             worlds = [method_class(m).load(E._model_path(run_dir, m), transition=transition) for m in cfg.methods]
         policies = {p: PlatformPolicy.load(E._policy_path(run_dir, p), base_policy=base)
