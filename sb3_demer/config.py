@@ -189,7 +189,6 @@ class WorldConfig(_Config):
                                        "linear in ``a_A`` cannot express that kind apart from its coordinates, so "
                                        "each coordinate's effect is learned from all the logged actions, the exploring "
                                        "ones included (docs/deconfounding.md)", choices=ACTION_EFFECTS)
-
     response_obs: str = option("all", "which observation columns the hidden agent ``pi_h`` and the response "
                                       "``pi_b`` read: ``\"all\"``; ``\"exogenous\"``, beyond the paper, with "
                                       "``hidden_memory``: only those the transition computes without the responses "

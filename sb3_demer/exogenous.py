@@ -46,3 +46,26 @@ def endogenous_columns(transition: Any, data: TrajectoryDataset, n_rows: int = 4
         if np.array_equal(grown, found):
             return found
         found = grown
+
+
+def read_exogenous(world: Any, data: TrajectoryDataset) -> np.ndarray | None:
+    """With ``world.config.response_obs == "exogenous"``: make the world's ``pi_h`` and ``pi_b`` read only the
+    observation columns that its transition computes without the responses (probed on ``data``) and return them,
+    booleans ``(obs_dim,)``; otherwise ``None``.  Trainers call it before training.
+
+    :raises ValueError: without a transition, or where every column is built from the responses
+    """
+    if world.config.response_obs != "exogenous":
+        return None
+    if world.transition is None:
+        raise ValueError("response_obs: finding the columns the responses build needs the transition, found None")
+    read = ~endogenous_columns(world.transition, data)
+    if not read.any():
+        names = (world.spec.feature_names or {}).get("obs", tuple(range(world.spec.obs_dim)))
+        raise ValueError(f"response_obs: the transition builds every observation column ({list(names)}) from the "
+                         f"responses, so pi_h and pi_b would read nothing of it; use response_obs='all'")
+    world.joint_policy.mlp_extractor.read_only(read)
+    return read
+
+
+__all__ = ["endogenous_columns", "read_exogenous"]

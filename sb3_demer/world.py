@@ -41,7 +41,6 @@ from wrappers.common import (
     check_categories_of,
     unbounded_box,
 )
-from sb3_demer.exogenous import endogenous_columns
 from wrappers.simulated import joint_observation_space, platform_action_space, response_action_space
 
 
@@ -243,25 +242,6 @@ class ReconstructedWorld:
             platform = platform_policy_class(config)(*platform_spaces(spec, config), schedule,
                                                      **platform_policy_kwargs(config)).to(device)
         return cls(spec, config, joint, platform, transition)
-
-    def read_exogenous(self, data: TrajectoryDataset) -> np.ndarray | None:
-        """With ``response_obs="exogenous"``: make ``pi_h`` and ``pi_b`` read only the observation columns that the
-        transition computes without the responses (probed on ``data``, :func:`~sb3_demer.exogenous.endogenous_columns`)
-        and return them, booleans ``(obs_dim,)``; otherwise ``None``.  Trainers call it before training.
-
-        :raises ValueError: without a transition, or where every column is built from the responses
-        """
-        if self.config.response_obs != "exogenous":
-            return None
-        if self.transition is None:
-            raise ValueError("response_obs: finding the columns the responses build needs the transition, found None")
-        read = ~endogenous_columns(self.transition, data)
-        if not read.any():
-            names = (self.spec.feature_names or {}).get("obs", tuple(range(self.spec.obs_dim)))
-            raise ValueError(f"response_obs: the transition builds every observation column ({list(names)}) from the "
-                             f"responses, so pi_h and pi_b would read nothing of it; use response_obs='all'")
-        self.joint_policy.mlp_extractor.read_only(read)
-        return read
 
     @property
     def method(self) -> str:

@@ -38,6 +38,7 @@ from sb3_demer.config import (
 )
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.discriminator import CompatibleDiscriminator, DiscriminatorCallback
+from sb3_demer.exogenous import read_exogenous
 from sb3_demer.progress import progress_bar as progress_bar_for
 from sb3_demer.run_logger import PrefixedLogger
 from sb3_demer.serialization import SavedFile
@@ -138,7 +139,7 @@ class AdversarialTrainer(TrainerBase):
         # The networks, seeded as SB3 seeds its algorithms' policies (pi_hb: seed, pi_a: seed + 1), then D.
         lr = algo_kwargs.get("learning_rate", params["learning_rate"].default)
         self.world = ReconstructedWorld.build(spec, world_config, transition, lr, seed, self.device)
-        self.world.read_exogenous(data)
+        read_exogenous(self.world, data)
         disc = CompatibleDiscriminator.build(spec, world_config, disc_config)
         rng_after_networks = th.get_rng_state()
         tasks = ("hb", "a") if world_config.learn_platform else ("hb",)

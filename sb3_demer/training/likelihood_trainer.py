@@ -36,6 +36,7 @@ from torch import nn
 from sb3_demer.aimed import find_aimed_actions
 from sb3_demer.config import ACTIVATIONS, LikelihoodConfig, WorldConfig
 from sb3_demer.data import TrajectoryDataset
+from sb3_demer.exogenous import read_exogenous
 from sb3_demer.progress import progress_bar as progress_bar_for
 from sb3_demer.serialization import SavedFile
 from sb3_demer.training import checkpoint
@@ -100,7 +101,7 @@ class LikelihoodTrainer(TrainerBase):
         spec = data.spec().with_act_b_margin(world_config.act_b_margin)
         self.world = ReconstructedWorld.build(spec, world_config, transition, config.learning_rate, config.seed,
                                               self.device)
-        read = self.world.read_exogenous(data)
+        read = read_exogenous(self.world, data)
         if read is not None and self.verbose:
             print(f"response_obs='exogenous': pi_h and pi_b read the observation columns {np.flatnonzero(read).tolist()}")
         self.policies = {"pi_hb": ("hb", self.world.joint_policy)}
@@ -136,7 +137,7 @@ class LikelihoodTrainer(TrainerBase):
         self._fit_b, self._val_b = (_steps_where(self._fit, fit, fit_counts, self.device),
                                     _steps_where(self._val, val, val_counts, self.device))
         memory = world_config.hidden_memory  # pi_hb's likelihood is then that of whole episodes
-        fit_labels, val_labels = self._components(config, counts, fit_idx, val_idx)
+        fit_labels, val_labels = self._components(config, fit_idx, val_idx)
         fit_episodes = normalised_episodes(spec, fit, self.device, fit_counts, fit_labels) if memory else None
         self._fit_episodes = fit_episodes
         if world_config.hidden_types and fit.n_episodes < world_config.hidden_types:
@@ -170,14 +171,14 @@ class LikelihoodTrainer(TrainerBase):
                              f"the response on; use response_steps='all'")
         return counts, aimed
 
-    def _components(self, config: Any, counts: np.ndarray | None, fit_idx: np.ndarray,
-                    val_idx: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+    def _components(self, config: Any, fit_idx: np.ndarray, val_idx: np.ndarray
+                    ) -> tuple[np.ndarray | None, np.ndarray | None]:
         """The logged actions' components of the mixture model of the logged policy, ``(n_episodes, horizon)`` for
         the training and the held-out episodes (``config.aimed_component``: 1 at the steps found aimed, 0 at the
         others), or ``(None, None)``."""
         if not getattr(config, "aimed_component", False):
             return None, None
-        aimed = (self.data.mask & ~counts).astype(np.int64)  # the valid steps left out of the response's fit
+        aimed = self.aimed.logged.astype(np.int64)
         return aimed[fit_idx], aimed[val_idx]
 
     def _build_proposal(self, spec: Any, world_config: WorldConfig, config: Any) -> HiddenPosterior | None:
