@@ -38,12 +38,12 @@ def load_run(run_dir: str) -> dict[str, Any]:
         from sb3_demer.worlds import recommender as R
 
         cfg = run_config(E.RecommenderConfig, raw)
-        transition, reward = R.RecommenderTransition(cfg.horizon), R.platform_reward
+        transition, reward = E.transition_of(cfg), R.platform_reward
         worlds = [method_class(m).load(E._path(run_dir, "models", m), transition=transition) for m in cfg.methods]
         policies = {p: PlatformPolicy.load(E._path(run_dir, "policies", p)) for p in [*cfg.methods, E.ORACLE]}
         policies.update(R.reference_policies(cfg.seed))
         true = {p: t["mean"] for p, t in ev["true"].items()}
-        test, logged = E.read_logs(os.path.join(run_dir, "data", "test.parquet")), true[E.LOGGED]
+        test, logged = E.read_logs(os.path.join(run_dir, "data", "test.parquet"), cfg), true[E.LOGGED]
     else:
         driver = "policy_space" in raw
         if driver:

@@ -43,8 +43,8 @@ def seeds_in_run(run_dir: str, seeds: list[int], timesteps: int | None = None, w
     cfg = run_config(E.RecommenderConfig, metrics["config"])
     ev = metrics["evaluation"]
     logged, oracle = ev["true"][E.LOGGED]["mean"], ev["true"][E.ORACLE]["mean"]
-    train = E.read_logs(os.path.join(run_dir, "data", "train.parquet"))
-    transition = R.RecommenderTransition(cfg.horizon)
+    train = E.read_logs(os.path.join(run_dir, "data", "train.parquet"), cfg)
+    transition = E.transition_of(cfg)
     obs, act_a, _ = train.flat()
     names = list(cfg.methods) if worlds is None else worlds
     unknown = [w for w in names if w not in cfg.methods]
@@ -60,7 +60,7 @@ def seeds_in_run(run_dir: str, seeds: list[int], timesteps: int | None = None, w
             venv = model.make_vec_env(cfg.policy_n_envs, R.platform_reward, seed=seed)
             policy = train_platform_policy(venv, cfg.policy_algo, timesteps or cfg.policy_timesteps, seed=seed,
                                            warm_start=(obs, act_a) if cfg.policy_warm_start else None)
-            true = float(truth.rollout(policy, "test", seed)["returns"].mean())
+            true = float(truth.rollout(E.in_truth(cfg, policy), "test", seed)["returns"].mean())
             promise = float(episode_outcomes(model, policy, R.platform_reward, train.obs[:, 0], train.lengths,
                                              transition, seed=seed)["returns"].mean())
             runs.append({"seed": seed, "true": true, "promise": promise})

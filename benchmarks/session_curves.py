@@ -37,14 +37,14 @@ def fixed_policies(seed: int = 0) -> dict[str, Any]:
             "focus topic 0": lambda obs: np.tile(R.focused(np.zeros(1, np.int64)), (len(obs), 1))}
 
 
-def world_curve(model: Any, policy: Any, n: int, seed: int = 0) -> np.ndarray:
+def world_curve(model: Any, policy: Any, n: int, horizon: int, seed: int = 0) -> np.ndarray:
     """Mean clicks per step ``(horizon,)`` of ``n`` sessions under ``policy`` in a rebuilt world (fresh users from its
     start states, one batched step for all of them)."""
     from sb3_demer.worlds import recommender as R
 
     venv = model.make_vec_env(n, R.platform_reward, seed=seed)
     obs, per_step = venv.reset(), []
-    for _ in range(model.transition.horizon):
+    for _ in range(horizon):
         obs, rewards, _, _ = venv.step(np.clip(np.asarray(policy(obs), np.float32), -1.0, 1.0))
         per_step.append(float(rewards.mean()))
     return np.asarray(per_step)
@@ -61,15 +61,15 @@ def curves_of_run(run_dir: str, n: int, seed: int = 0) -> dict[str, Any]:
     if "confounding" not in raw:
         raise ValueError(f"run_dir: expected a recommender run (python train.py recommender), found {run_dir!r}")
     cfg = run_config(E.RecommenderConfig, raw)
-    transition = R.RecommenderTransition(cfg.horizon)
+    transition = E.transition_of(cfg)
     truth = E.eval_world(cfg)
     policies = fixed_policies(seed)
     out: dict[str, Any] = {"run": run_dir, "truth": {}, "worlds": {}}
     for name, policy in policies.items():
-        out["truth"][name] = truth.rollout(policy, "test", seed, n=n)["act_b"].sum(axis=2).mean(axis=0).tolist()
+        out["truth"][name] = truth.rollout(E.in_truth(cfg, policy), "test", seed, n=n)["act_b"].sum(axis=2).mean(axis=0).tolist()
     for method in cfg.methods:
         model = method_class(method).load(E._path(run_dir, "models", method), transition=transition)
-        out["worlds"][method] = {name: world_curve(model, policy, n, seed).tolist()
+        out["worlds"][method] = {name: world_curve(model, policy, n, cfg.horizon, seed).tolist()
                                  for name, policy in policies.items()}
     return out
 

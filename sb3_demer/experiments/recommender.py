@@ -27,6 +27,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from sb3_demer.action_trace import ActionTrace
 from sb3_demer.certificate import against_truth, interval, verdict_cell, verdict_summary
 from sb3_demer.config import MethodOptions
 from sb3_demer.data import TrajectoryDataset
@@ -68,6 +69,10 @@ class RecommenderConfig(WorldExperimentSettings):
     policy_warm_start: bool = derive(WorldExperimentSettings, "policy_warm_start", cli="experiment")
     eval_users: int = option(4000, "fresh users on whom every policy is evaluated in the true world")
     ll_samples: int = derive(WorldExperimentSettings, "ll_samples", 64)
+    action_trace: tuple[float, ...] = option((), "decays of traces of the platform's past scores appended to the "
+                                                 "observation that every world, policy and certificate reads "
+                                                 "(:mod:`sb3_demer.action_trace`; empty: none)", cli="experiment",
+                                             minimum=0)
 
 PRESETS: dict[str, dict[str, Any]] = {
     "quick": {},
@@ -88,6 +93,8 @@ def make_config(preset: str = "quick", **overrides: Any) -> RecommenderConfig:
             raise ValueError(f"{name}: expected an integer >= 1, found {getattr(cfg, name)}")
     if not 0.0 <= cfg.confounding <= 1.0:
         raise ValueError(f"confounding: expected a value in [0, 1], found {cfg.confounding}")
+    if cfg.action_trace:
+        ActionTrace(cfg.action_trace)  # the decays' own checks, before anything is trained
     training_kwargs(cfg)
     return cfg
 
@@ -103,10 +110,30 @@ def eval_world(cfg: RecommenderConfig) -> R.RecommenderWorld:
     return R.RecommenderWorld(cfg.eval_users, cfg.horizon, cfg.confounding, seed=cfg.data_seed + 1)
 
 
-def read_logs(path: str) -> TrajectoryDataset:
-    """One period of logs as the reconstructions see them (the clicks, boolean columns, are ``MultiBinary``)."""
-    return TrajectoryDataset.from_parquet(path, episode="session_id", step="step", obs=list(R.OBS_NAMES),
+def read_logs(path: str, cfg: RecommenderConfig | None = None) -> TrajectoryDataset:
+    """One period of logs as the reconstructions see them (the clicks, boolean columns, are ``MultiBinary``; with
+    ``cfg.action_trace``, the traces of the logged scores after the observation)."""
+    data = TrajectoryDataset.from_parquet(path, episode="session_id", step="step", obs=list(R.OBS_NAMES),
                                           act_a=list(R.ACT_A_NAMES), act_b=list(R.ACT_B_NAMES))
+    trace = action_trace(cfg)
+    return data if trace is None else trace.dataset(data)
+
+
+def action_trace(cfg: RecommenderConfig | None) -> ActionTrace | None:
+    """The run's traces of the platform's past scores (``None``: the observation as logged)."""
+    return ActionTrace(cfg.action_trace) if cfg is not None and cfg.action_trace else None
+
+
+def transition_of(cfg: RecommenderConfig) -> Any:
+    """The known transition of the observation every world and policy reads."""
+    base, trace = R.RecommenderTransition(cfg.horizon), action_trace(cfg)
+    return base if trace is None else trace.transition(base)
+
+
+def in_truth(cfg: RecommenderConfig, policy: Any) -> Any:
+    """``policy`` as it acts on the true world's observation for one rollout (with traces it keeps its own)."""
+    trace = action_trace(cfg)
+    return policy if trace is None else trace.policy(policy, R.N_TOPICS, -1.0, 1.0)
 
 
 def _path(run_dir: str, kind: str, name: str) -> str:
@@ -122,8 +149,8 @@ def _job(cfg: RecommenderConfig, kind: str, name: str, run_dir: str, queue: Any 
 
     callback, show_bar, tb = job_context(cfg, run_dir, queue, job)
     t0 = time.perf_counter()
-    train = read_logs(os.path.join(run_dir, "data", "train.parquet"))
-    transition = R.RecommenderTransition(cfg.horizon)
+    train = read_logs(os.path.join(run_dir, "data", "train.parquet"), cfg)
+    transition = transition_of(cfg)
     if kind == "recon":
         return train_reconstruction(cfg, name, train, transition, _path(run_dir, "models", name), seed=cfg.seed,
                                     tensorboard_log=tb, tb_log_name=name, callback=callback, progress_bar=show_bar)
@@ -147,8 +174,7 @@ def certificates(cfg: RecommenderConfig, acting: dict[str, Any], worlds: dict[st
                  test: TrajectoryDataset, true: dict[str, dict[str, float]]) -> dict[str, Any]:
     """Every acting policy's certificate from the held-out logs and every rebuilt world (the confounding test on all
     the logs), beside the truth (:func:`~sb3_demer.certificate.against_truth`)."""
-    certifier = make_certifier(train, test, list(worlds.values()), R.platform_reward, R.RecommenderTransition(cfg.horizon),
-                               cfg.seed)
+    certifier = make_certifier(train, test, list(worlds.values()), R.platform_reward, transition_of(cfg), cfg.seed)
     return against_truth(certifier, acting, {p: t["mean"] for p, t in true.items()}, true[LOGGED]["mean"])
 
 
@@ -158,7 +184,7 @@ def evaluate(cfg: RecommenderConfig, policies: dict[str, Any], worlds: dict[str,
     each policy's share of the oracle's gain over the logged policy, and its deployment certificate."""
     truth = eval_world(cfg)
     acting = {**policies, **R.reference_policies(cfg.seed)}
-    true = {p: interval(truth.rollout(pol, "test", cfg.seed)["returns"]) for p, pol in acting.items()}
+    true = {p: interval(truth.rollout(in_truth(cfg, pol), "test", cfg.seed)["returns"]) for p, pol in acting.items()}
     true[LOGGED] = interval(truth.rollout(None, "test", cfg.seed)["returns"])
     init_obs, lengths = train.obs[:, 0], train.lengths
     promised = {w: {p: float(episode_outcomes(model, pol, R.platform_reward, init_obs, lengths, model.transition,
@@ -218,7 +244,7 @@ def run_recommender(cfg: RecommenderConfig) -> str:
     os.makedirs(run_dir, exist_ok=True)
     t_start = time.perf_counter()
     paths = write_period_logs(log_world(cfg), run_dir, cfg.data_seed)
-    train, test = read_logs(paths["train"]), read_logs(paths["test"])
+    train, test = read_logs(paths["train"], cfg), read_logs(paths["test"], cfg)
     phase1 = sorted([("recon", m) for m in cfg.methods], key=lambda j: -recon_budget(cfg, j[1], train.n_steps))
     phases = [(phase1 + [("policy", ORACLE)], "recommender: worlds"),
               ([("policy", m) for m in cfg.methods], "recommender: policies")]
@@ -228,7 +254,7 @@ def run_recommender(cfg: RecommenderConfig) -> str:
         outs = run_jobs(_job, [(cfg, k, n, run_dir) for k, n in phase], totals, cfg.workers, cfg.progress_bar, desc,
                         cfg.engine, cfg.address)
         timings.update({f"{k}:{n}": out for (k, n), out in zip(phase, outs, strict=True)})
-    transition = R.RecommenderTransition(cfg.horizon)
+    transition = transition_of(cfg)
     models = {m: method_class(m).load(_path(run_dir, "models", m), transition=transition) for m in cfg.methods}
     policies = {p: PlatformPolicy.load(_path(run_dir, "policies", p)) for p in [*cfg.methods, ORACLE]}
     metrics = {"config": dataclasses.asdict(cfg), "data": {"train": repr(train), "test": repr(test)},
