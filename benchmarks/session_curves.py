@@ -66,7 +66,8 @@ def curves_of_run(run_dir: str, n: int, seed: int = 0) -> dict[str, Any]:
     policies = fixed_policies(seed)
     out: dict[str, Any] = {"run": run_dir, "truth": {}, "worlds": {}}
     for name, policy in policies.items():
-        out["truth"][name] = truth.rollout(E.in_truth(cfg, policy), "test", seed, n=n)["act_b"].sum(axis=2).mean(axis=0).tolist()
+        clicks = truth.rollout(E.in_truth(cfg, policy), "test", seed, n=n)["act_b"]
+        out["truth"][name] = clicks.sum(axis=2).mean(axis=0).tolist()
     for method in cfg.methods:
         model = method_class(method).load(E._path(run_dir, "models", method), transition=transition)
         out["worlds"][method] = {name: world_curve(model, policy, n, cfg.horizon, seed).tolist()

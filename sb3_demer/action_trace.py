@@ -20,7 +20,7 @@ traces of its own actions).
     trace = ActionTrace(decays=(0.5, 0.9))
     logs, transition = trace.dataset(logs), trace.transition(transition)
     world = DEMER(logs, transition, ...)            # every network reads the traces beside o_A
-    deployed = trace.policy(platform_policy)        # on the real system's observation, one call per step
+    deployed = trace.policy(platform_policy, act_dim=5, low=-1.0, high=1.0)   # on the real system's observation
 
 With ``WorldConfig(response_obs="exogenous")`` the traces are among the columns the response keeps (they do not
 move with the responses, :func:`~sb3_demer.exogenous.endogenous_columns`).

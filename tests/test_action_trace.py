@@ -87,3 +87,11 @@ def test_a_policy_of_the_traces_acts_on_the_true_world_as_it_would_on_the_widene
 def test_bad_decays_are_refused(decays, match):
     with pytest.raises(ValueError, match=match):
         ActionTrace(decays)
+
+
+def test_the_recommender_experiment_refuses_bad_decays_before_training():
+    from sb3_demer.experiments.recommender import make_config
+
+    with pytest.raises(ValueError, match=r"action_trace: decays: expected values in \[0, 1\)"):
+        make_config("tiny", action_trace=(0.5, 1.5))
+    assert make_config("tiny", action_trace=(0.5, 0.9)).action_trace == (0.5, 0.9)
