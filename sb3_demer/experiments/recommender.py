@@ -93,11 +93,10 @@ def make_config(preset: str = "quick", **overrides: Any) -> RecommenderConfig:
             raise ValueError(f"{name}: expected an integer >= 1, found {getattr(cfg, name)}")
     if not 0.0 <= cfg.confounding <= 1.0:
         raise ValueError(f"confounding: expected a value in [0, 1], found {cfg.confounding}")
-    if cfg.action_trace:
-        try:  # the decays' own checks, before anything is trained
-            ActionTrace(cfg.action_trace)
-        except ValueError as err:
-            raise ValueError(f"action_trace: {err}") from None
+    try:  # the decays' own checks, before anything is trained
+        action_trace(cfg)
+    except ValueError as err:
+        raise ValueError(f"action_trace: {err}") from None
     training_kwargs(cfg)
     return cfg
 
