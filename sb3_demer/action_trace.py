@@ -10,7 +10,13 @@ exponentially decayed traces of the past actions to the observation,
 
     z_{d, 0} = 0, \\qquad z_{d, t+1} = d\\, z_{d, t} + (1 - d)\\, a_{A, t} \\qquad \\text{for each decay } d,
 
-so the traces move with the platform's actions only, by a known rule.  It widens the logs
+so the traces move with the platform's actions only, by a known rule.  With ``features="sorted"`` the trace is of
+the action's coordinates sorted in descending order, ``a_(1) >= ... >= a_(K)``: the *shape* of past actions (one
+coordinate far above the rest, or all alike) without *which* coordinate was which.  That is the history to keep
+where the coordinates are interchangeable items and the logged policy aimed some actions at a hidden state (the
+item a user likes): the history of which items were shown then tells what the user likes, as the aimed action does,
+while the history of how concentrated the shown items were does not, when every aimed action has the same shape
+(fatigue from showing one kind of item, whichever it is).  The traces widen the logs
 (:meth:`ActionTrace.dataset`), wraps the known transition (:meth:`ActionTrace.transition`), and lets a policy that
 reads the traces act on the untraced observation of a real system (:meth:`ActionTrace.policy`, which keeps the
 traces of its own actions).
@@ -37,6 +43,10 @@ import numpy as np
 from sb3_demer.data import TrajectoryDataset
 
 
+#: what a trace follows: each action coordinate as logged, or the coordinates sorted in descending order
+FEATURES = ("actions", "sorted")
+
+
 def _decays(decays: Sequence[float]) -> tuple[float, ...]:
     out = tuple(float(d) for d in decays)
     if not out:
@@ -56,20 +66,32 @@ class ActionTrace:
 
     :param decays: each trace's decay ``d`` in ``[0, 1)`` (``0``: the previous action itself); the traces follow the
         observation's columns in this order, each holding every action column
+    :param features: what each trace follows (:data:`FEATURES`): ``"actions"``, each action coordinate;
+        ``"sorted"``, the coordinates sorted in descending order (the actions' shape, not which coordinate was
+        which; module docstring)
     """
 
     decays: tuple[float, ...] = (0.5, 0.9)
+    features: str = "actions"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "decays", _decays(self.decays))
+        if self.features not in FEATURES:
+            raise ValueError(f"features: expected one of {list(FEATURES)}, found {self.features!r}")
+
+    def featurise(self, act_a: np.ndarray) -> np.ndarray:
+        """What the traces follow of actions ``act_a`` ``(n, act_dim)``: the actions, or their sorted coordinates."""
+        act = np.asarray(act_a, np.float64)
+        return act if self.features == "actions" else -np.sort(-act, axis=1)
 
     def width(self, act_dim: int) -> int:
         """How many columns the traces add for actions of width ``act_dim``."""
         return len(self.decays) * int(act_dim)
 
     def names(self, act_names: Sequence[str]) -> list[str]:
-        """The added columns' names: ``trace<d>_<action column>``."""
-        return [f"trace{d:g}_{a}" for d in self.decays for a in act_names]
+        """The added columns' names: ``trace<d>_<action column>`` (``trace<d>_rank<j>`` for sorted coordinates)."""
+        cols = list(act_names) if self.features == "actions" else [f"rank{j + 1}" for j in range(len(act_names))]
+        return [f"trace{d:g}_{a}" for d in self.decays for a in cols]
 
     def step(self, traces: np.ndarray, act_a: np.ndarray) -> np.ndarray:
         """The traces ``(n, width)`` after actions ``act_a`` ``(n, act_dim)`` from ``traces``."""
@@ -80,7 +102,7 @@ class ActionTrace:
             raise ValueError(f"traces: expected {self.width(k)} columns for actions of width {k}, found "
                              f"{traces.shape[1]}")
         d = np.repeat(np.asarray(self.decays), k)[None]
-        return d * traces + (1.0 - d) * np.tile(act, len(self.decays))
+        return d * traces + (1.0 - d) * np.tile(self.featurise(act), len(self.decays))
 
     # ------------------------------------------------------------------------------------------ logs
     def dataset(self, data: TrajectoryDataset) -> TrajectoryDataset:
@@ -98,6 +120,19 @@ class ActionTrace:
                 names["obs"] = [*names["obs"], *self.names(act_names)]
         obs = np.concatenate([data.obs, traces.astype(data.obs.dtype)], axis=2)
         return TrajectoryDataset(obs, data.act_a, data.act_b, lengths=data.lengths, episode_ids=data.episode_ids,
+                                 feature_names=names, act_a_space=data.act_a_space, act_b_space=data.act_b_space)
+
+    def followed(self, data: TrajectoryDataset) -> TrajectoryDataset:
+        """The logs with each platform action replaced by what the traces follow (a new dataset).  Run
+        :func:`~sb3_demer.confounding.confounding_test` on it to ask whether the traces can carry the hidden state:
+        a feature of the logged actions that predicts the *past* responses beyond the observation was chosen by
+        what drove them, and so is its history."""
+        n, horizon, k = data.act_a.shape
+        feats = self.featurise(data.act_a.reshape(-1, k)).reshape(n, horizon, k).astype(data.act_a.dtype)
+        names = None if data.feature_names is None else dict(data.feature_names)
+        if names is not None and "act_a" in names and self.features != "actions":
+            names["act_a"] = [f"rank{j + 1}" for j in range(k)]
+        return TrajectoryDataset(data.obs, feats, data.act_b, lengths=data.lengths, episode_ids=data.episode_ids,
                                  feature_names=names, act_a_space=data.act_a_space, act_b_space=data.act_b_space)
 
     # ------------------------------------------------------------------------------------------ dynamics

@@ -189,6 +189,13 @@ class WorldConfig(_Config):
                                        "linear in ``a_A`` cannot express that kind apart from its coordinates, so "
                                        "each coordinate's effect is learned from all the logged actions, the exploring "
                                        "ones included (docs/deconfounding.md)", choices=ACTION_EFFECTS)
+    linear_obs: int = option(0, "beyond the paper, with ``action_effect=\"linear\"``: the last this many columns of "
+                                "``o_A`` enter ``pi_b`` as ``a_A`` does, ``c + W <z, a_A>`` with ``z`` those columns, "
+                                "and the body that gives ``c`` and ``W`` does not read them.  For columns the "
+                                "platform's actions build, such as :class:`~sb3_demer.action_trace.ActionTrace`'s "
+                                "traces: a network of them is any function, which a policy that builds histories "
+                                "the logs never hold can exploit, while a linear effect extrapolates by its slope "
+                                "(docs/deconfounding.md).  0: none", minimum=0)
     response_obs: str = option("all", "which observation columns the hidden agent ``pi_h`` and the response "
                                       "``pi_b`` read: ``\"all\"``; ``\"exogenous\"``, beyond the paper, with "
                                       "``hidden_memory``: only those the transition computes without the responses "
@@ -234,6 +241,10 @@ class WorldConfig(_Config):
         object.__setattr__(self, "joint_net_arch", _arch("joint_net_arch", self.joint_net_arch))
         if self.action_effect not in ACTION_EFFECTS:
             raise ValueError(f"action_effect: expected one of {ACTION_EFFECTS}, found {self.action_effect!r}")
+        object.__setattr__(self, "linear_obs", _integer("linear_obs", self.linear_obs, 0))
+        if self.linear_obs and self.action_effect != "linear":
+            raise ValueError(f"linear_obs: observation columns read linearly beside the action need a response linear "
+                             f"in it: expected action_effect='linear', found {self.action_effect!r}")
         if self.response_obs not in RESPONSE_OBS:
             raise ValueError(f"response_obs: expected one of {RESPONSE_OBS}, found {self.response_obs!r}")
         if self.response_obs == "exogenous" and not self.hidden_memory:

@@ -156,7 +156,9 @@ class ConfounderExtractor(nn.Module):
 
     :param feature_dim: ``obs_dim + act_a_dim + memory_dim + hidden_dim`` (the flattened observation)
     :param memory_dim: ``hidden_dim + 1`` with a hidden memory (the previous ``a_H`` and a flag), else 0
-    :param linear_act_dim: ``a_A``'s width where ``pi_b`` is linear in it (:class:`VaryingCoefficients`), else 0
+    :param linear_act_dim: the width of the last columns of ``<o_A, a_A>`` that ``pi_b`` is linear in
+        (:class:`VaryingCoefficients`): ``a_A``'s, with ``WorldConfig.linear_obs`` observation columns before it; 0:
+        none
     :param masked_obs: ``pi_h`` and ``pi_b`` read the observation through the buffer ``obs_keep`` (1 where a column
         of ``<o_A, a_A>`` is read, 0 where it is not; all ones until :meth:`read_only` sets it, and saved with the
         weights; ``WorldConfig.response_obs="exogenous"``)
@@ -169,7 +171,7 @@ class ConfounderExtractor(nn.Module):
                  masked_obs: bool = False) -> None:
         super().__init__()
         if not 0 <= linear_act_dim < obs_act_dim:
-            raise ValueError(f"linear_act_dim: expected 0 (pi_b any function of a_A) or a_A's width, below "
+            raise ValueError(f"linear_act_dim: expected 0 (pi_b any function of a_A) or a_A's width (and linear_obs), below "
                              f"obs_dim + act_a_dim = {obs_act_dim}, found {linear_act_dim}")
         if episode_latent and not (memory_dim and 0 < episode_latent <= hidden_dim):
             raise ValueError(f"episode_latent: expected 0 .. hidden_dim = {hidden_dim} dimensions kept in the hidden "
@@ -314,8 +316,9 @@ class ConfounderPolicy(ActorCriticPolicy):
         later steps keep them from the memory (``WorldConfig.episode_latent``); 0: none
     :param hidden_types: ``K``: ``a_H`` is the one-hot code of one of ``K`` types (:class:`HiddenTypes`;
         ``hidden_dim = K``, ``episode_latent`` 0 or ``K``); 0: a Gaussian ``a_H``
-    :param linear_act_dim: ``a_A``'s width (the last columns of ``<o_A, a_A>``) where ``pi_b`` is linear in it
-        (:class:`VaryingCoefficients`, ``WorldConfig.action_effect="linear"``); 0: any function of it
+    :param linear_act_dim: ``a_A``'s width (the last columns of ``<o_A, a_A>``), with ``WorldConfig.linear_obs``
+        observation columns before it, where ``pi_b`` is linear in them (:class:`VaryingCoefficients`,
+        ``WorldConfig.action_effect="linear"``); 0: any function of them
     :param masked_obs: ``pi_h`` and ``pi_b`` read only the observation's columns set by
         ``mlp_extractor.read_only`` (``WorldConfig.response_obs="exogenous"``); False: all of them
     :param kwargs: passed to ``ActorCriticPolicy``

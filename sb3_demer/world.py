@@ -46,6 +46,9 @@ from wrappers.simulated import joint_observation_space, platform_action_space, r
 
 def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
     """Constructor arguments of the joint policy ``pi_hb`` beyond its spaces and learning-rate schedule."""
+    if config.linear_obs >= spec.obs_dim:
+        raise ValueError(f"linear_obs: expected fewer columns than o_A's {spec.obs_dim} (the body reads the rest), "
+                         f"found {config.linear_obs}")
     return {
         "obs_act_dim": spec.obs_dim + spec.act_a_width,
         "hidden_dim": config.hidden_dim,
@@ -53,7 +56,7 @@ def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
         "hidden_obs_dim": spec.obs_dim if config.deconfound else None,
         "episode_latent": config.episode_latent,
         "hidden_types": config.hidden_types,
-        "linear_act_dim": spec.act_a_width if config.action_effect == "linear" else 0,
+        "linear_act_dim": spec.act_a_width + config.linear_obs if config.action_effect == "linear" else 0,
         "masked_obs": config.response_obs == "exogenous",
         "hidden_net_arch": list(config.net_arch),
         "net_arch": {"pi": list(config.joint_arch), "vf": list(config.net_arch)},

@@ -95,3 +95,49 @@ def test_the_recommender_experiment_refuses_bad_decays_before_training():
     with pytest.raises(ValueError, match=r"action_trace: decays: expected values in \[0, 1\)"):
         make_config("tiny", action_trace=(0.5, 1.5))
     assert make_config("tiny", action_trace=(0.5, 0.9)).action_trace == (0.5, 0.9)
+
+
+def test_sorted_traces_follow_the_actions_shape_and_not_which_coordinate_was_which():
+    data, trace = logs(), ActionTrace((0.5,), features="sorted")
+    wide = trace.dataset(data)
+    assert list(wide.feature_names["obs"])[2:] == ["trace0.5_rank1", "trace0.5_rank2"]
+    z = np.zeros((5, 2))
+    for t in range(1, 6):
+        z = 0.5 * z + 0.5 * np.sort(data.act_a[:, t - 1], axis=1)[:, ::-1]
+        np.testing.assert_allclose(wide.obs[:, t, 2:], z, atol=1e-6)
+    # logs whose actions swap their coordinates have the same traces: the aim at one item or another is not kept
+    swapped = TrajectoryDataset.from_arrays(data.obs, data.act_a[..., ::-1].copy(), data.act_b, lengths=data.lengths)
+    np.testing.assert_allclose(trace.dataset(swapped).obs[..., 2:], wide.obs[..., 2:], atol=1e-6)
+    # the transition and a policy on the true world keep the same sorted traces
+    step = trace.transition(base)
+    np.testing.assert_allclose(step(wide.obs[:, 2], data.act_a[:, 2], data.act_b[:, 2]), wide.obs[:, 3], atol=1e-6)
+
+
+def test_every_focused_slate_has_the_same_sorted_trace_whatever_its_topic():
+    trace, k = ActionTrace((0.9,), features="sorted"), R.N_TOPICS
+    slates = R.focused(np.arange(k))
+    traces = trace.step(np.zeros((k, k)), slates)
+    np.testing.assert_allclose(traces, traces[:1].repeat(k, axis=0))
+    assert not np.allclose(ActionTrace((0.9,)).step(np.zeros((k, k)), slates), traces[:1])
+
+
+def test_bad_trace_features_are_refused_with_the_field_named():
+    from sb3_demer.experiments.recommender import make_config
+
+    with pytest.raises(ValueError, match=r"features: expected one of \['actions', 'sorted'\], found 'topics'"):
+        ActionTrace((0.5,), features="topics")
+    with pytest.raises(ValueError, match=r"trace_features: expected one of"):
+        make_config("tiny", action_trace=(0.5,), trace_features="topics")
+    assert make_config("tiny", action_trace=(0.5,), trace_features="sorted").trace_features == "sorted"
+
+
+def test_the_followed_logs_hold_the_sorted_actions_and_nothing_else_changes():
+    data = logs()
+    before = data.act_a.copy()
+    followed = ActionTrace((0.5,), features="sorted").followed(data)
+    np.testing.assert_array_equal(data.act_a, before)
+    np.testing.assert_allclose(followed.act_a, np.sort(data.act_a, axis=2)[..., ::-1], atol=1e-7)
+    np.testing.assert_array_equal(followed.obs, data.obs)
+    np.testing.assert_array_equal(followed.act_b, data.act_b)
+    assert list(followed.feature_names["act_a"]) == ["rank1", "rank2"]
+    np.testing.assert_array_equal(ActionTrace((0.5,)).followed(data).act_a, data.act_a)

@@ -90,6 +90,32 @@ def test_a_response_linear_in_the_action_is_affine_in_it_and_survives_save_and_l
                                 policy.get_distribution(x).distribution.mean)
 
 
+def test_observation_columns_read_linearly_enter_the_response_as_the_action_does(tmp_path):
+    data, _ = aim_or_explore_logs(20, 5, 0.3)
+    world = ReconstructedWorld.build(data.spec(), WorldConfig(hidden_dim=2, action_effect="linear", linear_obs=1),
+                                     transition, seed=0)
+    policy, a, eps = world.joint_policy, th.rand(3, 2), th.randn(3, 2)
+    assert policy.linear_act_dim == 3
+
+    def mean(first, last):
+        with th.no_grad():
+            return policy.get_distribution(th.cat([first, last, a, eps], 1)).distribution.mean
+
+    first = th.rand(3, 1)
+    z1, z2 = th.rand(3, 1), th.rand(3, 1)
+    th.testing.assert_close(mean(first, 0.5 * (z1 + z2)), 0.5 * (mean(first, z1) + mean(first, z2)), rtol=1e-4,
+                            atol=1e-4)  # affine in the last column
+    assert not th.allclose(mean(first, z1), mean(first, z2))  # which it does read
+    f1, f2 = th.zeros(3, 1), th.full((3, 1), 3.0)
+    assert not th.allclose(mean(0.5 * (f1 + f2), z1), 0.5 * (mean(f1, z1) + mean(f2, z1)), atol=1e-4)  # the rest: not
+    world.save(tmp_path / "w.zip")
+    loaded = ReconstructedWorld.load(tmp_path / "w.zip", transition=transition)
+    x = th.cat([first, z1, a, eps], 1)
+    with th.no_grad():
+        th.testing.assert_close(loaded.joint_policy.get_distribution(x).distribution.mean,
+                                policy.get_distribution(x).distribution.mean)
+
+
 def test_a_world_with_a_hidden_memory_treats_the_aimed_responses_as_unobserved():
     data, truth = aim_or_explore_logs(60, 8, 0.3, seed=3)
     model = DEMER(data, transition, trainer="likelihood", hidden_dim=2, hidden_memory=True, deconfound=True,
@@ -128,6 +154,10 @@ def test_named_components_make_the_aiming_one_point_where_the_kept_hidden_state_
 
 @pytest.mark.parametrize("make, field", [
     (lambda: WorldConfig(action_effect="quadratic"), "action_effect"),
+    (lambda: WorldConfig(linear_obs=2), "linear_obs: .* expected action_effect='linear', found 'mlp'"),
+    (lambda: ReconstructedWorld.build(aim_or_explore_logs(20, 4, 0.3)[0].spec(),
+                                      WorldConfig(hidden_dim=2, action_effect="linear", linear_obs=2), transition),
+     "linear_obs: expected fewer columns than o_A's 2"),
     (lambda: LikelihoodConfig(response_steps="some"), "response_steps"),
     (lambda: BCConfig(response_steps="aimed"), "response_steps"),
     (lambda: LikelihoodConfig(aimed_component=True), "aimed_component: .* found response_steps='all'"),

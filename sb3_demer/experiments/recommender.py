@@ -27,7 +27,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from sb3_demer.action_trace import ActionTrace
+from sb3_demer.action_trace import FEATURES, ActionTrace
 from sb3_demer.certificate import against_truth, interval, verdict_cell, verdict_summary
 from sb3_demer.config import MethodOptions
 from sb3_demer.data import TrajectoryDataset
@@ -73,6 +73,12 @@ class RecommenderConfig(WorldExperimentSettings):
                                                  "observation that every world, policy and certificate reads "
                                                  "(:mod:`sb3_demer.action_trace`; empty: none)", cli="experiment",
                                              minimum=0)
+    trace_features: str = option("actions", "what the action traces follow: each topic's score (actions) or the "
+                                            "scores sorted, the slates' shape without their topics (sorted)",
+                                 cli="experiment", choices=FEATURES)
+    trace_effect: str = option("mlp", "how a response linear in the scores reads the action traces: with the rest of "
+                                      "the observation (mlp) or, like the scores, linearly (linear: "
+                                      "WorldConfig.linear_obs)", cli="experiment", choices=("mlp", "linear"))
 
 PRESETS: dict[str, dict[str, Any]] = {
     "quick": {},
@@ -93,6 +99,13 @@ def make_config(preset: str = "quick", **overrides: Any) -> RecommenderConfig:
             raise ValueError(f"{name}: expected an integer >= 1, found {getattr(cfg, name)}")
     if not 0.0 <= cfg.confounding <= 1.0:
         raise ValueError(f"confounding: expected a value in [0, 1], found {cfg.confounding}")
+    if cfg.trace_effect not in ("mlp", "linear"):
+        raise ValueError(f"trace_effect: expected one of ['mlp', 'linear'], found {cfg.trace_effect!r}")
+    if cfg.trace_effect == "linear" and not cfg.action_trace:
+        raise ValueError("trace_effect: a linear effect of the action traces needs traces: expected action_trace "
+                         "decays, found none")
+    if cfg.trace_features not in FEATURES:
+        raise ValueError(f"trace_features: expected one of {list(FEATURES)}, found {cfg.trace_features!r}")
     try:  # the decays' own checks, before anything is trained
         action_trace(cfg)
     except ValueError as err:
@@ -123,7 +136,20 @@ def read_logs(path: str, cfg: RecommenderConfig | None = None) -> TrajectoryData
 
 def action_trace(cfg: RecommenderConfig | None) -> ActionTrace | None:
     """The run's traces of the platform's past scores (``None``: the observation as logged)."""
-    return ActionTrace(cfg.action_trace) if cfg is not None and cfg.action_trace else None
+    return ActionTrace(cfg.action_trace, cfg.trace_features) if cfg is not None and cfg.action_trace else None
+
+
+def world_extra(cfg: RecommenderConfig, method: str) -> dict[str, Any]:
+    """Constructor arguments the run's traces add to ``method``: with ``trace_effect="linear"``, a response linear in
+    the scores reads the traces linearly too (``linear_obs``)."""
+    from sb3_demer.experiments.settings import VARIANTS
+
+    trace = action_trace(cfg)
+    linear = method in VARIANTS and VARIANTS[method].kwargs.get("action_effect") == "linear" \
+        and VARIANTS[method].method != "SUP"
+    if trace is None or cfg.trace_effect != "linear" or not linear:
+        return {}
+    return {"linear_obs": trace.width(R.N_TOPICS)}
 
 
 def transition_of(cfg: RecommenderConfig) -> Any:
@@ -155,7 +181,8 @@ def _job(cfg: RecommenderConfig, kind: str, name: str, run_dir: str, queue: Any 
     transition = transition_of(cfg)
     if kind == "recon":
         return train_reconstruction(cfg, name, train, transition, _path(run_dir, "models", name), seed=cfg.seed,
-                                    tensorboard_log=tb, tb_log_name=name, callback=callback, progress_bar=show_bar)
+                                    tensorboard_log=tb, tb_log_name=name, callback=callback, progress_bar=show_bar,
+                                    extra=world_extra(cfg, name))
     if name == ORACLE:
         response = R.TrueRecommenderResponse(log_world(cfg), train.spec(), seed=cfg.seed + 1)
         venv = ReconstructedVecEnv(response, transition, R.platform_reward, cfg.policy_n_envs, seed=cfg.seed)
