@@ -171,8 +171,8 @@ class ConfounderExtractor(nn.Module):
                  masked_obs: bool = False) -> None:
         super().__init__()
         if not 0 <= linear_act_dim < obs_act_dim:
-            raise ValueError(f"linear_act_dim: expected 0 (pi_b any function of a_A) or a_A's width (and linear_obs), below "
-                             f"obs_dim + act_a_dim = {obs_act_dim}, found {linear_act_dim}")
+            raise ValueError(f"linear_act_dim: expected 0 (pi_b any function of a_A) or a_A's width (and linear_obs), "
+                             f"below obs_dim + act_a_dim = {obs_act_dim}, found {linear_act_dim}")
         if episode_latent and not (memory_dim and 0 < episode_latent <= hidden_dim):
             raise ValueError(f"episode_latent: expected 0 .. hidden_dim = {hidden_dim} dimensions kept in the hidden "
                              f"memory (memory_dim = {memory_dim}), found {episode_latent}")
