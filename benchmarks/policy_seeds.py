@@ -59,16 +59,18 @@ def seeds_in_run(run_dir: str, seeds: list[int], timesteps: int | None = None, w
         raise ValueError(f"worlds: expected some of the run's methods {list(cfg.methods)}, found {unknown}")
     out: dict[str, Any] = {"run": run_dir, "confounding": cfg.confounding, "logged": logged, "oracle": oracle,
                            "worlds": {}}
+    # the certificate judges in every world of the run, as the run's own did
+    models = {n: method_class(n).load(E._path(run_dir, "models", n), transition=transition)
+              for n in (cfg.methods if certify else names)}
     cert = None
     if certify:
         from sb3_demer.certificate import against_truth
         from sb3_demer.experiments.settings import certifier
 
         test = E.read_logs(os.path.join(run_dir, "data", "test.parquet"), cfg)
-        judges = [method_class(n).load(E._path(run_dir, "models", n), transition=transition) for n in cfg.methods]
-        cert = certifier(train, test, judges, R.platform_reward, transition, cfg.seed)
+        cert = certifier(train, test, list(models.values()), R.platform_reward, transition, cfg.seed)
     for name in names:
-        model = method_class(name).load(E._path(run_dir, "models", name), transition=transition)
+        model = models[name]
         runs = [{"seed": cfg.seed, "true": ev["true"][name]["mean"], "promise": ev["promised"][name][name]}]
         if cert is not None:
             own = ev["certificates"][name]
