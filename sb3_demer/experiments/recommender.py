@@ -53,6 +53,10 @@ from sb3_demer.worlds import recommender as R
 ORACLE, LOGGED = "oracle", "logged"
 
 
+#: how a response linear in the scores reads the action traces (``RecommenderConfig.trace_effect``)
+TRACE_EFFECTS = ("mlp", "linear")
+
+
 @documented
 @dataclass
 class RecommenderConfig(WorldExperimentSettings):
@@ -78,7 +82,7 @@ class RecommenderConfig(WorldExperimentSettings):
                                  cli="experiment", choices=FEATURES)
     trace_effect: str = option("mlp", "how a response linear in the scores reads the action traces: with the rest of "
                                       "the observation (mlp) or, like the scores, linearly (linear: "
-                                      "WorldConfig.linear_obs)", cli="experiment", choices=("mlp", "linear"))
+                                      "WorldConfig.linear_obs)", cli="experiment", choices=TRACE_EFFECTS)
 
 PRESETS: dict[str, dict[str, Any]] = {
     "quick": {},
@@ -99,8 +103,8 @@ def make_config(preset: str = "quick", **overrides: Any) -> RecommenderConfig:
             raise ValueError(f"{name}: expected an integer >= 1, found {getattr(cfg, name)}")
     if not 0.0 <= cfg.confounding <= 1.0:
         raise ValueError(f"confounding: expected a value in [0, 1], found {cfg.confounding}")
-    if cfg.trace_effect not in ("mlp", "linear"):
-        raise ValueError(f"trace_effect: expected one of ['mlp', 'linear'], found {cfg.trace_effect!r}")
+    if cfg.trace_effect not in TRACE_EFFECTS:
+        raise ValueError(f"trace_effect: expected one of {list(TRACE_EFFECTS)}, found {cfg.trace_effect!r}")
     if cfg.trace_effect == "linear" and not cfg.action_trace:
         raise ValueError("trace_effect: a linear effect of the action traces needs traces: expected action_trace "
                          "decays, found none")
