@@ -78,6 +78,8 @@ def check_reward_form(form: str) -> None:
 ACTION_EFFECTS = ("mlp", "linear")
 #: which observation columns ``pi_h`` and ``pi_b`` read (``WorldConfig.response_obs``)
 RESPONSE_OBS = ("all", "exogenous")
+#: where a simulated episode's kept hidden state comes from (``WorldConfig.start_latents``)
+START_LATENTS = ("prior", "posterior")
 
 #: how a DEMER, MAIL or GAIL world is trained: Algorithm 1, or maximum marginal likelihood alone
 TRAINERS = ("adversarial", "likelihood")
@@ -207,6 +209,17 @@ class WorldConfig(_Config):
                                       "state they are evidence of.  It assumes they do not cause the next responses "
                                       "themselves.  The model of the logged policy still reads the whole observation "
                                       "(docs/deconfounding.md)", choices=RESPONSE_OBS)
+    start_latents: str = option("prior", "beyond the paper, with ``episode_latent``: where a simulated episode's "
+                                         "kept hidden state comes from: ``\"prior\"``, ``pi_h``'s draw at the first "
+                                         "step; ``\"posterior\"``, the hidden noise of a logged episode drawn from "
+                                         "its posterior given that whole episode (importance resampling of the "
+                                         "filter's particles after training, :mod:`sb3_demer.start_latents`), so "
+                                         "that every simulated user is one the logs explain.  The likelihood trains "
+                                         "the response only where some logged episode puts weight, and a prior draw "
+                                         "that explains none responds as no logged user does (measured: a few "
+                                         "sessions in a hundred click nearly everything).  Needs the likelihood "
+                                         "trainer and a Gaussian ``a_H`` (docs/deconfounding.md)",
+                                choices=START_LATENTS)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_dim", _integer("hidden_dim", self.hidden_dim, 0))
@@ -250,6 +263,12 @@ class WorldConfig(_Config):
         if self.response_obs == "exogenous" and not self.hidden_memory:
             raise ValueError("response_obs: a response that does not read the responses' history needs a hidden state "
                              "that carries what it tells: expected hidden_memory=True, found hidden_memory=False")
+        if self.start_latents not in START_LATENTS:
+            raise ValueError(f"start_latents: expected one of {START_LATENTS}, found {self.start_latents!r}")
+        if self.start_latents == "posterior" and not (self.episode_latent and not self.hidden_types):
+            raise ValueError("start_latents: a posterior draw of a logged episode's hidden state needs a Gaussian "
+                             "hidden state kept for the episode: expected episode_latent > 0 and hidden_types = 0, "
+                             f"found episode_latent={self.episode_latent}, hidden_types={self.hidden_types}")
         if self.activation_fn not in ACTIVATIONS:
             raise ValueError(f"activation_fn: expected one of {sorted(ACTIVATIONS)}, found {self.activation_fn!r}")
         if not isinstance(self.policy_kwargs, dict):

@@ -75,6 +75,9 @@ class AdversarialReconstruction(Reconstruction):
         if o["deconfound"] and trainer != "likelihood":
             raise ValueError(f"deconfound: a deconfounding world is fitted to whole logged episodes by the likelihood "
                              f"trainer, found trainer {trainer!r} (use trainer='likelihood')")
+        if o["start_latents"] != "prior" and trainer != "likelihood":
+            raise ValueError(f"start_latents: the posterior draws use the likelihood trainer's particle filter, found "
+                             f"trainer {trainer!r} (use trainer='likelihood')")
         self._algo = o["algo"]
         world = world_fields(o)
         if o["hidden_types"] and trainer != "likelihood":
@@ -198,4 +201,4 @@ class MAIL(AdversarialReconstruction):
 
 constructor(DEMER, OPTIONS, extra={"recipe": RECIPE_DOC})
 constructor(MAIL, OPTIONS.without("hidden_dim", "hidden_memory", "deconfound", "episode_latent",
-                                   "hidden_types", "platform_components"), extra={"recipe": RECIPE_DOC})
+                                   "hidden_types", "platform_components", "start_latents"), extra={"recipe": RECIPE_DOC})

@@ -96,6 +96,7 @@ def simulate_logged(world: Any, data: TrajectoryDataset, transition: Any, seed: 
 
     :raises ValueError: for a world without a learned platform policy (GAIL)
     """
+    from sb3_demer.start_latents import hidden_noise
     from wrappers.common import PolicySampler
     from wrappers.simulated import platform_action_space
 
@@ -110,7 +111,7 @@ def simulate_logged(world: Any, data: TrajectoryDataset, transition: Any, seed: 
     for t in range(horizon):
         obs[:, t] = o
         obs_n = spec.obs_norm.normalize(o).astype(np.float32)
-        eps = th.randn((n, hid), generator=gen).numpy()
+        eps = hidden_noise(world, n, memory, False, gen)
         x_a = obs_n
         if world.config.deconfound:  # pi_h acts first: it reads <o_A, m> (a_A's columns are not read)
             feats = np.concatenate([obs_n, np.zeros((n, spec.act_a_width), np.float32), memory, eps], axis=1)

@@ -32,6 +32,7 @@ from sb3_demer.data import DataSpec, TrajectoryDataset
 from sb3_demer.mixture import MixturePolicy
 from sb3_demer.policies import ConfounderPolicy
 from sb3_demer.serialization import SavedFile, read_file, write_file
+from sb3_demer.start_latents import hidden_noise
 from wrappers.common import (
     ExtrapolationWarning,
     PlatformReward,
@@ -222,6 +223,7 @@ class ReconstructedWorld:
         #: rows asked about and how many had ``a_A`` outside the logged range (``.strict = True``: refuse them)
         self.act_a_range = RangeMonitor(spec.act_a_low, spec.act_a_high)
         self._memory: np.ndarray | None = None  # with a hidden memory: each row's memory <last a_H, 1>
+        self.start_noise: np.ndarray | None = None  # logged users' first hidden noise (sb3_demer.start_latents)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -351,8 +353,7 @@ class ReconstructedWorld:
         """One step of ``pi_hb`` for checked, normalised ``<o_A, a_A>`` rows, their memories (``None``: none) and the
         hidden noise ``eps`` if drawn already (a joint simulation): the raw responses and the memories it leaves."""
         if eps is None:
-            shape = (x.shape[0], self.hidden_dim)
-            eps = np.zeros(shape, np.float32) if deterministic else th.randn(shape, generator=generator).numpy()
+            eps = hidden_noise(self, x.shape[0], memory, deterministic, generator)
         joint_obs = np.concatenate([x, eps] if memory is None else [x, memory, eps], axis=1)
         sampler = PolicySampler(self.joint_policy, response_action_space(self.spec))
         out = self.spec.act_b_norm.denormalize(sampler(joint_obs, generator, deterministic))
@@ -449,9 +450,6 @@ class ReconstructedWorld:
         return lp[0] if single else lp
 
     # ------------------------------------------------------------------ hosting a new platform policy
-    def _require_transition(self, transition: Transition | None) -> Transition:
-        return require_transition(transition, self.transition, "world")
-
     def make_env(self, reward_fn: PlatformReward, transition: Transition | None = None,
                  deterministic_response: bool = False) -> Any:
         """The rebuilt world as a ``gymnasium.Env`` for training a new platform policy.
@@ -467,7 +465,7 @@ class ReconstructedWorld:
         """
         from sb3_demer.reconstructed_env import ReconstructedEnv
 
-        return ReconstructedEnv(self, self._require_transition(transition), reward_fn,
+        return ReconstructedEnv(self, require_transition(transition, self.transition, "world"), reward_fn,
                                 deterministic_response=deterministic_response)
 
     def make_vec_env(self, n_envs: int, reward_fn: PlatformReward, transition: Transition | None = None,
@@ -489,8 +487,8 @@ class ReconstructedWorld:
         """
         from sb3_demer.reconstructed_env import penalised_vec_env
 
-        return penalised_vec_env(self, self._require_transition(transition), reward_fn, n_envs, deterministic_response,
-                                 seed, penalty, penalty_coef, halt_threshold, halt_penalty)
+        return penalised_vec_env(self, require_transition(transition, self.transition, "world"), reward_fn, n_envs,
+                                 deterministic_response, seed, penalty, penalty_coef, halt_threshold, halt_penalty)
 
     # ------------------------------------------------------------------ save / load
     def save(self, path: str | os.PathLike, training: dict[str, Any] | None = None,
@@ -505,18 +503,19 @@ class ReconstructedWorld:
         """
         meta = {"method": self.method, "world": self.config.to_dict(), "training": training,
                 "num_timesteps": self.num_timesteps}
-        write_file(path, meta, {"spec": self.spec.to_arrays(), **(arrays or {})},
+        kept = {} if self.start_noise is None else {"latents": {"start_noise": self.start_noise}}
+        write_file(path, meta, {"spec": self.spec.to_arrays(), **kept, **(arrays or {})},
                    {**self.state_dicts(), **(tensors or {})}, train_json)
 
     @classmethod
     def from_saved(cls, saved: SavedFile, transition: Transition | None = None,
                    device: th.device | str = "auto") -> ReconstructedWorld:
         """The world in a parsed file (see :func:`~sb3_demer.serialization.read_file`)."""
-        meta = saved.meta
-        config = WorldConfig.from_dict(meta["world"])
+        config = WorldConfig.from_dict(saved.meta["world"])
         world = cls.build(DataSpec.from_arrays(saved.arrays["spec"]), config, transition, device=device)
         world.load_state_dicts(saved.tensors)
-        world.num_timesteps = int(meta.get("num_timesteps", 0))
+        world.num_timesteps = int(saved.meta.get("num_timesteps", 0))
+        world.start_noise = saved.arrays.get("latents", {}).get("start_noise")
         return world
 
     @classmethod

@@ -198,6 +198,11 @@ class Variant(NamedTuple):
     doc: str
 
 
+#: DEMER-exo's settings (below), which a further variant extends
+_EXO = {"hidden_memory": True, "deconfound": True, "episode_latent": True, "platform_components": 2,
+        "action_effect": "linear", "response_obs": "exogenous",
+        "likelihood_kwargs": {"response_steps": "unaimed", "aimed_component": True}}
+
 #: variants the experiments compare beside the four methods, by name
 VARIANTS: dict[str, Variant] = {
     "DEMER-mem": Variant("DEMER", {"hidden_memory": True},
@@ -227,11 +232,12 @@ VARIANTS: dict[str, Variant] = {
                                  "DEMER-unaimed, its model of the logged policy a mixture of an exploring and an "
                                  "aiming Gaussian, each logged step's component named by the detector "
                                  "(aimed_component)"),
-    "DEMER-exo": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "episode_latent": True,
-                                   "platform_components": 2, "action_effect": "linear", "response_obs": "exogenous",
-                                   "likelihood_kwargs": {"response_steps": "unaimed", "aimed_component": True}},
+    "DEMER-exo": Variant("DEMER", _EXO,
                          "DEMER-unaimed-mix whose hidden agent and response do not read the responses' history in "
                          "the observation (response_obs)"),
+    "DEMER-exo-post": Variant("DEMER", {**_EXO, "start_latents": "posterior"},
+                              "DEMER-exo whose simulated users start from the logged users' posterior hidden states "
+                              "(start_latents)"),
     "DEMER-types-unaimed": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8,
                                              "episode_latent": True, "action_effect": "linear",
                                              "likelihood_kwargs": {"response_steps": "unaimed"}},

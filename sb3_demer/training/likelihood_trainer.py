@@ -304,6 +304,11 @@ class LikelihoodTrainer(TrainerBase):
         for k, module in self._kept.items():
             module.load_state_dict(run["best_state"][k])
         self.best_val_nll, self.n_epochs_trained = run["best_val"]["pi_hb"], run["epoch"]
+        if self.world_config.start_latents == "posterior":  # simulated users drawn where the logs put them
+            from sb3_demer.start_latents import posterior_start_noise
+
+            self.world.start_noise = posterior_start_noise(self.world, self.data,
+                                                           seed=0 if self.config.seed is None else self.config.seed)
         if callback is not None:
             callback.on_training_end()
         if self.logger.name_to_value:  # what callbacks recorded at the end (an empty dump warns on stdout)
