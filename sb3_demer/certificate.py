@@ -14,9 +14,11 @@ the same logs promises it alike (an ensemble's lower bound then certifies the wo
    accounts for the confounding the logs show (:func:`logged_process_check`): a deconfounding world
    (``DEMER(deconfound=True)``), whose own model of the logged policy reads its hidden state, writes logs from the
    same start states; they must show at least the real logs' confounding (the same test, its z scaled to their
-   size, one-sided at 1%) and earn the logged return (two-sided at 5%).  Such a world is then asked what its
-   logged-policy model earns instead of replaying the logged actions (which, aimed at a hidden state the world
-   draws afresh, would miss it).  Worlds that fail are left out, with their numbers; if none is left, nothing is
+   size, one-sided at 1%), earn the logged return (two-sided at 5%) and return what the logged episodes return
+   (their returns' distributions alike, a two-sample Kolmogorov-Smirnov test at 1%: a world whose mean matches
+   because a few of its sessions run away, while most fall short, does not account for the logs).  Such a world
+   is then asked what its logged-policy model earns instead of replaying the logged actions (which, aimed at a
+   hidden state the world draws afresh, would miss it).  Worlds that fail are left out, with their numbers; if none is left, nothing is
    certified.
 3. **Where the logs are silent, assume the worst** (SPIBB's principle).  The candidate runs in each world from the
    logs' start states; at every step whose action the logs do not support (its score under a model of the logged
@@ -45,6 +47,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.stats import ks_2samp
 
 from sb3_demer.confounding import ConfoundingTest, confounding_test, fit_behaviour
 from sb3_demer.data import TrajectoryDataset
@@ -128,15 +131,21 @@ def logged_process_check(world: World, data: TrajectoryDataset, confounding: Con
       the simulated logs' size, each z with unit spread (one-sided, 1%).  A world whose logged-policy model carries
       less about its hidden state than the logs show takes the rest of the targeting for an effect of the actions;
     * **value**: the simulated logs' mean return must match the logged return (``logged``, from the logs) within
-      ``1.96`` standard errors of their difference.
+      ``1.96`` standard errors of their difference;
+    * **distribution**: the simulated episodes' returns and the logged ones' must be alike (two-sample
+      Kolmogorov-Smirnov, ``p >= alpha``).  Measured on the recommender, a world whose mean return matched the logs'
+      (8.58 against 8.26) did so because 2% of its sessions clicked nearly everything while its median was 5
+      against 8, and a candidate it certified was worse than the logged policy (docs/deconfounding.md).
 
-    :return: ``{"passed", "reason", "z", "z_needed", "value" (the simulated return's interval), "returns"}``; a world
+    :return: ``{"passed", "reason", "z", "z_needed", "value" (the simulated return's interval), "ks" (the
+        statistic), "ks_p" (its p-value), "returns"}``; a world
         without a deconfounding hidden state (its ``pi_a`` reads the observation only) cannot carry the confounding
         and fails without simulating
     """
     inner = getattr(world, "world", world)
     if not getattr(getattr(inner, "config", None), "deconfound", False):
-        return {"passed": False, "z": None, "z_needed": None, "value": None, "returns": None,
+        return {"passed": False, "z": None, "z_needed": None, "value": None, "ks": None, "ks_p": None,
+                "returns": None,
                 "reason": "its model of the logged policy reads the observation only, so it cannot carry what the "
                           "logged policy knew (not a deconfounding world)"}
     sim = simulate_logged(inner, data, transition, seed=seed)
@@ -147,11 +156,15 @@ def logged_process_check(world: World, data: TrajectoryDataset, confounding: Con
     se = math.hypot((value["ci_high"] - value["mean"]) / 1.96, (logged["ci_high"] - logged["mean"]) / 1.96)
     gap = value["mean"] - logged["mean"]
     shows, earns = bool(test.z >= needed), bool(abs(gap) <= _Z_VALUE * se)
+    ks = ks_2samp(returns, logged_rewards(data, reward_fn).sum(1))
+    alike = bool(ks.pvalue >= alpha)
     reason = (f"its logged-policy model's logs show confounding z = {test.z:.1f} ({'>=' if shows else '<'} "
-              f"{needed:.1f} needed) and earn {value['mean']:.4g} against the logged {logged['mean']:.4g} "
-              f"({'within' if earns else 'beyond'} {_Z_VALUE * se:.2g})")
-    return {"passed": shows and earns, "reason": reason, "z": test.z, "z_needed": needed, "value": value,
-            "returns": returns}
+              f"{needed:.1f} needed), earn {value['mean']:.4g} against the logged {logged['mean']:.4g} "
+              f"({'within' if earns else 'beyond'} {_Z_VALUE * se:.2g}) and return "
+              f"{'as' if alike else 'otherwise than'} the logged episodes do (KS D = {ks.statistic:.2f}, "
+              f"p = {ks.pvalue:.2g})")
+    return {"passed": shows and earns and alike, "reason": reason, "z": test.z, "z_needed": needed, "value": value,
+            "ks": float(ks.statistic), "ks_p": float(ks.pvalue), "returns": returns}
 
 
 class _Pessimism:

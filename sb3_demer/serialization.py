@@ -4,6 +4,7 @@ Layout (format 2)::
 
     meta.json            format_version, method, world config, training config and counters
     spec.npz             the data statistics the world keeps (start states, lengths, normalisers, ranges)
+    latents.npz          the logged users' posterior draws (``start_latents="posterior"`` only)
     joint.pt, policy_a.pt                           the world's networks (pi_hb; pi_a where learned)
     joint_optimizer.pt, policy_a_optimizer.pt,
     disc_discriminator.pt, disc_optimizer.pt         what further training needs (not read to predict)

@@ -3,9 +3,10 @@
 A world with an episode latent (``WorldConfig.episode_latent``) draws a new episode's hidden state from ``pi_h`` at
 its first step, the prior.  Its likelihood (an importance-weighted bound per episode) trains the response only
 where some logged episode puts weight: a prior draw that explains no logged episode gets none of the gradient, and
-the response there is whatever the networks started as.  Measured on the recommender (docs/deconfounding.md), two
-sessions in a hundred drawn from the prior clicked nearly every item at every step (146 clicks of 150; the logs' most
-is 18), which moves the world's mean return by a third and swamps the differences a policy search looks for.
+the response there is whatever the networks started as.  Measured on the recommender (docs/deconfounding.md), up to
+2.4% of the sessions drawn from the prior clicked nearly every item at every step (up to 146 clicks of 150; the
+logs' most is 18): they made up the world's mean return while its median was 5 clicks against the logs' 8, and they
+swamp the differences a policy search looks for.
 
 With ``WorldConfig.start_latents="posterior"`` the trainer calls :func:`posterior_start_noise` after training: for
 every training episode it draws ``n_particles`` values of the hidden noise ``eps`` of the first step, weighs each by

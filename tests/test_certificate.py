@@ -171,6 +171,29 @@ def test_on_confounded_logs_only_a_world_that_accounts_for_the_confounding_judge
     assert not alone.deploy and alone.certified_value is None and "no world accounts for it" in alone.reason
 
 
+def test_a_world_whose_mean_matches_through_a_few_runaway_episodes_fails_the_check(deconfounded, monkeypatch):
+    import sb3_demer.certificate as C
+    from sb3_demer.certificate import interval, logged_process_check
+
+    data, world = deconfounded
+    test = confounding_test(data, seed=0)
+    logged = interval(logged_rewards(data, reward).sum(1))
+
+    def check(sim):  # the world's own logs replaced by ``sim``
+        monkeypatch.setattr(C, "simulate_logged", lambda *args, **kwargs: sim)
+        return logged_process_check(world, data, test, logged, reward, transition, seed=0)
+
+    assert check(data)["passed"] and check(data)["ks"] == 0.0  # the logs themselves account for the logs
+    # the same mean: most episodes fall short by 0.8 of the returns' spread, and one in twenty runs away by 15.2
+    sd = float(logged_rewards(data, reward).sum(1).std())
+    shift = sd * np.where(np.arange(data.n_episodes) % 20 == 0, 15.2, -0.8)[:, None, None] / data.horizon
+    runaway = TrajectoryDataset.from_arrays(data.obs, data.act_a, (data.act_b + shift).astype(np.float32))
+    result = check(runaway)
+    assert abs(result["value"]["mean"] - logged["mean"]) < 1e-3 and "against the logged" in result["reason"]
+    assert " (within " in result["reason"]  # the mean passes: the distribution is what fails
+    assert not result["passed"] and result["ks_p"] < 0.01 and "otherwise than the logged episodes" in result["reason"]
+
+
 def test_bad_settings_are_named(clean):
     with pytest.raises(ValueError, match="on_confounded: expected one of"):
         Certifier(clean, ActionFollows(), reward, transition, on_confounded="trust")
