@@ -39,7 +39,6 @@ def compare_run(run_dir: str, world: str, seeds: list[int], timesteps: int | Non
     (see the module docstring)."""
     from sb3_demer.certificate import against_truth, logged_rewards
     from sb3_demer.episodes import simulate_logged
-    from sb3_demer.evaluation.metrics import episode_outcomes
     from sb3_demer.experiments import recommender as E
     from sb3_demer.experiments.settings import certifier, method_class
     from sb3_demer.platform import train_platform_policy
@@ -71,7 +70,7 @@ def compare_run(run_dir: str, world: str, seeds: list[int], timesteps: int | Non
         cert = certifier(train, test, [model], R.platform_reward, transition, cfg.seed)
         row: dict[str, Any] = {"logged_model": _returns(sim, logs.max()),
                                "check": cert.checks[0] if cert.checks else None,
-                               "promised": {p: _promise(model, pol, train, transition, cfg.seed, episode_outcomes)
+                               "promised": {p: _promise(model, pol, train, transition, cfg.seed)
                                             for p, pol in refs.items()},
                                "policies": []}
         for seed in seeds:
@@ -80,7 +79,7 @@ def compare_run(run_dir: str, world: str, seeds: list[int], timesteps: int | Non
             true = float(truth.rollout(E.in_truth(cfg, policy), "test", seed)["returns"].mean())
             verdict = against_truth(cert, {"policy": policy}, {"policy": true}, logged)["policy"]
             row["policies"].append({"seed": seed, "true": true,
-                                    "promise": _promise(model, policy, train, transition, seed, episode_outcomes),
+                                    "promise": _promise(model, policy, train, transition, seed),
                                     "share": (true - logged) / (oracle - logged), "deploy": verdict["deploy"],
                                     "certified": verdict["certified_value"], "false_accept": verdict["false_accept"]})
             print(f"{run_dir} {world} ({variant}) seed {seed}: true {true:.2f}, promised "
@@ -95,11 +94,12 @@ def _returns(x: np.ndarray, most: float) -> dict[str, float]:
             "above_logs": float((x > most).mean())}
 
 
-def _promise(model: Any, policy: Any, train: Any, transition: Any, seed: int, outcomes: Any) -> float:
+def _promise(model: Any, policy: Any, train: Any, transition: Any, seed: int) -> float:
     """The world's mean return of ``policy`` from the training logs' start states."""
+    from sb3_demer.evaluation.metrics import episode_outcomes
     from sb3_demer.worlds import recommender as R
 
-    return float(outcomes(model, policy, R.platform_reward, train.obs[:, 0], train.lengths, transition,
+    return float(episode_outcomes(model, policy, R.platform_reward, train.obs[:, 0], train.lengths, transition,
                           seed=seed)["returns"].mean())
 
 

@@ -18,8 +18,8 @@ the same logs promises it alike (an ensemble's lower bound then certifies the wo
    (their returns' distributions alike, a two-sample Kolmogorov-Smirnov test at 1%: a world whose mean matches
    because a few of its sessions run away, while most fall short, does not account for the logs).  Such a world
    is then asked what its logged-policy model earns instead of replaying the logged actions (which, aimed at a
-   hidden state the world draws afresh, would miss it).  Worlds that fail are left out, with their numbers; if none is left, nothing is
-   certified.
+   hidden state the world draws afresh, would miss it).  Worlds that fail are left out, with their numbers; if none
+   is left, nothing is certified.
 3. **Where the logs are silent, assume the worst** (SPIBB's principle).  The candidate runs in each world from the
    logs' start states; at every step whose action the logs do not support (its score under a model of the logged
    policy, :class:`~sb3_demer.uncertainty.BehaviourSupport`, beyond the 99% quantile (``1 - support_quantile``) of the
@@ -138,9 +138,8 @@ def logged_process_check(world: World, data: TrajectoryDataset, confounding: Con
       against 8, and a candidate it certified was worse than the logged policy (docs/deconfounding.md).
 
     :return: ``{"passed", "reason", "z", "z_needed", "value" (the simulated return's interval), "ks" (the
-        statistic), "ks_p" (its p-value), "returns"}``; a world
-        without a deconfounding hidden state (its ``pi_a`` reads the observation only) cannot carry the confounding
-        and fails without simulating
+        statistic), "ks_p" (its p-value), "returns"}``; a world without a deconfounding hidden state (its ``pi_a``
+        reads the observation only) cannot carry the confounding and fails without simulating
     """
     inner = getattr(world, "world", world)
     if not getattr(getattr(inner, "config", None), "deconfound", False):

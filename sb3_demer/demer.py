@@ -201,4 +201,5 @@ class MAIL(AdversarialReconstruction):
 
 constructor(DEMER, OPTIONS, extra={"recipe": RECIPE_DOC})
 constructor(MAIL, OPTIONS.without("hidden_dim", "hidden_memory", "deconfound", "episode_latent",
-                                   "hidden_types", "platform_components", "start_latents"), extra={"recipe": RECIPE_DOC})
+                                   "hidden_types", "platform_components", "start_latents"),
+            extra={"recipe": RECIPE_DOC})

@@ -13,10 +13,10 @@ every training episode it draws ``n_particles`` values of the hidden noise ``eps
 the density of the whole logged episode under the world (the responses' and, in a deconfounding world, the logged
 platform actions', the hidden state kept), and resamples one.  The world keeps these draws
 (``ReconstructedWorld.start_noise``, saved with it) and starts every simulated episode from one of them, chosen
-uniformly (:func:`hidden_noise`): the aggregate posterior of the logged users,
-which is what the prior should be where the model fits.  ``a_H = mu_h(o_A) + sigma_h(o_A) eps`` still reads the
-episode's own start state, so where start states differ a draw is the noise behind a logged user, moved to the new
-start.  Every other step draws its noise afresh, as before.
+uniformly (:func:`hidden_noise`): the aggregate posterior of the logged users, which is what the prior should be
+where the model fits.  ``a_H = mu_h(o_A) + sigma_h(o_A) eps`` still reads the episode's own start state, so where
+start states differ a draw is the noise behind a logged user, moved to the new start.  Every other step draws its
+noise afresh, as before.
 """
 
 from __future__ import annotations
