@@ -27,7 +27,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from sb3_demer.options import documented, option
+from sb3_demer.options import check_choices, documented, option
 
 #: the reconstruction methods, in the order tables show them; ``sb3_demer.METHODS`` maps them to classes
 METHOD_NAMES = ("DEMER", "MAIL", "GAIL", "SUP")
@@ -252,19 +252,14 @@ class WorldConfig(_Config):
                              f"deconfound=True, found platform_components={self.platform_components}")
         object.__setattr__(self, "net_arch", _arch("net_arch", self.net_arch, allow_none=False))
         object.__setattr__(self, "joint_net_arch", _arch("joint_net_arch", self.joint_net_arch))
-        if self.action_effect not in ACTION_EFFECTS:
-            raise ValueError(f"action_effect: expected one of {ACTION_EFFECTS}, found {self.action_effect!r}")
+        check_choices(self)  # action_effect, response_obs, start_latents
         object.__setattr__(self, "linear_obs", _integer("linear_obs", self.linear_obs, 0))
         if self.linear_obs and self.action_effect != "linear":
             raise ValueError(f"linear_obs: observation columns read linearly beside the action need a response linear "
                              f"in it: expected action_effect='linear', found {self.action_effect!r}")
-        if self.response_obs not in RESPONSE_OBS:
-            raise ValueError(f"response_obs: expected one of {RESPONSE_OBS}, found {self.response_obs!r}")
         if self.response_obs == "exogenous" and not self.hidden_memory:
             raise ValueError("response_obs: a response that does not read the responses' history needs a hidden state "
                              "that carries what it tells: expected hidden_memory=True, found hidden_memory=False")
-        if self.start_latents not in START_LATENTS:
-            raise ValueError(f"start_latents: expected one of {START_LATENTS}, found {self.start_latents!r}")
         if self.start_latents == "posterior" and not (self.episode_latent and not self.hidden_types):
             raise ValueError("start_latents: a posterior draw of a logged episode's hidden state needs a Gaussian "
                              "hidden state kept for the episode: expected episode_latent > 0 and hidden_types = 0, "

@@ -59,6 +59,18 @@ def option(default: Any = _MISSING, doc: str = "", *, factory: Callable[[], Any]
     return dataclasses.field(default=default, metadata=metadata)
 
 
+def check_choices(config: Any, *names: str) -> None:
+    """Refuse a value of a configuration's option outside the ``choices`` it declares, naming the option, the
+    choices and the value: every such option of ``config`` (a dataclass instance), or those ``names``.
+
+    :raises ValueError: ``"<name>: expected one of (...), found <value>"``
+    """
+    for f in dataclasses.fields(config):
+        choices = f.metadata.get("choices")
+        if choices and (not names or f.name in names) and getattr(config, f.name) not in choices:
+            raise ValueError(f"{f.name}: expected one of {choices}, found {getattr(config, f.name)!r}")
+
+
 def field_of(cls: type, name: str) -> dataclasses.Field:
     """The field ``name`` of dataclass ``cls``."""
     for f in dataclasses.fields(cls):

@@ -46,7 +46,7 @@ from sb3_demer.experiments.settings import (
 )
 from sb3_demer.experiments.sessions import SessionsConfig
 from sb3_demer.jobs import run_jobs
-from sb3_demer.options import derive, documented, option
+from sb3_demer.options import check_choices, derive, documented, option
 from sb3_demer.platform import PlatformPolicy, train_platform_policy
 from sb3_demer.worlds import recommender as R
 
@@ -103,13 +103,10 @@ def make_config(preset: str = "quick", **overrides: Any) -> RecommenderConfig:
             raise ValueError(f"{name}: expected an integer >= 1, found {getattr(cfg, name)}")
     if not 0.0 <= cfg.confounding <= 1.0:
         raise ValueError(f"confounding: expected a value in [0, 1], found {cfg.confounding}")
-    if cfg.trace_effect not in TRACE_EFFECTS:
-        raise ValueError(f"trace_effect: expected one of {list(TRACE_EFFECTS)}, found {cfg.trace_effect!r}")
+    check_choices(cfg, "trace_effect", "trace_features")
     if cfg.trace_effect == "linear" and not cfg.action_trace:
         raise ValueError("trace_effect: a linear effect of the action traces needs traces: expected action_trace "
                          "decays, found none")
-    if cfg.trace_features not in FEATURES:
-        raise ValueError(f"trace_features: expected one of {list(FEATURES)}, found {cfg.trace_features!r}")
     try:  # the decays' own checks, before anything is trained
         action_trace(cfg)
     except ValueError as err:
