@@ -238,6 +238,18 @@ VARIANTS: dict[str, Variant] = {
     "DEMER-exo-post": Variant("DEMER", {**_EXO, "start_latents": "posterior"},
                               "DEMER-exo whose simulated users start from the logged users' posterior hidden states "
                               "(start_latents)"),
+    "DEMER-exo-all": Variant("DEMER", {**{k: v for k, v in _EXO.items() if k != "likelihood_kwargs"},
+                                       "start_latents": "posterior"},
+                             "DEMER-exo-post, its response fitted on every logged step: the aimed ones are explained "
+                             "by the hidden state that the logged policy's model reads (its mixture's components "
+                             "unnamed)"),
+    "DEMER-hmm-exo": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8,
+                                       "platform_components": 2, "action_effect": "linear",
+                                       "response_obs": "exogenous",
+                                       "likelihood_kwargs": {"response_steps": "unaimed", "aimed_component": True}},
+                             "DEMER-exo whose hidden state is a chain of 8 types that may change from step to step "
+                             "(the users' interest moves within a session), its likelihood exact by the forward "
+                             "algorithm"),
     "DEMER-types-unaimed": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8,
                                              "episode_latent": True, "action_effect": "linear",
                                              "likelihood_kwargs": {"response_steps": "unaimed"}},
