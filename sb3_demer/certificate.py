@@ -23,7 +23,10 @@ the same logs promises it alike (an ensemble's lower bound then certifies the wo
 3. **Where the logs are silent, assume the worst** (SPIBB's principle).  The candidate runs in each world from the
    logs' start states; at every step whose action the logs do not support (its score under a model of the logged
    policy, :class:`~sb3_demer.uncertainty.BehaviourSupport`, beyond the 99% quantile (``1 - support_quantile``) of the
-   logged actions' own scores) the world's reward is replaced by the lowest reward of a logged step.
+   logged actions' own scores) the world's reward is replaced by the lowest reward of a logged step.  Where the
+   logs are confounded and a world judges through the hidden state it inferred, a step whose *observation* lies
+   outside the range the logged observations span (a column below its smallest logged value or above its largest)
+   is unsupported too (``state_support``): the logs cannot vouch for what a world does in states they never held.
 4. **Each world judges the change, not the level**: per logged episode, the candidate's (pessimistic) return in a
    world less that world's return when it replays the episode's logged actions from the same start.  A world that
    overrates (or underrates) the logs does so on both sides, and the pairing removes the spread of the start states
@@ -83,8 +86,9 @@ class Certificate:
         where nothing was certified because the logs are confounded
     :param worlds: per world: ``promised`` (its plain value of the candidate), ``pessimistic`` (unsupported steps
         at the floor), ``replayed`` (its value of the logged actions replayed), ``optimism`` (that, less the logged
-        return), ``improvement`` (the lower 95% bound of the paired difference) and ``unsupported`` (the share of the
-        candidate's steps outside the logs' support)
+        return), ``improvement`` (the lower 95% bound of the paired difference), ``unsupported`` (the share of the
+        candidate's steps outside the logs' support) and ``outside_states`` (the share whose observation lies
+        outside the logged observations' range, where ``state_support`` applies; 0 elsewhere)
     :param confounding: the logs' confounding test
     :param checks: on confounded logs with ``on_confounded="check"``, every world's :func:`logged_process_check`
     """
@@ -115,6 +119,8 @@ class Certificate:
 UNSUPPORTED = ("floor", "logged_mean")
 #: what confounded logs allow: nothing, or the worlds that pass :func:`logged_process_check`
 ON_CONFOUNDED = ("refuse", "check")
+#: where a step's observation must lie within the logs' range to be supported: on confounded logs, always, never
+STATE_SUPPORT = ("confounded", "always", "never")
 #: one-sided normal quantile of the confounding check (1%) and two-sided one of the value check (5%)
 _Z_CONFOUNDING, _Z_VALUE = 2.326, 1.96
 
@@ -169,15 +175,22 @@ def logged_process_check(world: World, data: TrajectoryDataset, confounding: Con
 class _Pessimism:
     """``adjust`` of :func:`~sb3_demer.evaluation.metrics.episode_outcomes`: rewards at unsupported steps to the floor
     (``floor`` a number) or capped by the logs' mean reward at that step (``floor`` a ``(T,)`` array), counting them;
-    ``plain`` keeps each episode's unadjusted return, so one rollout gives both."""
+    a step is unsupported where its action scores above ``threshold`` or, with ``box`` (the logged observations'
+    smallest and largest values per column), where its observation lies outside the box; ``plain`` keeps each
+    episode's unadjusted return, so one rollout gives both."""
 
-    def __init__(self, score: Callable, threshold: float, floor: float | np.ndarray, n: int) -> None:
-        self.score, self.threshold, self.floor = score, threshold, floor
-        self.steps = self.unsupported = self.t = 0
+    def __init__(self, score: Callable, threshold: float, floor: float | np.ndarray, n: int,
+                 box: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        self.score, self.threshold, self.floor, self.box = score, threshold, floor, box
+        self.steps = self.unsupported = self.outside_states = self.t = 0
         self.plain = np.zeros(n)
 
     def __call__(self, obs: np.ndarray, act_a: np.ndarray, rewards: np.ndarray, alive: np.ndarray) -> np.ndarray:
         outside = np.asarray(self.score(obs, act_a)) > self.threshold
+        if self.box is not None:
+            unseen = ((obs < self.box[0]) | (obs > self.box[1])).any(axis=1)
+            self.outside_states += int((unseen & alive).sum())
+            outside = outside | unseen
         self.plain += np.where(alive, rewards, 0.0)
         self.steps += int(alive.sum())
         self.unsupported += int((outside & alive).sum())
@@ -219,13 +232,19 @@ class Certifier:
     :param on_confounded: where the logs are confounded: ``"refuse"`` (the default) certifies nothing; ``"check"``
         lets the worlds that pass :func:`logged_process_check` judge, each against its own logged-policy model's
         return (the module docstring, point 2)
+    :param state_support: where a step whose observation lies outside the logged observations' range (per column)
+        is unsupported too: ``"confounded"`` (the default) on confounded logs, where a world judges through a hidden
+        state it inferred; ``"always"``; ``"never"`` (the action's support only).  Measured on the recommender, two
+        worlds that passed the check's confounding and distribution tests and missed its value test by 0.01 and 0.06
+        clicks promised 36.3 and 14.6 clicks to policies worth 4.9 and 7.8 (the logged policy 8.1-8.2), and those
+        policies spent 65% of their simulated steps in states the logs never held (docs/deconfounding.md)
     """
 
     def __init__(self, data: TrajectoryDataset, worlds: World | Sequence[World], reward_fn: Callable,
                  transition: Transition | None = None, support_quantile: float = 0.01, unsupported: str = "floor",
                  reward_floor: float | None = None, margin: float = 0.0, alpha: float = 0.01,
                  confounding: ConfoundingTest | None = None, behaviour: Any = None, seed: int = 0,
-                 on_confounded: str = "refuse") -> None:
+                 on_confounded: str = "refuse", state_support: str = "confounded") -> None:
         from sb3_demer.evaluation.metrics import simulate_open_loop
 
         if not 0.0 < support_quantile < 1.0:
@@ -234,6 +253,8 @@ class Certifier:
             raise ValueError(f"unsupported: expected one of {UNSUPPORTED}, found {unsupported!r}")
         if on_confounded not in ON_CONFOUNDED:
             raise ValueError(f"on_confounded: expected one of {ON_CONFOUNDED}, found {on_confounded!r}")
+        if state_support not in STATE_SUPPORT:
+            raise ValueError(f"state_support: expected one of {STATE_SUPPORT}, found {state_support!r}")
         self.worlds = _as_worlds(worlds)
         self.data, self.reward_fn, self.transition, self.seed = data, reward_fn, transition, seed
         self.margin = float(margin)
@@ -249,6 +270,8 @@ class Certifier:
             if confounding is None else confounding
         obs, act_a, _ = data.flat()
         self.threshold = float(np.quantile(self.behaviour(obs, act_a), 1.0 - support_quantile))
+        on_states = state_support == "always" or (state_support == "confounded" and self.confounding.confounded)
+        self.box = (obs.min(axis=0), obs.max(axis=0)) if on_states else None
         self.replayed = []  # per world: each episode's return with its logged actions replayed
         for world in self.worlds:
             replay = simulate_open_loop(world, data, self._transition(world), seed=seed)
@@ -288,14 +311,15 @@ class Certifier:
         for i in self.judges:
             world, replayed, optimism = self.worlds[i], self.replayed[i], self.optimism[i]
             transition = self._transition(world)
-            pessimism = _Pessimism(self.behaviour, self.threshold, self.floor, init_obs.shape[0])
+            pessimism = _Pessimism(self.behaviour, self.threshold, self.floor, init_obs.shape[0], self.box)
             low = episode_outcomes(world, candidate, self.reward_fn, init_obs, lengths, transition, seed=self.seed,
                                    adjust=pessimism)["returns"]
             improvement = interval(low - replayed)["ci_low"]  # paired per episode, the same start states
             lowest = min(lowest, improvement)
             rows.append({"promised": float(pessimism.plain.mean()), "pessimistic": float(low.mean()),
                          "replayed": float(replayed.mean()), "optimism": optimism, "improvement": improvement,
-                         "unsupported": pessimism.unsupported / max(pessimism.steps, 1)})
+                         "unsupported": pessimism.unsupported / max(pessimism.steps, 1),
+                         "outside_states": pessimism.outside_states / max(pessimism.steps, 1)})
         deploy = lowest > self.margin
         unsupported = max(r["unsupported"] for r in rows)
         value = logged["mean"] + lowest
@@ -303,6 +327,9 @@ class Certifier:
                   f"{'>' if deploy else '<='} {self.margin:g} (the smallest over {len(rows)} world(s) of the lower "
                   f"95% bound; certified return {value:.4g}, logged {logged['mean']:.4g} from the logs); "
                   f"{100 * unsupported:.1f}% of the candidate's steps outside the logs' support in the worst world")
+        if self.box is not None:
+            reason += (f" ({100 * max(r['outside_states'] for r in rows):.1f}% in states outside the logged "
+                       f"observations' range)")
         if test.confounded:
             reason += (f"; the logs are confounded ({test}), and {len(rows)} of {len(self.worlds)} world(s) account "
                        f"for it")

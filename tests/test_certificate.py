@@ -194,6 +194,31 @@ def test_a_world_whose_mean_matches_through_a_few_runaway_episodes_fails_the_che
     assert not result["passed"] and result["ks_p"] < 0.01 and "otherwise than the logged episodes" in result["reason"]
 
 
+class RunsAway(ActionFollows):
+    """``b = a + noise``, except that a user whose last response was above 1 responds one more than that: a loop the
+    logs never show, which carries a candidate that keeps it going to states beyond the logged range."""
+
+    def __call__(self, obs, act_a):
+        last = obs[:, 1:2]
+        return np.where(last > 1.0, last + 1.0, super().__call__(obs, act_a)).astype(np.float32)
+
+
+def test_a_world_that_carries_the_candidate_where_the_logs_never_were_vouches_for_nothing_there(clean_certifier, clean):
+    kwargs = {"confounding": clean_certifier.confounding, "behaviour": clean_certifier.behaviour, "seed": 0}
+    assert Certifier(clean, RunsAway(), reward, transition, **kwargs).box is None  # clean logs: the action's support
+    trusting = Certifier(clean, RunsAway(), reward, transition, state_support="never", **kwargs)(constant(0.8))
+    bounded = Certifier(clean, RunsAway(), reward, transition, state_support="always", **kwargs)(constant(0.8))
+    never, always = trusting.worlds[0], bounded.worlds[0]
+    assert never["outside_states"] == 0.0 and never["promised"] > 2.0 * 0.8 * T  # the loop pays: twice the truth
+    assert always["promised"] == pytest.approx(never["promised"])
+    assert always["outside_states"] > 0.2 and always["unsupported"] >= always["outside_states"]
+    assert always["unsupported"] > never["unsupported"] + 0.05  # states the action's support alone let through
+    assert bounded.certified_value < trusting.certified_value - 1.0
+    assert "in states outside the logged observations' range" in bounded.reason
+    with pytest.raises(ValueError, match="state_support: expected one of"):
+        Certifier(clean, ActionFollows(), reward, transition, state_support="sometimes", **kwargs)
+
+
 def test_bad_settings_are_named(clean):
     with pytest.raises(ValueError, match="on_confounded: expected one of"):
         Certifier(clean, ActionFollows(), reward, transition, on_confounded="trust")
