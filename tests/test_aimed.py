@@ -46,6 +46,28 @@ def test_the_aimed_actions_are_found_and_logs_without_aim_have_almost_none():
     assert "aimed" in str(detector) and detector.null_share == pytest.approx(0.01, abs=0.005)
 
 
+def test_the_held_out_likelihood_is_reported_on_the_unaimed_steps_apart():
+    from sb3_demer.experiments.recommender import held_out_log_likelihood, unaimed_steps
+
+    train, _ = aim_or_explore_logs(300, 10, 0.3, seed=0)
+    test, truth = aim_or_explore_logs(100, 10, 0.3, seed=5)
+    unaimed = unaimed_steps(train, test, seed=0)
+    assert unaimed.shape == test.mask.shape and (unaimed & truth).mean() < 0.1 * truth.mean()
+    assert (unaimed & ~truth).sum() > 0.8 * (~truth).sum()  # most of the explored steps are kept
+
+    class Scores:  # a world whose log-likelihood of a step is its first score's size
+        hidden_memory = False
+
+        def log_prob_b(self, obs, act_a, act_b, n_samples, seed):
+            return np.abs(act_a[:, 0])
+
+    ll = held_out_log_likelihood({"w": Scores()}, test, 4, 0, {"all": test.mask, "unaimed": unaimed})
+    first = np.abs(test.act_a[..., 0])
+    assert ll["all"]["w"] == pytest.approx(first[test.mask].mean(), rel=1e-5)
+    assert ll["unaimed"]["w"] == pytest.approx(first[unaimed].mean(), rel=1e-5)
+    assert ll["all"]["w"] > ll["unaimed"]["w"] + 0.1  # the aimed steps sit at the corners of the score box
+
+
 def _slope(model) -> float:
     """The world's mean response at the first type's corner less the second's: ``2 EFFECT`` in truth."""
     obs = np.zeros((2, 2), np.float32)

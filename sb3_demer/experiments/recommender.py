@@ -27,6 +27,8 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from sb3_demer.action_trace import FEATURES, ActionTrace
 from sb3_demer.certificate import against_truth, interval, verdict_cell, verdict_summary
 from sb3_demer.config import MethodOptions
@@ -227,18 +229,30 @@ def evaluate(cfg: RecommenderConfig, policies: dict[str, Any], worlds: dict[str,
             "certificates": certificates(cfg, acting, worlds, train, test, true)}
 
 
-def held_out_log_likelihood(models: dict[str, Any], test: TrajectoryDataset, n_samples: int, seed: int
-                            ) -> dict[str, float]:
-    """Mean log-likelihood per test step of the logged clicks under each world (episodes' for a hidden memory)."""
-    out = {}
+def held_out_log_likelihood(models: dict[str, Any], test: TrajectoryDataset, n_samples: int, seed: int,
+                            steps: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Per subset of the test steps (``steps``: a name and an ``(n_episodes, horizon)`` flag each), the mean
+    log-likelihood per step of the logged clicks under each world (the episodes' for a hidden memory)."""
+    out: dict[str, dict[str, float]] = {subset: {} for subset in steps}
     for name, model in models.items():
         if model.hidden_memory:
             ll = model.sequence_log_prob_b(test, n_samples=n_samples, seed=seed)
-            out[name] = float(ll[test.mask].mean())
         else:
-            obs, a, b = test.flat()
-            out[name] = float(model.log_prob_b(obs, a, b, n_samples=n_samples, seed=seed).mean())
+            ll = np.full(test.mask.shape, np.nan)
+            ll[test.mask] = model.log_prob_b(*test.flat(), n_samples=n_samples, seed=seed)
+        for subset, where in steps.items():
+            out[subset][name] = float(ll[where & test.mask].mean())
     return out
+
+
+def unaimed_steps(train: TrajectoryDataset, test: TrajectoryDataset, seed: int) -> np.ndarray:
+    """The test steps whose platform action was not aimed at the hidden state (the aimed actions' detector fitted on
+    the training logs, :func:`~sb3_demer.aimed.find_aimed_actions`): the logs' natural experiment, where the clicks
+    given the action are its effect.  A world that credits an aimed action's clicks to the action itself may be the
+    more likely on all the steps and the less likely on these (docs/deconfounding.md)."""
+    from sb3_demer.aimed import find_aimed_actions
+
+    return test.mask & ~find_aimed_actions(train, seed=seed).aimed(test)
 
 
 def report_markdown(metrics: dict[str, Any]) -> str:
@@ -246,7 +260,9 @@ def report_markdown(metrics: dict[str, Any]) -> str:
     ev, cfg = metrics["evaluation"], metrics["config"]
     lines = [f"# Confounded recommender (confounding {cfg['confounding']:g}): {metrics['data']['train']}", "",
              "Held-out log-likelihood of the logged clicks per step: "
-             + ", ".join(f"{m} {v:.4f}" for m, v in metrics["log_likelihood"].items()), "",
+             + ", ".join(f"{m} {v:.4f}" for m, v in metrics["log_likelihood"].items())
+             + "; on the steps whose action was not aimed (the logs' natural experiment): "
+             + ", ".join(f"{m} {v:.4f}" for m, v in metrics.get("log_likelihood_unaimed", {}).items()), "",
              f"Clicks per {cfg['horizon']}-slate session. The logged policy read the users' hidden interest "
              f"({ev['logged_in_logs']:.2f} in the training logs).", "",
              "| policy | true clicks [95% CI] | share of the oracle's gain | its own world's promise | certificate |",
@@ -288,7 +304,9 @@ def run_recommender(cfg: RecommenderConfig) -> str:
     models = {m: method_class(m).load(_path(run_dir, "models", m), transition=transition) for m in cfg.methods}
     policies = {p: PlatformPolicy.load(_path(run_dir, "policies", p)) for p in [*cfg.methods, ORACLE]}
     metrics = {"config": dataclasses.asdict(cfg), "data": {"train": repr(train), "test": repr(test)},
-               "log_likelihood": held_out_log_likelihood(models, test, cfg.ll_samples, cfg.seed),
+               **held_out_log_likelihood(models, test, cfg.ll_samples, cfg.seed,
+                                         {"log_likelihood": test.mask,
+                                          "log_likelihood_unaimed": unaimed_steps(train, test, cfg.seed)}),
                "evaluation": evaluate(cfg, policies, models, train, test), "timings": timings,
                "wall_seconds": time.perf_counter() - t_start}
     with open(os.path.join(run_dir, "metrics.json"), "w") as f:
