@@ -19,7 +19,10 @@ the same logs promises it alike (an ensemble's lower bound then certifies the wo
    because a few of its sessions run away, while most fall short, does not account for the logs).  Such a world
    is then asked what its logged-policy model earns instead of replaying the logged actions (which, aimed at a
    hidden state the world draws afresh, would miss it).  Worlds that fail are left out, with their numbers; if none
-   is left, nothing is certified.
+   is left, nothing is certified.  With ``on_confounded="counterfactual"`` a world with an episode latent judges per
+   logged user instead (:func:`logged_users_check`): each held-out episode's posterior hidden state is inferred,
+   that episode's logged actions are replayed from it (they must earn the episode's return, paired, and the logs'
+   distribution), and the candidate runs from the same states: no model of the logged policy enters the verdict.
 3. **Where the logs are silent, assume the worst** (SPIBB's principle).  The candidate runs in each world from the
    logs' start states; at every step whose action the logs do not support (its score under a model of the logged
    policy, :class:`~sb3_demer.uncertainty.BehaviourSupport`, beyond the 99% quantile (``1 - support_quantile``) of the
@@ -46,6 +49,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -56,6 +60,7 @@ from sb3_demer.confounding import ConfoundingTest, confounding_test, fit_behavio
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.episodes import simulate_logged
 from sb3_demer.interfaces import MemberWorlds, World
+from sb3_demer.start_latents import logged_users
 from wrappers.common import Transition, check_reward_output
 
 
@@ -117,8 +122,9 @@ class Certificate:
 
 #: what an unsupported step earns: the lowest logged reward (a bound), or at most the logs' mean reward at that step
 UNSUPPORTED = ("floor", "logged_mean")
-#: what confounded logs allow: nothing, or the worlds that pass :func:`logged_process_check`
-ON_CONFOUNDED = ("refuse", "check")
+#: what confounded logs allow: nothing, the worlds that pass :func:`logged_process_check`, or those that pass
+#: :func:`logged_users_check`, judging per logged user
+ON_CONFOUNDED = ("refuse", "check", "counterfactual")
 #: where a step's observation must lie within the logs' range to be supported: on confounded logs, always, never
 STATE_SUPPORT = ("confounded", "always", "never")
 #: one-sided normal quantile of the confounding check (1%) and two-sided one of the value check (5%)
@@ -156,20 +162,68 @@ def logged_process_check(world: World, data: TrajectoryDataset, confounding: Con
     sim = simulate_logged(inner, data, transition, seed=seed)
     test = confounding_test(sim, alpha, seed=seed)
     returns = logged_rewards(sim, reward_fn).sum(1)
-    value = interval(returns)
     needed = confounding.z * math.sqrt(test.n_pairs / max(confounding.n_pairs, 1)) - _Z_CONFOUNDING * math.sqrt(2.0)
-    se = math.hypot((value["ci_high"] - value["mean"]) / 1.96, (logged["ci_high"] - logged["mean"]) / 1.96)
-    gap = value["mean"] - logged["mean"]
-    shows, earns = bool(test.z >= needed), bool(abs(gap) <= _Z_VALUE * se)
-    ks = ks_2samp(returns, logged_rewards(data, reward_fn).sum(1))
-    alike = bool(ks.pvalue >= alpha)
+    shows = bool(test.z >= needed)
+    match = _returns_match(returns, logged_rewards(data, reward_fn).sum(1), logged, alpha, paired=False)
     reason = (f"its logged-policy model's logs show confounding z = {test.z:.1f} ({'>=' if shows else '<'} "
-              f"{needed:.1f} needed), earn {value['mean']:.4g} against the logged {logged['mean']:.4g} "
-              f"({'within' if earns else 'beyond'} {_Z_VALUE * se:.2g}) and return "
-              f"{'as' if alike else 'otherwise than'} the logged episodes do (KS D = {ks.statistic:.2f}, "
+              f"{needed:.1f} needed), {match.pop('reason')}")
+    return {**match, "passed": shows and match["passed"], "reason": reason, "z": test.z, "z_needed": needed,
+            "returns": returns}
+
+
+def _returns_match(returns: np.ndarray, logged_returns: np.ndarray, logged: dict[str, float], alpha: float,
+                   paired: bool) -> dict[str, Any]:
+    """The value and distribution tests of a world's returns for the logged process against the logs' (see
+    :func:`logged_process_check`); ``paired``: ``returns[i]`` replays logged episode ``i``, and the value test is on
+    the per-episode differences."""
+    value = interval(returns)
+    if paired:
+        diff = returns - logged_returns
+        gap, se = float(diff.mean()), float(diff.std(ddof=1) / math.sqrt(max(len(diff), 1)))
+    else:
+        gap = value["mean"] - logged["mean"]
+        se = math.hypot((value["ci_high"] - value["mean"]) / 1.96, (logged["ci_high"] - logged["mean"]) / 1.96)
+    earns = bool(abs(gap) <= _Z_VALUE * se)
+    ks = ks_2samp(returns, logged_returns)
+    alike = bool(ks.pvalue >= alpha)
+    reason = (f"earn {value['mean']:.4g} against the logged {logged['mean']:.4g} "
+              f"({'within' if earns else 'beyond'} {_Z_VALUE * se:.2g}{', paired by episode' if paired else ''}) "
+              f"and return {'as' if alike else 'otherwise than'} the logged episodes do (KS D = {ks.statistic:.2f}, "
               f"p = {ks.pvalue:.2g})")
-    return {"passed": shows and earns and alike, "reason": reason, "z": test.z, "z_needed": needed, "value": value,
-            "ks": float(ks.statistic), "ks_p": float(ks.pvalue), "returns": returns}
+    return {"passed": earns and alike, "reason": reason, "value": value, "ks": float(ks.statistic),
+            "ks_p": float(ks.pvalue)}
+
+
+def logged_users_check(world: World, data: TrajectoryDataset, logged: dict[str, float], reward_fn: Callable,
+                       transition: Transition, alpha: float = 0.01, seed: int = 0) -> dict[str, Any]:
+    """Does ``world`` explain each logged user?  Its posterior hidden state given each episode of ``data``
+    (:func:`~sb3_demer.start_latents.posterior_start_noise`: the abduction step of a counterfactual) is pinned to
+    that episode's row (:func:`~sb3_demer.start_latents.logged_users`), the episode's own logged actions are replayed
+    from it, and the replays must earn the logged return (per episode, paired: within ``1.96`` standard errors of
+    the mean difference) and return what the logged episodes return (two-sample Kolmogorov-Smirnov, ``p >=
+    alpha``).  Unlike :func:`logged_process_check` no model of the logged policy is run: the actions are the logs'.
+
+    :return: ``{"passed", "reason", "value", "ks", "ks_p", "returns", "users"}``; a world without a Gaussian hidden
+        state kept for the episode (``deconfound``, ``episode_latent``, no ``hidden_types``) has no user to infer and
+        fails without simulating
+    """
+    from sb3_demer.evaluation.metrics import simulate_open_loop
+    from sb3_demer.start_latents import posterior_start_noise
+
+    inner = getattr(world, "world", world)
+    cfg = getattr(inner, "config", None)
+    if not (getattr(cfg, "deconfound", False) and getattr(cfg, "episode_latent", 0)
+            and not getattr(cfg, "hidden_types", 0)):
+        return {"passed": False, "value": None, "ks": None, "ks_p": None, "returns": None, "users": None,
+                "reason": "it keeps no Gaussian hidden state per episode that the logged policy's model reads, so it "
+                          "has no logged user to infer (needs deconfound, episode_latent and no hidden_types)"}
+    users = posterior_start_noise(inner, data, seed=seed)
+    with logged_users(inner, users):
+        replay = simulate_open_loop(world, data, transition, seed=seed)
+    returns = logged_rewards(replay, reward_fn).sum(1)
+    match = _returns_match(returns, logged_rewards(data, reward_fn).sum(1), logged, alpha, paired=True)
+    return {**match, "reason": "its replays of the logged actions from each logged user's posterior hidden state "
+                               + match["reason"], "returns": returns, "users": users}
 
 
 class _Pessimism:
@@ -231,7 +285,10 @@ class Certifier:
     :param seed: seeds the behaviour model, the test and the worlds' rollouts
     :param on_confounded: where the logs are confounded: ``"refuse"`` (the default) certifies nothing; ``"check"``
         lets the worlds that pass :func:`logged_process_check` judge, each against its own logged-policy model's
-        return (the module docstring, point 2)
+        return (the module docstring, point 2); ``"counterfactual"`` lets the worlds that pass
+        :func:`logged_users_check` judge per logged user: the candidate runs from each held-out episode's posterior
+        hidden state and is compared with that episode's logged actions replayed from the same state (a world with
+        an episode latent; no model of the logged policy enters the verdict)
     :param state_support: where a step whose observation lies outside the logged observations' range (per column)
         is unsupported too: ``"confounded"`` (the default) on confounded logs, where a world judges through a hidden
         state it inferred; ``"always"``; ``"never"`` (the action's support only).  Measured on the recommender, two
@@ -276,17 +333,24 @@ class Certifier:
         for world in self.worlds:
             replay = simulate_open_loop(world, data, self._transition(world), seed=seed)
             self.replayed.append(logged_rewards(replay, reward_fn).sum(1))
-        self.checks: list[dict[str, Any]] = []  # on confounded logs with "check": every world's logged-process check
+        self.checks: list[dict[str, Any]] = []  # on confounded logs: every world's check
         self.judges = list(range(len(self.worlds)))  # the worlds that judge a candidate
+        self.users: dict[int, np.ndarray] = {}  # "counterfactual": a judge's logged users' posterior hidden noise
         if self.confounding.confounded:
             self.judges = []
-            for i, world in enumerate(self.worlds if on_confounded == "check" else []):
-                check = logged_process_check(world, data, self.confounding, self.logged_value, reward_fn,
-                                             self._transition(world), alpha, seed)
-                returns = check.pop("returns")
-                if check["passed"]:  # judged against its own logged-policy model, which reads its hidden state
+            for i, world in enumerate(self.worlds if on_confounded != "refuse" else []):
+                if on_confounded == "check":
+                    check = logged_process_check(world, data, self.confounding, self.logged_value, reward_fn,
+                                                 self._transition(world), alpha, seed)
+                else:
+                    check = logged_users_check(world, data, self.logged_value, reward_fn, self._transition(world),
+                                               alpha, seed)
+                returns, users = check.pop("returns"), check.pop("users", None)
+                if check["passed"]:  # judged against its own account of the logged process
                     self.judges.append(i)
                     self.replayed[i] = returns
+                    if users is not None:
+                        self.users[i] = users
                 self.checks.append(check)
         self.optimism = [float(r.mean() - self.logged_value["mean"]) for r in self.replayed]
 
@@ -312,8 +376,9 @@ class Certifier:
             world, replayed, optimism = self.worlds[i], self.replayed[i], self.optimism[i]
             transition = self._transition(world)
             pessimism = _Pessimism(self.behaviour, self.threshold, self.floor, init_obs.shape[0], self.box)
-            low = episode_outcomes(world, candidate, self.reward_fn, init_obs, lengths, transition, seed=self.seed,
-                                   adjust=pessimism)["returns"]
+            with logged_users(world, self.users[i]) if i in self.users else nullcontext():
+                low = episode_outcomes(world, candidate, self.reward_fn, init_obs, lengths, transition,
+                                       seed=self.seed, adjust=pessimism)["returns"]
             improvement = interval(low - replayed)["ci_low"]  # paired per episode, the same start states
             lowest = min(lowest, improvement)
             rows.append({"promised": float(pessimism.plain.mean()), "pessimistic": float(low.mean()),

@@ -17,10 +17,18 @@ uniformly (:func:`hidden_noise`): the aggregate posterior of the logged users, w
 where the model fits.  ``a_H = mu_h(o_A) + sigma_h(o_A) eps`` still reads the episode's own start state, so where
 start states differ a draw is the noise behind a logged user, moved to the new start.  Every other step draws its
 noise afresh, as before.
+
+:func:`logged_users` pins them instead: within its block, row ``i`` of a simulation starts from the posterior draw of
+logged episode ``i``.  Replaying that episode's logged actions then asks the world what it explains of that user,
+and running another policy from the same row asks what that user would have done under it: the counterfactual of
+a structural model (abduction of the hidden state from the evidence, then the action, then the prediction; Pearl,
+*Causality*, 2009, §7.1), which ``Certifier(on_confounded="counterfactual")`` compares per user.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -33,16 +41,45 @@ def hidden_noise(world: Any, n: int, memory: np.ndarray | None, deterministic: b
                  generator: th.Generator | None = None) -> np.ndarray:
     """The exogenous noise ``eps`` ``(n, hidden_dim)`` of ``n`` rows' hidden actions in ``world``'s simulation: zero
     if ``deterministic``, else ``N(0, I)``, except that rows at an episode's first step (their memory's flag 0)
-    start from a uniformly chosen row of ``world.start_noise`` where the world keeps them."""
+    start from a uniformly chosen row of ``world.start_noise`` where the world keeps them, or from their own row of
+    the users :func:`logged_users` pins."""
     if deterministic:
         return np.zeros((n, world.hidden_dim), np.float32)
     eps = th.randn((n, world.hidden_dim), generator=generator).numpy()
-    bank = world.start_noise
+    pinned = getattr(world, "pinned_users", None)
+    bank = world.start_noise if pinned is None else pinned
     if bank is not None and memory is not None:
         first = np.flatnonzero(memory[:, -1] == 0)
-        if first.size:
+        if first.size and pinned is not None:
+            if n != len(pinned):
+                raise ValueError(f"logged_users: expected a simulation of one row per pinned user ({len(pinned)}), "
+                                 f"found {n} rows")
+            eps[first] = pinned[first]
+        elif first.size:
             eps[first] = bank[th.randint(len(bank), (first.size,), generator=generator).numpy()]
     return eps
+
+
+@contextmanager
+def logged_users(world: Any, noise: np.ndarray) -> Iterator[Any]:
+    """Within the block, row ``i`` of every simulation of ``world`` starts from ``noise[i]``: logged episode ``i``'s
+    posterior draw (:func:`posterior_start_noise` on those episodes), so that a simulation whose rows are those
+    episodes, in order, replays the same users (the module docstring).  The world's own draws are untouched.
+
+    :param world: a :class:`~sb3_demer.world.ReconstructedWorld` with a hidden memory and an episode latent, or a
+        reconstruction holding one
+    :param noise: ``(n_episodes, hidden_dim)``
+    """
+    inner = getattr(world, "world", world)
+    noise = np.asarray(noise, np.float32)
+    if noise.ndim != 2 or noise.shape[1] != inner.hidden_dim:
+        raise ValueError(f"logged_users: expected noise of shape (n_episodes, {inner.hidden_dim}), found "
+                         f"{noise.shape}")
+    inner.pinned_users = noise
+    try:
+        yield world
+    finally:
+        del inner.pinned_users
 
 
 @th.no_grad()

@@ -171,6 +171,21 @@ def test_on_confounded_logs_only_a_world_that_accounts_for_the_confounding_judge
     assert not alone.deploy and alone.certified_value is None and "no world accounts for it" in alone.reason
 
 
+def test_the_counterfactual_certificate_judges_each_logged_user_under_both_policies(deconfounded):
+    data, world = deconfounded
+    certifier = Certifier(data, [world, ActionFollows()], reward, transition, seed=0, on_confounded="counterfactual")
+    passed = [c["passed"] for c in certifier.checks]
+    assert passed == [True, False] and "no logged user to infer" in certifier.checks[1]["reason"]
+    assert "paired by episode" in certifier.checks[0]["reason"] and certifier.users[0].shape == (N, 2)
+    logged = logged_rewards(data, reward).sum(1)
+    assert abs(certifier.replayed[0].mean() - logged.mean()) < 0.3  # the logged actions replayed on their users
+    assert np.corrcoef(certifier.replayed[0], logged)[0, 1] > 0.5  # each user's own: pinned, not drawn at random
+    truth = {1.5: 0.5 * 1.5 * T, 0.0: 0.0, -1.5: -0.5 * 1.5 * T}
+    certs = {v: certifier(constant(v)) for v in truth}
+    assert certs[1.5].deploy and 0.5 * truth[1.5] < certs[1.5].worlds[0]["improvement"] < truth[1.5] + 0.5
+    assert not certs[0.0].deploy and not certs[-1.5].deploy
+
+
 def test_a_world_whose_mean_matches_through_a_few_runaway_episodes_fails_the_check(deconfounded, monkeypatch):
     import sb3_demer.certificate as C
     from sb3_demer.certificate import interval, logged_process_check

@@ -13,7 +13,7 @@ import pytest
 import torch as th
 
 from sb3_demer import DEMER
-from sb3_demer.start_latents import hidden_noise, posterior_start_noise
+from sb3_demer.start_latents import hidden_noise, logged_users, posterior_start_noise
 from sb3_demer.world import ReconstructedWorld
 from sb3_demer.worlds.typed import transition, typed_logs
 
@@ -65,6 +65,25 @@ def test_simulated_episodes_start_from_the_draws_and_only_their_first_step(fitte
     prior = ReconstructedWorld.build(world.spec, dataclasses.replace(world.config, start_latents="prior"), transition)
     np.testing.assert_array_equal(hidden_noise(prior, 6, memory, generator=th.Generator().manual_seed(0)),
                                   th.randn((6, 1), generator=th.Generator().manual_seed(0)).numpy())
+
+
+def test_pinned_logged_users_start_their_own_rows_and_are_released_after(fitted):
+    world = fitted[2].world
+    users = np.arange(6, dtype=np.float32)[:, None] / 10.0
+    memory = np.zeros((6, world.config.memory_dim), np.float32)
+    memory[4:, -1] = 1.0  # rows 4 and 5 are past their first step
+    with logged_users(fitted[2], users):
+        eps = hidden_noise(world, 6, memory, generator=th.Generator().manual_seed(0))
+        with pytest.raises(ValueError, match="one row per pinned user"):
+            hidden_noise(world, 5, memory[:5])
+    np.testing.assert_array_equal(eps[:4], users[:4])  # each first step starts from its own user
+    assert not np.isin(eps[4:], users).any()
+    assert not hasattr(world, "pinned_users")  # the world's own draws again, chosen at random
+    bank = {tuple(row) for row in world.start_noise}
+    assert all(tuple(row) in bank for row in hidden_noise(world, 6, memory)[:4])
+    with pytest.raises(ValueError, match="noise of shape"):
+        with logged_users(world, np.zeros((6, 3))):
+            pass
 
 
 def test_the_draws_are_saved_with_the_world(fitted, tmp_path):
