@@ -1,5 +1,6 @@
 """The certificate's verdicts on finished experiment runs, under other settings: ``python -m benchmarks.certificates
-RUN_DIR [RUN_DIR ...] [--unsupported floor logged_mean] [--support-quantile 0.05] [--on-confounded refuse check]``.
+RUN_DIR [RUN_DIR ...] [--unsupported floor logged_mean] [--support-quantile 0.05] [--on-confounded refuse check
+counterfactual] [--state-support confounded never]``.
 
 Every policy a run trained (and its references) is certified again from the run's held-out logs and all its rebuilt
 worlds, and compared with the true returns the run measured: false accepts (deployed, yet more than 1% below the
@@ -72,34 +73,39 @@ def load_run(run_dir: str) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     import torch as th
 
-    from sb3_demer.certificate import Certifier, against_truth
+    from sb3_demer.certificate import ON_CONFOUNDED, STATE_SUPPORT, UNSUPPORTED, Certifier, against_truth
     from sb3_demer.confounding import confounding_test, fit_behaviour
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", help="finished run folders")
-    p.add_argument("--unsupported", nargs="+", default=["floor", "logged_mean"], choices=("floor", "logged_mean"))
+    p.add_argument("--unsupported", nargs="+", default=["floor", "logged_mean"], choices=UNSUPPORTED)
     p.add_argument("--support-quantile", type=float, default=0.01, dest="support_quantile")
-    p.add_argument("--on-confounded", nargs="+", default=["refuse"], choices=("refuse", "check"), dest="on_confounded",
+    p.add_argument("--on-confounded", nargs="+", default=["refuse"], choices=ON_CONFOUNDED, dest="on_confounded",
                    help="what confounded logs allow (Certifier's on_confounded); each one listed is run")
+    p.add_argument("--state-support", nargs="+", default=["confounded"], choices=STATE_SUPPORT, dest="state_support",
+                   help="where a step outside the logged observations' range is unsupported (Certifier's "
+                        "state_support); each one listed is run")
     p.add_argument("--out", default=os.path.join(HERE, "certificates.json"))
     args = p.parse_args(argv)
     th.set_num_threads(1)
     results: dict[str, Any] = {}
-    print("| run | unsupported steps earn | confounded logs | policies deployed | false accepts | refused gains | "
-          "deployed (true) |\n|---|---|---|---|---|---|---|")
+    print("| run | unsupported steps earn | confounded logs | state support | policies deployed | false accepts | "
+          "refused gains | deployed (true) |\n|---|---|---|---|---|---|---|---|")
     for run_dir in args.runs:
         run = load_run(run_dir)
         behaviour = fit_behaviour(run["test"], run["seed"])
         test = confounding_test(run["test"], behaviour=behaviour, seed=run["seed"])
-        for mode, on in ((m, o) for m in args.unsupported for o in args.on_confounded):
+        for mode, on, state in ((m, o, s) for m in args.unsupported for o in args.on_confounded
+                                for s in args.state_support):
             certifier = Certifier(run["test"], run["worlds"], run["reward"], run["transition"], unsupported=mode,
                                   support_quantile=args.support_quantile, confounding=test, behaviour=behaviour,
-                                  seed=run["seed"], on_confounded=on)
+                                  seed=run["seed"], on_confounded=on, state_support=state)
             certs = against_truth(certifier, run["policies"], run["true"], run["logged"])
             name = os.path.basename(os.path.normpath(run_dir))
-            results[f"{name}/{mode}" + ("" if on == "refuse" else f"/{on}")] = certs
+            results[f"{name}/{mode}" + ("" if on == "refuse" else f"/{on}")
+                    + ("" if state == "confounded" else f"/states-{state}")] = certs
             deployed = [f"{p} {c['true_return']:.4g}" for p, c in certs.items() if c["deploy"]]
-            print(f"| {name} | {mode} | {on} | {len(deployed)} of {len(certs)} | "
+            print(f"| {name} | {mode} | {on} | {state} | {len(deployed)} of {len(certs)} | "
                   f"{sum(c['false_accept'] for c in certs.values())} | {sum(c['refused_gain'] for c in certs.values())} "
                   f"| {', '.join(deployed) or '— (logged ' + format(run['logged'], '.4g') + ')'} |", flush=True)
     with open(args.out, "w") as f:
