@@ -96,6 +96,7 @@ class Certificate:
         outside the logged observations' range, where ``state_support`` applies; 0 elsewhere)
     :param confounding: the logs' confounding test
     :param checks: on confounded logs with ``on_confounded="check"``, every world's :func:`logged_process_check`
+        (with ``"counterfactual"``, its :func:`logged_users_check`)
     """
 
     deploy: bool
