@@ -209,12 +209,11 @@ def logged_users_check(world: World, data: TrajectoryDataset, logged: dict[str, 
         fails without simulating
     """
     from sb3_demer.evaluation.metrics import simulate_open_loop
-    from sb3_demer.start_latents import posterior_start_noise
+    from sb3_demer.start_latents import keeps_episode_state, posterior_start_noise
 
     inner = getattr(world, "world", world)
     cfg = getattr(inner, "config", None)
-    if not (getattr(cfg, "deconfound", False) and getattr(cfg, "episode_latent", 0)
-            and not getattr(cfg, "hidden_types", 0)):
+    if not (getattr(cfg, "deconfound", False) and keeps_episode_state(cfg)):
         return {"passed": False, "value": None, "ks": None, "ks_p": None, "returns": None, "users": None,
                 "reason": "it keeps no Gaussian hidden state per episode that the logged policy's model reads, so it "
                           "has no logged user to infer (needs deconfound, episode_latent and no hidden_types)"}

@@ -82,6 +82,12 @@ def logged_users(world: Any, noise: np.ndarray) -> Iterator[Any]:
         del inner.pinned_users
 
 
+def keeps_episode_state(config: Any) -> bool:
+    """Whether a world's configuration keeps a Gaussian hidden state for the episode (a hidden memory, an episode
+    latent, no hidden types): what a posterior draw of a logged episode's hidden state needs."""
+    return bool(config.hidden_memory and config.episode_latent and not config.hidden_types)
+
+
 @th.no_grad()
 def posterior_start_noise(world: Any, data: TrajectoryDataset, n_particles: int = 128, seed: int = 0,
                           chunk: int = 8192) -> np.ndarray:
@@ -97,7 +103,7 @@ def posterior_start_noise(world: Any, data: TrajectoryDataset, n_particles: int 
     from sb3_demer.training.likelihood import agent_actions, episode_batch, memory_dim, normalised_episodes
 
     cfg = world.config
-    if not (cfg.hidden_memory and cfg.episode_latent and not cfg.hidden_types):
+    if not keeps_episode_state(cfg):
         raise ValueError("world: a posterior draw of an episode's hidden state needs a Gaussian hidden state kept for "
                          f"the episode, found hidden_memory={cfg.hidden_memory}, episode_latent={cfg.episode_latent}, "
                          f"hidden_types={cfg.hidden_types}")
