@@ -26,6 +26,27 @@ def run_config(cls: type, raw: dict[str, Any]) -> Any:
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items() if k in names})
 
 
+def load_recommender_world(run_dir: str, world: str) -> dict[str, Any]:
+    """One world of a finished recommender run (``python train.py recommender``): ``{"metrics", "cfg", "train",
+    "test", "transition", "model"}`` (the run's ``metrics.json``, its configuration, both periods' logs, the known
+    transition and the saved world)."""
+    from sb3_demer.experiments import recommender as E
+    from sb3_demer.experiments.settings import method_class
+
+    with open(os.path.join(run_dir, "metrics.json")) as f:
+        metrics = json.load(f)
+    if "confounding" not in metrics["config"]:
+        raise ValueError(f"run_dir: expected a recommender run (python train.py recommender), found {run_dir!r}")
+    cfg = run_config(E.RecommenderConfig, metrics["config"])
+    if world not in cfg.methods:
+        raise ValueError(f"world: expected one of the run's methods {list(cfg.methods)}, found {world!r}")
+    transition = E.transition_of(cfg)
+    return {"metrics": metrics, "cfg": cfg, "transition": transition,
+            "train": E.read_logs(os.path.join(run_dir, "data", "train.parquet"), cfg),
+            "test": E.read_logs(os.path.join(run_dir, "data", "test.parquet"), cfg),
+            "model": method_class(world).load(E._path(run_dir, "models", world), transition=transition)}
+
+
 def load_run(run_dir: str) -> dict[str, Any]:
     """A finished run's held-out logs, worlds, policies, true returns, reward and transition."""
     from sb3_demer.experiments.settings import method_class

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.certificates import run_config
+from benchmarks.certificates import load_recommender_world
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 VARIANTS = ("prior", "posterior")
@@ -40,24 +40,16 @@ def compare_run(run_dir: str, world: str, seeds: list[int], timesteps: int | Non
     from sb3_demer.certificate import against_truth, logged_rewards
     from sb3_demer.episodes import simulate_logged
     from sb3_demer.experiments import recommender as E
-    from sb3_demer.experiments.settings import certifier, method_class
+    from sb3_demer.experiments.settings import certifier
     from sb3_demer.platform import train_platform_policy
     from sb3_demer.start_latents import posterior_start_noise
     from sb3_demer.worlds import recommender as R
 
-    with open(os.path.join(run_dir, "metrics.json")) as f:
-        metrics = json.load(f)
-    if "confounding" not in metrics["config"]:
-        raise ValueError(f"run_dir: expected a recommender run (python train.py recommender), found {run_dir!r}")
-    cfg = run_config(E.RecommenderConfig, metrics["config"])
-    if world not in cfg.methods:
-        raise ValueError(f"world: expected one of the run's methods {list(cfg.methods)}, found {world!r}")
-    ev = metrics["evaluation"]
+    run = load_recommender_world(run_dir, world)
+    cfg, train, test, transition, model = (run[k] for k in ("cfg", "train", "test", "transition", "model"))
+    ev = run["metrics"]["evaluation"]
     logged, oracle = ev["true"][E.LOGGED]["mean"], ev["true"][E.ORACLE]["mean"]
-    train = E.read_logs(os.path.join(run_dir, "data", "train.parquet"), cfg)
-    test = E.read_logs(os.path.join(run_dir, "data", "test.parquet"), cfg)
-    transition, truth = E.transition_of(cfg), E.eval_world(cfg)
-    model = method_class(world).load(E._path(run_dir, "models", world), transition=transition)
+    truth = E.eval_world(cfg)
     logs = logged_rewards(test, R.platform_reward).sum(1)
     posterior = posterior_start_noise(model.world, train, seed=cfg.seed)
     refs = R.reference_policies(cfg.seed)

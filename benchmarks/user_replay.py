@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.certificates import run_config
+from benchmarks.certificates import load_recommender_world
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -34,19 +34,11 @@ def replay_run(run_dir: str, world: str, particles: int) -> dict[str, Any]:
     from sb3_demer.aimed import find_aimed_actions
     from sb3_demer.certificate import logged_rewards
     from sb3_demer.evaluation.metrics import simulate_open_loop
-    from sb3_demer.experiments import recommender as E
-    from sb3_demer.experiments.settings import method_class
     from sb3_demer.start_latents import logged_users, posterior_start_noise
     from sb3_demer.worlds import recommender as R
 
-    with open(os.path.join(run_dir, "metrics.json")) as f:
-        cfg = run_config(E.RecommenderConfig, json.load(f)["config"])
-    if world not in cfg.methods:
-        raise ValueError(f"world: expected one of the run's methods {list(cfg.methods)}, found {world!r}")
-    train = E.read_logs(os.path.join(run_dir, "data", "train.parquet"), cfg)
-    test = E.read_logs(os.path.join(run_dir, "data", "test.parquet"), cfg)
-    transition = E.transition_of(cfg)
-    model = method_class(world).load(E._path(run_dir, "models", world), transition=transition)
+    run = load_recommender_world(run_dir, world)
+    cfg, train, test, transition, model = (run[k] for k in ("cfg", "train", "test", "transition", "model"))
     aimed = find_aimed_actions(train, seed=cfg.seed).aimed(test) & test.mask
     users = posterior_start_noise(model.world, test, n_particles=particles, seed=cfg.seed)
     with logged_users(model.world, users):
