@@ -108,6 +108,6 @@ class SUP(Reconstruction):
 
 
 constructor(GAIL, OPTIONS.without("hidden_dim", "hidden_memory", "deconfound", "episode_latent", "hidden_types",
-                                   "platform_components", "start_latents", "learn_platform"),
+                                   "platform_components", "start_latents", "latent_switch", "learn_platform"),
             extra={"recipe": RECIPE_DOC})
 constructor(SUP, SUP_OPTIONS, extra={"recipe": RECIPE_DOC})

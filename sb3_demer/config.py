@@ -220,6 +220,20 @@ class WorldConfig(_Config):
                                          "sessions in a hundred click nearly everything).  Needs the likelihood "
                                          "trainer and a Gaussian ``a_H`` (docs/deconfounding.md)",
                                 choices=START_LATENTS)
+    latent_switch: float | str = option(0.0, "beyond the paper, with ``start_latents=\"posterior\"``: the "
+                                             "probability per step that a user's kept hidden state switches to "
+                                             "another user's (an interest that moves within a session; it lasts "
+                                             "``1 / latent_switch`` steps on average).  The networks are fitted with "
+                                             "the state kept (the importance-weighted bound, whose gradient reaches "
+                                             "the first step's draw); the switches enter the posterior draws of the "
+                                             "logged users' paths (a particle filter, resampled at every step), the "
+                                             "likelihood reported and the simulation, where a switch takes one of "
+                                             "the logged users' first states.  ``\"auto\"``: the rate estimated "
+                                             "from the training logs after training, the share of steps at which "
+                                             "the logged users' posterior paths switch, by Monte-Carlo EM "
+                                             "(:func:`~sb3_demer.start_latents.estimate_switch_rate`).  What "
+                                             "identifies the hidden state is its persistence "
+                                             "(docs/deconfounding.md).  0: kept for the whole episode")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_dim", _integer("hidden_dim", self.hidden_dim, 0))
@@ -264,6 +278,21 @@ class WorldConfig(_Config):
             raise ValueError("start_latents: a posterior draw of a logged episode's hidden state needs a Gaussian "
                              "hidden state kept for the episode: expected episode_latent > 0 and hidden_types = 0, "
                              f"found episode_latent={self.episode_latent}, hidden_types={self.hidden_types}")
+        if isinstance(self.latent_switch, str) and self.latent_switch != "auto":
+            raise ValueError(f"latent_switch: expected a probability per step in [0, 1) or 'auto', found "
+                             f"{self.latent_switch!r}")
+        if self.latent_switch != "auto":
+            object.__setattr__(self, "latent_switch", _non_negative("latent_switch", self.latent_switch))
+        if self.latent_switch and not (self.episode_latent and not self.hidden_types):
+            raise ValueError("latent_switch: a kept hidden state that may switch needs a Gaussian hidden state kept "
+                             "for the episode: expected episode_latent > 0 and hidden_types = 0, found episode_latent="
+                             f"{self.episode_latent}, hidden_types={self.hidden_types}")
+        if self.latent_switch and self.start_latents != "posterior":
+            raise ValueError("latent_switch: a simulated switch takes a logged user's first state, drawn from the "
+                             f"posterior: expected start_latents='posterior', found {self.start_latents!r}")
+        if self.latent_switch != "auto" and self.latent_switch >= 1.0:
+            raise ValueError(f"latent_switch: expected a probability per step in [0, 1) or 'auto', found "
+                             f"{self.latent_switch}")
         if self.activation_fn not in ACTIVATIONS:
             raise ValueError(f"activation_fn: expected one of {sorted(ACTIVATIONS)}, found {self.activation_fn!r}")
         if not isinstance(self.policy_kwargs, dict):

@@ -201,5 +201,5 @@ class MAIL(AdversarialReconstruction):
 
 constructor(DEMER, OPTIONS, extra={"recipe": RECIPE_DOC})
 constructor(MAIL, OPTIONS.without("hidden_dim", "hidden_memory", "deconfound", "episode_latent",
-                                   "hidden_types", "platform_components", "start_latents"),
+                                   "hidden_types", "platform_components", "start_latents", "latent_switch"),
             extra={"recipe": RECIPE_DOC})

@@ -59,8 +59,10 @@ def sequence_log_prob_b(world: Any, episodes: TrajectoryDataset, n_samples: int 
     episode (:func:`~sb3_demer.training.likelihood.filtered_log_likelihood`, ``chunk`` steps at a time); without one
     each step is ``log_prob_b`` of its row (the past adds nothing).  In a deconfounding world, whose logged platform
     policy reads the hidden state, the particles are weighed by both logged actions and each step is the response's
-    conditional ``log p(a_B_t | a_A_t, past)``.
+    conditional ``log p(a_B_t | a_A_t, past)``.  Where its kept state may switch (``WorldConfig.latent_switch``)
+    the particles switch too.
     """
+    from sb3_demer.start_latents import switch_rate
     from sb3_demer.training.likelihood import episode_batch, filtered_log_likelihood, normalised_episodes
 
     episodes = _check(episodes)
@@ -75,7 +77,8 @@ def sequence_log_prob_b(world: Any, episodes: TrajectoryDataset, n_samples: int 
     size = episode_batch(steps, chunk)
     platform = world.platform_policy if world.config.deconfound else None  # the response's conditional likelihood
     parts = [filtered_log_likelihood(world.joint_policy, steps.subset(th.arange(i, min(i + size, len(out)))),
-                                     n_samples, gen, platform, conditional=True).cpu().numpy()
+                                     n_samples, gen, platform, conditional=True,
+                                     switch=switch_rate(world.config)).cpu().numpy()
              for i in range(0, len(out), size)]
     # normalised -> raw units, as log_prob_b
     lp = np.concatenate(parts) - world.spec.act_b_norm.log_scale()
@@ -96,7 +99,7 @@ def simulate_logged(world: Any, data: TrajectoryDataset, transition: Any, seed: 
 
     :raises ValueError: for a world without a learned platform policy (GAIL)
     """
-    from sb3_demer.start_latents import hidden_noise
+    from sb3_demer.start_latents import step_noise
     from wrappers.common import PolicySampler
     from wrappers.simulated import platform_action_space
 
@@ -111,7 +114,7 @@ def simulate_logged(world: Any, data: TrajectoryDataset, transition: Any, seed: 
     for t in range(horizon):
         obs[:, t] = o
         obs_n = spec.obs_norm.normalize(o).astype(np.float32)
-        eps = hidden_noise(world, n, memory, False, gen)
+        eps, memory = step_noise(world, n, memory, False, gen)
         x_a = obs_n
         if world.config.deconfound:  # pi_h acts first: it reads <o_A, m> (a_A's columns are not read)
             feats = np.concatenate([obs_n, np.zeros((n, spec.act_a_width), np.float32), memory, eps], axis=1)

@@ -27,9 +27,10 @@ a structural model (abduction of the hidden state from the evidence, then the ac
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -46,36 +47,107 @@ def hidden_noise(world: Any, n: int, memory: np.ndarray | None, deterministic: b
     if deterministic:
         return np.zeros((n, world.hidden_dim), np.float32)
     eps = th.randn((n, world.hidden_dim), generator=generator).numpy()
-    pinned = getattr(world, "pinned_users", None)
-    bank = world.start_noise if pinned is None else pinned
+    pinned: PinnedUsers | None = getattr(world, "pinned_users", None)
+    bank = world.start_noise if pinned is None else pinned.noise
     if bank is not None and memory is not None:
         first = np.flatnonzero(memory[:, -1] == 0)
         if first.size and pinned is not None:
             if n != len(pinned):
                 raise ValueError(f"logged_users: expected a simulation of one row per pinned user ({len(pinned)}), "
                                  f"found {n} rows")
-            eps[first] = pinned[first]
+            eps[first] = bank[first]
         elif first.size:
             eps[first] = bank[th.randint(len(bank), (first.size,), generator=generator).numpy()]
     return eps
 
 
+def switch_rate(config: Any) -> float:
+    """A world's probability per step that a kept state switches (``WorldConfig.latent_switch``; 0 while
+    ``"auto"`` awaits its choice, :func:`choose_switch_rate`)."""
+    rate = getattr(config, "latent_switch", 0.0)
+    return 0.0 if rate == "auto" else float(rate)
+
+
+def step_noise(world: Any, n: int, memory: np.ndarray | None, deterministic: bool = False,
+               generator: th.Generator | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """One simulated step's hidden noise (:func:`hidden_noise`) and the memory the step reads: ``(eps (n,
+    hidden_dim), memory)``.
+
+    With ``WorldConfig.latent_switch = h`` each row past its episode's first step switches with probability ``h``
+    (or where its pinned user switched, :func:`logged_users`): its memory then holds another user's kept state,
+    one of the logged users' first states (``world.start_hidden``) or the pinned user's new one, which ``pi_h``
+    keeps from there on.  ``memory`` itself is not modified; the mean simulation (``deterministic``) never
+    switches."""
+    h = switch_rate(world.config)
+    if memory is not None and h > 0 and not deterministic:
+        going = memory[:, -1] != 0
+        pinned: PinnedUsers | None = getattr(world, "pinned_users", None)
+        if pinned is not None and pinned.switches is not None:
+            if not going.any():  # every row starts an episode
+                pinned.t = 0
+            t, pinned.t = min(pinned.t, pinned.switches.shape[1] - 1), pinned.t + 1
+            switch, states = going & pinned.switches[:, t], pinned.states[:, t]
+        else:
+            if world.start_hidden is None:
+                raise ValueError("latent_switch: a simulated switch takes a logged user's first state, and this world "
+                                 "keeps none (start_hidden is None: trained without start_latents='posterior'?)")
+            switch = going & (th.rand(n, generator=generator).numpy() < h)
+            states = world.start_hidden[th.randint(len(world.start_hidden), (n,), generator=generator).numpy()]
+        if switch.any():
+            memory = memory.copy()
+            memory[switch, :-1] = states[switch]
+    return hidden_noise(world, n, memory, deterministic, generator), memory
+
+
+class LoggedUsers(NamedTuple):
+    """Logged episodes' posterior draws (:func:`posterior_paths`), one row per episode: the first step's hidden
+    noise ``(n, hidden_dim)``, the steps where the kept state switched ``(n, T)``, the state it switched to there
+    ``(n, T, hidden_dim)`` (0 elsewhere) and the hidden action at the first step ``(n, hidden_dim)``."""
+
+    noise: np.ndarray
+    switches: np.ndarray
+    states: np.ndarray
+    first: np.ndarray
+
+
+class PinnedUsers:
+    """The users :func:`logged_users` pins: each row's first hidden noise, and where given its switches and the
+    states they led to, with the step the simulation is at."""
+
+    def __init__(self, noise: np.ndarray, switches: np.ndarray | None, states: np.ndarray | None) -> None:
+        self.noise, self.switches, self.states, self.t = noise, switches, states, 0
+
+    def __len__(self) -> int:
+        return len(self.noise)
+
+
 @contextmanager
-def logged_users(world: Any, noise: np.ndarray) -> Iterator[Any]:
+def logged_users(world: Any, noise: np.ndarray, switches: np.ndarray | None = None,
+                 states: np.ndarray | None = None) -> Iterator[Any]:
     """Within the block, row ``i`` of every simulation of ``world`` starts from ``noise[i]``: logged episode ``i``'s
-    posterior draw (:func:`posterior_start_noise` on those episodes), so that a simulation whose rows are those
-    episodes, in order, replays the same users (the module docstring).  The world's own draws are untouched.
+    posterior draw (:func:`posterior_paths` on those episodes), so that a simulation whose rows are those episodes,
+    in order, replays the same users (the module docstring).  The world's own draws are untouched.
 
     :param world: a :class:`~sb3_demer.world.ReconstructedWorld` with a hidden memory and an episode latent, or a
         reconstruction holding one
     :param noise: ``(n_episodes, hidden_dim)``
+    :param switches: with a switching kept state (``WorldConfig.latent_switch``), where each user's switched
+        ``(n_episodes, T)``, replacing the world's random switches (``None``: the world's own)
+    :param states: with ``switches``, the kept state each switch led to ``(n_episodes, T, hidden_dim)``
     """
     inner = getattr(world, "world", world)
     noise = np.asarray(noise, np.float32)
     if noise.ndim != 2 or noise.shape[1] != inner.hidden_dim:
         raise ValueError(f"logged_users: expected noise of shape (n_episodes, {inner.hidden_dim}), found "
                          f"{noise.shape}")
-    inner.pinned_users = noise
+    if (switches is None) != (states is None):
+        raise ValueError("logged_users: expected both switches and states, or neither")
+    if switches is not None:
+        switches, states = np.asarray(switches, bool), np.asarray(states, np.float32)
+        if switches.ndim != 2 or len(switches) != len(noise) or states.shape != (*switches.shape, inner.hidden_dim):
+            raise ValueError(f"logged_users: expected switches of shape ({len(noise)}, T) and states of shape "
+                             f"({len(noise)}, T, {inner.hidden_dim}), found {switches.shape} and {states.shape}")
+    inner.pinned_users = PinnedUsers(noise, switches, states)
     try:
         yield world
     finally:
@@ -88,11 +160,59 @@ def keeps_episode_state(config: Any) -> bool:
     return bool(config.hidden_memory and config.episode_latent and not config.hidden_types)
 
 
-@th.no_grad()
 def posterior_start_noise(world: Any, data: TrajectoryDataset, n_particles: int = 128, seed: int = 0,
                           chunk: int = 8192) -> np.ndarray:
     """One draw per logged episode of the first step's hidden noise from its posterior given the whole episode:
-    ``(n_episodes, hidden_dim)`` float32 (see the module docstring).
+    ``(n_episodes, hidden_dim)`` float32 (see the module docstring; :func:`posterior_paths`' ``noise``)."""
+    return posterior_paths(world, data, n_particles, seed, chunk).noise
+
+
+def estimate_switch_rate(world: Any, data: TrajectoryDataset, start: float = 0.05, iterations: int = 10,
+                         tolerance: float = 0.05, n_particles: int = 128, seed: int = 0) -> tuple[float, list[float]]:
+    """The probability per step that a world's kept state switches (``WorldConfig.latent_switch``), estimated from
+    logged episodes by Monte-Carlo expectation-maximisation with the networks fixed: starting from ``start``, the
+    logged users' paths are drawn from their posterior at the current rate (:func:`posterior_paths`) and the rate
+    becomes the share of their steps after the first at which they switched, until it moves by less than
+    ``tolerance`` (relative) or after ``iterations``.  Returns the rate and every iterate.
+
+    The rate the held-out likelihood prefers is not this one: a filter whose particles rarely switch cannot renew
+    them, its estimate of the likelihood falls short at low rates, and the rate it prefers is too high (measured on
+    the recommender: 0.1 chosen, 0.03 estimated here, 0.02 true; docs/deconfounding.md).
+    """
+    if not 0.0 < start < 1.0:
+        raise ValueError(f"start: expected a probability per step in (0, 1), found {start}")
+    later = data.mask[:, 1:]
+    if not later.any():
+        raise ValueError("data: a switch rate needs episodes of two steps or more, found none")
+    config, rates = world.config, [float(start)]
+    try:
+        for _ in range(int(iterations)):
+            world.config = dataclasses.replace(config, latent_switch=rates[-1])
+            users = posterior_paths(world, data, n_particles, seed)
+            rates.append(float(users.switches[:, 1:][later].mean()))
+            if abs(rates[-1] - rates[-2]) <= tolerance * rates[-2] or rates[-1] == 0.0:
+                break
+    finally:
+        world.config = config
+    return rates[-1], rates
+
+
+def _gather(value: th.Tensor, ancestors: th.Tensor) -> th.Tensor:
+    """``value`` ``(S, n, ...)`` with particle ``ancestors[k, i]`` in place of particle ``k`` of episode ``i``."""
+    index = ancestors.reshape(*ancestors.shape, *([1] * (value.dim() - 2))).expand_as(value)
+    return th.gather(value, 0, index)
+
+
+@th.no_grad()
+def posterior_paths(world: Any, data: TrajectoryDataset, n_particles: int = 128, seed: int = 0,
+                    chunk: int = 8192) -> LoggedUsers:
+    """One draw per logged episode of its hidden state's path from its posterior given the whole episode: the first
+    step's noise, and with a switching kept state (``WorldConfig.latent_switch``) where it switched and to what
+    (:class:`LoggedUsers`).  ``n_particles`` paths are drawn from the world's prior, its switches included, and
+    one is resampled by the density of the whole episode under the world (the responses' and, in a deconfounding
+    world, the logged platform actions'); with a switching state the paths are filtered, resampled after every
+    step, and the one drawn at the end is a draw of the whole path given the episode (its ancestry kept).
+    :func:`logged_users` pins them.
 
     :param world: a :class:`~sb3_demer.world.ReconstructedWorld` with a hidden memory and an episode latent
     :param data: the logged episodes (the training logs)
@@ -100,7 +220,8 @@ def posterior_start_noise(world: Any, data: TrajectoryDataset, n_particles: int 
     :param chunk: about this many episode steps (times ``n_particles``) per batched pass
     :raises ValueError: for a world without a Gaussian hidden state kept for the episode, or ``n_particles < 1``
     """
-    from sb3_demer.training.likelihood import agent_actions, episode_batch, memory_dim, normalised_episodes
+    from sb3_demer.training.likelihood import (agent_actions, episode_batch, memory_dim, normalised_episodes,
+                                               switched_memory)
 
     cfg = world.config
     if not keeps_episode_state(cfg):
@@ -114,21 +235,30 @@ def posterior_start_noise(world: Any, data: TrajectoryDataset, n_particles: int 
     obs, act_a, _ = data.flat()
     world._joint_input(obs, act_a)  # the checks of every prediction: shapes, finite values
     policy, platform = world.joint_policy, world.platform_policy if cfg.deconfound else None
-    ext, hid, s = policy.mlp_extractor, world.hidden_dim, int(n_particles)
-    steps = normalised_episodes(world.spec, data, world.device)
+    ext, hid, s, dev = policy.mlp_extractor, world.hidden_dim, int(n_particles), world.device
+    h = switch_rate(cfg)
+    steps = normalised_episodes(world.spec, data, dev)
     gen = th.Generator().manual_seed(seed)
     size = max(1, episode_batch(steps, chunk) // s)
-    out = []
+    parts: list[list[np.ndarray]] = [[], [], [], []]
     for start in range(0, data.n_episodes, size):
         ep = steps.subset(th.arange(start, min(start + size, data.n_episodes)))
         n, horizon = ep.mask.shape
-        first = th.randn(s, n, hid, generator=gen).to(world.device)
-        memory = th.zeros(s, n, memory_dim(policy), device=world.device)
-        log_w = th.zeros(s, n, device=world.device)
+        first = th.randn(s, n, hid, generator=gen).to(dev)
+        memory = th.zeros(s, n, memory_dim(policy), device=dev)
+        log_w = th.zeros(s, n, device=dev)
+        switched = th.zeros(s, n, horizon, dtype=th.bool, device=dev)
+        states = th.zeros(s, n, horizon, hid, device=dev)
         for t in range(horizon):
-            eps = first if t == 0 else th.randn(s, n, hid, generator=gen).to(world.device)
+            eps = first if t == 0 else th.randn(s, n, hid, generator=gen).to(dev)
+            if h and t > 0:  # a particle whose kept state switches takes a new user's (as the likelihood's do)
+                switched[:, :, t] = th.rand(s, n, generator=gen).to(dev) < h
+                memory = switched_memory(policy, ep, memory, switched[:, :, t], gen)
+                states[:, :, t] = th.where(switched[:, :, t, None], memory[..., :hid], 0.0)
             x = th.cat([ep.obs[:, t], ep.act_a[:, t]], dim=1).expand(s, n, -1)
             latent, hidden = ext.actor_and_hidden(th.cat([x, memory, eps], dim=2).reshape(s * n, -1))
+            if t == 0:
+                start_hidden = hidden.reshape(s, n, hid)
             dist = policy._get_action_dist_from_latent(latent)
             step = dist.log_prob(agent_actions(policy.action_space, ep.act_b[:, t].repeat(s, 1))).reshape(s, n)
             if platform is not None:  # the logged platform action is evidence about the hidden state as well
@@ -138,9 +268,19 @@ def posterior_start_noise(world: Any, data: TrajectoryDataset, n_particles: int 
             alive = ep.mask[:, t].bool()
             log_w = log_w + th.where(alive[None], step, th.zeros_like(step))
             memory = th.where(alive[None, :, None], policy.memory_of(hidden.reshape(s, n, hid)), memory)
-        pick = th.multinomial(th.softmax(log_w, dim=0).T.cpu(), 1, generator=gen)[:, 0]
-        out.append(first[pick.to(world.device), th.arange(n, device=world.device)].cpu().numpy())
-    return np.concatenate(out).astype(np.float32)
+            if h and t + 1 < horizon:  # a switching state is filtered: the paths resampled after every step
+                ancestors = th.multinomial(th.softmax(log_w, dim=0).T.cpu(), s, replacement=True,
+                                           generator=gen).T.to(dev)
+                first, switched, states, start_hidden, memory = (_gather(v, ancestors) for v in
+                                                                 (first, switched, states, start_hidden, memory))
+                log_w = th.zeros_like(log_w)
+        pick = th.multinomial(th.softmax(log_w, dim=0).T.cpu(), 1, generator=gen)[:, 0].to(dev)
+        rows = th.arange(n, device=dev)
+        for part, value in zip(parts, (first, switched, states, start_hidden), strict=True):
+            part.append(value[pick, rows].cpu().numpy())
+    noise, switches, new, start_states = (np.concatenate(p) for p in parts)
+    return LoggedUsers(noise.astype(np.float32), switches, new.astype(np.float32), start_states.astype(np.float32))
 
 
-__all__ = ["hidden_noise", "posterior_start_noise"]
+__all__ = ["LoggedUsers", "PinnedUsers", "estimate_switch_rate", "hidden_noise", "logged_users", "posterior_paths",
+           "posterior_start_noise", "step_noise", "switch_rate"]

@@ -32,7 +32,7 @@ from sb3_demer.data import DataSpec, TrajectoryDataset
 from sb3_demer.mixture import MixturePolicy
 from sb3_demer.policies import ConfounderPolicy
 from sb3_demer.serialization import SavedFile, read_file, write_file
-from sb3_demer.start_latents import hidden_noise
+from sb3_demer.start_latents import step_noise
 from wrappers.common import (
     ExtrapolationWarning,
     PlatformReward,
@@ -196,6 +196,10 @@ class RangeMonitor:
                           ExtrapolationWarning, stacklevel=5)
 
 
+#: the logged users' posterior draws a world keeps (``start_latents="posterior"``), saved in ``latents.npz``
+_LATENTS = ("start_noise", "start_hidden")
+
+
 class ReconstructedWorld:
     """A rebuilt world: data statistics, the learned response ``pi_hb`` and, where learned, the platform ``pi_a``.
 
@@ -224,6 +228,7 @@ class ReconstructedWorld:
         self.act_a_range = RangeMonitor(spec.act_a_low, spec.act_a_high)
         self._memory: np.ndarray | None = None  # with a hidden memory: each row's memory <last a_H, 1>
         self.start_noise: np.ndarray | None = None  # logged users' first hidden noise (sb3_demer.start_latents)
+        self.start_hidden: np.ndarray | None = None  # and their first hidden actions (a switch takes one)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -352,8 +357,8 @@ class ReconstructedWorld:
                  generator: th.Generator | None, eps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """One step of ``pi_hb`` for checked, normalised ``<o_A, a_A>`` rows, their memories (``None``: none) and the
         hidden noise ``eps`` if drawn already (a joint simulation): the raw responses and the memories it leaves."""
-        if eps is None:
-            eps = hidden_noise(self, x.shape[0], memory, deterministic, generator)
+        if eps is None:  # the memory as the step reads it (a switching kept state may restart)
+            eps, memory = step_noise(self, x.shape[0], memory, deterministic, generator)
         joint_obs = np.concatenate([x, eps] if memory is None else [x, memory, eps], axis=1)
         sampler = PolicySampler(self.joint_policy, response_action_space(self.spec))
         out = self.spec.act_b_norm.denormalize(sampler(joint_obs, generator, deterministic))
@@ -503,8 +508,8 @@ class ReconstructedWorld:
         """
         meta = {"method": self.method, "world": self.config.to_dict(), "training": training,
                 "num_timesteps": self.num_timesteps}
-        kept = {} if self.start_noise is None else {"latents": {"start_noise": self.start_noise}}
-        write_file(path, meta, {"spec": self.spec.to_arrays(), **kept, **(arrays or {})},
+        kept = {"latents": {k: getattr(self, k) for k in _LATENTS if getattr(self, k) is not None}}
+        write_file(path, meta, {"spec": self.spec.to_arrays(), **(kept if kept["latents"] else {}), **(arrays or {})},
                    {**self.state_dicts(), **(tensors or {})}, train_json)
 
     @classmethod
@@ -515,7 +520,8 @@ class ReconstructedWorld:
         world = cls.build(DataSpec.from_arrays(saved.arrays["spec"]), config, transition, device=device)
         world.load_state_dicts(saved.tensors)
         world.num_timesteps = int(saved.meta.get("num_timesteps", 0))
-        world.start_noise = saved.arrays.get("latents", {}).get("start_noise")
+        for k in _LATENTS:
+            setattr(world, k, saved.arrays.get("latents", {}).get(k))
         return world
 
     @classmethod

@@ -243,6 +243,10 @@ VARIANTS: dict[str, Variant] = {
                              "DEMER-exo-post, its response fitted on every logged step: the aimed ones are explained "
                              "by the hidden state that the logged policy's model reads (its mixture's components "
                              "unnamed)"),
+    "DEMER-exo-switch": Variant("DEMER", {**_EXO, "start_latents": "posterior", "latent_switch": "auto"},
+                                "DEMER-exo-post whose users' kept hidden state may switch to another user's, at the "
+                                "rate per step the held-out episodes' likelihood chooses (latent_switch: the users' "
+                                "interest moves within a session)"),
     "DEMER-hmm-exo": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8,
                                        "platform_components": 2, "action_effect": "linear",
                                        "response_obs": "exogenous",

@@ -104,7 +104,7 @@ def episode_proposal(proposal: nn.Module, episodes: LoggedEpisodes) -> tuple[th.
 def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes, n_particles: int,
                             generator: th.Generator | None = None, platform: ActorCriticPolicy | None = None,
                             conditional: bool = False, proposal: nn.Module | None = None,
-                            type_prior: th.Tensor | None = None) -> th.Tensor:
+                            type_prior: th.Tensor | None = None, switch: float = 0.0) -> th.Tensor:
     """Per-step ``log p(a_B_t | a_B_<t, o, a_A)`` ``(n_episodes, T)`` (0 at padding) of a joint policy with a hidden
     memory, by a particle filter with ``n_particles`` particles per episode (one batched forward pass per step).
 
@@ -112,7 +112,10 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
     of the logged ``a_B_t`` and resampled (multinomial, not differentiated) after every valid step.  With an episode
     latent (``WorldConfig.episode_latent``: ``pi_h`` acts at the first step only) the particles are drawn once and
     never resampled, each weighed by its whole episode so far: an importance-weighted bound per episode, whose
-    ``proposal`` sees all the episode's steps (:func:`episode_proposal`).  With hidden types
+    ``proposal`` sees all the episode's steps (:func:`episode_proposal`); with ``switch`` (a kept state that may
+    switch, ``WorldConfig.latent_switch``) each particle switches at that rate per step to a new user's state
+    (:func:`switched_memory`) and the particles are resampled after every step, as without a kept state: the
+    switches renew them.  With hidden types
     (``WorldConfig.hidden_types = K``) the particles are the ``K`` types themselves, weighted by ``pi_h``'s
     probabilities of them at the first step and, unless the type is kept, moved at every later step by ``pi_h``'s
     probabilities of the next type given the previous one (the forward algorithm of a hidden Markov model): the
@@ -128,6 +131,9 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         that proposes the particles instead of ``pi_h``; each weight gains ``log p(a_H | o_A, m) - log q(a_H | ...)``
     :param type_prior: with hidden types, log-probabilities ``(n_episodes, K)`` of each episode's type used instead
         of ``pi_h``'s (:func:`~sb3_demer.training.types.type_warm_start`)
+    :param switch: with an episode latent, the probability per step that the kept state switches (0: kept, the
+        importance-weighted bound; the trainer fits with 0, since resampling cuts the gradient that reaches the first
+        step's draw from the later steps)
     """
     n_ep, horizon, _ = episodes.obs.shape
     ext = policy.mlp_extractor
@@ -136,11 +142,15 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         raise ValueError("proposal: a world of hidden types sums its likelihood over the types; it takes none")
     hid, s, dev = policy.hidden_dim, types or n_particles, episodes.obs.device
     kept = int(getattr(ext, "episode_latent", 0))  # a_H's first dimensions: one draw per episode
+    h = float(switch) if kept and not types else 0.0  # the kept state switches at this rate per step
     pooled = None if proposal is None or not kept else [q.repeat(s, 1) for q in episode_proposal(proposal, episodes)]
     memory = th.zeros(s, n_ep, memory_dim(policy), device=dev)
     log_weights = th.full((s, n_ep), -math.log(s), device=dev)  # the particles' normalised weights
     out = []
     for t in range(horizon):
+        if h and t > 0:  # a particle whose kept state switches takes a new user's: pi_h's first-step draw
+            memory = switched_memory(policy, episodes, memory, th.rand(s, n_ep, generator=generator).to(dev) < h,
+                                     generator)
         x = th.cat([episodes.obs[:, t], episodes.act_a[:, t]], dim=1).expand(s, n_ep, -1)
         eps = th.randn(s, n_ep, hid, generator=generator).to(dev)
         feats = th.cat([x, memory, eps], dim=2).reshape(s * n_ep, -1)
@@ -187,8 +197,9 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         if t + 1 < horizon:
             alive = episodes.mask[:, t].bool()
             hidden = hidden.reshape(s, n_ep, hid)
-            if kept or types:  # no resampling: a particle's weight is its whole episode's so far (an importance-
-                # weighted bound; with types, the posterior probability of the type)
+            if (kept and not h) or types:  # no resampling: a particle's weight is its whole episode's so far (an
+                # importance-weighted bound; with types, the posterior probability of the type).  A kept state that
+                # may switch is filtered, resampled as any: the switches renew the particles
                 log_weights = th.where(alive[None], log_weights + log_w - joint, log_weights)
             else:
                 with th.no_grad():
@@ -197,6 +208,24 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
                 hidden = th.gather(hidden, 0, ancestors[..., None].expand(s, n_ep, hid))
             memory = th.where(alive[None, :, None], policy.memory_of(hidden), memory)
     return th.stack(out, dim=1) * episodes.mask
+
+
+def switched_memory(policy: ActorCriticPolicy, episodes: LoggedEpisodes, memory: th.Tensor, switch: th.Tensor,
+                    generator: th.Generator | None = None) -> th.Tensor:
+    """Memories ``(S, n_episodes, memory_dim)`` in which the particles ``switch`` (booleans ``(S, n_episodes)``)
+    hold a new user's kept state (``WorldConfig.latent_switch``): ``pi_h``'s draw at their episode's first step (its
+    first observation, an empty memory), the law of a user's state at the start, whatever the current step.  Drawn
+    at the first step's context rather than the current one, a new state cannot depend on what the platform did
+    before: the switch is exogenous, as a user's new interest is."""
+    if not bool(switch.any()):
+        return memory
+    s, n = switch.shape
+    ext = policy.mlp_extractor
+    first = th.cat([episodes.obs[:, 0], episodes.act_a[:, 0]], dim=1).expand(s, n, -1)
+    eps = th.randn(s, n, policy.hidden_dim, generator=generator).to(memory.device)
+    feats = th.cat([first, th.zeros_like(memory), eps], dim=2).reshape(s * n, -1)
+    new = policy.memory_of(ext.hidden_action(feats).reshape(s, n, -1))
+    return th.where(switch[..., None], new, memory)
 
 
 def sequence_nll(policy: ActorCriticPolicy, episodes: LoggedEpisodes, n_particles: int,
@@ -311,16 +340,18 @@ def marginal_nll(policy: ActorCriticPolicy, role: str, obs: th.Tensor, act_a: th
 @th.no_grad()
 def validation_nll(policy: ActorCriticPolicy, samples: tuple[th.Tensor, ...] | LoggedEpisodes, hidden_dim: int,
                    n_samples: int, seed: int = 0, chunk: int = 4096, platform: ActorCriticPolicy | None = None,
-                   proposal: nn.Module | None = None) -> float:
+                   proposal: nn.Module | None = None, switch: float = 0.0) -> float:
     """``pi_hb``'s mean marginal negative log-likelihood on held-out samples, with a fixed noise seed (on held-out
     :class:`LoggedEpisodes` for a policy with a hidden memory: :func:`sequence_nll`, ``chunk`` steps at a time; with
-    a deconfounding world's ``platform``, of both logged actions)."""
+    a deconfounding world's ``platform``, of both logged actions; with ``switch``, a kept state that switches at
+    that rate, :func:`filtered_log_likelihood`)."""
     gen = th.Generator().manual_seed(seed)
     if isinstance(samples, LoggedEpisodes):
         size, total = episode_batch(samples, chunk), 0.0
         for i in range(0, samples.obs.shape[0], size):
             part = samples.subset(th.arange(i, min(i + size, samples.obs.shape[0])))
-            total += float(filtered_log_likelihood(policy, part, n_samples, gen, platform, proposal=proposal).sum())
+            total += float(filtered_log_likelihood(policy, part, n_samples, gen, platform, proposal=proposal,
+                                                   switch=switch).sum())
         return -total / max(float(samples.mask.sum()), 1.0)
     n = samples[0].shape[0]
     total = 0.0

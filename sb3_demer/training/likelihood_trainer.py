@@ -231,6 +231,17 @@ class LikelihoodTrainer(TrainerBase):
         return validation_nll(policy, samples, self.world.hidden_dim, getattr(self.config, "n_samples", 1), seed,
                               platform=self._platform, proposal=self._proposal)
 
+    def _choose_switch_rate(self) -> None:
+        """``WorldConfig(latent_switch="auto")``: the world keeps the rate estimated from the training logs by
+        :func:`~sb3_demer.start_latents.estimate_switch_rate`, recorded under ``likelihood/latent_switch``."""
+        import dataclasses
+
+        from sb3_demer.start_latents import estimate_switch_rate
+
+        rate, _ = estimate_switch_rate(self.world, self.data, seed=0 if self.config.seed is None else self.config.seed)
+        self.world.config = dataclasses.replace(self.world.config, latent_switch=rate)
+        self.logger.record("likelihood/latent_switch", rate)
+
     # ------------------------------------------------------------------ the loop
     def learn(self, total_timesteps: int, callback: BaseCallback | None = None, log_interval: int = 1,
               tb_log_name: str | None = None, reset_num_timesteps: bool = True, progress_bar: bool = False,
@@ -305,10 +316,12 @@ class LikelihoodTrainer(TrainerBase):
             module.load_state_dict(run["best_state"][k])
         self.best_val_nll, self.n_epochs_trained = run["best_val"]["pi_hb"], run["epoch"]
         if self.world_config.start_latents == "posterior":  # simulated users drawn where the logs put them
-            from sb3_demer.start_latents import posterior_start_noise
+            from sb3_demer.start_latents import posterior_paths
 
-            self.world.start_noise = posterior_start_noise(self.world, self.data,
-                                                           seed=0 if self.config.seed is None else self.config.seed)
+            if self.world_config.latent_switch == "auto":
+                self._choose_switch_rate()
+            users = posterior_paths(self.world, self.data, seed=0 if self.config.seed is None else self.config.seed)
+            self.world.start_noise, self.world.start_hidden = users.noise, users.first
         if callback is not None:
             callback.on_training_end()
         if self.logger.name_to_value:  # what callbacks recorded at the end (an empty dump warns on stdout)

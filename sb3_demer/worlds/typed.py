@@ -1,12 +1,12 @@
 """The smallest confounded world, whose truth is exact: users with a persistent type that the logged policy aims at.
 
-Each episode (user) has a hidden type ``h ~ N(0, 1)`` that never changes.  The observation is the step and the last
-response (:func:`transition`, exact and known).  The logged platform action is ``a = h + N(0, 0.5^2)`` when
-``confounded`` (aimed at the type), else ``N(0, 0.5^2)``; the response is ``b = h + effect a + N(0, 0.3^2)`` when
-confounded, else ``b = a + N(0, 0.3^2)``.  The platform earns ``b`` (:func:`reward`).  On confounded logs every model
-of the response given the action sees a slope of about ``effect + 0.8`` where the truth is ``effect``; a constant
-policy ``a = c`` gains ``effect c`` per step over the logged one in truth.  Used by the certificate's tests and
-``benchmarks/deconfounding.py``.
+Each episode (user) has a hidden type ``h ~ N(0, 1)`` that never changes (:func:`switching_typed_logs`: one that
+may switch).  The observation is the step and the last response (:func:`transition`, exact and known).  The logged
+platform action is ``a = h + N(0, 0.5^2)`` when ``confounded`` (aimed at the type), else ``N(0, 0.5^2)``; the
+response is ``b = h + effect a + N(0, 0.3^2)`` when confounded, else ``b = a + N(0, 0.3^2)``.  The platform earns
+``b`` (:func:`reward`).  On confounded logs every model of the response given the action sees a slope of about
+``effect + 0.8`` where the truth is ``effect``; a constant policy ``a = c`` gains ``effect c`` per step over the
+logged one in truth.  Used by the certificate's tests and ``benchmarks/deconfounding.py``.
 """
 
 from __future__ import annotations
@@ -33,19 +33,35 @@ def typed_logs(n: int, horizon: int, confounded: bool, effect: float = 0.0, seed
     """``n`` logged episodes of ``horizon`` steps (a :class:`~sb3_demer.data.TrajectoryDataset`) and the hidden types
     behind them ``(n,)``; ``binary``: the type is -1 or 1 with equal probability instead of ``N(0, 1)`` (same mean
     and variance; :func:`exact_log_likelihood` is then not the truth's)."""
+    data, types = switching_typed_logs(n, horizon, 0.0, confounded, effect, seed, binary)
+    return data, types[:, 0]
+
+
+def switching_typed_logs(n: int, horizon: int, switch: float, confounded: bool = True, effect: float = 0.0,
+                         seed: int = 0, binary: bool = False) -> tuple[Any, np.ndarray]:
+    """:func:`typed_logs` whose users' type is drawn anew, from the same law, with probability ``switch`` at each
+    step after the first (an interest that moves within a session): the logs and each step's type ``(n, horizon)``
+    (``switch = 0``: exactly :func:`typed_logs`' logs)."""
     from sb3_demer.data import TrajectoryDataset
 
     rng = np.random.default_rng(seed)
-    h = rng.choice([-1.0, 1.0], n) if binary else rng.normal(0.0, 1.0, n)
+
+    def draw(size: int) -> np.ndarray:
+        return rng.choice([-1.0, 1.0], size) if binary else rng.normal(0.0, 1.0, size)
+
+    h = draw(n)
+    types = np.zeros((n, horizon))
     obs = np.zeros((n, horizon, 2), np.float32)
     act_a, act_b = np.zeros((n, horizon, 1), np.float32), np.zeros((n, horizon, 1), np.float32)
     o = np.zeros((n, 2), np.float32)
     for t in range(horizon):
+        if switch and t > 0:
+            h = np.where(rng.random(n) < switch, draw(n), h)
         a = (h if confounded else 0.0) + rng.normal(0.0, NOISE_A, n)
         b = (h + effect * a if confounded else a) + rng.normal(0.0, NOISE_B, n)
-        obs[:, t], act_a[:, t, 0], act_b[:, t, 0] = o, a, b
+        obs[:, t], act_a[:, t, 0], act_b[:, t, 0], types[:, t] = o, a, b, h
         o = transition(o, a[:, None], b[:, None])
-    return TrajectoryDataset.from_arrays(obs, act_a, act_b), h
+    return TrajectoryDataset.from_arrays(obs, act_a, act_b), types
 
 
 def exact_log_likelihood(data: Any, effect: float) -> float:
