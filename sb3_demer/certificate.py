@@ -28,8 +28,9 @@ the same logs promises it alike (an ensemble's lower bound then certifies the wo
    policy, :class:`~sb3_demer.uncertainty.BehaviourSupport`, beyond the 99% quantile (``1 - support_quantile``) of the
    logged actions' own scores) the world's reward is replaced by the lowest reward of a logged step.  Where the
    logs are confounded and a world judges through the hidden state it inferred, a step whose *observation* lies
-   outside the range the logged observations span (a column below its smallest logged value or above its largest)
-   is unsupported too (``state_support``): the logs cannot vouch for what a world does in states they never held.
+   outside the logs is unsupported too (``state_support``): farther from every logged observation than 99% of the
+   logged steps lie from another logged episode (:class:`~sb3_demer.uncertainty.StateSupport`; ``state_region``).
+   The logs cannot vouch for what a world does in states they never held.
 4. **Each world judges the change, not the level**: per logged episode, the candidate's (pessimistic) return in a
    world less that world's return when it replays the episode's logged actions from the same start.  A world that
    overrates (or underrates) the logs does so on both sides, and the pairing removes the spread of the start states
@@ -61,6 +62,7 @@ from sb3_demer.data import TrajectoryDataset
 from sb3_demer.episodes import simulate_logged
 from sb3_demer.interfaces import MemberWorlds, World
 from sb3_demer.start_latents import logged_users
+from sb3_demer.uncertainty import STATE_REGIONS, LogSupport
 from wrappers.common import Transition, check_reward_output
 
 
@@ -126,7 +128,7 @@ UNSUPPORTED = ("floor", "logged_mean")
 #: what confounded logs allow: nothing, the worlds that pass :func:`logged_process_check`, or those that pass
 #: :func:`logged_users_check`, judging per logged user
 ON_CONFOUNDED = ("refuse", "check", "counterfactual")
-#: where a step's observation must lie within the logs' range to be supported: on confounded logs, always, never
+#: where a step's observation must lie within the logs to be supported: on confounded logs, always, never
 STATE_SUPPORT = ("confounded", "always", "never")
 #: one-sided normal quantile of the confounding check (1%) and two-sided one of the value check (5%)
 _Z_CONFOUNDING, _Z_VALUE = 2.326, 1.96
@@ -198,18 +200,20 @@ def _returns_match(returns: np.ndarray, logged_returns: np.ndarray, logged: dict
 def logged_users_check(world: World, data: TrajectoryDataset, logged: dict[str, float], reward_fn: Callable,
                        transition: Transition, alpha: float = 0.01, seed: int = 0) -> dict[str, Any]:
     """Does ``world`` explain each logged user?  Its posterior hidden state given each episode of ``data``
-    (:func:`~sb3_demer.start_latents.posterior_start_noise`: the abduction step of a counterfactual) is pinned to
-    that episode's row (:func:`~sb3_demer.start_latents.logged_users`), the episode's own logged actions are replayed
-    from it, and the replays must earn the logged return (per episode, paired: within ``1.96`` standard errors of
-    the mean difference) and return what the logged episodes return (two-sample Kolmogorov-Smirnov, ``p >=
-    alpha``).  Unlike :func:`logged_process_check` no model of the logged policy is run: the actions are the logs'.
+    (:func:`~sb3_demer.start_latents.posterior_paths`: the abduction step of a counterfactual; with a switching state
+    its switches too) is pinned to that episode's row (:func:`~sb3_demer.start_latents.logged_users`), the
+    episode's own logged actions are replayed from it, and the replays must earn the logged return (per episode,
+    paired: within ``1.96`` standard errors of the mean difference) and return what the logged episodes return
+    (two-sample Kolmogorov-Smirnov, ``p >= alpha``).  Unlike :func:`logged_process_check` no model of the logged
+    policy is run: the actions are the logs'.
 
-    :return: ``{"passed", "reason", "value", "ks", "ks_p", "returns", "users"}``; a world without a Gaussian hidden
-        state kept for the episode (``deconfound``, ``episode_latent``, no ``hidden_types``) has no user to infer and
-        fails without simulating
+    :return: ``{"passed", "reason", "value", "ks", "ks_p", "returns", "users"}`` (``users``: the pinned
+        :class:`~sb3_demer.start_latents.LoggedUsers`); a world
+        without a Gaussian hidden state kept for the episode (``deconfound``, ``episode_latent``, no
+        ``hidden_types``) has no user to infer and fails without simulating
     """
     from sb3_demer.evaluation.metrics import simulate_open_loop
-    from sb3_demer.start_latents import keeps_episode_state, posterior_start_noise
+    from sb3_demer.start_latents import keeps_episode_state, posterior_paths
 
     inner = getattr(world, "world", world)
     cfg = getattr(inner, "config", None)
@@ -217,8 +221,8 @@ def logged_users_check(world: World, data: TrajectoryDataset, logged: dict[str, 
         return {"passed": False, "value": None, "ks": None, "ks_p": None, "returns": None, "users": None,
                 "reason": "it keeps no Gaussian hidden state per episode that the logged policy's model reads, so it "
                           "has no logged user to infer (needs deconfound, episode_latent and no hidden_types)"}
-    users = posterior_start_noise(inner, data, seed=seed)
-    with logged_users(inner, users):
+    users = posterior_paths(inner, data, seed=seed)  # with a switching state, its switches too
+    with logged_users(inner, users.noise, users.switches, users.states):
         replay = simulate_open_loop(world, data, transition, seed=seed)
     returns = logged_rewards(replay, reward_fn).sum(1)
     match = _returns_match(returns, logged_rewards(data, reward_fn).sum(1), logged, alpha, paired=True)
@@ -229,22 +233,18 @@ def logged_users_check(world: World, data: TrajectoryDataset, logged: dict[str, 
 class _Pessimism:
     """``adjust`` of :func:`~sb3_demer.evaluation.metrics.episode_outcomes`: rewards at unsupported steps to the floor
     (``floor`` a number) or capped by the logs' mean reward at that step (``floor`` a ``(T,)`` array), counting them;
-    a step is unsupported where its action scores above ``threshold`` or, with ``box`` (the logged observations'
-    smallest and largest values per column), where its observation lies outside the box; ``plain`` keeps each
-    episode's unadjusted return, so one rollout gives both."""
+    a step is unsupported where ``support`` (a :class:`~sb3_demer.uncertainty.LogSupport`) finds its action or its
+    observation outside the logs; ``plain`` keeps each episode's unadjusted return, so one rollout gives both."""
 
-    def __init__(self, score: Callable, threshold: float, floor: float | np.ndarray, n: int,
-                 box: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        self.score, self.threshold, self.floor, self.box = score, threshold, floor, box
+    def __init__(self, support: LogSupport, floor: float | np.ndarray, n: int) -> None:
+        self.support, self.floor = support, floor
         self.steps = self.unsupported = self.outside_states = self.t = 0
         self.plain = np.zeros(n)
 
     def __call__(self, obs: np.ndarray, act_a: np.ndarray, rewards: np.ndarray, alive: np.ndarray) -> np.ndarray:
-        outside = np.asarray(self.score(obs, act_a)) > self.threshold
-        if self.box is not None:
-            unseen = ((obs < self.box[0]) | (obs > self.box[1])).any(axis=1)
-            self.outside_states += int((unseen & alive).sum())
-            outside = outside | unseen
+        unseen = self.support.state_outside(obs)
+        self.outside_states += int((unseen & alive).sum())
+        outside = self.support.action_outside(obs, act_a) | unseen
         self.plain += np.where(alive, rewards, 0.0)
         self.steps += int(alive.sum())
         self.unsupported += int((outside & alive).sum())
@@ -289,19 +289,25 @@ class Certifier:
         :func:`logged_users_check` judge per logged user: the candidate runs from each held-out episode's posterior
         hidden state and is compared with that episode's logged actions replayed from the same state (a world with
         an episode latent; no model of the logged policy enters the verdict)
-    :param state_support: where a step whose observation lies outside the logged observations' range (per column)
-        is unsupported too: ``"confounded"`` (the default) on confounded logs, where a world judges through a hidden
+    :param state_support: where a step whose observation lies outside the logs (``state_region``) is unsupported
+        too: ``"confounded"`` (the default) on confounded logs, where a world judges through a hidden
         state it inferred; ``"always"``; ``"never"`` (the action's support only).  Measured on the recommender, two
         worlds that passed the check's confounding and distribution tests and missed its value test by 0.01 and 0.06
         clicks promised 36.3 and 14.6 clicks to policies worth 4.9 and 7.8 (the logged policy 8.1-8.2), and those
         policies spent 65% of their simulated steps in states the logs never held (docs/deconfounding.md)
+    :param state_region: what lies outside the logs: ``"neighbours"`` (the default), an observation farther from
+        every logged one (in the logs' standard deviations per column) than ``1 - support_quantile`` of the logged
+        steps lie from another logged episode (:class:`~sb3_demer.uncertainty.StateSupport`); ``"box"``, one with a
+        column outside its logged range, which also refuses an observation a hair past a bound (measured on the
+        recommender: the oracle's action traces at their bound, docs/deconfounding.md)
     """
 
     def __init__(self, data: TrajectoryDataset, worlds: World | Sequence[World], reward_fn: Callable,
                  transition: Transition | None = None, support_quantile: float = 0.01, unsupported: str = "floor",
                  reward_floor: float | None = None, margin: float = 0.0, alpha: float = 0.01,
                  confounding: ConfoundingTest | None = None, behaviour: Any = None, seed: int = 0,
-                 on_confounded: str = "refuse", state_support: str = "confounded") -> None:
+                 on_confounded: str = "refuse", state_support: str = "confounded",
+                 state_region: str = "neighbours") -> None:
         from sb3_demer.evaluation.metrics import simulate_open_loop
 
         if not 0.0 < support_quantile < 1.0:
@@ -312,6 +318,8 @@ class Certifier:
             raise ValueError(f"on_confounded: expected one of {ON_CONFOUNDED}, found {on_confounded!r}")
         if state_support not in STATE_SUPPORT:
             raise ValueError(f"state_support: expected one of {STATE_SUPPORT}, found {state_support!r}")
+        if state_region not in STATE_REGIONS:
+            raise ValueError(f"state_region: expected one of {STATE_REGIONS}, found {state_region!r}")
         self.worlds = _as_worlds(worlds)
         self.data, self.reward_fn, self.transition, self.seed = data, reward_fn, transition, seed
         self.margin = float(margin)
@@ -325,17 +333,17 @@ class Certifier:
         self.behaviour = fit_behaviour(data, seed) if behaviour is None else behaviour
         self.confounding = confounding_test(data, alpha, behaviour=self.behaviour, seed=seed) \
             if confounding is None else confounding
-        obs, act_a, _ = data.flat()
-        self.threshold = float(np.quantile(self.behaviour(obs, act_a), 1.0 - support_quantile))
         on_states = state_support == "always" or (state_support == "confounded" and self.confounding.confounded)
-        self.box = (obs.min(axis=0), obs.max(axis=0)) if on_states else None
+        #: which steps the logs vouch for: the action's support and, where ``state_support`` applies, the state's
+        self.support = LogSupport(data, support_quantile, self.behaviour, state_region if on_states else None, seed)
+        self.threshold, self.states = self.support.action_threshold, self.support.states
         self.replayed = []  # per world: each episode's return with its logged actions replayed
         for world in self.worlds:
             replay = simulate_open_loop(world, data, self._transition(world), seed=seed)
             self.replayed.append(logged_rewards(replay, reward_fn).sum(1))
         self.checks: list[dict[str, Any]] = []  # on confounded logs: every world's check
         self.judges = list(range(len(self.worlds)))  # the worlds that judge a candidate
-        self.users: dict[int, np.ndarray] = {}  # "counterfactual": a judge's logged users' posterior hidden noise
+        self.users: dict[int, Any] = {}  # "counterfactual": a judge's logged users (start_latents.LoggedUsers)
         if self.confounding.confounded:
             self.judges = []
             for i, world in enumerate(self.worlds if on_confounded != "refuse" else []):
@@ -375,8 +383,9 @@ class Certifier:
         for i in self.judges:
             world, replayed, optimism = self.worlds[i], self.replayed[i], self.optimism[i]
             transition = self._transition(world)
-            pessimism = _Pessimism(self.behaviour, self.threshold, self.floor, init_obs.shape[0], self.box)
-            with logged_users(world, self.users[i]) if i in self.users else nullcontext():
+            pessimism = _Pessimism(self.support, self.floor, init_obs.shape[0])
+            users = self.users.get(i)
+            with logged_users(world, users.noise, users.switches, users.states) if users is not None else nullcontext():
                 low = episode_outcomes(world, candidate, self.reward_fn, init_obs, lengths, transition,
                                        seed=self.seed, adjust=pessimism)["returns"]
             improvement = interval(low - replayed)["ci_low"]  # paired per episode, the same start states
@@ -392,9 +401,8 @@ class Certifier:
                   f"{'>' if deploy else '<='} {self.margin:g} (the smallest over {len(rows)} world(s) of the lower "
                   f"95% bound; certified return {value:.4g}, logged {logged['mean']:.4g} from the logs); "
                   f"{100 * unsupported:.1f}% of the candidate's steps outside the logs' support in the worst world")
-        if self.box is not None:
-            reason += (f" ({100 * max(r['outside_states'] for r in rows):.1f}% in states outside the logged "
-                       f"observations' range)")
+        if self.states is not None:
+            reason += f" ({100 * max(r['outside_states'] for r in rows):.1f}% in states outside the logs)"
         if test.confounded:
             reason += (f"; the logs are confounded ({test}), and {len(rows)} of {len(self.worlds)} world(s) account "
                        f"for it")

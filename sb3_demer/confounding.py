@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from sb3_demer.data import TrajectoryDataset
+from sb3_demer.uncertainty import fit_behaviour
 from wrappers.common import to_features
 
 
@@ -140,16 +141,6 @@ def _statistic(act: np.ndarray, y_res: list[np.ndarray], null: np.ndarray, partn
     se = per_episode.std(ddof=1) / math.sqrt(episodes.size)
     return (float(per_episode.mean() / se) if se > 0 else 0.0,
             float(scores.sum() / math.sqrt(max(y_sq.sum() * p_sq.sum(), 1e-300))))
-
-
-def fit_behaviour(data: TrajectoryDataset, seed: int = 0) -> Any:
-    """The model of the logged platform policy given the observation that the test and the certificate use: a
-    :class:`~sb3_demer.uncertainty.BehaviourSupport` fitted long enough to find a deterministic rule (200 epochs of
-    minibatches of 1,024 steps, and at least 3,000 minibatches)."""
-    from sb3_demer.uncertainty import BehaviourSupport
-
-    epochs = max(200, math.ceil(3000 / math.ceil(data.n_steps / 1024)))
-    return BehaviourSupport.fit(data, n_epochs=epochs, batch_size=1024, learning_rate=3e-3, seed=seed)
 
 
 def _exploration(model: Any, obs_n: np.ndarray) -> float:

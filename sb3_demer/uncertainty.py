@@ -16,6 +16,11 @@ Every score is a batched callable ``(obs, act_a) -> (n,)`` in raw units, higher 
   spread (``log pi_a(mu | o) - log pi_a(a_A | o)``): a support constraint whose width the logs set;
 * :class:`BehaviourSupport` -- the same distance under a model of the logged platform policy fitted to the logs by
   maximum likelihood (any method; pass ``penalty=BehaviourSupport.fit(data)``).
+* :class:`StateSupport` -- how far the observation is from the logged ones: the distance to the nearest logged
+  observation, in the logs' standard deviations per column (whatever the action).
+* :class:`LogSupport` -- both, each over the quantile of the logged steps' own (> 1: outside what the logs
+  vouch for): the certificate's test of a step (:class:`~sb3_demer.certificate.Certifier`), and with
+  ``halt_threshold=1`` a policy search that ends a trajectory where it leaves it.
 
 :func:`select_penalty_coef` picks the penalty weight without the true world: each candidate policy is scored by its
 lower-bound return over several validation worlds (by default the ensemble's members), the highest wins.
@@ -23,6 +28,7 @@ lower-bound return over several validation worlds (by default the ensemble's mem
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -207,6 +213,124 @@ class BehaviourSupport:
             return (dist.log_prob(dist.mode()) - lp).clamp(min=0).numpy().astype(np.float64)
         dist = self.policy.get_distribution(o).distribution
         return (0.5 * ((a - dist.mean) / dist.stddev).pow(2).sum(dim=1)).numpy().astype(np.float64)
+
+
+class StateSupport:
+    """``u(o, a_A) = min_i ||(o - o_i) / s||``: the distance from an observation to the nearest logged one ``o_i``,
+    in units of each column's logged standard deviation ``s`` (a k-d tree, :class:`scipy.spatial.cKDTree`); the
+    action is not read.
+
+    A world rebuilt from logs is fitted where the logged observations lie; a policy that leads it to observations
+    far from all of them asks it to extrapolate.  How far is far is set by the logs themselves:
+    :meth:`threshold` is a quantile of the logged steps' own distances to the nearest step of *another* logged
+    episode (within an episode consecutive observations are close, so a step's own episode would make every
+    distance small).  Unlike the range of each column, an observation just past the logged range (a trace of
+    repeated actions at its bound) is near the logs, and one whose columns are each within range but whose
+    combination no logged step held is not.
+
+    :param data: the logs (a :class:`~sb3_demer.data.TrajectoryDataset`)
+    """
+
+    def __init__(self, data: Any) -> None:
+        from scipy.spatial import cKDTree
+
+        obs = data.obs[data.mask].astype(np.float64)  # finite: the dataset checks its values
+        scale = obs.std(axis=0)
+        self.scale = np.where(scale > 0, scale, 1.0)
+        self.tree = cKDTree(obs / self.scale)
+        self.episode = np.repeat(np.arange(data.n_episodes), data.lengths)
+        self._own: np.ndarray | None = None
+        self.horizon = int(data.lengths.max())
+
+    def __call__(self, obs: np.ndarray, act_a: np.ndarray | None = None) -> np.ndarray:
+        return self.tree.query(np.asarray(obs, np.float64) / self.scale, k=1)[0]
+
+    def logged_distances(self) -> np.ndarray:
+        """Each logged step's distance to the nearest step of another logged episode ``(n_steps,)`` (computed once:
+        a query of every step for up to one episode's length of neighbours more)."""
+        if self._own is None:
+            n = self.tree.n
+            k = min(n, self.horizon + 1)
+            dist, idx = self.tree.query(self.tree.data, k=k)
+            dist, idx = dist.reshape(n, k), idx.reshape(n, k)
+            other = self.episode[idx] != self.episode[:, None]
+            first = np.where(other.any(axis=1), other.argmax(axis=1), k - 1)  # k - 1: none among k, the farthest
+            self._own = dist[np.arange(n), first]
+        return self._own
+
+    def threshold(self, quantile: float = 0.01) -> float:
+        """The distance beyond which an observation is outside the logs: the ``1 - quantile`` quantile of
+        :meth:`logged_distances` (``quantile`` of the logged steps would be outside)."""
+        if not 0.0 < quantile < 1.0:
+            raise ValueError(f"quantile: expected a share in (0, 1), found {quantile}")
+        return float(np.quantile(self.logged_distances(), 1.0 - quantile))
+
+
+def fit_behaviour(data: Any, seed: int = 0) -> BehaviourSupport:
+    """The model of the logged platform policy given the observation that the test and the certificate use: a
+    :class:`BehaviourSupport` fitted long enough to find a deterministic rule (200 epochs of
+    minibatches of 1,024 steps, and at least 3,000 minibatches)."""
+    epochs = max(200, math.ceil(3000 / math.ceil(data.n_steps / 1024)))
+    return BehaviourSupport.fit(data, n_epochs=epochs, batch_size=1024, learning_rate=3e-3, seed=seed)
+
+
+#: what "an observation outside the logs" means (:class:`LogSupport`): far from every logged one
+#: (:class:`StateSupport`), or outside the logged range of some column
+STATE_REGIONS = ("neighbours", "box")
+
+
+class LogSupport:
+    """``u(o, a_A) = max(s_a(o, a_A) / q_a, s_o(o) / q_o)``: how far a step lies outside what the logs vouch for.
+
+    ``s_a`` is the action's score under a model of the logged platform policy (:class:`BehaviourSupport`) and
+    ``q_a`` the ``1 - quantile`` quantile of the logged actions' own scores; ``s_o`` is the observation's distance
+    to the logs (:class:`StateSupport`) and ``q_o`` the same quantile of the logged steps' own distances to
+    another episode (with ``states="box"``: ``s_o / q_o`` is 2 outside the logged range of some column, else 0).
+    ``u > 1``: the step is outside; ``quantile`` of the logged steps themselves are.  The certificate floors the
+    reward of such steps (:class:`~sb3_demer.certificate.Certifier`); ``make_vec_env(penalty=LogSupport(data),
+    penalty_coef=0, halt_threshold=1)`` ends a simulated trajectory at the first one, so that a policy search
+    learns what can be earned where the logs speak.
+
+    :param data: the logs
+    :param quantile: the share of the logged steps called outside, by each test
+    :param behaviour: a :class:`BehaviourSupport` fitted to ``data`` (``None``:
+        :func:`fit_behaviour`)
+    :param states: what an observation outside the logs is (:data:`STATE_REGIONS`; ``None``: the action's test
+        only)
+    :param seed: seeds the behaviour model's fit
+    """
+
+    def __init__(self, data: Any, quantile: float = 0.01, behaviour: Any = None, states: str | None = "neighbours",
+                 seed: int = 0) -> None:
+        if not 0.0 < quantile < 1.0:
+            raise ValueError(f"quantile: expected a share in (0, 1), found {quantile}")
+        if states is not None and states not in STATE_REGIONS:
+            raise ValueError(f"states: expected one of {STATE_REGIONS} or None, found {states!r}")
+        self.behaviour = fit_behaviour(data, seed) if behaviour is None else behaviour
+        obs, act_a, _ = data.flat()
+        #: the action score beyond which a step is outside
+        self.action_threshold = float(np.quantile(self.behaviour(obs, act_a), 1.0 - quantile))
+        self.states: Callable[[np.ndarray], np.ndarray] | None = None
+        if states == "box":
+            low, high = obs.min(axis=0), obs.max(axis=0)
+            self.states = lambda o: 2.0 * ((o < low) | (o > high)).any(axis=1)
+        elif states == "neighbours":
+            near = StateSupport(data)
+            radius = near.threshold(quantile)
+            self.states = lambda o: near(o) / radius
+
+    def action_outside(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
+        """Booleans ``(n,)``: the action is one the logged policy would not take there."""
+        return np.asarray(self.behaviour(obs, act_a)) > self.action_threshold
+
+    def state_outside(self, obs: np.ndarray) -> np.ndarray:
+        """Booleans ``(n,)``: the observation lies outside the logs (all False without a state test)."""
+        obs = np.asarray(obs, np.float64)
+        return np.zeros(obs.shape[0], bool) if self.states is None else self.states(obs) > 1.0
+
+    def __call__(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
+        ratio = np.asarray(self.behaviour(obs, act_a), np.float64) / max(self.action_threshold, 1e-12)
+        return ratio if self.states is None else np.maximum(ratio, self.states(np.asarray(obs, np.float64)))
 
 
 def mean_score(scores: Sequence[Uncertainty]) -> Uncertainty:

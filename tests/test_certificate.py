@@ -176,7 +176,7 @@ def test_the_counterfactual_certificate_judges_each_logged_user_under_both_polic
     certifier = Certifier(data, [world, ActionFollows()], reward, transition, seed=0, on_confounded="counterfactual")
     passed = [c["passed"] for c in certifier.checks]
     assert passed == [True, False] and "no logged user to infer" in certifier.checks[1]["reason"]
-    assert "paired by episode" in certifier.checks[0]["reason"] and certifier.users[0].shape == (N, 2)
+    assert "paired by episode" in certifier.checks[0]["reason"] and certifier.users[0].noise.shape == (N, 2)
     logged = logged_rewards(data, reward).sum(1)
     assert abs(certifier.replayed[0].mean() - logged.mean()) < 0.3  # the logged actions replayed on their users
     assert np.corrcoef(certifier.replayed[0], logged)[0, 1] > 0.5  # each user's own: pinned, not drawn at random
@@ -218,9 +218,12 @@ class RunsAway(ActionFollows):
         return np.where(last > 1.0, last + 1.0, super().__call__(obs, act_a)).astype(np.float32)
 
 
-def test_a_world_that_carries_the_candidate_where_the_logs_never_were_vouches_for_nothing_there(clean_certifier, clean):
-    kwargs = {"confounding": clean_certifier.confounding, "behaviour": clean_certifier.behaviour, "seed": 0}
-    assert Certifier(clean, RunsAway(), reward, transition, **kwargs).box is None  # clean logs: the action's support
+@pytest.mark.parametrize("region", ["neighbours", "box"])
+def test_a_world_that_carries_the_candidate_where_the_logs_never_were_vouches_for_nothing_there(clean_certifier, clean,
+                                                                                               region):
+    kwargs = {"confounding": clean_certifier.confounding, "behaviour": clean_certifier.behaviour, "seed": 0,
+              "state_region": region}
+    assert Certifier(clean, RunsAway(), reward, transition, **kwargs).states is None  # clean logs: the action's support
     trusting = Certifier(clean, RunsAway(), reward, transition, state_support="never", **kwargs)(constant(0.8))
     bounded = Certifier(clean, RunsAway(), reward, transition, state_support="always", **kwargs)(constant(0.8))
     never, always = trusting.worlds[0], bounded.worlds[0]
@@ -229,9 +232,11 @@ def test_a_world_that_carries_the_candidate_where_the_logs_never_were_vouches_fo
     assert always["outside_states"] > 0.2 and always["unsupported"] >= always["outside_states"]
     assert always["unsupported"] > never["unsupported"] + 0.05  # states the action's support alone let through
     assert bounded.certified_value < trusting.certified_value - 1.0
-    assert "in states outside the logged observations' range" in bounded.reason
+    assert "in states outside the logs" in bounded.reason
     with pytest.raises(ValueError, match="state_support: expected one of"):
         Certifier(clean, ActionFollows(), reward, transition, state_support="sometimes", **kwargs)
+    with pytest.raises(ValueError, match="state_region: expected one of"):
+        Certifier(clean, ActionFollows(), reward, transition, **{**kwargs, "state_region": "hull"})
 
 
 def test_bad_settings_are_named(clean):

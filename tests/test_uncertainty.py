@@ -338,3 +338,57 @@ def test_an_ensembles_discriminator_and_support_scores_are_its_members_means(tin
     np.testing.assert_allclose(ens.discriminator_score()(obs, act_a), tiny_demer.discriminator_score()(obs, act_a))
     np.testing.assert_allclose(resolve_uncertainty(ens, "support", None)(obs, act_a),
                                PlatformSupport(tiny_demer.world)(obs, act_a))
+
+
+def test_state_support_measures_the_distance_to_other_logged_episodes_not_each_columns_range():
+    from sb3_demer.uncertainty import StateSupport
+
+    rng = np.random.default_rng(0)
+    n, horizon = 60, 10
+    # each episode drifts slowly near its own point of a circle: consecutive steps are close, episodes apart
+    angle = rng.uniform(0, 2 * np.pi, n)[:, None] + 0.002 * np.arange(horizon)
+    obs = np.stack([np.cos(angle), np.sin(angle)], axis=2).astype(np.float32)
+    data = TrajectoryDataset.from_arrays(obs, np.zeros((n, horizon, 1), np.float32), np.zeros((n, horizon, 1),
+                                                                                                np.float32))
+    support = StateSupport(data)
+    own = support.logged_distances()
+    flat = obs.reshape(-1, 2).astype(np.float64) / support.scale
+    within = np.sort(np.linalg.norm(flat[:, None] - flat[None], axis=2), axis=1)[:, 1]  # any step, own episode too
+    assert own.shape == (n * horizon,) and np.all(own >= within - 1e-9) and own.mean() > 3 * within.mean()
+    radius = support.threshold(0.01)
+    assert np.mean(own > radius) == pytest.approx(0.01, abs=0.005)
+    # just past the logged range of x (a hair beyond the circle) is near the logs; the centre, where every column is
+    # within its logged range, is not
+    edge, centre = np.array([[1.0 + 0.02, 0.0]]), np.array([[0.0, 0.0]])
+    assert support(edge)[0] < radius and support(centre)[0] > radius
+    assert support(centre, np.zeros((1, 1)))[0] == pytest.approx(1.0 / support.scale.mean(), rel=0.1)
+    with pytest.raises(ValueError, match=r"quantile: expected a share in \(0, 1\), found 1.5"):
+        support.threshold(1.5)
+
+
+def test_log_support_is_above_one_where_the_certificate_would_floor_a_step():
+    from sb3_demer.uncertainty import LogSupport
+
+    rng = np.random.default_rng(1)
+    n, horizon = 60, 10
+    angle = rng.uniform(0, 2 * np.pi, n)[:, None] + 0.002 * np.arange(horizon)
+    obs = np.stack([np.cos(angle), np.sin(angle)], axis=2).astype(np.float32)
+    act = rng.normal(0.0, 1.0, (n, horizon, 1)).astype(np.float32)
+    data = TrajectoryDataset.from_arrays(obs, act, np.zeros((n, horizon, 1), np.float32))
+    score = lambda o, a: np.abs(np.asarray(a, np.float64)[:, 0])  # noqa: E731  a stand-in model of the logged policy
+    support = LogSupport(data, 0.01, behaviour=score)
+    flat_obs, flat_act, _ = data.flat()
+    assert support.action_threshold == pytest.approx(np.quantile(np.abs(flat_act[:, 0]), 0.99))
+    assert 0.005 <= np.mean(support(flat_obs, flat_act) > 1.0) <= 0.025  # 1% by each test, few by both
+    centre, usual, rare = np.zeros((1, 2)), np.zeros((1, 1)), np.full((1, 1), 10.0)
+    assert support(centre, usual)[0] > 1.0 and support.state_outside(centre)[0]
+    assert not support.action_outside(centre, usual)[0]
+    edge = np.array([[1.02, 0.0]])  # a hair past the logged range of x
+    assert support(edge, usual)[0] <= 1.0 and support(edge, rare)[0] > 1.0 and support.action_outside(edge, rare)[0]
+    box = LogSupport(data, 0.01, behaviour=score, states="box")
+    assert box.state_outside(edge)[0] and not box.state_outside(centre)[0]  # the range sees the edge, not the hole
+    assert not LogSupport(data, 0.01, behaviour=score, states=None).state_outside(centre).any()
+    with pytest.raises(ValueError, match="states: expected one of"):
+        LogSupport(data, 0.01, behaviour=score, states="hull")
+    with pytest.raises(ValueError, match=r"quantile: expected a share in \(0, 1\)"):
+        LogSupport(data, 0.0, behaviour=score)
