@@ -2,7 +2,7 @@
 RUN_DIR [RUN_DIR ...] [--world DEMER-exo-post] [--particles 128]``.
 
 Each run's world (an episode-latent world) infers every held-out user's hidden state from the whole episode
-(:func:`~sb3_demer.start_latents.posterior_start_noise`), replays the episode's logged actions from it
+(:func:`~sb3_demer.start_latents.posterior_paths`), replays the episode's logged actions from it
 (:func:`~sb3_demer.start_latents.logged_users`, what ``Certifier(on_confounded="counterfactual")`` checks) and
 compares the replays with the logs, split two ways:
 
@@ -34,14 +34,14 @@ def replay_run(run_dir: str, world: str, particles: int) -> dict[str, Any]:
     from sb3_demer.aimed import find_aimed_actions
     from sb3_demer.certificate import logged_rewards
     from sb3_demer.evaluation.metrics import simulate_open_loop
-    from sb3_demer.start_latents import logged_users, posterior_start_noise
+    from sb3_demer.start_latents import logged_users, posterior_paths
     from sb3_demer.worlds import recommender as R
 
     run = load_recommender_world(run_dir, world)
     cfg, train, test, transition, model = (run[k] for k in ("cfg", "train", "test", "transition", "model"))
     aimed = find_aimed_actions(train, seed=cfg.seed).aimed(test) & test.mask
-    users = posterior_start_noise(model.world, test, n_particles=particles, seed=cfg.seed)
-    with logged_users(model.world, users):
+    users = posterior_paths(model.world, test, n_particles=particles, seed=cfg.seed)  # and switches, if any
+    with logged_users(model.world, users.noise, users.switches, users.states):
         replay = simulate_open_loop(model, test, transition, seed=cfg.seed)
     logs, sim = logged_rewards(test, R.platform_reward), logged_rewards(replay, R.platform_reward)
     topic = test.act_a.argmax(-1)
