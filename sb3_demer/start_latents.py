@@ -8,7 +8,7 @@ the response there is whatever the networks started as.  Measured on the recomme
 logs' most is 18): they made up the world's mean return while its median was 5 clicks against the logs' 8, and they
 swamp the differences a policy search looks for.
 
-With ``WorldConfig.start_latents="posterior"`` the trainer calls :func:`posterior_start_noise` after training: for
+With ``WorldConfig.start_latents="posterior"`` the trainer calls :func:`posterior_paths` after training: for
 every training episode it draws ``n_particles`` values of the hidden noise ``eps`` of the first step, weighs each by
 the density of the whole logged episode under the world (the responses' and, in a deconfounding world, the logged
 platform actions', the hidden state kept), and resamples one.  The world keeps these draws
@@ -23,6 +23,13 @@ logged episode ``i``.  Replaying that episode's logged actions then asks the wor
 and running another policy from the same row asks what that user would have done under it: the counterfactual of
 a structural model (abduction of the hidden state from the evidence, then the action, then the prediction; Pearl,
 *Causality*, 2009, §7.1), which ``Certifier(on_confounded="counterfactual")`` compares per user.
+
+With ``WorldConfig.latent_switch = h`` a user's kept state may also switch, with probability ``h`` per step, to
+another user's: in the posterior, each particle switches at that rate to ``pi_h``'s first-step draw and the particles
+are resampled after every step, so that a path drawn at the end says where the logged user switched and to what
+(:class:`LoggedUsers`); in the simulation a row switches to one of the logged users' first states
+(``ReconstructedWorld.start_hidden``, :func:`step_noise`), and pinned users switch where their paths did.  With
+``latent_switch="auto"`` the trainer estimates ``h`` from the training logs (:func:`estimate_switch_rate`).
 """
 
 from __future__ import annotations
@@ -63,7 +70,7 @@ def hidden_noise(world: Any, n: int, memory: np.ndarray | None, deterministic: b
 
 def switch_rate(config: Any) -> float:
     """A world's probability per step that a kept state switches (``WorldConfig.latent_switch``; 0 while
-    ``"auto"`` awaits its choice, :func:`choose_switch_rate`)."""
+    ``"auto"`` awaits its estimate, :func:`estimate_switch_rate`)."""
     rate = getattr(config, "latent_switch", 0.0)
     return 0.0 if rate == "auto" else float(rate)
 

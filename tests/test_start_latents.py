@@ -19,7 +19,8 @@ import torch as th
 from sb3_demer import DEMER
 from sb3_demer.episodes import sequence_log_prob_b
 from sb3_demer.evaluation.metrics import simulate_open_loop
-from sb3_demer.start_latents import hidden_noise, logged_users, posterior_paths, posterior_start_noise, step_noise
+from sb3_demer.start_latents import (estimate_switch_rate, hidden_noise, logged_users, posterior_paths,
+                                     posterior_start_noise, step_noise)
 from sb3_demer.world import ReconstructedWorld
 from sb3_demer.worlds.typed import switching_typed_logs, transition, typed_logs
 
@@ -209,6 +210,11 @@ def test_bad_switch_settings_are_named():
     with pytest.raises(ValueError, match="latent_switch: .* expected start_latents='posterior'"):
         DEMER(data, transition, latent_switch=0.1, **SETTINGS)
     world = DEMER(data, transition, **SETTINGS).world
+    with pytest.raises(ValueError, match=r"start: expected a probability per step in \(0, 1\), found 0.0"):
+        estimate_switch_rate(world, data, start=0.0)
+    single, _ = typed_logs(40, 1, confounded=True, seed=1)
+    with pytest.raises(ValueError, match="a switch rate needs episodes of two steps or more"):
+        estimate_switch_rate(DEMER(single, transition, **SETTINGS).world, single)
     with pytest.raises(ValueError, match="both switches and states, or neither"):
         with logged_users(world, np.zeros((40, 1)), np.zeros((40, 3))):
             pass
