@@ -208,9 +208,8 @@ def logged_users_check(world: World, data: TrajectoryDataset, logged: dict[str, 
     policy is run: the actions are the logs'.
 
     :return: ``{"passed", "reason", "value", "ks", "ks_p", "returns", "users"}`` (``users``: the pinned
-        :class:`~sb3_demer.start_latents.LoggedUsers`); a world
-        without a Gaussian hidden state kept for the episode (``deconfound``, ``episode_latent``, no
-        ``hidden_types``) has no user to infer and fails without simulating
+        :class:`~sb3_demer.start_latents.LoggedUsers`); a world without a Gaussian hidden state kept for the episode
+        (``deconfound``, ``episode_latent``, no ``hidden_types``) has no user to infer and fails without simulating
     """
     from sb3_demer.evaluation.metrics import simulate_open_loop
     from sb3_demer.start_latents import keeps_episode_state, posterior_paths
@@ -290,11 +289,11 @@ class Certifier:
         hidden state and is compared with that episode's logged actions replayed from the same state (a world with
         an episode latent; no model of the logged policy enters the verdict)
     :param state_support: where a step whose observation lies outside the logs (``state_region``) is unsupported
-        too: ``"confounded"`` (the default) on confounded logs, where a world judges through a hidden
-        state it inferred; ``"always"``; ``"never"`` (the action's support only).  Measured on the recommender, two
-        worlds that passed the check's confounding and distribution tests and missed its value test by 0.01 and 0.06
-        clicks promised 36.3 and 14.6 clicks to policies worth 4.9 and 7.8 (the logged policy 8.1-8.2), and those
-        policies spent 65% of their simulated steps in states the logs never held (docs/deconfounding.md)
+        too: ``"confounded"`` (the default) on confounded logs, where a world judges through a hidden state it
+        inferred; ``"always"``; ``"never"`` (the action's support only).  Measured on the recommender, two worlds that
+        passed the check's confounding and distribution tests and missed its value test by 0.01 and 0.06 clicks
+        promised 36.3 and 14.6 clicks to policies worth 4.9 and 7.8 (the logged policy 8.1-8.2), and those policies
+        spent 65% of their simulated steps in states the logs never held (docs/deconfounding.md)
     :param state_region: what lies outside the logs: ``"neighbours"`` (the default), an observation farther from
         every logged one (in the logs' standard deviations per column) than ``1 - support_quantile`` of the logged
         steps lie from another logged episode (:class:`~sb3_demer.uncertainty.StateSupport`); ``"box"``, one with a

@@ -59,9 +59,7 @@ def hidden_noise(world: Any, n: int, memory: np.ndarray | None, deterministic: b
     if bank is not None and memory is not None:
         first = np.flatnonzero(memory[:, -1] == 0)
         if first.size and pinned is not None:
-            if n != len(pinned):
-                raise ValueError(f"logged_users: expected a simulation of one row per pinned user ({len(pinned)}), "
-                                 f"found {n} rows")
+            pinned.check_rows(n)
             eps[first] = bank[first]
         elif first.size:
             eps[first] = bank[th.randint(len(bank), (first.size,), generator=generator).numpy()]
@@ -90,6 +88,7 @@ def step_noise(world: Any, n: int, memory: np.ndarray | None, deterministic: boo
         going = memory[:, -1] != 0
         pinned: PinnedUsers | None = getattr(world, "pinned_users", None)
         if pinned is not None and pinned.switches is not None:
+            pinned.check_rows(n)
             if not going.any():  # every row starts an episode
                 pinned.t = 0
             t, pinned.t = min(pinned.t, pinned.switches.shape[1] - 1), pinned.t + 1
@@ -126,6 +125,12 @@ class PinnedUsers:
 
     def __len__(self) -> int:
         return len(self.noise)
+
+    def check_rows(self, n: int) -> None:
+        """Refuse a simulation of other than one row per pinned user."""
+        if n != len(self.noise):
+            raise ValueError(f"logged_users: expected a simulation of one row per pinned user ({len(self.noise)}), "
+                             f"found {n} rows")
 
 
 @contextmanager

@@ -190,6 +190,9 @@ def test_a_simulated_switch_takes_a_logged_users_first_state_and_leaves_the_memo
     switched = read[:, 0] != 7.0
     assert abs(switched.mean() - rate) < 0.03 and np.all(read[:, -1] == 1.0)
     assert np.isin(read[switched, 0], world.start_hidden[:, 0]).all()  # a logged user's first state, kept
+    with logged_users(world, world.start_noise[:3], np.zeros((3, 2), bool), np.zeros((3, 2, 1))):
+        with pytest.raises(ValueError, match="one row per pinned user"):
+            step_noise(world, 4000, memory)
     eps, read = step_noise(world, 4000, memory, deterministic=True)
     assert np.all(eps == 0.0) and read is memory  # the mean simulation keeps every state
     kept = ReconstructedWorld.build(world.spec, dataclasses.replace(world.config, latent_switch=0.0), transition)

@@ -231,7 +231,7 @@ class LikelihoodTrainer(TrainerBase):
         return validation_nll(policy, samples, self.world.hidden_dim, getattr(self.config, "n_samples", 1), seed,
                               platform=self._platform, proposal=self._proposal)
 
-    def _choose_switch_rate(self) -> None:
+    def _estimate_switch_rate(self) -> None:
         """``WorldConfig(latent_switch="auto")``: the world keeps the rate estimated from the training logs by
         :func:`~sb3_demer.start_latents.estimate_switch_rate`, recorded under ``likelihood/latent_switch``."""
         import dataclasses
@@ -319,7 +319,7 @@ class LikelihoodTrainer(TrainerBase):
             from sb3_demer.start_latents import posterior_paths
 
             if self.world_config.latent_switch == "auto":
-                self._choose_switch_rate()
+                self._estimate_switch_rate()
             users = posterior_paths(self.world, self.data, seed=0 if self.config.seed is None else self.config.seed)
             self.world.start_noise, self.world.start_hidden = users.noise, users.first
         if callback is not None:
