@@ -335,7 +335,6 @@ class Certifier:
         on_states = state_support == "always" or (state_support == "confounded" and self.confounding.confounded)
         #: which steps the logs vouch for: the action's support and, where ``state_support`` applies, the state's
         self.support = LogSupport(data, support_quantile, self.behaviour, state_region if on_states else None, seed)
-        self.threshold, self.states = self.support.action_threshold, self.support.states
         self.replayed = []  # per world: each episode's return with its logged actions replayed
         for world in self.worlds:
             replay = simulate_open_loop(world, data, self._transition(world), seed=seed)
@@ -360,6 +359,16 @@ class Certifier:
                         self.users[i] = users
                 self.checks.append(check)
         self.optimism = [float(r.mean() - self.logged_value["mean"]) for r in self.replayed]
+
+    @property
+    def threshold(self) -> float:
+        """The behaviour score beyond which a candidate's action is unsupported (``support.action_threshold``)."""
+        return self.support.action_threshold
+
+    @property
+    def states(self) -> Callable[[np.ndarray], np.ndarray] | None:
+        """The state test of :attr:`support` (``None`` where ``state_support`` does not apply to these logs)."""
+        return self.support.states
 
     def _transition(self, world: World) -> Transition:
         from sb3_demer.world import require_transition

@@ -357,7 +357,7 @@ class ReconstructedWorld:
                  generator: th.Generator | None, eps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """One step of ``pi_hb`` for checked, normalised ``<o_A, a_A>`` rows, their memories (``None``: none) and the
         hidden noise ``eps`` if drawn already (a joint simulation): the raw responses and the memories it leaves."""
-        if eps is None:  # the memory as the step reads it (a switching kept state may restart)
+        if eps is None:  # and the memory as the step reads it (a kept state may switch to another user's)
             eps, memory = step_noise(self, x.shape[0], memory, deterministic, generator)
         joint_obs = np.concatenate([x, eps] if memory is None else [x, memory, eps], axis=1)
         sampler = PolicySampler(self.joint_policy, response_action_space(self.spec))

@@ -231,14 +231,14 @@ class LikelihoodTrainer(TrainerBase):
         return validation_nll(policy, samples, self.world.hidden_dim, getattr(self.config, "n_samples", 1), seed,
                               platform=self._platform, proposal=self._proposal)
 
-    def _estimate_switch_rate(self) -> None:
+    def _estimate_switch_rate(self, seed: int) -> None:
         """``WorldConfig(latent_switch="auto")``: the world keeps the rate estimated from the training logs by
         :func:`~sb3_demer.start_latents.estimate_switch_rate`, recorded under ``likelihood/latent_switch``."""
         import dataclasses
 
         from sb3_demer.start_latents import estimate_switch_rate
 
-        rate, _ = estimate_switch_rate(self.world, self.data, seed=0 if self.config.seed is None else self.config.seed)
+        rate, _ = estimate_switch_rate(self.world, self.data, seed=seed)
         self.world.config = dataclasses.replace(self.world.config, latent_switch=rate)
         self.logger.record("likelihood/latent_switch", rate)
 
@@ -318,9 +318,10 @@ class LikelihoodTrainer(TrainerBase):
         if self.world_config.start_latents == "posterior":  # simulated users drawn where the logs put them
             from sb3_demer.start_latents import posterior_paths
 
+            seed = 0 if self.config.seed is None else self.config.seed
             if self.world_config.latent_switch == "auto":
-                self._estimate_switch_rate()
-            users = posterior_paths(self.world, self.data, seed=0 if self.config.seed is None else self.config.seed)
+                self._estimate_switch_rate(seed)
+            users = posterior_paths(self.world, self.data, seed=seed)
             self.world.start_noise, self.world.start_hidden = users.noise, users.first
         if callback is not None:
             callback.on_training_end()
