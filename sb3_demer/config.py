@@ -75,7 +75,10 @@ def check_reward_form(form: str) -> None:
 
 
 #: how ``pi_b`` reads the platform's action (``WorldConfig.action_effect``)
-ACTION_EFFECTS = ("mlp", "linear")
+ACTION_EFFECTS = ("mlp", "linear", "additive")
+#: where ``action_effect="additive"`` bends each column's effect: its logged mean and one standard deviation either
+#: side (the columns are normalised to the logs' mean and spread before ``pi_b`` reads them)
+ADDITIVE_KNOTS = (-1.0, 0.0, 1.0)
 #: which observation columns ``pi_h`` and ``pi_b`` read (``WorldConfig.response_obs``)
 RESPONSE_OBS = ("all", "exogenous")
 #: where a simulated episode's kept hidden state comes from (``WorldConfig.start_latents``)
@@ -190,9 +193,15 @@ class WorldConfig(_Config):
                                        "of action (a focused slate, whatever its topic) earns the response; a response "
                                        "linear in ``a_A`` cannot express that kind apart from its coordinates, so "
                                        "each coordinate's effect is learned from all the logged actions, the exploring "
-                                       "ones included (docs/deconfounding.md)", choices=ACTION_EFFECTS)
-    linear_obs: int = option(0, "beyond the paper, with ``action_effect=\"linear\"``: the last this many columns of "
-                                "``o_A`` enter ``pi_b`` as ``a_A`` does, ``c + W <z, a_A>`` with ``z`` those columns, "
+                                       "ones included; ``\"additive\"``: ``c + W f(a_A)``, ``f`` each coordinate "
+                                       "and its hinges at its logged mean and one standard deviation either side "
+                                       "(:data:`ADDITIVE_KNOTS`), so the effect is a sum of one piecewise-linear "
+                                       "function per coordinate.  Where the logs explored each coordinate over its "
+                                       "range, every such function is fitted where the logs are, corners of the "
+                                       "action box included, whereas a slope fitted in the bulk misses a curved "
+                                       "effect there (docs/deconfounding.md)", choices=ACTION_EFFECTS)
+    linear_obs: int = option(0, "beyond the paper, with ``action_effect=\"linear\"`` (or ``\"additive\"``): the "
+                                "last this many columns of ``o_A`` enter ``pi_b`` as ``a_A`` does, ``c + W <z, a_A>`` with ``z`` those columns, "
                                 "and the body that gives ``c`` and ``W`` does not read them.  For columns the "
                                 "platform's actions build, such as :class:`~sb3_demer.action_trace.ActionTrace`'s "
                                 "traces: a network of them is any function, which a policy that builds histories "
@@ -269,9 +278,9 @@ class WorldConfig(_Config):
         object.__setattr__(self, "joint_net_arch", _arch("joint_net_arch", self.joint_net_arch))
         check_choices(self)  # action_effect, response_obs, start_latents
         object.__setattr__(self, "linear_obs", _integer("linear_obs", self.linear_obs, 0))
-        if self.linear_obs and self.action_effect != "linear":
+        if self.linear_obs and self.action_effect == "mlp":
             raise ValueError(f"linear_obs: observation columns read linearly beside the action need a response linear "
-                             f"in it: expected action_effect='linear', found {self.action_effect!r}")
+                             f"in it: expected action_effect='linear' or 'additive', found {self.action_effect!r}")
         if self.response_obs == "exogenous" and not self.hidden_memory:
             raise ValueError("response_obs: a response that does not read the responses' history needs a hidden state "
                              "that carries what it tells: expected hidden_memory=True, found hidden_memory=False")

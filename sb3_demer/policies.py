@@ -37,6 +37,7 @@ then a sum over the types' paths, exact (the forward algorithm).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -124,26 +125,45 @@ class HiddenTypes(nn.Module):
 
 class VaryingCoefficients(nn.Module):
     """``pi_b``'s body for a response linear in the platform's action: from rows ``<o_A, a_A, a_H>`` it returns
-    ``<phi, phi (x) a_A>``, ``phi = body(<o_A, a_H>)``, so SB3's linear action head makes the logits (or the
-    Gaussian mean) ``c(o_A, a_H) + W(o_A, a_H) a_A``: a varying-coefficient model.  It cannot express an effect of
-    a *kind* of action (a focused slate, whatever its topic) apart from its coordinates: every effect of ``a_A`` is
-    a coefficient on one of them, for the state and the hidden state (``WorldConfig.action_effect``).
+    ``<phi, phi (x) f(a_A)>``, ``phi = body(<o_A, a_H>)``, so SB3's linear action head makes the logits (or the
+    Gaussian mean) ``c(o_A, a_H) + W(o_A, a_H) f(a_A)``: a varying-coefficient model.  With ``f`` the identity
+    (``WorldConfig.action_effect="linear"``) it cannot express an effect of a *kind* of action (a focused slate,
+    whatever its topic) apart from its coordinates: every effect of ``a_A`` is a coefficient on one of them, for the
+    state and the hidden state.  With ``knots`` (``action_effect="additive"``) ``f`` expands each column ``x`` into
+    ``<x, relu(x - k_1), ..., relu(x - k_m)>``: the effect is a sum of one piecewise-linear function per column (an
+    additive model), each bending at the knots and linear beyond the outer ones.
 
     :param obs_dim: width of ``o_A``, the rows' first columns
     :param act_dim: width of ``a_A``, the columns after them
     :param body: the network of ``<o_A, a_H>`` (``nn.Identity()`` for none), of output width ``body_dim``: the
-        output's is ``(1 + act_dim) body_dim``
+        output's is ``(1 + act_dim (1 + len(knots))) body_dim``
+    :param knots: where each column's function bends, in the columns' (normalised) units; empty: linear
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, body: nn.Module) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, body: nn.Module, knots: Sequence[float] = ()) -> None:
         super().__init__()
         if act_dim < 1:
             raise ValueError(f"act_dim: expected a platform action of width >= 1, found {act_dim}")
+        knots = [float(k) for k in knots]
+        if sorted(set(knots)) != knots:
+            raise ValueError(f"knots: expected distinct values in increasing order, found {knots}")
         self.obs_dim, self.act_dim, self.body = obs_dim, act_dim, body
+        self.register_buffer("knots", th.tensor(knots, dtype=th.float32))
+
+    @property
+    def basis_dim(self) -> int:
+        """The width of ``f(a_A)``: ``act_dim (1 + len(knots))``."""
+        return self.act_dim * (1 + int(self.knots.numel()))
+
+    def basis(self, act: th.Tensor) -> th.Tensor:
+        """``f(a_A)`` ``(n, basis_dim)``: the columns, then their hinges at each knot in turn."""
+        if not self.knots.numel():
+            return act
+        return th.cat([act, th.relu(act[:, None, :] - self.knots[None, :, None]).flatten(1)], dim=1)
 
     def forward(self, rows: th.Tensor) -> th.Tensor:
         cut = self.obs_dim + self.act_dim
-        act = rows[:, self.obs_dim : cut]
+        act = self.basis(rows[:, self.obs_dim : cut])
         phi = self.body(th.cat([rows[:, : self.obs_dim], rows[:, cut:]], dim=1))
         return th.cat([phi, (phi[:, :, None] * act[:, None, :]).flatten(1)], dim=1)
 
@@ -162,14 +182,19 @@ class ConfounderExtractor(nn.Module):
     :param masked_obs: ``pi_h`` and ``pi_b`` read the observation through the buffer ``obs_keep`` (1 where a column
         of ``<o_A, a_A>`` is read, 0 where it is not; all ones until :meth:`read_only` sets it, and saved with the
         weights; ``WorldConfig.response_obs="exogenous"``)
+    :param action_knots: with ``linear_act_dim``, the knots of :class:`VaryingCoefficients` (an additive effect of
+        those columns); empty: linear in them
     """
 
     def __init__(self, feature_dim: int, obs_act_dim: int, hidden_dim: int, hidden_net_arch: list[int],
                  pi_net_arch: list[int], vf_net_arch: list[int], activation_fn: type[nn.Module],
                  hidden_log_std_init: float, memory_dim: int = 0, hidden_obs_dim: int | None = None,
                  episode_latent: int = 0, hidden_types: int = 0, linear_act_dim: int = 0,
-                 masked_obs: bool = False) -> None:
+                 masked_obs: bool = False, action_knots: Sequence[float] = ()) -> None:
         super().__init__()
+        if action_knots and not linear_act_dim:
+            raise ValueError(f"action_knots: an additive effect of a_A needs pi_b linear in its columns: expected "
+                             f"linear_act_dim > 0, found 0 with knots {list(action_knots)}")
         if not 0 <= linear_act_dim < obs_act_dim:
             raise ValueError(f"linear_act_dim: expected 0 (pi_b any function of a_A) or a_A's width (and linear_obs), "
                              f"below obs_dim + act_a_dim = {obs_act_dim}, found {linear_act_dim}")
@@ -212,8 +237,9 @@ class ConfounderExtractor(nn.Module):
         body = nn.Sequential(*create_mlp(body_in, -1, list(pi_net_arch), activation_fn))
         body_dim = pi_net_arch[-1] if pi_net_arch else body_in
         self.policy_net: nn.Module = body if not linear_act_dim else VaryingCoefficients(
-            obs_act_dim - linear_act_dim, linear_act_dim, body)
-        self.latent_dim_pi = (1 + linear_act_dim) * body_dim
+            obs_act_dim - linear_act_dim, linear_act_dim, body, action_knots)
+        basis_dim = self.policy_net.basis_dim if linear_act_dim else 0
+        self.latent_dim_pi = (1 + basis_dim) * body_dim
         self.value_net = nn.Sequential(*create_mlp(feature_dim, -1, list(vf_net_arch), activation_fn))
         self.latent_dim_vf = vf_net_arch[-1] if vf_net_arch else feature_dim
 
@@ -319,6 +345,8 @@ class ConfounderPolicy(ActorCriticPolicy):
     :param linear_act_dim: ``a_A``'s width (the last columns of ``<o_A, a_A>``), with ``WorldConfig.linear_obs``
         observation columns before it, where ``pi_b`` is linear in them (:class:`VaryingCoefficients`,
         ``WorldConfig.action_effect="linear"``); 0: any function of them
+    :param action_knots: with ``linear_act_dim``, where each of those columns' piecewise-linear effect bends
+        (normalised units, :class:`VaryingCoefficients`; ``WorldConfig.action_effect="additive"``); empty: linear
     :param masked_obs: ``pi_h`` and ``pi_b`` read only the observation's columns set by
         ``mlp_extractor.read_only`` (``WorldConfig.response_obs="exogenous"``); False: all of them
     :param kwargs: passed to ``ActorCriticPolicy``
@@ -341,9 +369,11 @@ class ConfounderPolicy(ActorCriticPolicy):
         hidden_types: int = 0,
         linear_act_dim: int = 0,
         masked_obs: bool = False,
+        action_knots: Sequence[float] = (),
         **kwargs: Any,
     ) -> None:
         self.episode_latent, self.hidden_types, self.linear_act_dim = episode_latent, hidden_types, linear_act_dim
+        self.action_knots = [float(k) for k in action_knots]
         self.masked_obs = bool(masked_obs)
         self.obs_act_dim = obs_act_dim
         self.hidden_dim = hidden_dim
@@ -360,7 +390,7 @@ class ConfounderPolicy(ActorCriticPolicy):
         self.mlp_extractor = ConfounderExtractor(
             self.features_dim, self.obs_act_dim, self.hidden_dim, self.hidden_net_arch, list(pi_arch), list(vf_arch),
             self.activation_fn, self.hidden_log_std_init, self.memory_dim, self.hidden_obs_dim, self.episode_latent,
-            self.hidden_types, self.linear_act_dim, self.masked_obs,
+            self.hidden_types, self.linear_act_dim, self.masked_obs, self.action_knots,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -368,7 +398,8 @@ class ConfounderPolicy(ActorCriticPolicy):
         data.update(obs_act_dim=self.obs_act_dim, hidden_dim=self.hidden_dim, hidden_net_arch=self.hidden_net_arch,
                     hidden_log_std_init=self.hidden_log_std_init, memory_dim=self.memory_dim,
                     hidden_obs_dim=self.hidden_obs_dim, episode_latent=self.episode_latent,
-                    hidden_types=self.hidden_types, linear_act_dim=self.linear_act_dim, masked_obs=self.masked_obs)
+                    hidden_types=self.hidden_types, linear_act_dim=self.linear_act_dim, masked_obs=self.masked_obs,
+                    action_knots=self.action_knots)
         return data
 
     @property

@@ -112,6 +112,58 @@ def test_a_response_linear_in_the_action_is_affine_in_it_and_survives_save_and_l
                                 policy.get_distribution(x).distribution.mean)
 
 
+def test_an_additive_response_bends_at_its_knots_only_and_survives_save_and_load(tmp_path):
+    data, _ = aim_or_explore_logs(20, 5, 0.3)
+    world = ReconstructedWorld.build(data.spec(), WorldConfig(hidden_dim=0, action_effect="additive"), transition,
+                                     seed=0)  # no pi_h, which reads a_A here: pi_b's effect of it alone
+    policy, net = world.joint_policy, world.joint_policy.mlp_extractor.policy_net
+    x = th.tensor([[-2.0, 0.5], [0.5, 2.0]])
+    th.testing.assert_close(net.basis(x), th.tensor([[-2.0, 0.5, 0.0, 1.5, 0.0, 0.5, 0.0, 0.0],
+                                                     [0.5, 2.0, 1.5, 3.0, 0.5, 2.0, 0.0, 1.0]]))
+    obs = th.full((3, 2), 0.5)  # a state where the body is not zero
+
+    def mean(first):  # along the first score, the second fixed: the rows are normalised as the world reads them
+        with th.no_grad():
+            return policy.get_distribution(th.cat([obs, th.as_tensor(np.stack([first, np.full(3, 0.3)], 1),
+                                                                      dtype=th.float32)], 1)).distribution.mean
+
+    with th.no_grad():  # make the first score's hinges matter
+        policy.action_net.weight.normal_(0.0, 1.0)
+    between = mean(np.array([0.1, 0.5, 0.9]))  # inside (0, 1): affine
+    th.testing.assert_close(between[1], 0.5 * (between[0] + between[2]), rtol=1e-4, atol=1e-4)
+    across = mean(np.array([0.5, 1.0, 1.5]))  # across the knot at 1: bent
+    assert not th.allclose(across[1], 0.5 * (across[0] + across[2]), rtol=1e-3, atol=1e-3)
+    world.save(tmp_path / "w.zip")
+    loaded = ReconstructedWorld.load(tmp_path / "w.zip", transition=transition)
+    assert loaded.joint_policy.action_knots == [-1.0, 0.0, 1.0]
+    x = th.cat([obs, th.rand(3, 2)], 1)
+    with th.no_grad():
+        th.testing.assert_close(loaded.joint_policy.get_distribution(x).distribution.mean,
+                                policy.get_distribution(x).distribution.mean)
+
+
+def test_an_additive_response_is_right_at_the_corner_where_a_linear_one_misses_a_curved_effect():
+    """Scores explored uniformly, a response convex in the first (``exp(1.5 a_1)``): a slope fitted over the box
+    says 3.3 at its corner ``a_1 = 1`` where the truth is 4.5; one piecewise-linear function per score is fitted
+    over the whole range the logs explored."""
+    rng = np.random.default_rng(0)
+    n, horizon = 300, 10
+    act_a = rng.uniform(-1, 1, (n, horizon, 2)).astype(np.float32)
+    act_b = (np.exp(1.5 * act_a[..., :1]) + rng.normal(0, 0.1, (n, horizon, 1))).astype(np.float32)
+    obs = np.stack([np.broadcast_to(np.arange(horizon, dtype=np.float32), (n, horizon)), np.zeros((n, horizon))], -1)
+    data = TrajectoryDataset.from_arrays(obs.astype(np.float32), act_a, act_b)
+    corner = {}
+    for effect in ("linear", "additive"):
+        model = SUP(data, transition, action_effect=effect, net_arch=[32, 32], seed=0, patience=5)
+        model.learn(40 * data.n_steps)
+        corner[effect] = float(model.world.predict_action_b(np.zeros((1, 2), np.float32),
+                                                            np.array([[1.0, 0.0]], np.float32),
+                                                            deterministic=True)[0, 0])
+    truth = float(np.exp(1.5))
+    assert abs(corner["additive"] - truth) < 0.4, corner
+    assert truth - corner["linear"] > 0.8, corner
+
+
 def test_observation_columns_read_linearly_enter_the_response_as_the_action_does(tmp_path):
     data, _ = aim_or_explore_logs(20, 5, 0.3)
     world = ReconstructedWorld.build(data.spec(), WorldConfig(hidden_dim=2, action_effect="linear", linear_obs=1),

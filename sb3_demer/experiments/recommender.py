@@ -148,7 +148,7 @@ def world_extra(cfg: RecommenderConfig, method: str) -> dict[str, Any]:
     from sb3_demer.experiments.settings import VARIANTS
 
     trace = action_trace(cfg)
-    linear = method in VARIANTS and VARIANTS[method].kwargs.get("action_effect") == "linear" \
+    linear = method in VARIANTS and VARIANTS[method].kwargs.get("action_effect") in ("linear", "additive") \
         and VARIANTS[method].method != "SUP"
     if trace is None or cfg.trace_effect != "linear" or not linear:
         return {}

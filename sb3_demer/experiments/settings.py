@@ -244,9 +244,15 @@ VARIANTS: dict[str, Variant] = {
                              "by the hidden state that the logged policy's model reads (its mixture's components "
                              "unnamed)"),
     "DEMER-exo-switch": Variant("DEMER", {**_EXO, "start_latents": "posterior", "latent_switch": "auto"},
-                                "DEMER-exo-post whose users' kept hidden state may switch to another user's, at the "
-                                "rate per step the held-out episodes' likelihood chooses (latent_switch: the users' "
-                                "interest moves within a session)"),
+                                "DEMER-exo-post whose users' kept hidden state may switch to another user's, at a "
+                                "rate per step estimated from the training episodes by Monte-Carlo EM (latent_switch: "
+                                "the users' interest moves within a session)"),
+    "DEMER-add-post": Variant("DEMER", {**_EXO, "action_effect": "additive", "start_latents": "posterior"},
+                              "DEMER-exo-post whose response is additive in the scores, one piecewise-linear function "
+                              "per score (action_effect), where DEMER-exo-post's is linear in them"),
+    "DEMER-add-switch": Variant("DEMER", {**_EXO, "action_effect": "additive", "start_latents": "posterior",
+                                          "latent_switch": "auto"},
+                                "DEMER-exo-switch whose response is additive in the scores (action_effect)"),
     "DEMER-hmm-exo": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8,
                                        "platform_components": 2, "action_effect": "linear",
                                        "response_obs": "exogenous",
