@@ -148,7 +148,7 @@ class VaryingCoefficients(nn.Module):
         if sorted(set(knots)) != knots:
             raise ValueError(f"knots: expected distinct values in increasing order, found {knots}")
         self.obs_dim, self.act_dim, self.body = obs_dim, act_dim, body
-        self.register_buffer("knots", th.tensor(knots, dtype=th.float32))
+        self.register_buffer("knots", th.tensor(knots, dtype=th.float32), persistent=False)  # from the arguments
 
     @property
     def basis_dim(self) -> int:

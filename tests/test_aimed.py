@@ -228,7 +228,7 @@ def test_named_components_make_the_aiming_one_point_where_the_kept_hidden_state_
 
 @pytest.mark.parametrize("make, field", [
     (lambda: WorldConfig(action_effect="quadratic"), "action_effect"),
-    (lambda: WorldConfig(linear_obs=2), "linear_obs: .* expected action_effect='linear', found 'mlp'"),
+    (lambda: WorldConfig(linear_obs=2), "linear_obs: .* expected action_effect='linear' or 'additive', found 'mlp'"),
     (lambda: ReconstructedWorld.build(aim_or_explore_logs(20, 4, 0.3)[0].spec(),
                                       WorldConfig(hidden_dim=2, action_effect="linear", linear_obs=2), transition),
      "linear_obs: expected fewer columns than o_A's 2"),

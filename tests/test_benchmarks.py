@@ -1,6 +1,7 @@
 """The benchmark implementations run and do the same work as the trainer (their timings live in benchmarks/)."""
 
 import numpy as np
+import pytest
 import torch as th
 
 from benchmarks.floor import FloorDEMER
@@ -45,3 +46,19 @@ def test_discrete_twin_of_the_toy_world_quantises_both_actions_and_trains():
     model = DEMER(data, transition, **small_model_kwargs())
     model.learn(model.steps_per_iteration)
     assert model.world.joint_policy.action_space == spaces.Discrete(5)
+
+
+def test_the_click_following_family_scores_the_clicked_topic_and_explores_before_any_click():
+    from benchmarks.support_frontier import ClickFollowing
+
+    obs = np.zeros((4000, 6), np.float32)
+    obs[:2000, 2] = 1.3  # half the users clicked topic 2 recently, half nothing yet
+    tilt = ClickFollowing(1.0, -1.0, 0.0, seed=0)(obs)
+    assert (tilt[:2000, 2] == 1.0).all() and (tilt[:2000, [0, 1, 3, 4]] <= 0.0).all()
+    assert tilt[:2000, [0, 1, 3, 4]].min() < -0.9 and tilt[:2000, [0, 1, 3, 4]].max() > -0.1
+    assert (tilt[2000:] > 0.0).mean() > 0.4  # no click yet: uniform scores
+    half = ClickFollowing(0.5, -1.0, -1.0, seed=0)(obs[:2000])
+    focused = (half[:, 2] == 1.0) & (half[:, [0, 1, 3, 4]] == -1.0).all(axis=1)
+    assert 0.45 < focused.mean() < 0.55
+    with pytest.raises(ValueError, match="share, low, high"):
+        ClickFollowing(1.0, 0.5, 0.0)
