@@ -201,12 +201,13 @@ class WorldConfig(_Config):
                                        "action box included, whereas a slope fitted in the bulk misses a curved "
                                        "effect there (docs/deconfounding.md)", choices=ACTION_EFFECTS)
     linear_obs: int = option(0, "beyond the paper, with ``action_effect=\"linear\"`` (or ``\"additive\"``): the "
-                                "last this many columns of ``o_A`` enter ``pi_b`` as ``a_A`` does, ``c + W <z, a_A>`` with ``z`` those columns, "
-                                "and the body that gives ``c`` and ``W`` does not read them.  For columns the "
-                                "platform's actions build, such as :class:`~sb3_demer.action_trace.ActionTrace`'s "
-                                "traces: a network of them is any function, which a policy that builds histories "
-                                "the logs never hold can exploit, while a linear effect extrapolates by its slope "
-                                "(docs/deconfounding.md).  0: none", minimum=0)
+                                "last this many columns of ``o_A`` enter ``pi_b`` as ``a_A`` does, ``c + W <z, a_A>`` "
+                                "with ``z`` those columns, and the body that gives ``c`` and ``W`` does not read "
+                                "them.  For columns the platform's actions build, such as "
+                                ":class:`~sb3_demer.action_trace.ActionTrace`'s traces: a network of them is any "
+                                "function, which a policy that builds histories the logs never hold can exploit, "
+                                "while a linear effect extrapolates by its slope (docs/deconfounding.md).  0: none",
+                             minimum=0)
     response_obs: str = option("all", "which observation columns the hidden agent ``pi_h`` and the response "
                                       "``pi_b`` read: ``\"all\"``; ``\"exogenous\"``, beyond the paper, with "
                                       "``hidden_memory``: only those the transition computes without the responses "
