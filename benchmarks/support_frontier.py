@@ -10,10 +10,10 @@ of their steps the certificate would call unsupported (:class:`~sb3_demer.uncert
 training logs, on their true trajectories), and asks each of the run's worlds what the policy earns (its promise from
 the training logs' start states) and what it certifies (``on_confounded="counterfactual"``, from the held-out logs).
 
-The family: ``focus`` (every step, the heuristic; every other step, ``focus 0.5``), and ``tilt [-1, x]``: the
-clicked topic's score at ``+1`` and every other score uniform in ``[-1, x]`` (a slate mostly of that topic, whose
-other scores look like the exploring logged policy's), random scores before the first click.  Prints a markdown table
-and writes ``support_frontier.json`` beside this file (``--out`` to change).
+The family: ``focus`` (at every step, the heuristic; at half the steps, drawn at random, ``focus 0.5``), and ``tilt
+[-1, x]``: the clicked topic's score at ``+1`` and every other score uniform in ``[-1, x]`` (a slate mostly of that
+topic, whose other scores look like the exploring logged policy's), random scores before the first click.  Prints a
+markdown table and writes ``support_frontier.json`` beside this file (``--out`` to change).
 """
 
 from __future__ import annotations

@@ -79,6 +79,8 @@ ACTION_EFFECTS = ("mlp", "linear", "additive")
 #: where ``action_effect="additive"`` bends each column's effect: its logged mean and one standard deviation either
 #: side (the columns are normalised to the logs' mean and spread before ``pi_b`` reads them)
 ADDITIVE_KNOTS = (-1.0, 0.0, 1.0)
+#: the action effects in which ``pi_b`` is linear in (a basis of) the columns of ``a_A`` (and ``linear_obs``)
+LINEAR_EFFECTS = ("linear", "additive")
 #: which observation columns ``pi_h`` and ``pi_b`` read (``WorldConfig.response_obs``)
 RESPONSE_OBS = ("all", "exogenous")
 #: where a simulated episode's kept hidden state comes from (``WorldConfig.start_latents``)
@@ -279,7 +281,7 @@ class WorldConfig(_Config):
         object.__setattr__(self, "joint_net_arch", _arch("joint_net_arch", self.joint_net_arch))
         check_choices(self)  # action_effect, response_obs, start_latents
         object.__setattr__(self, "linear_obs", _integer("linear_obs", self.linear_obs, 0))
-        if self.linear_obs and self.action_effect == "mlp":
+        if self.linear_obs and self.action_effect not in LINEAR_EFFECTS:
             raise ValueError(f"linear_obs: observation columns read linearly beside the action need a response linear "
                              f"in it: expected action_effect='linear' or 'additive', found {self.action_effect!r}")
         if self.response_obs == "exogenous" and not self.hidden_memory:

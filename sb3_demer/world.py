@@ -27,7 +27,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.utils import get_device, set_random_seed
 from torch import nn
 
-from sb3_demer.config import ACTIVATIONS, ADDITIVE_KNOTS, WorldConfig
+from sb3_demer.config import ACTIVATIONS, ADDITIVE_KNOTS, LINEAR_EFFECTS, WorldConfig
 from sb3_demer.data import DataSpec, TrajectoryDataset
 from sb3_demer.mixture import MixturePolicy
 from sb3_demer.policies import ConfounderPolicy
@@ -57,7 +57,7 @@ def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
         "hidden_obs_dim": spec.obs_dim if config.deconfound else None,
         "episode_latent": config.episode_latent,
         "hidden_types": config.hidden_types,
-        "linear_act_dim": spec.act_a_width + config.linear_obs if config.action_effect != "mlp" else 0,
+        "linear_act_dim": spec.act_a_width + config.linear_obs if config.action_effect in LINEAR_EFFECTS else 0,
         "action_knots": list(ADDITIVE_KNOTS) if config.action_effect == "additive" else [],
         "masked_obs": config.response_obs == "exogenous",
         "hidden_net_arch": list(config.net_arch),

@@ -144,7 +144,7 @@ def test_an_additive_response_bends_at_its_knots_only_and_survives_save_and_load
 
 def test_an_additive_response_is_right_at_the_corner_where_a_linear_one_misses_a_curved_effect():
     """Scores explored uniformly, a response convex in the first (``exp(1.5 a_1)``): a slope fitted over the box
-    says 3.3 at its corner ``a_1 = 1`` where the truth is 4.5; one piecewise-linear function per score is fitted
+    says 3.1 at its corner ``a_1 = 1`` where the truth is 4.5; one piecewise-linear function per score is fitted
     over the whole range the logs explored."""
     rng = np.random.default_rng(0)
     n, horizon = 300, 10

@@ -31,7 +31,7 @@ import numpy as np
 
 from sb3_demer.action_trace import FEATURES, ActionTrace
 from sb3_demer.certificate import against_truth, interval, verdict_cell, verdict_summary
-from sb3_demer.config import MethodOptions
+from sb3_demer.config import LINEAR_EFFECTS, MethodOptions
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.evaluation.metrics import episode_outcomes
 from sb3_demer.experiments.settings import (
@@ -148,7 +148,7 @@ def world_extra(cfg: RecommenderConfig, method: str) -> dict[str, Any]:
     from sb3_demer.experiments.settings import VARIANTS
 
     trace = action_trace(cfg)
-    linear = method in VARIANTS and VARIANTS[method].kwargs.get("action_effect") in ("linear", "additive") \
+    linear = method in VARIANTS and VARIANTS[method].kwargs.get("action_effect") in LINEAR_EFFECTS \
         and VARIANTS[method].method != "SUP"
     if trace is None or cfg.trace_effect != "linear" or not linear:
         return {}
