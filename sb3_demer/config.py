@@ -75,12 +75,12 @@ def check_reward_form(form: str) -> None:
 
 
 #: how ``pi_b`` reads the platform's action (``WorldConfig.action_effect``)
-ACTION_EFFECTS = ("mlp", "linear", "additive")
+ACTION_EFFECTS = ("mlp", "linear", "additive", "factored")
 #: where ``action_effect="additive"`` bends each column's effect: its logged mean and one standard deviation either
 #: side (the columns are normalised to the logs' mean and spread before ``pi_b`` reads them)
 ADDITIVE_KNOTS = (-1.0, 0.0, 1.0)
 #: the action effects in which ``pi_b`` is linear in (a basis of) the columns of ``a_A`` (and ``linear_obs``)
-LINEAR_EFFECTS = ("linear", "additive")
+LINEAR_EFFECTS = ("linear", "additive", "factored")
 #: which observation columns ``pi_h`` and ``pi_b`` read (``WorldConfig.response_obs``)
 RESPONSE_OBS = ("all", "exogenous")
 #: where a simulated episode's kept hidden state comes from (``WorldConfig.start_latents``)
@@ -201,8 +201,13 @@ class WorldConfig(_Config):
                                        "function per coordinate.  Where the logs explored each coordinate over its "
                                        "range, every such function is fitted where the logs are, corners of the "
                                        "action box included, whereas a slope fitted in the bulk misses a curved "
-                                       "effect there (docs/deconfounding.md)", choices=ACTION_EFFECTS)
-    linear_obs: int = option(0, "beyond the paper, with ``action_effect=\"linear\"`` (or ``\"additive\"``): the "
+                                       "effect there; ``\"factored\"``: ``c + W <a_A, g(a_A)>``, ``g`` a network "
+                                       "of ``a_A`` alone with ``a_A``'s width and ``joint_arch``'s layers, shared by "
+                                       "every state and hidden state, so the effect can be an interaction of the "
+                                       "coordinates (a slate's share of a topic depends on every score), which an "
+                                       "additive one cannot be, while what the hidden state changes is only the "
+                                       "weights (docs/deconfounding.md)", choices=ACTION_EFFECTS)
+    linear_obs: int = option(0, "beyond the paper, with ``action_effect`` one of :data:`LINEAR_EFFECTS`: the "
                                 "last this many columns of ``o_A`` enter ``pi_b`` as ``a_A`` does, ``c + W <z, a_A>`` "
                                 "with ``z`` those columns, and the body that gives ``c`` and ``W`` does not read "
                                 "them.  For columns the platform's actions build, such as "
@@ -283,7 +288,7 @@ class WorldConfig(_Config):
         object.__setattr__(self, "linear_obs", _integer("linear_obs", self.linear_obs, 0))
         if self.linear_obs and self.action_effect not in LINEAR_EFFECTS:
             raise ValueError(f"linear_obs: observation columns read linearly beside the action need a response linear "
-                             f"in it: expected action_effect='linear' or 'additive', found {self.action_effect!r}")
+                             f"in it: expected action_effect in {LINEAR_EFFECTS}, found {self.action_effect!r}")
         if self.response_obs == "exogenous" and not self.hidden_memory:
             raise ValueError("response_obs: a response that does not read the responses' history needs a hidden state "
                              "that carries what it tells: expected hidden_memory=True, found hidden_memory=False")

@@ -131,35 +131,58 @@ class VaryingCoefficients(nn.Module):
     whatever its topic) apart from its coordinates: every effect of ``a_A`` is a coefficient on one of them, for the
     state and the hidden state.  With ``knots`` (``action_effect="additive"``) ``f`` expands each column ``x`` into
     ``<x, relu(x - k_1), ..., relu(x - k_m)>``: the effect is a sum of one piecewise-linear function per column (an
-    additive model), each bending at the knots and linear beyond the outer ones.
+    additive model), each bending at the knots and linear beyond the outer ones.  With ``features``
+    (``action_effect="factored"``) ``f`` appends ``g(a_A)``, a network of the last ``features_in`` columns (the
+    platform's action) alone, shared by every state and hidden state: the response is then a state-dependent linear
+    function of learned features of the action (a factorised model, as a two-tower recommender's score is a user
+    vector times an item vector), so it can express an interaction of the columns (a slate's share of a topic
+    depends on every score) that an additive model cannot, while what varies with the hidden state stays a weight.
 
     :param obs_dim: width of ``o_A``, the rows' first columns
     :param act_dim: width of ``a_A``, the columns after them
     :param body: the network of ``<o_A, a_H>`` (``nn.Identity()`` for none), of output width ``body_dim``: the
-        output's is ``(1 + act_dim (1 + len(knots))) body_dim``
+        output's is ``(1 + basis_dim) body_dim``
     :param knots: where each column's function bends, in the columns' (normalised) units; empty: linear
+    :param features: the width of ``g(a_A)``; 0: none
+    :param features_in: the width of ``g``'s input, the last columns of ``a_A`` (all of them: 0 or ``act_dim``)
+    :param features_arch: ``g``'s hidden layers
+    :param activation_fn: ``g``'s activation
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, body: nn.Module, knots: Sequence[float] = ()) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, body: nn.Module, knots: Sequence[float] = (), features: int = 0,
+                 features_in: int = 0, features_arch: Sequence[int] = (64, 64),
+                 activation_fn: type[nn.Module] = nn.Tanh) -> None:
         super().__init__()
         if act_dim < 1:
             raise ValueError(f"act_dim: expected a platform action of width >= 1, found {act_dim}")
+        features_in = features_in or act_dim
+        if features < 0 or not 0 < features_in <= act_dim:
+            raise ValueError(f"features, features_in: expected >= 0 learned features of 1 .. {act_dim} columns, "
+                             f"found {features} of {features_in}")
         knots = [float(k) for k in knots]
         if sorted(set(knots)) != knots:
             raise ValueError(f"knots: expected distinct values in increasing order, found {knots}")
         self.obs_dim, self.act_dim, self.body = obs_dim, act_dim, body
         self.register_buffer("knots", th.tensor(knots, dtype=th.float32), persistent=False)  # from the arguments
+        self.features, self.features_in = int(features), int(features_in)
+        #: ``g``, the learned features of the action (``None``: none)
+        self.action_net = nn.Sequential(*create_mlp(features_in, features, list(features_arch), activation_fn)) \
+            if features else None
 
     @property
     def basis_dim(self) -> int:
-        """The width of ``f(a_A)``: ``act_dim (1 + len(knots))``."""
-        return self.act_dim * (1 + int(self.knots.numel()))
+        """The width of ``f(a_A)``: ``act_dim (1 + len(knots)) + features``."""
+        return self.act_dim * (1 + int(self.knots.numel())) + self.features
 
     def basis(self, act: th.Tensor) -> th.Tensor:
-        """``f(a_A)`` ``(n, basis_dim)``: the columns, then their hinges at each knot in turn."""
-        if not self.knots.numel():
-            return act
-        return th.cat([act, th.relu(act[:, None, :] - self.knots[None, :, None]).flatten(1)], dim=1)
+        """``f(a_A)`` ``(n, basis_dim)``: the columns, their hinges at each knot in turn, then ``g`` of the last
+        ``features_in``."""
+        parts = [act]
+        if self.knots.numel():
+            parts.append(th.relu(act[:, None, :] - self.knots[None, :, None]).flatten(1))
+        if self.action_net is not None:
+            parts.append(self.action_net(act[:, self.act_dim - self.features_in:]))
+        return th.cat(parts, dim=1) if len(parts) > 1 else act
 
     def forward(self, rows: th.Tensor) -> th.Tensor:
         cut = self.obs_dim + self.act_dim
@@ -184,17 +207,25 @@ class ConfounderExtractor(nn.Module):
         weights; ``WorldConfig.response_obs="exogenous"``)
     :param action_knots: with ``linear_act_dim``, the knots of :class:`VaryingCoefficients` (an additive effect of
         those columns); empty: linear in them
+    :param action_features: with ``linear_act_dim``, the width of :class:`VaryingCoefficients`'s learned features of
+        ``a_A`` (``WorldConfig.action_effect="factored"``), a network of ``pi_net_arch``; 0: none
+    :param act_a_dim: ``a_A``'s width, the last columns of ``<o_A, a_A>``, which those features read (needed with them)
     """
 
     def __init__(self, feature_dim: int, obs_act_dim: int, hidden_dim: int, hidden_net_arch: list[int],
                  pi_net_arch: list[int], vf_net_arch: list[int], activation_fn: type[nn.Module],
                  hidden_log_std_init: float, memory_dim: int = 0, hidden_obs_dim: int | None = None,
                  episode_latent: int = 0, hidden_types: int = 0, linear_act_dim: int = 0,
-                 masked_obs: bool = False, action_knots: Sequence[float] = ()) -> None:
+                 masked_obs: bool = False, action_knots: Sequence[float] = (), action_features: int = 0,
+                 act_a_dim: int = 0) -> None:
         super().__init__()
-        if action_knots and not linear_act_dim:
-            raise ValueError(f"action_knots: an additive effect of a_A needs pi_b linear in its columns: expected "
-                             f"linear_act_dim > 0, found 0 with knots {list(action_knots)}")
+        if (action_knots or action_features) and not linear_act_dim:
+            raise ValueError(f"action_knots, action_features: an additive or factored effect of a_A needs pi_b linear "
+                             f"in a basis of its columns: expected linear_act_dim > 0, found 0 with knots "
+                             f"{list(action_knots)} and {action_features} features")
+        if action_features and not 0 < act_a_dim <= linear_act_dim:
+            raise ValueError(f"act_a_dim: learned features of a_A read its columns: expected 1 .. linear_act_dim = "
+                             f"{linear_act_dim}, found {act_a_dim}")
         if not 0 <= linear_act_dim < obs_act_dim:
             raise ValueError(f"linear_act_dim: expected 0 (pi_b any function of a_A) or a_A's width (and linear_obs), "
                              f"below obs_dim + act_a_dim = {obs_act_dim}, found {linear_act_dim}")
@@ -237,7 +268,8 @@ class ConfounderExtractor(nn.Module):
         body = nn.Sequential(*create_mlp(body_in, -1, list(pi_net_arch), activation_fn))
         body_dim = pi_net_arch[-1] if pi_net_arch else body_in
         self.policy_net: nn.Module = body if not linear_act_dim else VaryingCoefficients(
-            obs_act_dim - linear_act_dim, linear_act_dim, body, action_knots)
+            obs_act_dim - linear_act_dim, linear_act_dim, body, action_knots, action_features, act_a_dim,
+            list(pi_net_arch), activation_fn)
         basis_dim = self.policy_net.basis_dim if linear_act_dim else 0
         self.latent_dim_pi = (1 + basis_dim) * body_dim
         self.value_net = nn.Sequential(*create_mlp(feature_dim, -1, list(vf_net_arch), activation_fn))
@@ -347,6 +379,9 @@ class ConfounderPolicy(ActorCriticPolicy):
         ``WorldConfig.action_effect="linear"``); 0: any function of them
     :param action_knots: with ``linear_act_dim``, where each of those columns' piecewise-linear effect bends
         (normalised units, :class:`VaryingCoefficients`; ``WorldConfig.action_effect="additive"``); empty: linear
+    :param action_features: with ``linear_act_dim``, the width of the learned features of ``a_A`` that ``pi_b`` is
+        also linear in (:class:`VaryingCoefficients`; ``WorldConfig.action_effect="factored"``); 0: none
+    :param act_a_dim: ``a_A``'s width, which those features read (needed with them)
     :param masked_obs: ``pi_h`` and ``pi_b`` read only the observation's columns set by
         ``mlp_extractor.read_only`` (``WorldConfig.response_obs="exogenous"``); False: all of them
     :param kwargs: passed to ``ActorCriticPolicy``
@@ -370,10 +405,13 @@ class ConfounderPolicy(ActorCriticPolicy):
         linear_act_dim: int = 0,
         masked_obs: bool = False,
         action_knots: Sequence[float] = (),
+        action_features: int = 0,
+        act_a_dim: int = 0,
         **kwargs: Any,
     ) -> None:
         self.episode_latent, self.hidden_types, self.linear_act_dim = episode_latent, hidden_types, linear_act_dim
         self.action_knots = [float(k) for k in action_knots]
+        self.action_features, self.act_a_dim = int(action_features), int(act_a_dim)
         self.masked_obs = bool(masked_obs)
         self.obs_act_dim = obs_act_dim
         self.hidden_dim = hidden_dim
@@ -390,7 +428,8 @@ class ConfounderPolicy(ActorCriticPolicy):
         self.mlp_extractor = ConfounderExtractor(
             self.features_dim, self.obs_act_dim, self.hidden_dim, self.hidden_net_arch, list(pi_arch), list(vf_arch),
             self.activation_fn, self.hidden_log_std_init, self.memory_dim, self.hidden_obs_dim, self.episode_latent,
-            self.hidden_types, self.linear_act_dim, self.masked_obs, self.action_knots,
+            self.hidden_types, self.linear_act_dim, self.masked_obs, self.action_knots, self.action_features,
+            self.act_a_dim,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -399,7 +438,7 @@ class ConfounderPolicy(ActorCriticPolicy):
                     hidden_log_std_init=self.hidden_log_std_init, memory_dim=self.memory_dim,
                     hidden_obs_dim=self.hidden_obs_dim, episode_latent=self.episode_latent,
                     hidden_types=self.hidden_types, linear_act_dim=self.linear_act_dim, masked_obs=self.masked_obs,
-                    action_knots=self.action_knots)
+                    action_knots=self.action_knots, action_features=self.action_features, act_a_dim=self.act_a_dim)
         return data
 
     @property

@@ -59,6 +59,8 @@ def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
         "hidden_types": config.hidden_types,
         "linear_act_dim": spec.act_a_width + config.linear_obs if config.action_effect in LINEAR_EFFECTS else 0,
         "action_knots": list(ADDITIVE_KNOTS) if config.action_effect == "additive" else [],
+        "action_features": spec.act_a_width if config.action_effect == "factored" else 0,
+        "act_a_dim": spec.act_a_width,
         "masked_obs": config.response_obs == "exogenous",
         "hidden_net_arch": list(config.net_arch),
         "net_arch": {"pi": list(config.joint_arch), "vf": list(config.net_arch)},

@@ -164,6 +164,51 @@ def test_an_additive_response_is_right_at_the_corner_where_a_linear_one_misses_a
     assert truth - corner["linear"] > 0.8, corner
 
 
+def test_a_factored_response_reads_the_action_alone_through_features_every_state_shares(tmp_path):
+    """``action_effect="factored"`` with a trace column read linearly: the learned features read the scores and not
+    the trace, they are actor parameters (sb3-contrib's TRPO takes every parameter named without "value"), and the
+    world survives save and load."""
+    data, _ = aim_or_explore_logs(20, 5, 0.3)
+    world = ReconstructedWorld.build(data.spec(), WorldConfig(hidden_dim=2, action_effect="factored", linear_obs=1),
+                                     transition, seed=0)
+    policy, net = world.joint_policy, world.joint_policy.mlp_extractor.policy_net
+    assert (net.basis_dim, net.features_in) == (3 + 2, 2)
+    z, a = th.rand(4, 1), th.rand(4, 2)
+    learned = net.basis(th.cat([z, a], 1))[:, 3:]
+    th.testing.assert_close(net.basis(th.cat([z + 1.0, a], 1))[:, 3:], learned)  # not the trace
+    assert not th.allclose(net.basis(th.cat([z, a + 0.5], 1))[:, 3:], learned)  # the scores
+    names = [name for name, _ in policy.named_parameters() if "action_net" in name]
+    assert names and not any("value" in name for name in names), names
+    x = th.cat([th.rand(4, 1), z, a, th.randn(4, 2)], 1)
+    world.save(tmp_path / "w.zip")
+    loaded = ReconstructedWorld.load(tmp_path / "w.zip", transition=transition)
+    assert loaded.joint_policy.action_features == 2
+    with th.no_grad():
+        th.testing.assert_close(loaded.joint_policy.get_distribution(x).distribution.mean,
+                                policy.get_distribution(x).distribution.mean)
+
+
+def test_a_factored_response_learns_an_interaction_of_the_scores_that_an_additive_one_cannot():
+    """Scores explored uniformly, a response ``a_1 a_2``: every sum of one function per score fits it by zero (each
+    score alone tells nothing of it), so the additive world says about 0 at the corners where the truth is +-1;
+    features of the action learned as a network of it are fitted to the interaction itself."""
+    rng = np.random.default_rng(0)
+    n, horizon = 300, 10
+    act_a = rng.uniform(-1, 1, (n, horizon, 2)).astype(np.float32)
+    act_b = (act_a[..., :1] * act_a[..., 1:] + rng.normal(0, 0.1, (n, horizon, 1))).astype(np.float32)
+    obs = np.stack([np.broadcast_to(np.arange(horizon, dtype=np.float32), (n, horizon)), np.zeros((n, horizon))], -1)
+    data = TrajectoryDataset.from_arrays(obs.astype(np.float32), act_a, act_b)
+    corners = np.array([[0.9, 0.9], [0.9, -0.9], [-0.9, -0.9]], np.float32)
+    truth = corners[:, 0] * corners[:, 1]
+    said = {}
+    for effect in ("additive", "factored"):
+        model = SUP(data, transition, action_effect=effect, net_arch=[32, 32], seed=0, patience=5)
+        model.learn(40 * data.n_steps)
+        said[effect] = model.world.predict_action_b(np.zeros((3, 2), np.float32), corners, deterministic=True)[:, 0]
+    assert np.abs(said["additive"]).max() < 0.3, said
+    assert np.abs(said["factored"] - truth).max() < 0.3, said
+
+
 def test_observation_columns_read_linearly_enter_the_response_as_the_action_does(tmp_path):
     data, _ = aim_or_explore_logs(20, 5, 0.3)
     world = ReconstructedWorld.build(data.spec(), WorldConfig(hidden_dim=2, action_effect="linear", linear_obs=1),
@@ -228,7 +273,8 @@ def test_named_components_make_the_aiming_one_point_where_the_kept_hidden_state_
 
 @pytest.mark.parametrize("make, field", [
     (lambda: WorldConfig(action_effect="quadratic"), "action_effect"),
-    (lambda: WorldConfig(linear_obs=2), "linear_obs: .* expected action_effect='linear' or 'additive', found 'mlp'"),
+    (lambda: WorldConfig(linear_obs=2),
+     "linear_obs: .* expected action_effect in \\('linear', 'additive', 'factored'\\), found 'mlp'"),
     (lambda: ReconstructedWorld.build(aim_or_explore_logs(20, 4, 0.3)[0].spec(),
                                       WorldConfig(hidden_dim=2, action_effect="linear", linear_obs=2), transition),
      "linear_obs: expected fewer columns than o_A's 2"),

@@ -253,6 +253,13 @@ VARIANTS: dict[str, Variant] = {
     "DEMER-add-switch": Variant("DEMER", {**_EXO, "action_effect": "additive", "start_latents": "posterior",
                                           "latent_switch": "auto"},
                                 "DEMER-exo-switch whose response is additive in the scores (action_effect)"),
+    "DEMER-fac-post": Variant("DEMER", {**_EXO, "action_effect": "factored", "start_latents": "posterior"},
+                              "DEMER-exo-post whose response is linear in the scores and in learned features of them "
+                              "that every user shares (action_effect), where DEMER-exo-post's is linear in the "
+                              "scores alone"),
+    "DEMER-fac-switch": Variant("DEMER", {**_EXO, "action_effect": "factored", "start_latents": "posterior",
+                                          "latent_switch": "auto"},
+                                "DEMER-exo-switch whose response is factored (action_effect)"),
     "DEMER-hmm-exo": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8,
                                        "platform_components": 2, "action_effect": "linear",
                                        "response_obs": "exogenous",
