@@ -62,3 +62,26 @@ def test_the_click_following_family_scores_the_clicked_topic_and_explores_before
     assert 0.45 < focused.mean() < 0.55
     with pytest.raises(ValueError, match="share, low, high"):
         ClickFollowing(1.0, 0.5, 0.0)
+
+
+def test_the_precision_benchmark_recovers_the_true_boredom_and_values_the_true_response_exactly():
+    """``benchmarks.response_precision``: the boredom it recovers from the slates is the world's own, its share of
+    unaimed steps is the logged policy's exploring share, and its users, with the true response, earn what the
+    true world's do."""
+    from benchmarks import response_precision as P
+    from sb3_demer.worlds import recommender as R
+
+    world, rng = R.RecommenderWorld(50, 12, 0.2, seed=3), np.random.default_rng(0)
+    state, acts, bored = world.initial_state(50, rng), [], []
+    for _ in range(12):
+        a = rng.uniform(-1, 1, (50, R.N_TOPICS)).astype(np.float32)
+        bored.append(state["boredom"].copy())
+        acts.append(a)
+        world.step(a, state, rng)
+    np.testing.assert_allclose(P.boredom_path(np.stack(acts, 1)), np.stack(bored, 1), atol=1e-6)
+    interest, boredom, act_a, act_b = P.unaimed_rows(400, seed=1)
+    assert abs(len(interest) / (400 * P.HORIZON) - 0.8) < 0.02
+    assert act_a.shape == act_b.shape == (len(interest), R.N_TOPICS) and boredom.min() >= 0.0
+    for make in (P.POLICIES["logged"], P.POLICIES["tilt [-1, 0]"]):  # its users are the true world's
+        truth = R.RecommenderWorld(2000, P.HORIZON, P.CONFOUNDING, seed=4).rollout(make(0), seed=4)["returns"].mean()
+        assert abs(P.value(R.click_probabilities, make(0), 2000, 4) - truth) < 0.2
