@@ -1,5 +1,5 @@
 """How precisely the recommender's logs identify the response to the slates a certificate would have to judge:
-``python -m benchmarks.response_precision [--seeds 6] [--users 1000 4000]``.
+``python -m benchmarks.response_precision [--seeds 6] [--users 1000 4000 16000] [--iterations 3000]``.
 
 The best case no rebuilt world can beat: the users' hidden state is *known*.  Each seed draws fresh logs of the
 confounded recommender (:class:`~sb3_demer.worlds.recommender.RecommenderWorld`, confounding 0.2, 30-slate sessions),
@@ -7,13 +7,16 @@ recovers every logged step's interest and boredom (the boredom is a function of 
 response ``P(click | interest, boredom, a_A)`` on the steps whose slate was not aimed at the interest, the logs'
 natural experiment, with the library's :class:`~sb3_demer.policies.VaryingCoefficients` under each ``action_effect``:
 coefficients any function of the (known) hidden state, the action read linearly, additively or through learned
-features.  Then it runs the true users, their interest and boredom evolving as in the true world, with the fitted
-response in place of the true one, and values policies in that world: the logged policy, the heuristic, ``tilt
+features; any function of the state and the action together (``"mlp"``); or linear in the slate's shares
+(``"exposure"``, what ``action_effect="mapped"`` with :func:`~sb3_demer.worlds.recommender.slate_shares` reads),
+the map from scores to slates that the platform's own ranking defines.  Then it runs the true
+users, their interest and boredom evolving as in the true world, with the fitted response in place of the true one,
+and values policies in that world: the logged policy, the heuristic, ``tilt
 [-1, 0]`` (:class:`~benchmarks.support_frontier.ClickFollowing`) and random scores, each paired with the truth on the
 same users and draws.  The error of ``tilt [-1, 0]`` less the logged policy is what a certificate judges; the
 frontier's certificate needs it within about 0.15 clicks (docs/deconfounding.md).
 
-Prints a markdown table and writes ``response_precision.json`` beside this file (``--out`` to change).  About four
+Prints a markdown table and writes ``response_precision.json`` beside this file (``--out`` to change).  About five
 minutes on two cores with the defaults; nothing else should train meanwhile.
 """
 
@@ -35,7 +38,9 @@ from sb3_demer.policies import VaryingCoefficients
 from sb3_demer.worlds import recommender as R
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-EFFECTS = ("mlp", "linear", "additive", "factored")
+#: the forms compared: ``WorldConfig.action_effect``'s, and ``"exposure"``: linear in the slate's shares, the known
+#: map from the scores to what the user is shown (the platform's own ranking), which no world here is given
+EFFECTS = ("mlp", "linear", "additive", "factored", "exposure")
 CONFOUNDING, HORIZON = 0.2, 30
 SCALE = 1.0 / np.sqrt(3.0)  # the spread of a uniform score: the world normalises the scores by the logs' spread
 
@@ -64,7 +69,7 @@ class FittedResponse(nn.Module):
 
     def __init__(self, effect: str) -> None:
         super().__init__()
-        k, h = R.N_TOPICS, R.N_TOPICS + 2
+        k, h, self.effect = R.N_TOPICS, R.N_TOPICS + 2, effect
         if effect == "mlp":  # any function of the known state and the action: the logs hold no confounding here
             self.net: nn.Module = nn.Sequential(*create_mlp(h + k, -1, [64, 64], nn.Tanh))
             self.head = nn.Linear(64, k)
@@ -73,10 +78,10 @@ class FittedResponse(nn.Module):
                                        features=k if effect == "factored" else 0)
         self.head = nn.Linear(h * (1 + self.net.basis_dim), k)
 
-    @staticmethod
-    def rows(interest: np.ndarray, boredom: np.ndarray, act_a: np.ndarray) -> th.Tensor:
+    def rows(self, interest: np.ndarray, boredom: np.ndarray, act_a: np.ndarray) -> th.Tensor:
         h = np.concatenate([np.ones((len(interest), 1)), np.eye(R.N_TOPICS)[interest], boredom[:, None]], axis=1)
-        return th.as_tensor(np.concatenate([h, np.clip(act_a, -1, 1) / SCALE], axis=1), dtype=th.float32)
+        act = R.N_TOPICS * R.shares(act_a) if self.effect == "exposure" else np.clip(act_a, -1, 1) / SCALE
+        return th.as_tensor(np.concatenate([h, act], axis=1), dtype=th.float32)
 
     def forward(self, rows: th.Tensor) -> th.Tensor:
         return self.head(self.net(rows))
@@ -91,10 +96,10 @@ def fit(effect: str, data: tuple[np.ndarray, ...], seed: int, iterations: int = 
     """Adam on the clicks' cross-entropy, the best of every 100 iterations on a held-out tenth kept."""
     th.manual_seed(seed)
     interest, boredom, act_a, act_b = data
-    x, y = FittedResponse.rows(interest, boredom, act_a), th.as_tensor(act_b, dtype=th.float32)
+    model = FittedResponse(effect)
+    x, y = model.rows(interest, boredom, act_a), th.as_tensor(act_b, dtype=th.float32)
     order = np.random.default_rng(seed).permutation(len(x))
     val, train = order[: len(x) // 10], order[len(x) // 10:]
-    model = FittedResponse(effect)
     opt = th.optim.Adam(model.parameters(), lr=3e-3)
     loss_fn, best, state = nn.functional.binary_cross_entropy_with_logits, np.inf, None
     for it in range(iterations):

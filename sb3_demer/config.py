@@ -27,7 +27,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from sb3_demer.options import check_choices, documented, option
+from sb3_demer.options import check_choices, documented, load_callable, option
 
 #: the reconstruction methods, in the order tables show them; ``sb3_demer.METHODS`` maps them to classes
 METHOD_NAMES = ("DEMER", "MAIL", "GAIL", "SUP")
@@ -75,12 +75,12 @@ def check_reward_form(form: str) -> None:
 
 
 #: how ``pi_b`` reads the platform's action (``WorldConfig.action_effect``)
-ACTION_EFFECTS = ("mlp", "linear", "additive", "factored")
+ACTION_EFFECTS = ("mlp", "linear", "additive", "factored", "mapped")
 #: where ``action_effect="additive"`` bends each column's effect: its logged mean and one standard deviation either
 #: side (the columns are normalised to the logs' mean and spread before ``pi_b`` reads them)
 ADDITIVE_KNOTS = (-1.0, 0.0, 1.0)
 #: the action effects in which ``pi_b`` is linear in (a basis of) the columns of ``a_A`` (and ``linear_obs``)
-LINEAR_EFFECTS = ("linear", "additive", "factored")
+LINEAR_EFFECTS = ("linear", "additive", "factored", "mapped")
 #: which observation columns ``pi_h`` and ``pi_b`` read (``WorldConfig.response_obs``)
 RESPONSE_OBS = ("all", "exogenous")
 #: where a simulated episode's kept hidden state comes from (``WorldConfig.start_latents``)
@@ -206,7 +206,17 @@ class WorldConfig(_Config):
                                        "every state and hidden state, so the effect can be an interaction of the "
                                        "coordinates (a slate's share of a topic depends on every score), which an "
                                        "additive one cannot be, while what the hidden state changes is only the "
-                                       "weights (docs/deconfounding.md)", choices=ACTION_EFFECTS)
+                                       "weights; ``\"mapped\"``: ``c + W map(a_A)``, ``map`` a known function of the "
+                                       "raw action that the user names (``action_map``), such as the slate's shares "
+                                       "that the platform's own ranking computes from its scores: the response is "
+                                       "linear in what the user was shown (docs/deconfounding.md)",
+                                choices=ACTION_EFFECTS)
+    action_map: str = option("", "with ``action_effect=\"mapped\"``, beyond the paper: ``MODULE:NAME`` (a module "
+                                 "path or a ``.py`` file) of a function of the raw platform actions, a torch tensor "
+                                 "``(n, act_a_dim)``, returning a tensor ``(n, m)`` that ``pi_b`` is linear in, in "
+                                 "place of ``a_A`` (e.g. ``sb3_demer.worlds.recommender:slate_shares``).  It is "
+                                 "code the platform owns, not a model: saved worlds store the name and import it "
+                                 "again on load.  Empty: none")
     linear_obs: int = option(0, "beyond the paper, with ``action_effect`` one of :data:`LINEAR_EFFECTS`: the "
                                 "last this many columns of ``o_A`` enter ``pi_b`` as ``a_A`` does, ``c + W <z, a_A>`` "
                                 "with ``z`` those columns, and the body that gives ``c`` and ``W`` does not read "
@@ -289,6 +299,12 @@ class WorldConfig(_Config):
         if self.linear_obs and self.action_effect not in LINEAR_EFFECTS:
             raise ValueError(f"linear_obs: observation columns read linearly beside the action need a response linear "
                              f"in it: expected action_effect in {LINEAR_EFFECTS}, found {self.action_effect!r}")
+        if (self.action_effect == "mapped") != bool(self.action_map):
+            raise ValueError(f"action_map: a response linear in a known map of the action needs both: expected "
+                             f"action_effect='mapped' with action_map='MODULE:NAME', found action_effect="
+                             f"{self.action_effect!r} and action_map={self.action_map!r}")
+        if self.action_map:
+            load_callable(self.action_map, "action_map")
         if self.response_obs == "exogenous" and not self.hidden_memory:
             raise ValueError("response_obs: a response that does not read the responses' history needs a hidden state "
                              "that carries what it tells: expected hidden_memory=True, found hidden_memory=False")

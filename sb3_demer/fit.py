@@ -23,17 +23,14 @@ torch at its top (only :mod:`sb3_demer.config` and :mod:`sb3_demer.options`), so
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import importlib.util
 import json
 import os
-import sys
 import time
 from dataclasses import dataclass
 from typing import Any
 
 from sb3_demer.config import AdversarialConfig
-from sb3_demer.options import derive, option
+from sb3_demer.options import derive, load_callable, option
 
 
 def _opt(section: str, doc: str, default: Any = dataclasses.MISSING) -> Any:
@@ -150,38 +147,6 @@ def _toml_value(value: Any) -> str:
 
 
 # ---------------------------------------------------------------------------------------------------- checks
-def load_callable(spec: str, what: str) -> Any:
-    """``MODULE:NAME`` (an importable module or a ``.py`` file path) -> the callable, or a ``ValueError`` naming the
-    module or the callable."""
-    module_name, sep, name = spec.rpartition(":")
-    if not sep or not module_name or not name:
-        raise ValueError(f"{what}: expected MODULE:NAME (a module path or a .py file, a colon, a callable's name), "
-                         f"found {spec!r}")
-    try:
-        if module_name.endswith(".py"):
-            if not os.path.exists(module_name):
-                raise ValueError(f"{what}: no such file {module_name!r}")
-            unique = f"_sb3_demer_user_{abs(hash(os.path.abspath(module_name)))}"
-            module_spec = importlib.util.spec_from_file_location(unique, module_name)
-            module = importlib.util.module_from_spec(module_spec)  # type: ignore[arg-type]
-            sys.modules[unique] = module
-            module_spec.loader.exec_module(module)  # type: ignore[union-attr]
-        else:  # as a command-line tool would: modules of the current folder are importable
-            if os.getcwd() not in sys.path:
-                sys.path.insert(0, os.getcwd())
-            module = importlib.import_module(module_name)
-    except ValueError:
-        raise
-    except Exception as err:  # noqa: BLE001 - any failure to import the user's module is theirs to fix
-        raise ValueError(f"{what}: cannot import module {module_name!r} ({type(err).__name__}: {err})") from None
-    if not hasattr(module, name):
-        raise ValueError(f"{what}: module {module_name!r} has no callable {name!r}")
-    fn = getattr(module, name)
-    if not callable(fn):
-        raise ValueError(f"{what}: {module_name}:{name} is not callable (found {type(fn).__name__})")
-    return fn
-
-
 def read_logs(cfg: FitConfig) -> Any:
     """The logs as a :class:`~sb3_demer.data.TrajectoryDataset`, every column checked by name first."""
     import pandas as pd

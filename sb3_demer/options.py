@@ -16,6 +16,7 @@ experiments' settings and ``train.py``'s flags and help.
 * :class:`Options` -- a constructor's keyword options gathered from configuration classes: its signature, its
   docs, and the values a call gave, checked by name;
 * :func:`add_flags` -- one ``argparse`` flag per field of a settings class that has a ``cli`` group.
+* :func:`load_callable` -- the callable an option names as ``MODULE:NAME`` (a transition, a reward, an action map).
 
 This module imports only the standard library.
 '''
@@ -25,8 +26,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import difflib
+import importlib
+import importlib.util
 import inspect
+import os
 import re
+import sys
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
@@ -299,5 +304,37 @@ def _add_flag(group: Any, f: dataclasses.Field) -> None:
     group.add_argument(flag, help=help_, **kwargs)
 
 
+def load_callable(spec: str, what: str) -> Any:
+    """``MODULE:NAME`` (an importable module or a ``.py`` file path) -> the callable, or a ``ValueError`` naming the
+    module or the callable."""
+    module_name, sep, name = spec.rpartition(":")
+    if not sep or not module_name or not name:
+        raise ValueError(f"{what}: expected MODULE:NAME (a module path or a .py file, a colon, a callable's name), "
+                         f"found {spec!r}")
+    try:
+        if module_name.endswith(".py"):
+            if not os.path.exists(module_name):
+                raise ValueError(f"{what}: no such file {module_name!r}")
+            unique = f"_sb3_demer_user_{abs(hash(os.path.abspath(module_name)))}"
+            module_spec = importlib.util.spec_from_file_location(unique, module_name)
+            module = importlib.util.module_from_spec(module_spec)  # type: ignore[arg-type]
+            sys.modules[unique] = module
+            module_spec.loader.exec_module(module)  # type: ignore[union-attr]
+        else:  # as a command-line tool would: modules of the current folder are importable
+            if os.getcwd() not in sys.path:
+                sys.path.insert(0, os.getcwd())
+            module = importlib.import_module(module_name)
+    except ValueError:
+        raise
+    except Exception as err:  # noqa: BLE001 - any failure to import the user's module is theirs to fix
+        raise ValueError(f"{what}: cannot import module {module_name!r} ({type(err).__name__}: {err})") from None
+    if not hasattr(module, name):
+        raise ValueError(f"{what}: module {module_name!r} has no callable {name!r}")
+    fn = getattr(module, name)
+    if not callable(fn):
+        raise ValueError(f"{what}: {module_name}:{name} is not callable (found {type(fn).__name__})")
+    return fn
+
+
 __all__ = ["Options", "add_flags", "constructor", "default_of", "derive", "documented", "field_of", "integer",
-           "number", "option", "param_line", "plain", "public_name"]
+           "load_callable", "number", "option", "param_line", "plain", "public_name"]

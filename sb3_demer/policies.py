@@ -47,6 +47,8 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import create_mlp
 from torch import nn
 
+from sb3_demer.options import load_callable
+
 #: bounds of a state-dependent ``log sigma_h`` (hidden memory), around its learned offset
 LOG_STD_RANGE = (-5.0, 2.0)
 
@@ -137,6 +139,9 @@ class VaryingCoefficients(nn.Module):
     function of learned features of the action (a factorised model, as a two-tower recommender's score is a user
     vector times an item vector), so it can express an interaction of the columns (a slate's share of a topic
     depends on every score) that an additive model cannot, while what varies with the hidden state stays a weight.
+    With ``action_map`` (``action_effect="mapped"``) the last ``features_in`` columns are replaced by a known
+    function of them in raw units, ``map(a_A)`` (for example the slate's shares, which the platform's own ranking
+    computes from its scores): the response is linear in what the user was shown.
 
     :param obs_dim: width of ``o_A``, the rows' first columns
     :param act_dim: width of ``a_A``, the columns after them
@@ -147,11 +152,16 @@ class VaryingCoefficients(nn.Module):
     :param features_in: the width of ``g``'s input, the last columns of ``a_A`` (all of them: 0 or ``act_dim``)
     :param features_arch: ``g``'s hidden layers
     :param activation_fn: ``g``'s activation
+    :param action_map: a known function of the last ``features_in`` columns in raw units, ``(n, features_in)`` torch
+        tensor -> ``(n, m)``, that replaces them; ``None``: none
+    :param act_mean: with ``action_map``, those columns' normalising mean (raw = normalised * std + mean)
+    :param act_std: with ``action_map``, their normalising spread
     """
 
     def __init__(self, obs_dim: int, act_dim: int, body: nn.Module, knots: Sequence[float] = (), features: int = 0,
                  features_in: int = 0, features_arch: Sequence[int] = (64, 64),
-                 activation_fn: type[nn.Module] = nn.Tanh) -> None:
+                 activation_fn: type[nn.Module] = nn.Tanh, action_map: Any = None, act_mean: Sequence[float] = (),
+                 act_std: Sequence[float] = ()) -> None:
         super().__init__()
         if act_dim < 1:
             raise ValueError(f"act_dim: expected a platform action of width >= 1, found {act_dim}")
@@ -168,15 +178,35 @@ class VaryingCoefficients(nn.Module):
         #: ``g``, the learned features of the action (``None``: none)
         self.action_net = nn.Sequential(*create_mlp(features_in, features, list(features_arch), activation_fn)) \
             if features else None
+        self.action_map, self.mapped_dim = action_map, 0
+        if action_map is not None:
+            if len(act_mean) != features_in or len(act_std) != features_in:
+                raise ValueError(f"act_mean, act_std: a known action map reads {features_in} raw columns: expected "
+                                 f"{features_in} values each, found {len(act_mean)} and {len(act_std)}")
+            self.register_buffer("act_mean", th.tensor(list(act_mean), dtype=th.float32), persistent=False)
+            self.register_buffer("act_std", th.tensor(list(act_std), dtype=th.float32), persistent=False)
+            out = action_map(th.zeros(2, features_in))
+            if not isinstance(out, th.Tensor) or out.ndim != 2 or out.shape[0] != 2:
+                raise ValueError(f"action_map: expected a function of a torch tensor (n, {features_in}) returning "
+                                 f"a tensor (n, m), found {type(out).__name__} of shape "
+                                 f"{tuple(getattr(out, 'shape', ()))}")
+            self.mapped_dim = int(out.shape[1])
 
     @property
     def basis_dim(self) -> int:
-        """The width of ``f(a_A)``: ``act_dim (1 + len(knots)) + features``."""
+        """The width of ``f(a_A)``: ``act_dim (1 + len(knots)) + features``, or with a known map the columns before
+        the mapped ones and the map's width."""
+        if self.action_map is not None:
+            return self.act_dim - self.features_in + self.mapped_dim
         return self.act_dim * (1 + int(self.knots.numel())) + self.features
 
     def basis(self, act: th.Tensor) -> th.Tensor:
         """``f(a_A)`` ``(n, basis_dim)``: the columns, their hinges at each knot in turn, then ``g`` of the last
-        ``features_in``."""
+        ``features_in``; with a known map, the columns before the mapped ones and the map of those (raw units)."""
+        if self.action_map is not None:
+            cut = self.act_dim - self.features_in
+            raw = act[:, cut:] * self.act_std + self.act_mean
+            return th.cat([act[:, :cut], self.action_map(raw).to(act.dtype)], dim=1)
         parts = [act]
         if self.knots.numel():
             parts.append(th.relu(act[:, None, :] - self.knots[None, :, None]).flatten(1))
@@ -210,6 +240,9 @@ class ConfounderExtractor(nn.Module):
     :param action_features: with ``linear_act_dim``, the width of :class:`VaryingCoefficients`'s learned features of
         ``a_A`` (``WorldConfig.action_effect="factored"``), a network of ``pi_net_arch``; 0: none
     :param act_a_dim: ``a_A``'s width, the last columns of ``<o_A, a_A>``, which those features read (needed with them)
+    :param action_map: with ``linear_act_dim``, ``MODULE:NAME`` of a known function of raw ``a_A`` that replaces it
+        in :class:`VaryingCoefficients` (``WorldConfig.action_effect="mapped"``); empty: none
+    :param act_a_stats: with ``action_map``, ``a_A``'s normalising mean and spread, ``[mean..., std...]``
     """
 
     def __init__(self, feature_dim: int, obs_act_dim: int, hidden_dim: int, hidden_net_arch: list[int],
@@ -217,13 +250,13 @@ class ConfounderExtractor(nn.Module):
                  hidden_log_std_init: float, memory_dim: int = 0, hidden_obs_dim: int | None = None,
                  episode_latent: int = 0, hidden_types: int = 0, linear_act_dim: int = 0,
                  masked_obs: bool = False, action_knots: Sequence[float] = (), action_features: int = 0,
-                 act_a_dim: int = 0) -> None:
+                 act_a_dim: int = 0, action_map: str = "", act_a_stats: Sequence[float] = ()) -> None:
         super().__init__()
         if (action_knots or action_features) and not linear_act_dim:
             raise ValueError(f"action_knots, action_features: an additive or factored effect of a_A needs pi_b linear "
                              f"in a basis of its columns: expected linear_act_dim > 0, found 0 with knots "
                              f"{list(action_knots)} and {action_features} features")
-        if action_features and not 0 < act_a_dim <= linear_act_dim:
+        if (action_features or action_map) and not 0 < act_a_dim <= linear_act_dim:
             raise ValueError(f"act_a_dim: learned features of a_A read its columns: expected 1 .. linear_act_dim = "
                              f"{linear_act_dim}, found {act_a_dim}")
         if not 0 <= linear_act_dim < obs_act_dim:
@@ -269,7 +302,8 @@ class ConfounderExtractor(nn.Module):
         body_dim = pi_net_arch[-1] if pi_net_arch else body_in
         self.policy_net: nn.Module = body if not linear_act_dim else VaryingCoefficients(
             obs_act_dim - linear_act_dim, linear_act_dim, body, action_knots, action_features, act_a_dim,
-            list(pi_net_arch), activation_fn)
+            list(pi_net_arch), activation_fn, load_callable(action_map, "action_map") if action_map else None,
+            list(act_a_stats)[:act_a_dim], list(act_a_stats)[act_a_dim:])
         basis_dim = self.policy_net.basis_dim if linear_act_dim else 0
         self.latent_dim_pi = (1 + basis_dim) * body_dim
         self.value_net = nn.Sequential(*create_mlp(feature_dim, -1, list(vf_net_arch), activation_fn))
@@ -382,6 +416,9 @@ class ConfounderPolicy(ActorCriticPolicy):
     :param action_features: with ``linear_act_dim``, the width of the learned features of ``a_A`` that ``pi_b`` is
         also linear in (:class:`VaryingCoefficients`; ``WorldConfig.action_effect="factored"``); 0: none
     :param act_a_dim: ``a_A``'s width, which those features read (needed with them)
+    :param action_map: ``MODULE:NAME`` of a known function of raw ``a_A`` that replaces it in ``pi_b``
+        (:class:`VaryingCoefficients`; ``WorldConfig.action_effect="mapped"``); empty: none
+    :param act_a_stats: with ``action_map``, ``a_A``'s normalising mean and spread, ``[mean..., std...]``
     :param masked_obs: ``pi_h`` and ``pi_b`` read only the observation's columns set by
         ``mlp_extractor.read_only`` (``WorldConfig.response_obs="exogenous"``); False: all of them
     :param kwargs: passed to ``ActorCriticPolicy``
@@ -407,11 +444,14 @@ class ConfounderPolicy(ActorCriticPolicy):
         action_knots: Sequence[float] = (),
         action_features: int = 0,
         act_a_dim: int = 0,
+        action_map: str = "",
+        act_a_stats: Sequence[float] = (),
         **kwargs: Any,
     ) -> None:
         self.episode_latent, self.hidden_types, self.linear_act_dim = episode_latent, hidden_types, linear_act_dim
         self.action_knots = [float(k) for k in action_knots]
         self.action_features, self.act_a_dim = int(action_features), int(act_a_dim)
+        self.action_map, self.act_a_stats = str(action_map), [float(v) for v in act_a_stats]
         self.masked_obs = bool(masked_obs)
         self.obs_act_dim = obs_act_dim
         self.hidden_dim = hidden_dim
@@ -429,7 +469,7 @@ class ConfounderPolicy(ActorCriticPolicy):
             self.features_dim, self.obs_act_dim, self.hidden_dim, self.hidden_net_arch, list(pi_arch), list(vf_arch),
             self.activation_fn, self.hidden_log_std_init, self.memory_dim, self.hidden_obs_dim, self.episode_latent,
             self.hidden_types, self.linear_act_dim, self.masked_obs, self.action_knots, self.action_features,
-            self.act_a_dim,
+            self.act_a_dim, self.action_map, self.act_a_stats,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -438,7 +478,8 @@ class ConfounderPolicy(ActorCriticPolicy):
                     hidden_log_std_init=self.hidden_log_std_init, memory_dim=self.memory_dim,
                     hidden_obs_dim=self.hidden_obs_dim, episode_latent=self.episode_latent,
                     hidden_types=self.hidden_types, linear_act_dim=self.linear_act_dim, masked_obs=self.masked_obs,
-                    action_knots=self.action_knots, action_features=self.action_features, act_a_dim=self.act_a_dim)
+                    action_knots=self.action_knots, action_features=self.action_features, act_a_dim=self.act_a_dim,
+                    action_map=self.action_map, act_a_stats=self.act_a_stats)
         return data
 
     @property

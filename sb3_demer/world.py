@@ -45,6 +45,14 @@ from wrappers.common import (
 from wrappers.simulated import joint_observation_space, platform_action_space, response_action_space
 
 
+def _raw_stats(spec: DataSpec) -> list[float]:
+    """``a_A``'s normalising mean and spread, ``[mean..., std...]``, for a known map of the raw action."""
+    if getattr(spec.act_a_norm, "space", None) is not None:
+        raise ValueError(f"action_map: a known map of the raw action needs a continuous a_A, found "
+                         f"{spec.act_a_norm.space}")
+    return [*map(float, spec.act_a_norm.mean), *map(float, spec.act_a_norm.std)]
+
+
 def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
     """Constructor arguments of the joint policy ``pi_hb`` beyond its spaces and learning-rate schedule."""
     if config.linear_obs >= spec.obs_dim:
@@ -61,6 +69,8 @@ def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
         "action_knots": list(ADDITIVE_KNOTS) if config.action_effect == "additive" else [],
         "action_features": spec.act_a_width if config.action_effect == "factored" else 0,
         "act_a_dim": spec.act_a_width,
+        "action_map": config.action_map,
+        "act_a_stats": _raw_stats(spec) if config.action_map else [],
         "masked_obs": config.response_obs == "exogenous",
         "hidden_net_arch": list(config.net_arch),
         "net_arch": {"pi": list(config.joint_arch), "vf": list(config.net_arch)},

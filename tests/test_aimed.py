@@ -188,6 +188,31 @@ def test_a_factored_response_reads_the_action_alone_through_features_every_state
                                 policy.get_distribution(x).distribution.mean)
 
 
+def test_a_mapped_response_reads_the_known_map_of_the_raw_action_and_imports_it_again_on_load(tmp_path):
+    """``action_effect="mapped"``: ``pi_b`` is linear in ``map(a_A)`` of the raw scores (the recommender's slate
+    shares), whatever the logs' normalisation, with the trace column still read as it is; a saved world stores the
+    map's name and imports it again."""
+    from sb3_demer.worlds.recommender import shares
+
+    data, _ = aim_or_explore_logs(20, 5, 0.3)
+    spec = data.spec()
+    cfg = WorldConfig(hidden_dim=2, action_effect="mapped", linear_obs=1,
+                      action_map="sb3_demer.worlds.recommender:slate_shares")
+    world = ReconstructedWorld.build(spec, cfg, transition, seed=0)
+    policy, net = world.joint_policy, world.joint_policy.mlp_extractor.policy_net
+    raw = np.array([[0.9, -0.8], [-0.2, 0.4], [0.0, 0.0]], np.float32)
+    z = th.rand(3, 1)
+    basis = net.basis(th.cat([z, th.as_tensor(spec.act_a_norm.normalize(raw))], 1))
+    th.testing.assert_close(basis, th.cat([z, th.as_tensor(shares(raw), dtype=th.float32)], 1))
+    x = th.cat([th.rand(3, 1), z, th.as_tensor(spec.act_a_norm.normalize(raw)), th.randn(3, 2)], 1)
+    world.save(tmp_path / "w.zip")
+    loaded = ReconstructedWorld.load(tmp_path / "w.zip", transition=transition)
+    assert loaded.joint_policy.action_map == cfg.action_map
+    with th.no_grad():
+        th.testing.assert_close(loaded.joint_policy.get_distribution(x).distribution.mean,
+                                policy.get_distribution(x).distribution.mean)
+
+
 def test_a_factored_response_learns_an_interaction_of_the_scores_that_an_additive_one_cannot():
     """Scores explored uniformly, a response ``a_1 a_2``: every sum of one function per score fits it by zero (each
     score alone tells nothing of it), so the additive world says about 0 at the corners where the truth is +-1;
@@ -274,7 +299,12 @@ def test_named_components_make_the_aiming_one_point_where_the_kept_hidden_state_
 @pytest.mark.parametrize("make, field", [
     (lambda: WorldConfig(action_effect="quadratic"), "action_effect"),
     (lambda: WorldConfig(linear_obs=2),
-     "linear_obs: .* expected action_effect in \\('linear', 'additive', 'factored'\\), found 'mlp'"),
+     "linear_obs: .* expected action_effect in \\('linear', 'additive', 'factored', 'mapped'\\), found 'mlp'"),
+    (lambda: WorldConfig(action_effect="mapped"), "action_map: .* expected action_effect='mapped' with action_map="),
+    (lambda: WorldConfig(action_effect="mapped", action_map="no_such_module:f"),
+     "action_map: cannot import module 'no_such_module'"),
+    (lambda: WorldConfig(action_map="sb3_demer.worlds.recommender:slate_shares"),
+     "action_map: .* found action_effect='mlp'"),
     (lambda: ReconstructedWorld.build(aim_or_explore_logs(20, 4, 0.3)[0].spec(),
                                       WorldConfig(hidden_dim=2, action_effect="linear", linear_obs=2), transition),
      "linear_obs: expected fewer columns than o_A's 2"),

@@ -68,6 +68,15 @@ def shares(act_a: np.ndarray) -> np.ndarray:
     return z / z.sum(axis=1, keepdims=True)
 
 
+def slate_shares(act_a: Any) -> Any:
+    """:func:`shares` of a torch tensor ``(n, K)``: the platform's own map from its scores to the slate, for a world
+    whose response is linear in it (``WorldConfig(action_effect="mapped",
+    action_map="sb3_demer.worlds.recommender:slate_shares")``)."""
+    import torch
+
+    return torch.softmax(TEMPERATURE * act_a.clamp(-1.0, 1.0), dim=1)
+
+
 def click_probabilities(act_a: np.ndarray, interest: np.ndarray, boredom: np.ndarray) -> np.ndarray:
     """``P(click_j)`` ``(n, K)`` given the hidden state (see the module docstring)."""
     s = shares(act_a)
