@@ -9,6 +9,7 @@ from sb3_demer.aimed import find_aimed_actions
 from sb3_demer.config import BCConfig, LikelihoodConfig, WorldConfig
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.world import ReconstructedWorld, platform_input
+from tests.test_discrete import ClickTransition, click_logs
 
 CORNERS = np.array([[1.0, -1.0], [-1.0, 1.0]], np.float32)
 EFFECT = 0.3  # the response's true slope in the first score
@@ -305,6 +306,9 @@ def test_named_components_make_the_aiming_one_point_where_the_kept_hidden_state_
      "action_map: cannot import module 'no_such_module'"),
     (lambda: WorldConfig(action_map="sb3_demer.worlds.recommender:slate_shares"),
      "action_map: .* found action_effect='mlp'"),
+    (lambda: ReconstructedWorld.build(click_logs(10, 3).spec(), WorldConfig(
+        hidden_dim=2, action_effect="mapped", action_map="sb3_demer.worlds.recommender:slate_shares"),
+        ClickTransition()), "action_map: a known map of the raw action needs a continuous a_A, found Discrete\\(3\\)"),
     (lambda: ReconstructedWorld.build(aim_or_explore_logs(20, 4, 0.3)[0].spec(),
                                       WorldConfig(hidden_dim=2, action_effect="linear", linear_obs=2), transition),
      "linear_obs: expected fewer columns than o_A's 2"),
