@@ -309,6 +309,9 @@ def test_named_components_make_the_aiming_one_point_where_the_kept_hidden_state_
     (lambda: ReconstructedWorld.build(click_logs(10, 3).spec(), WorldConfig(
         hidden_dim=2, action_effect="mapped", action_map="sb3_demer.worlds.recommender:slate_shares"),
         ClickTransition()), "action_map: a known map of the raw action needs a continuous a_A, found Discrete\\(3\\)"),
+    (lambda: ReconstructedWorld.build(aim_or_explore_logs(20, 4, 0.3)[0].spec(), WorldConfig(
+        hidden_dim=2, action_effect="mapped", action_map="builtins:len"), transition),
+     "action_map: expected a function of a torch tensor \\(n, 2\\) returning a tensor \\(n, m\\), found int"),
     (lambda: ReconstructedWorld.build(aim_or_explore_logs(20, 4, 0.3)[0].spec(),
                                       WorldConfig(hidden_dim=2, action_effect="linear", linear_obs=2), transition),
      "linear_obs: expected fewer columns than o_A's 2"),
