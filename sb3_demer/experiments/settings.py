@@ -203,6 +203,9 @@ _EXO = {"hidden_memory": True, "deconfound": True, "episode_latent": True, "plat
         "action_effect": "linear", "response_obs": "exogenous",
         "likelihood_kwargs": {"response_steps": "unaimed", "aimed_component": True}}
 
+#: a response linear in the recommender's slate shares, the platform's known map from its scores to the slate
+_SHARES = {"action_effect": "mapped", "action_map": "sb3_demer.worlds.recommender:slate_shares"}
+
 #: variants the experiments compare beside the four methods, by name
 VARIANTS: dict[str, Variant] = {
     "DEMER-mem": Variant("DEMER", {"hidden_memory": True},
@@ -260,14 +263,16 @@ VARIANTS: dict[str, Variant] = {
     "DEMER-fac-switch": Variant("DEMER", {**_EXO, "action_effect": "factored", "start_latents": "posterior",
                                           "latent_switch": "auto"},
                                 "DEMER-exo-switch whose response is factored (action_effect)"),
-    "DEMER-map-post": Variant("DEMER", {**_EXO, "action_effect": "mapped", "start_latents": "posterior",
-                                        "action_map": "sb3_demer.worlds.recommender:slate_shares"},
+    "DEMER-map-post": Variant("DEMER", {**_EXO, **_SHARES, "start_latents": "posterior"},
                               "DEMER-exo-post whose response is linear in the slate's shares, the platform's known "
                               "map from its scores to the slate (action_effect, action_map)"),
-    "DEMER-map-switch": Variant("DEMER", {**_EXO, "action_effect": "mapped", "start_latents": "posterior",
-                                          "latent_switch": "auto",
-                                          "action_map": "sb3_demer.worlds.recommender:slate_shares"},
+    "DEMER-map-switch": Variant("DEMER", {**_EXO, **_SHARES, "start_latents": "posterior", "latent_switch": "auto"},
                                 "DEMER-exo-switch whose response is linear in the slate's shares (action_map)"),
+    "DEMER-map-all": Variant("DEMER", {**{k: v for k, v in _EXO.items() if k != "likelihood_kwargs"}, **_SHARES,
+                                       "start_latents": "posterior"},
+                             "DEMER-exo-all whose response is linear in the slate's shares (action_map): with the "
+                             "effect's form known, the unaimed steps pin it, which is meant to leave the aimed steps' "
+                             "excess clicks to the hidden state"),
     "DEMER-hmm-exo": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8,
                                        "platform_components": 2, "action_effect": "linear",
                                        "response_obs": "exogenous",
