@@ -203,6 +203,8 @@ _EXO = {"hidden_memory": True, "deconfound": True, "episode_latent": True, "plat
         "action_effect": "linear", "response_obs": "exogenous",
         "likelihood_kwargs": {"response_steps": "unaimed", "aimed_component": True}}
 
+#: :data:`_EXO` with the response fitted on every logged step (the aimed ones left to the hidden state)
+_EXO_ALL = {k: v for k, v in _EXO.items() if k != "likelihood_kwargs"}
 #: a response linear in the recommender's slate shares, the platform's known map from its scores to the slate
 _SHARES = {"action_effect": "mapped", "action_map": "sb3_demer.worlds.recommender:slate_shares"}
 
@@ -241,8 +243,7 @@ VARIANTS: dict[str, Variant] = {
     "DEMER-exo-post": Variant("DEMER", {**_EXO, "start_latents": "posterior"},
                               "DEMER-exo whose simulated users start from the logged users' posterior hidden states "
                               "(start_latents)"),
-    "DEMER-exo-all": Variant("DEMER", {**{k: v for k, v in _EXO.items() if k != "likelihood_kwargs"},
-                                       "start_latents": "posterior"},
+    "DEMER-exo-all": Variant("DEMER", {**_EXO_ALL, "start_latents": "posterior"},
                              "DEMER-exo-post, its response fitted on every logged step: the aimed ones are explained "
                              "by the hidden state that the logged policy's model reads (its mixture's components "
                              "unnamed)"),
@@ -268,8 +269,7 @@ VARIANTS: dict[str, Variant] = {
                               "map from its scores to the slate (action_effect, action_map)"),
     "DEMER-map-switch": Variant("DEMER", {**_EXO, **_SHARES, "start_latents": "posterior", "latent_switch": "auto"},
                                 "DEMER-exo-switch whose response is linear in the slate's shares (action_map)"),
-    "DEMER-map-all": Variant("DEMER", {**{k: v for k, v in _EXO.items() if k != "likelihood_kwargs"}, **_SHARES,
-                                       "start_latents": "posterior"},
+    "DEMER-map-all": Variant("DEMER", {**_EXO_ALL, **_SHARES, "start_latents": "posterior"},
                              "DEMER-exo-all whose response is linear in the slate's shares (action_map): with the "
                              "effect's form known, the unaimed steps pin it, which is meant to leave the aimed steps' "
                              "excess clicks to the hidden state"),
