@@ -93,7 +93,7 @@ def frontier_run(run_dir: str, worlds: list[str] | None) -> dict[str, Any]:
         policies = {name: ClickFollowing(*args, seed=cfg.seed) for name, args in FAMILY.items()}
         certifier = Certifier(test, [model], R.platform_reward, transition, seed=cfg.seed, confounding=confounding,
                               on_confounded="counterfactual")
-        out["checks"][world] = {k: certifier.checks[0][k] for k in ("passed", "reason")}
+        out["checks"][world] = {k: certifier.checks[0].get(k) for k in ("passed", "reason", "parts")}
         certs = against_truth(certifier, policies, true, logged)
         for name in FAMILY:
             promised = episode_outcomes(model, ClickFollowing(*FAMILY[name], seed=cfg.seed), R.platform_reward,

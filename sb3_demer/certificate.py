@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import ks_2samp
 
+from sb3_demer.aimed import find_aimed_actions
 from sb3_demer.confounding import ConfoundingTest, confounding_test, fit_behaviour
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.episodes import simulate_logged
@@ -198,18 +199,30 @@ def _returns_match(returns: np.ndarray, logged_returns: np.ndarray, logged: dict
 
 
 def logged_users_check(world: World, data: TrajectoryDataset, logged: dict[str, float], reward_fn: Callable,
-                       transition: Transition, alpha: float = 0.01, seed: int = 0) -> dict[str, Any]:
+                       transition: Transition, alpha: float = 0.01, seed: int = 0,
+                       aimed: np.ndarray | None = None) -> dict[str, Any]:
     """Does ``world`` explain each logged user?  Its posterior hidden state given each episode of ``data``
     (:func:`~sb3_demer.start_latents.posterior_paths`: the abduction step of a counterfactual; with a switching state
     its switches too) is pinned to that episode's row (:func:`~sb3_demer.start_latents.logged_users`), the
-    episode's own logged actions are replayed from it, and the replays must earn the logged return (per episode,
-    paired: within ``1.96`` standard errors of the mean difference) and return what the logged episodes return
-    (two-sample Kolmogorov-Smirnov, ``p >= alpha``).  Unlike :func:`logged_process_check` no model of the logged
-    policy is run: the actions are the logs'.
+    episode's own logged actions are replayed from it, and the replays must
 
-    :return: ``{"passed", "reason", "value", "ks", "ks_p", "returns", "users"}`` (``users``: the pinned
-        :class:`~sb3_demer.start_latents.LoggedUsers`); a world without a Gaussian hidden state kept for the episode
-        (``deconfound``, ``episode_latent``, no ``hidden_types``) has no user to infer and fails without simulating
+    * earn the logged return (per episode, paired: within ``1.96`` standard errors of the mean difference);
+    * earn it at the aimed steps and at the others alike (:func:`~sb3_demer.aimed.find_aimed_actions`: the steps
+      whose action tells what the logs don't hold), each part paired and within ``1.96`` standard errors.  A candidate
+      mixes the two kinds of action otherwise than the logged policy did, so errors of opposite sign that cancel in
+      the logged mix do not cancel for it.  Measured on the recommender, a world whose replays matched the logged
+      return gave the aimed steps 0.37-0.48 clicks a session too few and the others 0.29-0.41 too many, and it
+      overrated every candidate by 0.5-3.0 clicks (docs/deconfounding.md);
+    * return what the logged episodes return (two-sample Kolmogorov-Smirnov, ``p >= alpha``).
+
+    Unlike :func:`logged_process_check` no model of the logged policy is run: the actions are the logs'.
+
+    :param aimed: which steps of ``data`` are aimed, ``(n_episodes, horizon)`` booleans (``None``: found on ``data``)
+    :return: ``{"passed", "reason", "value", "ks", "ks_p", "parts", "returns", "users"}`` (``parts``: per kind of
+        step, ``{"steps", "logged", "replayed", "gap", "allowed", "passed"}``, the returns per episode; ``users``: the
+        pinned :class:`~sb3_demer.start_latents.LoggedUsers`); a world without a Gaussian hidden state kept for the
+        episode (``deconfound``, ``episode_latent``, no ``hidden_types``) has no user to infer and fails without
+        simulating
     """
     from sb3_demer.evaluation.metrics import simulate_open_loop
     from sb3_demer.start_latents import keeps_episode_state, posterior_paths
@@ -217,16 +230,39 @@ def logged_users_check(world: World, data: TrajectoryDataset, logged: dict[str, 
     inner = getattr(world, "world", world)
     cfg = getattr(inner, "config", None)
     if not (getattr(cfg, "deconfound", False) and keeps_episode_state(cfg)):
-        return {"passed": False, "value": None, "ks": None, "ks_p": None, "returns": None, "users": None,
+        return {"passed": False, "value": None, "ks": None, "ks_p": None, "parts": None, "returns": None,
+                "users": None,
                 "reason": "it keeps no Gaussian hidden state per episode that the logged policy's model reads, so it "
                           "has no logged user to infer (needs deconfound, episode_latent and no hidden_types)"}
+    if aimed is None:
+        aimed = find_aimed_actions(data, seed=seed).logged
+    aimed = np.asarray(aimed, bool)
+    if aimed.shape != data.mask.shape:
+        raise ValueError(f"aimed: expected one flag per logged step, shape {data.mask.shape}, found {aimed.shape}")
     users = posterior_paths(inner, data, seed=seed)  # with a switching state, its switches too
     with logged_users(inner, users.noise, users.switches, users.states):
         replay = simulate_open_loop(world, data, transition, seed=seed)
-    returns = logged_rewards(replay, reward_fn).sum(1)
-    match = _returns_match(returns, logged_rewards(data, reward_fn).sum(1), logged, alpha, paired=True)
-    return {**match, "reason": "its replays of the logged actions from each logged user's posterior hidden state "
-                               + match["reason"], "returns": returns, "users": users}
+    rewards, logged_steps = logged_rewards(replay, reward_fn), logged_rewards(data, reward_fn)
+    returns = rewards.sum(1)
+    match = _returns_match(returns, logged_steps.sum(1), logged, alpha, paired=True)
+    parts = {name: _part_match(rewards, logged_steps, where & data.mask)
+             for name, where in (("aimed", aimed), ("unaimed", ~aimed))}
+    said = "; ".join(f"at the {name} steps ({p['steps']}) {p['replayed']:.3g} against {p['logged']:.3g} "
+                     f"({'within' if p['passed'] else 'beyond'} {p['allowed']:.2g})" for name, p in parts.items())
+    return {**match, "passed": match["passed"] and all(p["passed"] for p in parts.values()), "parts": parts,
+            "reason": f"its replays of the logged actions from each logged user's posterior hidden state "
+                      f"{match['reason']}; per episode, {said}", "returns": returns, "users": users}
+
+
+def _part_match(rewards: np.ndarray, logged: np.ndarray, where: np.ndarray) -> dict[str, Any]:
+    """The paired value test of :func:`logged_users_check` on the steps ``where`` only: each episode's reward summed
+    over them, replayed (``rewards``) against logged."""
+    diff = np.where(where, rewards - logged, 0.0).sum(1)
+    gap = float(diff.mean())
+    allowed = _Z_VALUE * float(diff.std(ddof=1) / math.sqrt(len(diff))) if len(diff) > 1 else 0.0
+    return {"steps": int(where.sum()), "logged": float(np.where(where, logged, 0.0).sum(1).mean()),
+            "replayed": float(np.where(where, rewards, 0.0).sum(1).mean()), "gap": gap, "allowed": allowed,
+            "passed": bool(abs(gap) <= allowed)}
 
 
 class _Pessimism:
@@ -344,13 +380,15 @@ class Certifier:
         self.users: dict[int, Any] = {}  # "counterfactual": a judge's logged users (start_latents.LoggedUsers)
         if self.confounding.confounded:
             self.judges = []
+            #: "counterfactual": the logged steps whose action was aimed (sb3_demer.aimed), checked apart
+            self.aimed = find_aimed_actions(data, seed=seed).logged if on_confounded == "counterfactual" else None
             for i, world in enumerate(self.worlds if on_confounded != "refuse" else []):
                 if on_confounded == "check":
                     check = logged_process_check(world, data, self.confounding, self.logged_value, reward_fn,
                                                  self._transition(world), alpha, seed)
                 else:
                     check = logged_users_check(world, data, self.logged_value, reward_fn, self._transition(world),
-                                               alpha, seed)
+                                               alpha, seed, self.aimed)
                 returns, users = check.pop("returns"), check.pop("users", None)
                 if check["passed"]:  # judged against its own account of the logged process
                     self.judges.append(i)

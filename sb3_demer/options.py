@@ -306,7 +306,7 @@ def _add_flag(group: Any, f: dataclasses.Field) -> None:
 
 def load_callable(spec: str, what: str) -> Any:
     """``MODULE:NAME`` (an importable module or a ``.py`` file path) -> the callable, or a ``ValueError`` naming the
-    module or the callable."""
+    module or the callable.  A file runs once, as an imported module does, and again only when it has changed."""
     module_name, sep, name = spec.rpartition(":")
     if not sep or not module_name or not name:
         raise ValueError(f"{what}: expected MODULE:NAME (a module path or a .py file, a colon, a callable's name), "
@@ -316,10 +316,14 @@ def load_callable(spec: str, what: str) -> Any:
             if not os.path.exists(module_name):
                 raise ValueError(f"{what}: no such file {module_name!r}")
             unique = f"_sb3_demer_user_{abs(hash(os.path.abspath(module_name)))}"
-            module_spec = importlib.util.spec_from_file_location(unique, module_name)
-            module = importlib.util.module_from_spec(module_spec)  # type: ignore[arg-type]
-            sys.modules[unique] = module
-            module_spec.loader.exec_module(module)  # type: ignore[union-attr]
+            stamp = os.stat(module_name).st_mtime_ns
+            module = sys.modules.get(unique)
+            if getattr(module, "__sb3_demer_stamp__", None) != stamp:  # run once per version of the file, as import
+                module_spec = importlib.util.spec_from_file_location(unique, module_name)
+                module = importlib.util.module_from_spec(module_spec)  # type: ignore[arg-type]
+                sys.modules[unique] = module
+                module_spec.loader.exec_module(module)  # type: ignore[union-attr]
+                module.__sb3_demer_stamp__ = stamp  # type: ignore[attr-defined]
         else:  # as a command-line tool would: modules of the current folder are importable
             if os.getcwd() not in sys.path:
                 sys.path.insert(0, os.getcwd())

@@ -209,6 +209,39 @@ def test_a_world_whose_mean_matches_through_a_few_runaway_episodes_fails_the_che
     assert not result["passed"] and result["ks_p"] < 0.01 and "otherwise than the logged episodes" in result["reason"]
 
 
+def test_a_world_whose_replays_match_only_through_errors_that_cancel_fails_the_check(deconfounded, monkeypatch):
+    import sb3_demer.evaluation.metrics as M
+    from sb3_demer.certificate import interval, logged_users_check
+
+    data, world = deconfounded
+    logged = interval(logged_rewards(data, reward).sum(1))
+    aimed = (data.act_a[..., 0] > 0.0) & data.mask  # a split of the steps, both parts in most episodes
+
+    def check(replay, **kwargs):  # the world's replays of the logged actions replaced by ``replay``
+        monkeypatch.setattr(M, "simulate_open_loop", lambda *args, **kw: replay)
+        return logged_users_check(world, data, logged, reward, transition, seed=0, **kwargs)
+
+    same = check(data, aimed=aimed)
+    assert same["passed"] and all(p["gap"] == 0.0 and p["passed"] for p in same["parts"].values())
+    assert same["parts"]["aimed"]["steps"] == int(aimed.sum()) and "at the aimed steps" in same["reason"]
+    # 0.5 too little at every aimed step and as much too much over the episode's other steps (each return unchanged),
+    # with the noise of a replay
+    n_aimed, n_other = aimed.sum(1, keepdims=True), (data.mask & ~aimed).sum(1, keepdims=True)
+    both = (n_aimed > 0) & (n_other > 0)
+    shift = np.where(aimed, -0.5, 0.5 * n_aimed / np.maximum(n_other, 1)) * both
+    shift = shift + np.random.default_rng(0).normal(0.0, 0.2, shift.shape) * data.mask
+    cancel = TrajectoryDataset.from_arrays(data.obs, data.act_a, (data.act_b + shift[..., None]).astype(np.float32))
+    result = check(cancel, aimed=aimed)
+    assert result["ks_p"] > 0.5 and " (within " in result["reason"]  # the returns match...
+    parts = result["parts"]  # ...and each kind of step is off
+    assert parts["aimed"]["gap"] < -0.5 and parts["unaimed"]["gap"] > 0.5 and not result["passed"]
+    assert "beyond" in result["reason"].split("per episode")[1]
+    with pytest.raises(ValueError, match="aimed: expected one flag per logged step"):
+        check(data, aimed=aimed[:, :-1])
+    found = check(data)  # the aimed steps found on the logs themselves: more than the 1% that aim at nothing
+    assert found["passed"] and found["parts"]["aimed"]["steps"] > 0.03 * data.mask.sum()
+
+
 class RunsAway(ActionFollows):
     """``b = a + noise``, except that a user whose last response was above 1 responds one more than that: a loop the
     logs never show, which carries a candidate that keeps it going to states beyond the logged range."""

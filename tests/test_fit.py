@@ -149,6 +149,22 @@ def test_every_task_takes_recipe_and_its_flags_win():
         assert train._overrides(args)["trainer"] == "likelihood"
 
 
+def test_a_file_runs_once_per_version_however_often_it_is_loaded(tmp_path):
+    import os
+
+    from sb3_demer.fit import load_callable
+
+    runs, rules = tmp_path / "runs.txt", tmp_path / "rules.py"
+    body = "open({runs!r}, 'a').write('x')\ndef reward(obs, act_a, act_b):\n    return act_b[:, 0] * {k}\n"
+    rules.write_text(body.format(runs=str(runs), k=1))
+    first, again = load_callable(f"{rules}:reward", "reward"), load_callable(f"{rules}:reward", "reward")
+    assert first is again and runs.read_text() == "x"  # loaded twice, run once
+    rules.write_text(body.format(runs=str(runs), k=3))
+    os.utime(rules, ns=(os.stat(rules).st_atime_ns, os.stat(rules).st_mtime_ns + 10**9))  # a later version
+    changed = load_callable(f"{rules}:reward", "reward")
+    assert runs.read_text() == "xx" and changed(None, None, np.ones((2, 1))).tolist() == [3.0, 3.0]
+
+
 def test_a_module_of_the_current_folder_is_importable_by_name(tmp_path, monkeypatch):
     from sb3_demer.fit import load_callable
 
