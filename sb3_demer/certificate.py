@@ -21,8 +21,9 @@ the same logs promises it alike (an ensemble's lower bound then certifies the wo
    hidden state the world draws afresh, would miss it).  Worlds that fail are left out, with their numbers; if none
    is left, nothing is certified.  With ``on_confounded="counterfactual"`` a world with an episode latent judges per
    logged user instead (:func:`logged_users_check`): each held-out episode's posterior hidden state is inferred,
-   that episode's logged actions are replayed from it (they must earn the episode's return, paired, and the logs'
-   distribution), and the candidate runs from the same states: no model of the logged policy enters the verdict.
+   that episode's logged actions are replayed from it (they must earn the episode's return, paired, at the aimed
+   steps and at the others apart, and the logs' distribution), and the candidate runs from the same states: no model
+   of the logged policy enters the verdict.
 3. **Where the logs are silent, assume the worst** (SPIBB's principle).  The candidate runs in each world from the
    logs' start states; at every step whose action the logs do not support (its score under a model of the logged
    policy, :class:`~sb3_demer.uncertainty.BehaviourSupport`, beyond the 99% quantile (``1 - support_quantile``) of the
