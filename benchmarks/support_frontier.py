@@ -1,5 +1,5 @@
 """What a certificate that holds only where the logs speak could deploy, and what the worlds say of it: ``python -m
-benchmarks.support_frontier RUN_DIR [RUN_DIR ...] [--worlds W ...]``.
+benchmarks.support_frontier RUN_DIR [RUN_DIR ...] [--worlds W ...] [--latent-switch auto|RATE]``.
 
 A certificate that floors every step outside the logs' support (:class:`~sb3_demer.certificate.Certifier`, SPIBB's
 principle) can at best deploy a policy that stays inside it.  On the confounded recommender the logs hold few runs of
@@ -14,6 +14,11 @@ The family: ``focus`` (at every step, the heuristic; at half the steps, drawn at
 [-1, x]``: the clicked topic's score at ``+1`` and every other score uniform in ``[-1, x]`` (a slate mostly of that
 topic, whose other scores look like the exploring logged policy's), random scores before the first click.  Prints a
 markdown table and writes ``support_frontier.json`` beside this file (``--out`` to change).
+
+``--latent-switch`` asks the saved worlds again with their kept hidden state allowed to switch
+(``WorldConfig.latent_switch``; ``auto``: the rate estimated from the run's training logs,
+:func:`~sb3_demer.start_latents.estimate_switch_rate`).  A switching world's networks are fitted with the state kept,
+so this is the world that the same run with ``latent_switch`` would have saved.
 """
 
 from __future__ import annotations
@@ -58,8 +63,22 @@ FAMILY = {"focus (heuristic)": (1.0, -1.0, -1.0), "focus 0.5": (0.5, -1.0, -1.0)
           "tilt [-1, 0]": (1.0, -1.0, 0.0), "tilt [-1, 0.25]": (1.0, -1.0, 0.25), "random": (0.0, -1.0, 1.0)}
 
 
-def frontier_run(run_dir: str, worlds: list[str] | None) -> dict[str, Any]:
-    """One run: every policy of the family in truth (its return, its share of unsupported steps) and in each world."""
+def with_switch(model: Any, train: Any, switch: str | float, seed: int) -> float:
+    """Let ``model``'s kept hidden state switch at ``switch`` per step (``"auto"``: estimated from ``train``); returns
+    the rate.  Raises the config's own ``ValueError`` where the world keeps no state that may switch."""
+    import dataclasses
+
+    from sb3_demer.start_latents import estimate_switch_rate
+
+    inner = model.world
+    rate = estimate_switch_rate(inner, train, seed=seed)[0] if switch == "auto" else float(switch)
+    inner.config = dataclasses.replace(inner.config, latent_switch=rate)
+    return rate
+
+
+def frontier_run(run_dir: str, worlds: list[str] | None, switch: str | float | None = None) -> dict[str, Any]:
+    """One run: every policy of the family in truth (its return, its share of unsupported steps) and in each world
+    (with ``switch``, its kept state switching: :func:`with_switch`)."""
     import torch as th
 
     from sb3_demer.certificate import Certifier, against_truth
@@ -90,10 +109,12 @@ def frontier_run(run_dir: str, worlds: list[str] | None) -> dict[str, Any]:
                "unsupported": outside[name], "worlds": {}} for name in FAMILY}, "checks": {}}
     for world in names:
         model = first["model"] if world == names[0] else load_recommender_world(run_dir, world)["model"]
+        rate = None if switch is None else with_switch(model, train, switch, cfg.seed)
         policies = {name: ClickFollowing(*args, seed=cfg.seed) for name, args in FAMILY.items()}
         certifier = Certifier(test, [model], R.platform_reward, transition, seed=cfg.seed, confounding=confounding,
                               on_confounded="counterfactual")
-        out["checks"][world] = {k: certifier.checks[0].get(k) for k in ("passed", "reason", "parts")}
+        out["checks"][world] = {**{k: certifier.checks[0].get(k) for k in ("passed", "reason", "parts")},
+                                "latent_switch": rate}
         certs = against_truth(certifier, policies, true, logged)
         for name in FAMILY:
             promised = episode_outcomes(model, ClickFollowing(*FAMILY[name], seed=cfg.seed), R.platform_reward,
@@ -137,9 +158,12 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", help="finished recommender runs")
     parser.add_argument("--worlds", nargs="+", default=None, help="the runs' worlds to ask (default: all)")
+    parser.add_argument("--latent-switch", default=None, help="let the worlds' kept hidden state switch at this rate "
+                                                                   "per step ('auto': estimated from the training logs)")
     parser.add_argument("--out", default=os.path.join(HERE, "support_frontier.json"))
     args = parser.parse_args(argv)
-    results = [frontier_run(r, args.worlds) for r in args.runs]
+    switch = args.latent_switch if args.latent_switch in (None, "auto") else float(args.latent_switch)
+    results = [frontier_run(r, args.worlds, switch) for r in args.runs]
     print(table(results))
     with open(args.out, "w") as f:
         json.dump(results, f, indent=2, default=float)

@@ -85,3 +85,17 @@ def test_the_precision_benchmark_recovers_the_true_boredom_and_values_the_true_r
     for make in (P.POLICIES["logged"], P.POLICIES["tilt [-1, 0]"]):  # its users are the true world's
         truth = R.RecommenderWorld(2000, P.HORIZON, P.CONFOUNDING, seed=4).rollout(make(0), seed=4)["returns"].mean()
         assert abs(P.value(R.click_probabilities, make(0), 2000, 4) - truth) < 0.2
+
+
+def test_the_frontier_lets_a_saved_kept_state_switch_and_names_a_world_that_cannot(toy_data):
+    from benchmarks.support_frontier import with_switch
+
+    train = toy_data[0]
+    kept = DEMER(train, toy.toy_transition, deconfound=True, hidden_memory=True, episode_latent=True,
+                 start_latents="posterior", trainer="likelihood", **small_model_kwargs())
+    assert with_switch(kept, train, 0.03, seed=0) == 0.03 and kept.world.config.latent_switch == 0.03
+    rate = with_switch(kept, train, "auto", seed=0)  # estimated from the logs
+    assert 0.0 <= rate < 1.0 and kept.world.config.latent_switch == rate
+    plain = DEMER(train, toy.toy_transition, **small_model_kwargs())
+    with pytest.raises(ValueError, match="latent_switch"):
+        with_switch(plain, train, 0.03, seed=0)
