@@ -158,8 +158,9 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", help="finished recommender runs")
     parser.add_argument("--worlds", nargs="+", default=None, help="the runs' worlds to ask (default: all)")
-    parser.add_argument("--latent-switch", default=None, help="let the worlds' kept hidden state switch at this rate "
-                                                                   "per step ('auto': estimated from the training logs)")
+    parser.add_argument("--latent-switch", default=None,
+                        help="let the worlds' kept hidden state switch at this rate per step ('auto': estimated from "
+                             "the training logs)")
     parser.add_argument("--out", default=os.path.join(HERE, "support_frontier.json"))
     args = parser.parse_args(argv)
     switch = args.latent_switch if args.latent_switch in (None, "auto") else float(args.latent_switch)
