@@ -220,10 +220,10 @@ def logged_users_check(world: World, data: TrajectoryDataset, logged: dict[str, 
 
     :param aimed: which steps of ``data`` are aimed, ``(n_episodes, horizon)`` booleans (``None``: found on ``data``)
     :return: ``{"passed", "reason", "value", "ks", "ks_p", "parts", "returns", "users"}`` (``parts``: per kind of
-        step, ``{"steps", "logged", "replayed", "gap", "allowed", "passed"}``, the returns per episode; ``users``: the
-        pinned :class:`~sb3_demer.start_latents.LoggedUsers`); a world without a Gaussian hidden state kept for the
-        episode (``deconfound``, ``episode_latent``, no ``hidden_types``) has no user to infer and fails without
-        simulating
+        step, ``{"steps", "logged", "replayed", "gap", "allowed", "passed"}``, means over the episodes of each one's
+        reward summed over those steps; ``users``: the pinned :class:`~sb3_demer.start_latents.LoggedUsers`); a world
+        without a Gaussian hidden state kept for the episode (``deconfound``, ``episode_latent``, no ``hidden_types``)
+        has no user to infer and fails without simulating
     """
     from sb3_demer.evaluation.metrics import simulate_open_loop
     from sb3_demer.start_latents import keeps_episode_state, posterior_paths
@@ -379,10 +379,11 @@ class Certifier:
         self.checks: list[dict[str, Any]] = []  # on confounded logs: every world's check
         self.judges = list(range(len(self.worlds)))  # the worlds that judge a candidate
         self.users: dict[int, Any] = {}  # "counterfactual": a judge's logged users (start_latents.LoggedUsers)
+        self.aimed: np.ndarray | None = None  # "counterfactual": the logged steps whose action was aimed, checked apart
         if self.confounding.confounded:
             self.judges = []
-            #: "counterfactual": the logged steps whose action was aimed (sb3_demer.aimed), checked apart
-            self.aimed = find_aimed_actions(data, seed=seed).logged if on_confounded == "counterfactual" else None
+            if on_confounded == "counterfactual":
+                self.aimed = find_aimed_actions(data, seed=seed).logged
             for i, world in enumerate(self.worlds if on_confounded != "refuse" else []):
                 if on_confounded == "check":
                     check = logged_process_check(world, data, self.confounding, self.logged_value, reward_fn,
