@@ -24,7 +24,9 @@ episode's users did at their other steps beyond what the observation tells.
 ``LikelihoodConfig(response_steps="unaimed")`` (and SUP's ``BCConfig``) fits the response on the other steps only.  It
 needs a logged policy that explores at some steps: where every action is aimed, no step is left to learn from, and
 a response fitted on the unaimed steps must extrapolate to the aimed region (``WorldConfig(action_effect="linear")``
-makes that extrapolation linear in the action; docs/deconfounding.md).
+makes that extrapolation linear in the action; docs/deconfounding.md).  ``response_steps="pinned"`` keeps every step's
+response as evidence, but lets the aimed ones move only the hidden state: the unaimed steps alone fix what the action
+does.
 """
 
 from __future__ import annotations

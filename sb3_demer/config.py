@@ -477,7 +477,7 @@ class DiscriminatorConfig(_Config):
 
 
 #: which logged steps a response is fitted on (``response_steps``)
-RESPONSE_STEPS = ("all", "unaimed")
+RESPONSE_STEPS = ("all", "unaimed", "pinned")
 
 
 @dataclass(frozen=True)
@@ -493,7 +493,12 @@ class _ResponseSteps:
                                         "the action's own effect; at the aimed steps a hidden state still reads the "
                                         "platform's action, not the response.  Pair it with "
                                         "``WorldConfig(action_effect=\"linear\")``, which extrapolates to the "
-                                        "aimed region linearly (docs/deconfounding.md)", choices=RESPONSE_STEPS)
+                                        "aimed region linearly; ``\"pinned\"``, for a world with a hidden memory "
+                                        "(``LikelihoodConfig`` only): every step's response is evidence, but at the "
+                                        "aimed steps its gradient reaches the hidden state alone, not the response's "
+                                        "own parameters, so the unaimed steps pin what the action does and the aimed "
+                                        "steps' responses tell only who the user is (docs/deconfounding.md)",
+                                        choices=RESPONSE_STEPS)
 
     def _check_response_steps(self) -> None:
         if self.response_steps not in RESPONSE_STEPS:
@@ -519,6 +524,9 @@ class BCConfig(_ResponseSteps, _Config):
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate: expected > 0, found {self.learning_rate}")
         self._check_response_steps()
+        if self.response_steps == "pinned":
+            raise ValueError("response_steps: 'pinned' leaves the aimed steps' responses to a hidden state, which SUP "
+                             "has none of; found response_steps='pinned', expected 'all' or 'unaimed'")
 
 
 @documented
@@ -549,8 +557,9 @@ class LikelihoodConfig(_ResponseSteps, _Config):
                                           "deconfounding world (``WorldConfig.deconfound``), where it is what makes "
                                           "the hidden state carry what the logged policy read "
                                           "(docs/deconfounding.md), off otherwise")
-    aimed_component: bool = option(False, "with ``response_steps=\"unaimed\"`` and a mixture of two Gaussians as "
-                                          "the deconfounding world's model of the logged policy "
+    aimed_component: bool = option(False, "with ``response_steps=\"unaimed\"`` (or ``\"pinned\"``) and a "
+                                          "mixture of two Gaussians as the deconfounding world's model of the logged "
+                                          "policy "
                                           "(``WorldConfig.platform_components=2``): the detector's flags name each "
                                           "logged step's component, the second (the narrower at the start) for the "
                                           "aimed steps and the first for the others, and ``pi_a`` is fitted to the "
@@ -585,9 +594,9 @@ class LikelihoodConfig(_ResponseSteps, _Config):
         self._check_response_steps()
         if not isinstance(self.aimed_component, bool):
             raise ValueError(f"aimed_component: expected True or False, found {self.aimed_component!r}")
-        if self.aimed_component and self.response_steps != "unaimed":
+        if self.aimed_component and self.response_steps == "all":
             raise ValueError(f"aimed_component: the components are named by the aimed steps' detector, which runs "
-                             f"with response_steps='unaimed', found response_steps={self.response_steps!r}")
+                             f"with response_steps='unaimed' or 'pinned', found response_steps={self.response_steps!r}")
 
 
 

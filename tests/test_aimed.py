@@ -8,6 +8,7 @@ from sb3_demer import DEMER, SUP
 from sb3_demer.aimed import find_aimed_actions
 from sb3_demer.config import BCConfig, LikelihoodConfig, WorldConfig
 from sb3_demer.data import TrajectoryDataset
+from sb3_demer.training.likelihood import actor_parameters, pinned_response
 from sb3_demer.world import ReconstructedWorld, platform_input
 from tests.test_discrete import ClickTransition, click_logs
 
@@ -272,6 +273,49 @@ def test_a_world_with_a_hidden_memory_treats_the_aimed_responses_as_unobserved()
     assert np.isfinite(model.trainer.best_val_nll)
 
 
+def test_pinned_steps_are_the_detectors_aimed_steps_and_every_response_stays_evidence():
+    data, _ = aim_or_explore_logs(60, 8, 0.3, seed=3)
+    model = DEMER(data, transition, trainer="likelihood", hidden_dim=2, hidden_memory=True, deconfound=True,
+                  episode_latent=True, net_arch=[16, 16], seed=0, likelihood_kwargs={"response_steps": "pinned"})
+    trainer = model.trainer
+    fit_idx, _ = data.split_index(trainer.config.val_fraction, seed=0)
+    episodes = trainer._fit_episodes
+    assert th.equal(episodes.response, episodes.mask)  # no response is dropped
+    assert th.equal(episodes.pinned, th.as_tensor(trainer.aimed.logged[fit_idx] & data.mask[fit_idx]))
+    assert 0 < int(episodes.pinned.sum()) < int(episodes.mask.sum())
+    model.learn(2 * data.n_steps)
+    assert np.isfinite(model.trainer.best_val_nll)
+
+
+def test_a_pinned_response_keeps_its_value_and_sends_its_gradient_to_the_hidden_state_alone():
+    data, _ = aim_or_explore_logs(20, 4, 0.3)
+    model = DEMER(data, transition, trainer="likelihood", hidden_dim=2, hidden_memory=True, deconfound=True,
+                  episode_latent=True, net_arch=[16, 16], seed=0, likelihood_kwargs={"response_steps": "pinned"})
+    policy = model.world.joint_policy
+    s, n = 3, 5
+    gen = th.Generator().manual_seed(0)
+    x = th.randn(s * n, 4, generator=gen)  # <o_A, a_A>
+    act_b = th.randn(s * n, 1, generator=gen)
+    pinned = th.tensor([True, False, True, False, False])
+
+    def grads(which):
+        policy.zero_grad()
+        hidden = th.randn(s * n, 2, generator=th.Generator().manual_seed(1)).requires_grad_()
+        dist = policy._get_action_dist_from_latent(policy.mlp_extractor.actor_given_hidden(x, hidden))
+        log_prob = dist.log_prob(act_b).reshape(s, n)
+        out = pinned_response(policy, x, hidden, act_b, log_prob, pinned)
+        th.testing.assert_close(out, log_prob)
+        out[:, which].sum().backward()
+        params = [p.grad for p in actor_parameters(policy) if p.grad is not None]
+        return max((float(g.abs().max()) for g in params), default=0.0), hidden.grad.reshape(s, n, 2)
+
+    theta, hidden = grads(pinned)
+    assert theta == 0.0  # the pinned steps move no parameter of the response
+    assert float(hidden[:, pinned].abs().sum()) > 0  # ... but do move the hidden state
+    theta, _ = grads(~pinned)
+    assert theta > 0  # the others fit the response as always
+
+
 def test_named_components_make_the_aiming_one_point_where_the_kept_hidden_state_says():
     """With the detector's flags naming the components, the second component of the world's model of the logged
     policy is the aim: its weight is the share of the steps found aimed, its mean lies at a corner of the score box
@@ -320,6 +364,11 @@ def test_named_components_make_the_aiming_one_point_where_the_kept_hidden_state_
     (lambda: LikelihoodConfig(aimed_component=True), "aimed_component: .* found response_steps='all'"),
     (lambda: LikelihoodConfig(response_steps="unaimed", aimed_component=1), "aimed_component: expected True or "
                                                                              "False, found 1"),
+    (lambda: BCConfig(response_steps="pinned"), "response_steps: 'pinned' .* SUP .* found response_steps='pinned'"),
+    (lambda: DEMER(*aim_or_explore_logs(20, 4, 0.3)[:1], transition, trainer="likelihood", hidden_dim=2,
+                   likelihood_kwargs={"response_steps": "pinned"}),
+     "response_steps: 'pinned' .* expected a world with hidden_memory=True and hidden_dim > 0, found "
+     "hidden_memory=False, hidden_dim=2"),
     (lambda: DEMER(*aim_or_explore_logs(20, 4, 0.3)[:1], transition, trainer="likelihood", hidden_memory=True,
                    deconfound=True, likelihood_kwargs={"response_steps": "unaimed", "aimed_component": True}),
      "aimed_component: .* found deconfound=True, hidden_memory=True, platform_components=1"),

@@ -273,6 +273,11 @@ VARIANTS: dict[str, Variant] = {
                              "DEMER-exo-all whose response is linear in the slate's shares (action_map): with the "
                              "effect's form known, the unaimed steps pin it, which is meant to leave the aimed steps' "
                              "excess clicks to the hidden state"),
+    "DEMER-map-pin": Variant("DEMER", {**_EXO, **_SHARES, "start_latents": "posterior",
+                                       "likelihood_kwargs": {"response_steps": "pinned", "aimed_component": True}},
+                             "DEMER-map-post whose response reads every logged step, the aimed ones as evidence about "
+                             "the hidden state alone (response_steps='pinned'): the unaimed steps pin the slate's "
+                             "effect, the aimed steps' clicks say who the user is"),
     "DEMER-hmm-exo": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8,
                                        "platform_components": 2, "action_effect": "linear",
                                        "response_obs": "exogenous",

@@ -58,7 +58,9 @@ class LoggedEpisodes(NamedTuple):
     response is evidence, 0 where it is treated as unobserved: padding, and aimed steps with
     ``response_steps="unaimed"``); ``component`` ``(n_episodes, T)``, where known, the index of the mixture
     component of the logged policy's model that chose each logged action (``LikelihoodConfig.aimed_component``;
-    ``None``: unknown everywhere)."""
+    ``None``: unknown everywhere); ``pinned`` ``(n_episodes, T)``, where given, 1 at the steps whose response is
+    evidence about the hidden state only (``response_steps="pinned"``: in training, their gradient does not reach the
+    response's parameters; ``None``: nowhere)."""
 
     obs: th.Tensor
     act_a: th.Tensor
@@ -66,21 +68,25 @@ class LoggedEpisodes(NamedTuple):
     mask: th.Tensor
     response: th.Tensor
     component: th.Tensor | None = None
+    pinned: th.Tensor | None = None
 
     def subset(self, idx: th.Tensor) -> LoggedEpisodes:
         return LoggedEpisodes(*(None if x is None else x[idx] for x in self))
 
 
 def normalised_episodes(spec: DataSpec, data: TrajectoryDataset, device: th.device | str = "cpu",
-                        response: np.ndarray | None = None, component: np.ndarray | None = None) -> LoggedEpisodes:
+                        response: np.ndarray | None = None, component: np.ndarray | None = None,
+                        pinned: np.ndarray | None = None) -> LoggedEpisodes:
     """``data``'s episodes in the agents' normalised units (padding normalised too, and masked); ``response``: the
     steps ``(n_episodes, T)`` whose logged response is evidence (``None``: every valid step); ``component``: the
-    logged actions' known mixture components ``(n_episodes, T)`` (``None``: unknown)."""
+    logged actions' known mixture components ``(n_episodes, T)`` (``None``: unknown); ``pinned``: the steps
+    ``(n_episodes, T)`` whose response informs the hidden state only (``None``: none)."""
     counts = data.mask if response is None else data.mask & response
     parts = (spec.obs_norm.normalize(data.obs), spec.act_a_norm.normalize(data.act_a),
              spec.act_b_norm.normalize(data.act_b), data.mask.astype(np.float32), counts.astype(np.float32))
     known = None if component is None else th.as_tensor(np.asarray(component, np.int64), device=device)
-    return LoggedEpisodes(*(th.as_tensor(np.asarray(x, np.float32), device=device) for x in parts), known)
+    held = None if pinned is None else th.as_tensor(np.asarray(data.mask & pinned, bool), device=device)
+    return LoggedEpisodes(*(th.as_tensor(np.asarray(x, np.float32), device=device) for x in parts), known, held)
 
 
 def memory_dim(policy: nn.Module) -> int:
@@ -180,7 +186,10 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
                           ).reshape(s, n_ep)
             latent = ext.actor_given_hidden(x_flat, hidden)
         dist = policy._get_action_dist_from_latent(latent)
-        log_w = dist.log_prob(agent_actions(policy.action_space, episodes.act_b[:, t].repeat(s, 1))).reshape(s, n_ep)
+        act_b = agent_actions(policy.action_space, episodes.act_b[:, t].repeat(s, 1))
+        log_w = dist.log_prob(act_b).reshape(s, n_ep)
+        if episodes.pinned is not None and th.is_grad_enabled() and bool(episodes.pinned[:, t].any()):
+            log_w = pinned_response(policy, x.reshape(s * n_ep, -1), hidden, act_b, log_w, episodes.pinned[:, t])
         log_w = log_w * episodes.response[:, t] + correction  # an unobserved response weighs nothing
         if platform is not None:  # the logged platform action is evidence about the hidden state as well
             obs_h = th.cat([episodes.obs[:, t].repeat(s, 1), hidden], dim=1)
@@ -208,6 +217,21 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
                 hidden = th.gather(hidden, 0, ancestors[..., None].expand(s, n_ep, hid))
             memory = th.where(alive[None, :, None], policy.memory_of(hidden), memory)
     return th.stack(out, dim=1) * episodes.mask
+
+
+def pinned_response(policy: ActorCriticPolicy, x: th.Tensor, hidden: th.Tensor, act_b: th.Tensor,
+                    log_prob: th.Tensor, pinned: th.Tensor) -> th.Tensor:
+    """``log_prob`` ``(S, n_episodes)``, the response's log-density of the logged ``act_b`` given ``x`` (``o_A``,
+    ``a_A``) and the particles' ``hidden`` (``(S * n_episodes, ...)`` rows), with the same values but, in the
+    episodes ``pinned`` ``(n_episodes,)`` booleans, a gradient that reaches the response's parameters not at all and
+    the hidden state (and what drew it: ``pi_h``, the posterior) in full (``response_steps="pinned"``).
+
+    ``f(theta, h) - f(theta, sg(h)) + sg(f(theta, sg(h)))``: the value is ``f``'s, the gradient in ``theta`` cancels
+    between the first two terms, the one in ``h`` is the first term's (``sg``: no gradient).  One more pass of the
+    response's network, on the rows' hidden state detached."""
+    held = policy._get_action_dist_from_latent(policy.mlp_extractor.actor_given_hidden(x, hidden.detach()))
+    log_held = held.log_prob(act_b).reshape(log_prob.shape)
+    return th.where(pinned[None], log_prob - log_held + log_held.detach(), log_prob)
 
 
 def switched_memory(policy: ActorCriticPolicy, episodes: LoggedEpisodes, memory: th.Tensor, switch: th.Tensor,

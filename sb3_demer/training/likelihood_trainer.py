@@ -130,21 +130,24 @@ class LikelihoodTrainer(TrainerBase):
         fit, val = data.subset(fit_idx), data.subset(val_idx)
         to_t = lambda d: tuple(th.as_tensor(x, device=self.device) for x in normalised_steps(spec, d))  # noqa: E731
         self._fit, self._val = to_t(fit), to_t(val)
-        #: the detector of the aimed steps (``response_steps="unaimed"``), else None
-        counts, self.aimed = self._response_steps(data, config)
+        #: the detector of the aimed steps (``response_steps="unaimed"`` or ``"pinned"``), else None
+        counts, pinned, self.aimed = self._response_steps(data, config)
         fit_counts, val_counts = (None, None) if counts is None else (counts[fit_idx], counts[val_idx])
+        fit_pinned, val_pinned = (None, None) if pinned is None else (pinned[fit_idx], pinned[val_idx])
         #: the response's logged steps (all of them unless ``response_steps="unaimed"``)
         self._fit_b, self._val_b = (_steps_where(self._fit, fit, fit_counts, self.device),
                                     _steps_where(self._val, val, val_counts, self.device))
         memory = world_config.hidden_memory  # pi_hb's likelihood is then that of whole episodes
         fit_labels, val_labels = self._components(config, fit_idx, val_idx)
-        fit_episodes = normalised_episodes(spec, fit, self.device, fit_counts, fit_labels) if memory else None
+        fit_episodes = (normalised_episodes(spec, fit, self.device, fit_counts, fit_labels, fit_pinned)
+                        if memory else None)
         self._fit_episodes = fit_episodes
         if world_config.hidden_types and fit.n_episodes < world_config.hidden_types:
             raise ValueError(f"hidden_types: the types start from a clustering of the training episodes: expected at "
                              f"least {world_config.hidden_types} of them after the held-out split, found "
                              f"{fit.n_episodes}")
-        self._val_episodes = normalised_episodes(spec, val, self.device, val_counts, val_labels) if memory else None
+        self._val_episodes = (normalised_episodes(spec, val, self.device, val_counts, val_labels, val_pinned)
+                              if memory else None)
         n_samples = getattr(config, "n_samples", 1)
         self._batches = {name: minibatches(name, role, policy, self._fit if role == "a" else self._fit_b, fit_episodes,
                                            config.batch_size, self.world.hidden_dim, n_samples, self.generators[name],
@@ -156,20 +159,30 @@ class LikelihoodTrainer(TrainerBase):
         if init is not None:
             self._load_training_state(init)
 
-    def _response_steps(self, data: TrajectoryDataset, config: Any) -> tuple[np.ndarray | None, Any]:
-        """``(steps, detector)``: where the response is fitted (``config.response_steps``), ``(n_episodes, horizon)``
-        booleans of ``data``, and the :class:`~sb3_demer.aimed.AimedActions` that found the others; ``(None, None)``
-        for every step."""
-        if getattr(config, "response_steps", "all") == "all":
-            return None, None
+    def _response_steps(self, data: TrajectoryDataset, config: Any
+                        ) -> tuple[np.ndarray | None, np.ndarray | None, Any]:
+        """``(steps, pinned, detector)`` for ``config.response_steps``: where the response is fitted and where its
+        fit reaches the hidden state only, each ``(n_episodes, horizon)`` booleans of ``data`` or ``None`` (every
+        step; none), and the :class:`~sb3_demer.aimed.AimedActions` that found the aimed steps (``None`` with
+        ``"all"``)."""
+        steps = getattr(config, "response_steps", "all")
+        if steps == "all":
+            return None, None, None
+        if steps == "pinned" and not (self.world_config.hidden_memory and self.world_config.hidden_dim > 0):
+            raise ValueError(f"response_steps: 'pinned' leaves the aimed steps' responses to a persistent hidden "
+                             f"state, expected a world with hidden_memory=True and hidden_dim > 0, found "
+                             f"hidden_memory={self.world_config.hidden_memory}, "
+                             f"hidden_dim={self.world_config.hidden_dim}")
         aimed = find_aimed_actions(data, seed=0 if config.seed is None else config.seed)
         if self.verbose:
-            print(f"response_steps='unaimed': {aimed}")
+            print(f"response_steps={steps!r}: {aimed}")
+        if steps == "pinned":
+            return None, data.mask & aimed.logged, aimed
         counts = data.mask & ~aimed.logged
         if not counts.any():
             raise ValueError(f"response_steps: every logged step's action is aimed ({aimed}): no step is left to fit "
-                             f"the response on; use response_steps='all'")
-        return counts, aimed
+                             f"the response on; use response_steps='all' or 'pinned'")
+        return counts, None, aimed
 
     def _components(self, config: Any, fit_idx: np.ndarray, val_idx: np.ndarray
                     ) -> tuple[np.ndarray | None, np.ndarray | None]:
