@@ -168,7 +168,7 @@ class LikelihoodTrainer(TrainerBase):
         steps = getattr(config, "response_steps", "all")
         if steps == "all":
             return None, None, None
-        if steps == "pinned" and not (self.world_config.hidden_memory and self.world_config.hidden_dim > 0):
+        if steps == "pinned" and not self.world_config.hidden_memory:  # WorldConfig: a memory has hidden_dim > 0
             raise ValueError(f"response_steps: 'pinned' leaves the aimed steps' responses to a persistent hidden "
                              f"state, expected a world with hidden_memory=True and hidden_dim > 0, found "
                              f"hidden_memory={self.world_config.hidden_memory}, "
@@ -177,7 +177,7 @@ class LikelihoodTrainer(TrainerBase):
         if self.verbose:
             print(f"response_steps={steps!r}: {aimed}")
         if steps == "pinned":
-            return None, data.mask & aimed.logged, aimed
+            return None, aimed.logged, aimed  # normalised_episodes masks the padding
         counts = data.mask & ~aimed.logged
         if not counts.any():
             raise ValueError(f"response_steps: every logged step's action is aimed ({aimed}): no step is left to fit "
