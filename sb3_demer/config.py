@@ -81,6 +81,8 @@ ACTION_EFFECTS = ("mlp", "linear", "additive", "factored", "mapped")
 ADDITIVE_KNOTS = (-1.0, 0.0, 1.0)
 #: the action effects in which ``pi_b`` is linear in (a basis of) the columns of ``a_A`` (and ``linear_obs``)
 LINEAR_EFFECTS = ("linear", "additive", "factored", "mapped")
+#: how a response linear in the action reads the hidden state (``WorldConfig.hidden_effect``)
+HIDDEN_EFFECTS = ("any", "centred")
 #: which observation columns ``pi_h`` and ``pi_b`` read (``WorldConfig.response_obs``)
 RESPONSE_OBS = ("all", "exogenous")
 #: where a simulated episode's kept hidden state comes from (``WorldConfig.start_latents``)
@@ -225,6 +227,19 @@ class WorldConfig(_Config):
                                 "function, which a policy that builds histories the logs never hold can exploit, "
                                 "while a linear effect extrapolates by its slope (docs/deconfounding.md).  0: none",
                              minimum=0)
+    hidden_effect: str = option("any", "beyond the paper, with ``action_effect`` one of :data:`LINEAR_EFFECTS` and a "
+                                       "hidden confounder: how ``pi_b``'s intercept and coefficients read ``a_H``: "
+                                       "``\"any\"``, one network of ``<o_A, a_H>``; ``\"centred\"``, an action "
+                                       "part that reads ``o_A`` alone plus a hidden part linear in ``a_H`` less its "
+                                       "mean over the hidden states drawn (a batch's in training, a running mean "
+                                       "saved with the weights in simulation), ``body(o_A) + B(o_A) (a_H - mean "
+                                       "a_H)`` (:class:`~sb3_demer.policies.VaryingCoefficients`).  The hidden part "
+                                       "then averages to nothing over the users: the slate's average effect is the "
+                                       "action part's, and the hidden part says only how users differ from it.  "
+                                       "With ``LikelihoodConfig(response_steps=\"pinned\")`` the aimed steps' "
+                                       "gradient reaches the hidden part as well as the hidden state, so those "
+                                       "steps can teach how strongly users differ but not that an aimed-looking "
+                                       "slate pays for everyone (docs/deconfounding.md)", choices=HIDDEN_EFFECTS)
     response_obs: str = option("all", "which observation columns the hidden agent ``pi_h`` and the response "
                                       "``pi_b`` read: ``\"all\"``; ``\"exogenous\"``, beyond the paper, with "
                                       "``hidden_memory``: only those the transition computes without the responses "
@@ -299,6 +314,11 @@ class WorldConfig(_Config):
         if self.linear_obs and self.action_effect not in LINEAR_EFFECTS:
             raise ValueError(f"linear_obs: observation columns read linearly beside the action need a response linear "
                              f"in it: expected action_effect in {LINEAR_EFFECTS}, found {self.action_effect!r}")
+        if self.hidden_effect == "centred" and not (self.action_effect in LINEAR_EFFECTS and self.hidden_dim):
+            raise ValueError(f"hidden_effect: a centred hidden part of a response's coefficients needs a response "
+                             f"linear in the action and a hidden state: expected action_effect in {LINEAR_EFFECTS} "
+                             f"and hidden_dim > 0, found action_effect={self.action_effect!r}, hidden_dim="
+                             f"{self.hidden_dim}")
         if (self.action_effect == "mapped") != bool(self.action_map):
             raise ValueError(f"action_map: a response linear in a known map of the action needs both: expected "
                              f"action_effect='mapped' with action_map='MODULE:NAME', found action_effect="

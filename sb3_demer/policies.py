@@ -156,13 +156,28 @@ class VaryingCoefficients(nn.Module):
         tensor -> ``(n, m)``, that replaces them; ``None``: none
     :param act_mean: with ``action_map``, those columns' normalising mean (raw = normalised * std + mean)
     :param act_std: with ``action_map``, their normalising spread
+    :param centred: ``(hidden_dim, body_dim)``: ``phi = body(o_A) + B(o_A) (a_H - c)``, the body reads ``o_A`` alone
+        and ``B``, a network of ``o_A`` with ``features_arch``'s layers, gives a ``body_dim x hidden_dim`` matrix
+        (``WorldConfig.hidden_effect="centred"``).  ``c`` is the mean of the rows' ``a_H`` where a gradient is
+        taken in training mode (the batch's hidden states: their hidden part sums to zero, so no shift of them all
+        acts as an action part), and the buffer ``hidden_centre`` otherwise, a running mean of those batches saved
+        with the weights; ``(0, 0)``: ``phi = body(<o_A, a_H>)``
     """
 
     def __init__(self, obs_dim: int, act_dim: int, body: nn.Module, knots: Sequence[float] = (), features: int = 0,
                  features_in: int = 0, features_arch: Sequence[int] = (64, 64),
                  activation_fn: type[nn.Module] = nn.Tanh, action_map: Any = None, act_mean: Sequence[float] = (),
-                 act_std: Sequence[float] = ()) -> None:
+                 act_std: Sequence[float] = (), centred: tuple[int, int] = (0, 0)) -> None:
         super().__init__()
+        hidden_dim, body_dim = (int(v) for v in centred)
+        if (hidden_dim > 0) != (body_dim > 0) or min(hidden_dim, body_dim) < 0:
+            raise ValueError(f"centred: expected (hidden_dim, body_dim) both > 0, or (0, 0), found {centred}")
+        #: ``B``, the centred hidden part's network of ``o_A`` (``None``: the body reads ``a_H``)
+        self.hidden_net = nn.Sequential(*create_mlp(obs_dim, hidden_dim * body_dim, list(features_arch),
+                                                    activation_fn)) if hidden_dim else None
+        self.hidden_dim = hidden_dim
+        #: the centre of ``a_H`` outside training: a running mean of the training batches' hidden states
+        self.register_buffer("hidden_centre", th.zeros(hidden_dim) if hidden_dim else None)
         if act_dim < 1:
             raise ValueError(f"act_dim: expected a platform action of width >= 1, found {act_dim}")
         features_in = features_in or act_dim
@@ -214,10 +229,35 @@ class VaryingCoefficients(nn.Module):
             parts.append(self.action_net(act[:, self.act_dim - self.features_in:]))
         return th.cat(parts, dim=1) if len(parts) > 1 else act
 
-    def forward(self, rows: th.Tensor) -> th.Tensor:
+    #: the running mean's weight on each new training batch (``hidden_centre``)
+    centre_momentum = 0.01
+
+    def hidden_part(self, obs: th.Tensor, hidden: th.Tensor, update: bool = True) -> th.Tensor:
+        """``B(o_A) (a_H - c)`` ``(n, body_dim)`` (``centred``; see the class): ``c`` the rows' mean where a gradient
+        is taken in training mode, which also moves the running mean ``hidden_centre`` (unless not ``update``), else
+        that running mean."""
+        if self.training and th.is_grad_enabled():
+            centre = hidden.mean(dim=0)
+            if update:
+                with th.no_grad():
+                    self.hidden_centre.lerp_(centre.detach(), self.centre_momentum)
+        else:
+            centre = self.hidden_centre
+        weights = self.hidden_net(obs).reshape(obs.shape[0], -1, self.hidden_dim)
+        return (weights @ (hidden - centre)[:, :, None]).squeeze(2)
+
+    def forward(self, rows: th.Tensor, held: bool = False) -> th.Tensor:
+        """``<phi, phi (x) f(a_A)>`` for rows ``<o_A, a_A, a_H>``; ``held`` (``centred`` only): with the hidden part
+        detached, so that a gradient reaches only the action part and the head (``response_steps="pinned"``)."""
         cut = self.obs_dim + self.act_dim
         act = self.basis(rows[:, self.obs_dim : cut])
-        phi = self.body(th.cat([rows[:, : self.obs_dim], rows[:, cut:]], dim=1))
+        if self.hidden_net is None:
+            if held:
+                raise ValueError("held: only a centred hidden part can be held apart from the body (centred=(0, 0))")
+            phi = self.body(th.cat([rows[:, : self.obs_dim], rows[:, cut:]], dim=1))
+        else:
+            part = self.hidden_part(rows[:, : self.obs_dim], rows[:, cut:], update=not held)
+            phi = self.body(rows[:, : self.obs_dim]) + (part.detach() if held else part)
         return th.cat([phi, (phi[:, :, None] * act[:, None, :]).flatten(1)], dim=1)
 
 
@@ -243,6 +283,8 @@ class ConfounderExtractor(nn.Module):
     :param action_map: with ``linear_act_dim``, ``MODULE:NAME`` of a known function of raw ``a_A`` that replaces it
         in :class:`VaryingCoefficients` (``WorldConfig.action_effect="mapped"``); empty: none
     :param act_a_stats: with ``action_map``, ``a_A``'s normalising mean and spread, ``[mean..., std...]``
+    :param centred_hidden: with ``linear_act_dim``, ``pi_b``'s body reads ``o_A`` alone and ``a_H`` enters through
+        a centred hidden part (:class:`VaryingCoefficients`'s ``centred``; ``WorldConfig.hidden_effect="centred"``)
     """
 
     def __init__(self, feature_dim: int, obs_act_dim: int, hidden_dim: int, hidden_net_arch: list[int],
@@ -250,8 +292,13 @@ class ConfounderExtractor(nn.Module):
                  hidden_log_std_init: float, memory_dim: int = 0, hidden_obs_dim: int | None = None,
                  episode_latent: int = 0, hidden_types: int = 0, linear_act_dim: int = 0,
                  masked_obs: bool = False, action_knots: Sequence[float] = (), action_features: int = 0,
-                 act_a_dim: int = 0, action_map: str = "", act_a_stats: Sequence[float] = ()) -> None:
+                 act_a_dim: int = 0, action_map: str = "", act_a_stats: Sequence[float] = (),
+                 centred_hidden: bool = False) -> None:
         super().__init__()
+        if centred_hidden and not (linear_act_dim and hidden_dim):
+            raise ValueError(f"centred_hidden: a centred hidden part of pi_b's coefficients needs pi_b linear in a_A "
+                             f"and a hidden action: expected linear_act_dim > 0 and hidden_dim > 0, found "
+                             f"{linear_act_dim} and {hidden_dim}")
         if (action_knots or action_features) and not linear_act_dim:
             raise ValueError(f"action_knots, action_features: an additive or factored effect of a_A needs pi_b linear "
                              f"in a basis of its columns: expected linear_act_dim > 0, found 0 with knots "
@@ -297,13 +344,15 @@ class ConfounderExtractor(nn.Module):
         elif hidden_dim > 0:
             self.confounder = HiddenConfounder(in_dim, hidden_dim, hidden_net_arch, activation_fn,
                                                hidden_log_std_init, state_dependent_std=memory_dim > 0)
-        body_in = obs_act_dim - linear_act_dim + hidden_dim  # pi_b's body reads a_A unless it is linear in it
+        # pi_b's body reads a_A unless it is linear in it, and a_H unless a centred hidden part does
+        body_in = obs_act_dim - linear_act_dim + (0 if centred_hidden else hidden_dim)
         body = nn.Sequential(*create_mlp(body_in, -1, list(pi_net_arch), activation_fn))
         body_dim = pi_net_arch[-1] if pi_net_arch else body_in
         self.policy_net: nn.Module = body if not linear_act_dim else VaryingCoefficients(
             obs_act_dim - linear_act_dim, linear_act_dim, body, action_knots, action_features, act_a_dim,
             list(pi_net_arch), activation_fn, load_callable(action_map, "action_map") if action_map else None,
-            list(act_a_stats)[:act_a_dim], list(act_a_stats)[act_a_dim:])
+            list(act_a_stats)[:act_a_dim], list(act_a_stats)[act_a_dim:],
+            (hidden_dim, body_dim) if centred_hidden else (0, 0))
         basis_dim = self.policy_net.basis_dim if linear_act_dim else 0
         self.latent_dim_pi = (1 + basis_dim) * body_dim
         self.value_net = nn.Sequential(*create_mlp(feature_dim, -1, list(vf_net_arch), activation_fn))
@@ -351,9 +400,16 @@ class ConfounderExtractor(nn.Module):
         flag = memory[:, -1:]
         return th.cat([flag * memory[:, :k] + (1.0 - flag) * hidden[:, :k], hidden[:, k:]], dim=1)
 
-    def actor_given_hidden(self, obs_act: th.Tensor, hidden: th.Tensor) -> th.Tensor:
-        """``pi_b``'s latent for rows ``<o_A, a_A>`` and hidden actions ``a_H`` drawn elsewhere (a proposal)."""
-        return self.policy_net(th.cat([self._read(obs_act), hidden], dim=1))
+    @property
+    def centred_hidden(self) -> bool:
+        """Whether ``pi_b`` reads ``a_H`` through a centred hidden part (:class:`VaryingCoefficients`)."""
+        return getattr(self.policy_net, "hidden_net", None) is not None
+
+    def actor_given_hidden(self, obs_act: th.Tensor, hidden: th.Tensor, held: bool = False) -> th.Tensor:
+        """``pi_b``'s latent for rows ``<o_A, a_A>`` and hidden actions ``a_H`` drawn elsewhere (a proposal);
+        ``held``: with a centred hidden part detached (:meth:`VaryingCoefficients.forward`)."""
+        rows = th.cat([self._read(obs_act), hidden], dim=1)
+        return self.policy_net(rows, held=True) if held else self.policy_net(rows)
 
     def actor_and_hidden_draws(self, obs_act: th.Tensor, eps: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """``pi_b``'s latent ``(S * n, latent)`` and ``a_H`` ``(S * n, hidden_dim)`` for ``S`` draws of the noise
@@ -421,6 +477,8 @@ class ConfounderPolicy(ActorCriticPolicy):
     :param act_a_stats: with ``action_map``, ``a_A``'s normalising mean and spread, ``[mean..., std...]``
     :param masked_obs: ``pi_h`` and ``pi_b`` read only the observation's columns set by
         ``mlp_extractor.read_only`` (``WorldConfig.response_obs="exogenous"``); False: all of them
+    :param centred_hidden: with ``linear_act_dim`` and a hidden action, ``pi_b`` reads ``a_H`` through a centred
+        hidden part (:class:`VaryingCoefficients`; ``WorldConfig.hidden_effect="centred"``); False: its body reads it
     :param kwargs: passed to ``ActorCriticPolicy``
     """
 
@@ -446,8 +504,10 @@ class ConfounderPolicy(ActorCriticPolicy):
         act_a_dim: int = 0,
         action_map: str = "",
         act_a_stats: Sequence[float] = (),
+        centred_hidden: bool = False,
         **kwargs: Any,
     ) -> None:
+        self.centred_hidden = bool(centred_hidden)
         self.episode_latent, self.hidden_types, self.linear_act_dim = episode_latent, hidden_types, linear_act_dim
         self.action_knots = [float(k) for k in action_knots]
         self.action_features, self.act_a_dim = int(action_features), int(act_a_dim)
@@ -469,7 +529,7 @@ class ConfounderPolicy(ActorCriticPolicy):
             self.features_dim, self.obs_act_dim, self.hidden_dim, self.hidden_net_arch, list(pi_arch), list(vf_arch),
             self.activation_fn, self.hidden_log_std_init, self.memory_dim, self.hidden_obs_dim, self.episode_latent,
             self.hidden_types, self.linear_act_dim, self.masked_obs, self.action_knots, self.action_features,
-            self.act_a_dim, self.action_map, self.act_a_stats,
+            self.act_a_dim, self.action_map, self.act_a_stats, self.centred_hidden,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -479,7 +539,7 @@ class ConfounderPolicy(ActorCriticPolicy):
                     hidden_obs_dim=self.hidden_obs_dim, episode_latent=self.episode_latent,
                     hidden_types=self.hidden_types, linear_act_dim=self.linear_act_dim, masked_obs=self.masked_obs,
                     action_knots=self.action_knots, action_features=self.action_features, act_a_dim=self.act_a_dim,
-                    action_map=self.action_map, act_a_stats=self.act_a_stats)
+                    action_map=self.action_map, act_a_stats=self.act_a_stats, centred_hidden=self.centred_hidden)
         return data
 
     @property

@@ -316,6 +316,80 @@ def test_a_pinned_response_keeps_its_value_and_sends_its_gradient_to_the_hidden_
     assert theta > 0  # the others fit the response as always
 
 
+def centred_world(**kwargs) -> ReconstructedWorld:
+    data, _ = aim_or_explore_logs(20, 4, 0.3)
+    return ReconstructedWorld.build(data.spec(), WorldConfig(hidden_dim=2, action_effect="linear",
+                                                             hidden_effect="centred", **kwargs), transition, seed=0)
+
+
+def test_a_centred_hidden_part_averages_to_nothing_over_the_batch_and_its_running_mean_is_saved(tmp_path):
+    policy = centred_world().joint_policy
+    net = policy.mlp_extractor.policy_net
+    gen = th.Generator().manual_seed(0)
+    obs, act_a, hidden = th.randn(64, 2, generator=gen), th.rand(64, 2, generator=gen), th.randn(64, 2, generator=gen)
+
+    def latent(h):
+        return policy.mlp_extractor.actor_given_hidden(th.cat([obs, act_a], 1), h)
+
+    policy.set_training_mode(True)
+    with th.no_grad():
+        part = net.hidden_part(obs, hidden)  # outside a gradient: the running mean, still zero
+    th.testing.assert_close(part, (net.hidden_net(obs).reshape(64, -1, 2) @ hidden[..., None]).squeeze(2))
+    trained = latent(hidden)  # a gradient in training mode: centred on the batch, which moves the running mean
+    th.testing.assert_close(net.hidden_centre, 0.01 * hidden.mean(0))
+    th.testing.assert_close(latent(hidden + th.tensor([3.0, -2.0])), trained)  # a shift of every user is no effect
+    ones = net.hidden_part(th.zeros(64, 2), hidden)  # one state: the part sums to zero over the batch
+    th.testing.assert_close(ones.sum(0), th.zeros(ones.shape[1]), atol=1e-4, rtol=0)
+    before = latent(hidden).detach()
+    assert float((latent(hidden * 0.0).detach() - before).abs().max()) > 1e-3  # the hidden state does matter
+    net.hidden_centre.copy_(th.tensor([0.5, -0.25]))
+    world = centred_world()
+    world.joint_policy.load_state_dict(policy.state_dict())
+    world.save(tmp_path / "w.zip")
+    loaded = ReconstructedWorld.load(tmp_path / "w.zip", transition=transition).joint_policy
+    th.testing.assert_close(loaded.mlp_extractor.policy_net.hidden_centre, th.tensor([0.5, -0.25]))
+    loaded.set_training_mode(False)
+    policy.set_training_mode(False)
+    with th.no_grad():
+        th.testing.assert_close(loaded.mlp_extractor.actor_given_hidden(th.cat([obs, act_a], 1), hidden),
+                                latent(hidden))
+
+
+def test_a_pinned_step_teaches_a_centred_hidden_part_but_not_the_action_part_or_the_head():
+    data, _ = aim_or_explore_logs(20, 4, 0.3)
+    model = DEMER(data, transition, trainer="likelihood", hidden_dim=2, hidden_memory=True, deconfound=True,
+                  episode_latent=True, net_arch=[16, 16], seed=0, action_effect="linear", hidden_effect="centred",
+                  likelihood_kwargs={"response_steps": "pinned"})
+    policy = model.world.joint_policy
+    policy.set_training_mode(True)
+    s, n = 3, 5
+    gen = th.Generator().manual_seed(0)
+    x, act_b = th.randn(s * n, 4, generator=gen), th.randn(s * n, 1, generator=gen)
+    pinned = th.tensor([True, False, True, False, False])
+
+    def grads(which):
+        policy.zero_grad()
+        hidden = th.randn(s * n, 2, generator=th.Generator().manual_seed(1)).requires_grad_()
+        dist = policy._get_action_dist_from_latent(policy.mlp_extractor.actor_given_hidden(x, hidden))
+        log_prob = dist.log_prob(act_b).reshape(s, n)
+        out = pinned_response(policy, x, hidden, act_b, log_prob, pinned)
+        th.testing.assert_close(out, log_prob)
+        out[:, which].sum().backward()
+        size = {}
+        for name, p in policy.named_parameters():
+            part = "hidden_net" if ".hidden_net." in name else "body" if ".body." in name else \
+                "head" if name.startswith(("action_net", "log_std")) else None
+            if part and p.grad is not None:
+                size[part] = max(size.get(part, 0.0), float(p.grad.abs().max()))
+        return size, hidden.grad.reshape(s, n, 2)
+
+    size, hidden = grads(pinned)
+    assert size.get("body", 0.0) == 0.0 and size.get("head", 0.0) == 0.0  # the average effect stays the unaimed's
+    assert size["hidden_net"] > 0 and float(hidden[:, pinned].abs().sum()) > 0  # how users differ, and who they are
+    size, _ = grads(~pinned)
+    assert size["body"] > 0 and size["head"] > 0 and size["hidden_net"] > 0
+
+
 def test_named_components_make_the_aiming_one_point_where_the_kept_hidden_state_says():
     """With the detector's flags naming the components, the second component of the world's model of the logged
     policy is the aim: its weight is the share of the steps found aimed, its mean lies at a corner of the score box
@@ -359,6 +433,11 @@ def test_named_components_make_the_aiming_one_point_where_the_kept_hidden_state_
     (lambda: ReconstructedWorld.build(aim_or_explore_logs(20, 4, 0.3)[0].spec(),
                                       WorldConfig(hidden_dim=2, action_effect="linear", linear_obs=2), transition),
      "linear_obs: expected fewer columns than o_A's 2"),
+    (lambda: WorldConfig(hidden_dim=2, hidden_effect="centred"), "hidden_effect: .* found action_effect='mlp', "
+                                                                  "hidden_dim=2"),
+    (lambda: WorldConfig(action_effect="linear", hidden_effect="centred"), "hidden_effect: .* hidden_dim=0"),
+    (lambda: WorldConfig(hidden_dim=2, action_effect="linear", hidden_effect="middle"), "hidden_effect: expected one "
+                                                                                       "of"),
     (lambda: LikelihoodConfig(response_steps="some"), "response_steps"),
     (lambda: BCConfig(response_steps="aimed"), "response_steps"),
     (lambda: LikelihoodConfig(aimed_component=True), "aimed_component: .* found response_steps='all'"),

@@ -278,6 +278,11 @@ VARIANTS: dict[str, Variant] = {
                              "DEMER-map-post whose response reads every logged step, the aimed ones as evidence about "
                              "the hidden state alone (response_steps='pinned'): the unaimed steps pin the slate's "
                              "effect, the aimed steps' clicks say who the user is"),
+    "DEMER-map-ctr": Variant("DEMER", {**_EXO, **_SHARES, "start_latents": "posterior", "hidden_effect": "centred",
+                                       "likelihood_kwargs": {"response_steps": "pinned", "aimed_component": True}},
+                             "DEMER-map-pin whose response reads the hidden state through a centred part "
+                             "(hidden_effect='centred'), which the aimed steps teach too: the unaimed steps fix the "
+                             "slate's average effect, the aimed steps how strongly users differ from it"),
     "DEMER-hmm-exo": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8,
                                        "platform_components": 2, "action_effect": "linear",
                                        "response_obs": "exogenous",

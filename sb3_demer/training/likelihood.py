@@ -224,12 +224,18 @@ def pinned_response(policy: ActorCriticPolicy, x: th.Tensor, hidden: th.Tensor, 
     """``log_prob`` ``(S, n_episodes)``, the response's log-density of the logged ``act_b`` given ``x`` (``o_A``,
     ``a_A``) and the particles' ``hidden`` (``(S * n_episodes, ...)`` rows), with the same values but, in the
     episodes ``pinned`` ``(n_episodes,)`` booleans, a gradient that reaches the response's parameters not at all and
-    the hidden state (and what drew it: ``pi_h``, the posterior) in full (``response_steps="pinned"``).
+    the hidden state (and what drew it: ``pi_h``, the posterior) in full (``response_steps="pinned"``).  Where the
+    response reads the hidden state through a centred hidden part (``WorldConfig.hidden_effect="centred"``), that
+    part's parameters are the hidden state's and take the gradient too; the action part and the head do not.
 
     ``f(theta, h) - f(theta, sg(h)) + sg(f(theta, sg(h)))``: the value is ``f``'s, the gradient in ``theta`` cancels
-    between the first two terms, the one in ``h`` is the first term's (``sg``: no gradient).  One more pass of the
-    response's network, on the rows' hidden state detached."""
-    held = policy._get_action_dist_from_latent(policy.mlp_extractor.actor_given_hidden(x, hidden.detach()))
+    between the first two terms, the one in ``h`` is the first term's (``sg``: no gradient; with a centred hidden
+    part, ``sg`` of the part's whole output, so ``theta`` is the action part and the head alone).  One more pass of
+    the response's network, on the rows' hidden state detached."""
+    ext = policy.mlp_extractor
+    latent = ext.actor_given_hidden(x, hidden, held=True) if getattr(ext, "centred_hidden", False) else \
+        ext.actor_given_hidden(x, hidden.detach())
+    held = policy._get_action_dist_from_latent(latent)
     log_held = held.log_prob(act_b).reshape(log_prob.shape)
     return th.where(pinned[None], log_prob - log_held + log_held.detach(), log_prob)
 

@@ -354,6 +354,7 @@ class LikelihoodTrainer(TrainerBase):
         """One pass of minibatch Adam over the training units of network ``name``; its mean minibatch loss."""
         n, size, batch_nll = self._batches[name]
         opt, losses = self.optimizers[name], []
+        self.policies[name][1].set_training_mode(True)  # a centred hidden part centres on the batch and learns its mean
         perm = th.randperm(n, generator=self.generators[name]).to(self.device)
         for i in range(0, n, size):
             loss = batch_nll(perm[i : i + size])
