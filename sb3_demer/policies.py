@@ -156,12 +156,13 @@ class VaryingCoefficients(nn.Module):
         tensor -> ``(n, m)``, that replaces them; ``None``: none
     :param act_mean: with ``action_map``, those columns' normalising mean (raw = normalised * std + mean)
     :param act_std: with ``action_map``, their normalising spread
-    :param centred: ``(hidden_dim, body_dim)``: ``phi = body(o_A) + B(o_A) (a_H - c)``, the body reads ``o_A`` alone
-        and ``B``, a network of ``o_A`` with ``features_arch``'s layers, gives a ``body_dim x hidden_dim`` matrix
-        (``WorldConfig.hidden_effect="centred"``).  ``c`` is the mean of the rows' ``a_H`` where a gradient is
-        taken in training mode (the batch's hidden states: their hidden part sums to zero, so no shift of them all
-        acts as an action part), and the buffer ``hidden_centre`` otherwise, a running mean of those batches saved
-        with the weights; ``(0, 0)``: ``phi = body(<o_A, a_H>)``
+    :param centred: ``(hidden_dim, body_dim)``: ``phi = body(o_A) + (1 + s(o_A)) * (g(a_H) - c)``, the body reads
+        ``o_A`` alone, ``g`` is a network of ``a_H`` alone and ``s`` one of ``o_A`` (both of ``features_arch``'s
+        layers and ``body_dim`` outputs; ``WorldConfig.hidden_effect="centred"``).  ``c`` is the mean of the rows'
+        ``g(a_H)`` where a gradient is taken in training mode (the batch's hidden states: at one state their hidden
+        parts sum to zero, so what the hidden part learns cannot act on every user alike), and otherwise the buffer
+        ``hidden_centre``, a running mean of those batches saved with the weights; ``(0, 0)``: ``phi = body(<o_A,
+        a_H>)``
     """
 
     def __init__(self, obs_dim: int, act_dim: int, body: nn.Module, knots: Sequence[float] = (), features: int = 0,
@@ -172,12 +173,15 @@ class VaryingCoefficients(nn.Module):
         hidden_dim, body_dim = (int(v) for v in centred)
         if (hidden_dim > 0) != (body_dim > 0) or min(hidden_dim, body_dim) < 0:
             raise ValueError(f"centred: expected (hidden_dim, body_dim) both > 0, or (0, 0), found {centred}")
-        #: ``B``, the centred hidden part's network of ``o_A`` (``None``: the body reads ``a_H``)
-        self.hidden_net = nn.Sequential(*create_mlp(obs_dim, hidden_dim * body_dim, list(features_arch),
-                                                    activation_fn)) if hidden_dim else None
+        #: ``g``, the centred hidden part's features of ``a_H`` (``None``: the body reads ``a_H``)
+        self.hidden_net = nn.Sequential(*create_mlp(hidden_dim, body_dim, list(features_arch), activation_fn)) \
+            if hidden_dim else None
+        #: ``s``, how the hidden part's features scale with ``o_A`` (``None``: no centred part)
+        self.hidden_scale = nn.Sequential(*create_mlp(obs_dim, body_dim, list(features_arch), activation_fn)) \
+            if hidden_dim else None
         self.hidden_dim = hidden_dim
-        #: the centre of ``a_H`` outside training: a running mean of the training batches' hidden states
-        self.register_buffer("hidden_centre", th.zeros(hidden_dim) if hidden_dim else None)
+        #: the centre of ``g(a_H)`` outside training: a running mean of the training batches' features
+        self.register_buffer("hidden_centre", th.zeros(body_dim) if hidden_dim else None)
         if act_dim < 1:
             raise ValueError(f"act_dim: expected a platform action of width >= 1, found {act_dim}")
         features_in = features_in or act_dim
@@ -233,18 +237,18 @@ class VaryingCoefficients(nn.Module):
     centre_momentum = 0.01
 
     def hidden_part(self, obs: th.Tensor, hidden: th.Tensor, update: bool = True) -> th.Tensor:
-        """``B(o_A) (a_H - c)`` ``(n, body_dim)`` (``centred``; see the class): ``c`` the rows' mean where a gradient
-        is taken in training mode, which also moves the running mean ``hidden_centre`` (unless not ``update``), else
-        that running mean."""
+        """``(1 + s(o_A)) * (g(a_H) - c)`` ``(n, body_dim)`` (``centred``; see the class): ``c`` the rows' mean of
+        ``g(a_H)`` where a gradient is taken in training mode, which also moves the running mean ``hidden_centre``
+        (unless not ``update``), else that running mean."""
+        features = self.hidden_net(hidden)
         if self.training and th.is_grad_enabled():
-            centre = hidden.mean(dim=0)
+            centre = features.mean(dim=0)
             if update:
                 with th.no_grad():
                     self.hidden_centre.lerp_(centre.detach(), self.centre_momentum)
         else:
             centre = self.hidden_centre
-        weights = self.hidden_net(obs).reshape(obs.shape[0], -1, self.hidden_dim)
-        return (weights @ (hidden - centre)[:, :, None]).squeeze(2)
+        return (1.0 + self.hidden_scale(obs)) * (features - centre)
 
     def forward(self, rows: th.Tensor, held: bool = False) -> th.Tensor:
         """``<phi, phi (x) f(a_A)>`` for rows ``<o_A, a_A, a_H>``; ``held`` (``centred`` only): with the hidden part

@@ -328,26 +328,25 @@ def test_a_centred_hidden_part_averages_to_nothing_over_the_batch_and_its_runnin
     gen = th.Generator().manual_seed(0)
     obs, act_a, hidden = th.randn(64, 2, generator=gen), th.rand(64, 2, generator=gen), th.randn(64, 2, generator=gen)
 
-    def latent(h):
-        return policy.mlp_extractor.actor_given_hidden(th.cat([obs, act_a], 1), h)
+    def latent(h, o=obs):
+        return policy.mlp_extractor.actor_given_hidden(th.cat([o, act_a], 1), h)
 
     policy.set_training_mode(True)
     with th.no_grad():
-        part = net.hidden_part(obs, hidden)  # outside a gradient: the running mean, still zero
-    th.testing.assert_close(part, (net.hidden_net(obs).reshape(64, -1, 2) @ hidden[..., None]).squeeze(2))
-    trained = latent(hidden)  # a gradient in training mode: centred on the batch, which moves the running mean
-    th.testing.assert_close(net.hidden_centre, 0.01 * hidden.mean(0))
-    th.testing.assert_close(latent(hidden + th.tensor([3.0, -2.0])), trained)  # a shift of every user is no effect
-    ones = net.hidden_part(th.zeros(64, 2), hidden)  # one state: the part sums to zero over the batch
-    th.testing.assert_close(ones.sum(0), th.zeros(ones.shape[1]), atol=1e-4, rtol=0)
-    before = latent(hidden).detach()
-    assert float((latent(hidden * 0.0).detach() - before).abs().max()) > 1e-3  # the hidden state does matter
-    net.hidden_centre.copy_(th.tensor([0.5, -0.25]))
+        part = net.hidden_part(obs, hidden)  # outside a gradient: centred on the running mean, still zero
+    th.testing.assert_close(part, (1.0 + net.hidden_scale(obs)) * net.hidden_net(hidden))
+    trained = net.hidden_part(th.zeros(64, 2), hidden)  # a gradient in training mode: centred on the batch ...
+    th.testing.assert_close(net.hidden_centre, 0.01 * net.hidden_net(hidden).mean(0).detach())  # ... and remembered
+    th.testing.assert_close(trained.sum(0), th.zeros(trained.shape[1]), atol=1e-4, rtol=0)  # one state: sums to 0
+    same = th.zeros(64, 2)
+    assert float((latent(hidden, same) - latent(hidden[:1].expand(64, -1), same)).detach().abs().max()) > 1e-3
+    th.testing.assert_close(latent(hidden[:1].expand(64, -1), same), latent(hidden[1:2].expand(64, -1), same))
+    net.hidden_centre.copy_(th.linspace(-0.5, 0.5, net.hidden_centre.numel()))
     world = centred_world()
     world.joint_policy.load_state_dict(policy.state_dict())
     world.save(tmp_path / "w.zip")
     loaded = ReconstructedWorld.load(tmp_path / "w.zip", transition=transition).joint_policy
-    th.testing.assert_close(loaded.mlp_extractor.policy_net.hidden_centre, th.tensor([0.5, -0.25]))
+    th.testing.assert_close(loaded.mlp_extractor.policy_net.hidden_centre, net.hidden_centre)
     loaded.set_training_mode(False)
     policy.set_training_mode(False)
     with th.no_grad():
@@ -377,7 +376,7 @@ def test_a_pinned_step_teaches_a_centred_hidden_part_but_not_the_action_part_or_
         out[:, which].sum().backward()
         size = {}
         for name, p in policy.named_parameters():
-            part = "hidden_net" if ".hidden_net." in name else "body" if ".body." in name else \
+            part = "hidden" if ".hidden_net." in name or ".hidden_scale." in name else "body" if ".body." in name else \
                 "head" if name.startswith(("action_net", "log_std")) else None
             if part and p.grad is not None:
                 size[part] = max(size.get(part, 0.0), float(p.grad.abs().max()))
@@ -385,9 +384,9 @@ def test_a_pinned_step_teaches_a_centred_hidden_part_but_not_the_action_part_or_
 
     size, hidden = grads(pinned)
     assert size.get("body", 0.0) == 0.0 and size.get("head", 0.0) == 0.0  # the average effect stays the unaimed's
-    assert size["hidden_net"] > 0 and float(hidden[:, pinned].abs().sum()) > 0  # how users differ, and who they are
+    assert size["hidden"] > 0 and float(hidden[:, pinned].abs().sum()) > 0  # how users differ, and who they are
     size, _ = grads(~pinned)
-    assert size["body"] > 0 and size["head"] > 0 and size["hidden_net"] > 0
+    assert size["body"] > 0 and size["head"] > 0 and size["hidden"] > 0
 
 
 def test_named_components_make_the_aiming_one_point_where_the_kept_hidden_state_says():
