@@ -158,7 +158,8 @@ class VaryingCoefficients(nn.Module):
     :param act_std: with ``action_map``, their normalising spread
     :param centred: ``(hidden_dim, body_dim)``: ``phi = body(o_A) + (1 + s(o_A)) * (g(a_H) - c)``, the body reads
         ``o_A`` alone, ``g`` is a network of ``a_H`` alone and ``s`` one of ``o_A`` (both of ``features_arch``'s
-        layers and ``body_dim`` outputs; ``WorldConfig.hidden_effect="centred"``).  ``c`` is the mean of the rows'
+        layers and ``body_dim`` outputs in ``(-1, 1)``, as the body's are, so the part is bounded as the body is;
+        ``WorldConfig.hidden_effect="centred"``).  ``c`` is the mean of the rows'
         ``g(a_H)`` where a gradient is taken in training mode (the batch's hidden states: at one state their hidden
         parts sum to zero, so what the hidden part learns cannot act on every user alike), and otherwise the buffer
         ``hidden_centre``, a running mean of those batches saved with the weights; ``(0, 0)``: ``phi = body(<o_A,
@@ -174,11 +175,11 @@ class VaryingCoefficients(nn.Module):
         if (hidden_dim > 0) != (body_dim > 0) or min(hidden_dim, body_dim) < 0:
             raise ValueError(f"centred: expected (hidden_dim, body_dim) both > 0, or (0, 0), found {centred}")
         #: ``g``, the centred hidden part's features of ``a_H`` (``None``: the body reads ``a_H``)
-        self.hidden_net = nn.Sequential(*create_mlp(hidden_dim, body_dim, list(features_arch), activation_fn)) \
-            if hidden_dim else None
+        self.hidden_net = nn.Sequential(*create_mlp(hidden_dim, body_dim, list(features_arch), activation_fn,
+                                                    squash_output=True)) if hidden_dim else None
         #: ``s``, how the hidden part's features scale with ``o_A`` (``None``: no centred part)
-        self.hidden_scale = nn.Sequential(*create_mlp(obs_dim, body_dim, list(features_arch), activation_fn)) \
-            if hidden_dim else None
+        self.hidden_scale = nn.Sequential(*create_mlp(obs_dim, body_dim, list(features_arch), activation_fn,
+                                                      squash_output=True)) if hidden_dim else None
         self.hidden_dim = hidden_dim
         #: the centre of ``g(a_H)`` outside training: a running mean of the training batches' features
         self.register_buffer("hidden_centre", th.zeros(body_dim) if hidden_dim else None)
