@@ -283,6 +283,11 @@ VARIANTS: dict[str, Variant] = {
                              "DEMER-map-pin whose response reads the hidden state through a centred part "
                              "(hidden_effect='centred'), which the aimed steps teach too: the unaimed steps fix the "
                              "slate's average effect, the aimed steps how strongly users differ from it"),
+    "DEMER-map-ctr-post": Variant("DEMER", {**_EXO, **_SHARES, "start_latents": "posterior",
+                                            "hidden_effect": "centred"},
+                                  "DEMER-map-post whose response reads the hidden state through a centred part "
+                                  "(hidden_effect='centred'), fitted on the unaimed steps alone: DEMER-map-ctr's form "
+                                  "without the aimed steps' teaching"),
     "DEMER-hmm-exo": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8,
                                        "platform_components": 2, "action_effect": "linear",
                                        "response_obs": "exogenous",
