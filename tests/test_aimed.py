@@ -287,28 +287,39 @@ def test_pinned_steps_are_the_detectors_aimed_steps_and_every_response_stays_evi
     assert np.isfinite(model.trainer.best_val_nll)
 
 
+PINNED = th.tensor([True, False, True, False, False])  # of 5 episodes
+
+
+def pinned_gradients(policy, which: th.Tensor) -> tuple[dict[str, float], th.Tensor]:
+    """The largest gradient of each of ``policy``'s parameters, and the hidden states', of a pinned response summed
+    over the episodes ``which`` (3 particles of 5 episodes, :data:`PINNED` pinned); it checks the value is kept."""
+    s, n = 3, PINNED.numel()
+    gen = th.Generator().manual_seed(0)
+    x = th.randn(s * n, 4, generator=gen)  # <o_A, a_A>
+    act_b = th.randn(s * n, 1, generator=gen)
+    policy.zero_grad()
+    hidden = th.randn(s * n, 2, generator=th.Generator().manual_seed(1)).requires_grad_()
+    dist = policy._get_action_dist_from_latent(policy.mlp_extractor.actor_given_hidden(x, hidden))
+    log_prob = dist.log_prob(act_b).reshape(s, n)
+    out = pinned_response(policy, x, hidden, act_b, log_prob, PINNED)
+    th.testing.assert_close(out, log_prob)
+    out[:, which].sum().backward()
+    sizes = {name: float(p.grad.abs().max()) for name, p in policy.named_parameters() if p.grad is not None}
+    return sizes, hidden.grad.reshape(s, n, 2)
+
+
 def test_a_pinned_response_keeps_its_value_and_sends_its_gradient_to_the_hidden_state_alone():
     data, _ = aim_or_explore_logs(20, 4, 0.3)
     model = DEMER(data, transition, trainer="likelihood", hidden_dim=2, hidden_memory=True, deconfound=True,
                   episode_latent=True, net_arch=[16, 16], seed=0, likelihood_kwargs={"response_steps": "pinned"})
     policy = model.world.joint_policy
-    s, n = 3, 5
-    gen = th.Generator().manual_seed(0)
-    x = th.randn(s * n, 4, generator=gen)  # <o_A, a_A>
-    act_b = th.randn(s * n, 1, generator=gen)
-    pinned = th.tensor([True, False, True, False, False])
+    actor = {name for name, p in policy.named_parameters() if any(p is q for q in actor_parameters(policy))}
 
     def grads(which):
-        policy.zero_grad()
-        hidden = th.randn(s * n, 2, generator=th.Generator().manual_seed(1)).requires_grad_()
-        dist = policy._get_action_dist_from_latent(policy.mlp_extractor.actor_given_hidden(x, hidden))
-        log_prob = dist.log_prob(act_b).reshape(s, n)
-        out = pinned_response(policy, x, hidden, act_b, log_prob, pinned)
-        th.testing.assert_close(out, log_prob)
-        out[:, which].sum().backward()
-        params = [p.grad for p in actor_parameters(policy) if p.grad is not None]
-        return max((float(g.abs().max()) for g in params), default=0.0), hidden.grad.reshape(s, n, 2)
+        sizes, hidden = pinned_gradients(policy, which)
+        return max((v for k, v in sizes.items() if k in actor), default=0.0), hidden
 
+    pinned = PINNED
     theta, hidden = grads(pinned)
     assert theta == 0.0  # the pinned steps move no parameter of the response
     assert float(hidden[:, pinned].abs().sum()) > 0  # ... but do move the hidden state
@@ -361,26 +372,17 @@ def test_a_pinned_step_teaches_a_centred_hidden_part_but_not_the_action_part_or_
                   likelihood_kwargs={"response_steps": "pinned"})
     policy = model.world.joint_policy
     policy.set_training_mode(True)
-    s, n = 3, 5
-    gen = th.Generator().manual_seed(0)
-    x, act_b = th.randn(s * n, 4, generator=gen), th.randn(s * n, 1, generator=gen)
-    pinned = th.tensor([True, False, True, False, False])
+    pinned = PINNED
 
     def grads(which):
-        policy.zero_grad()
-        hidden = th.randn(s * n, 2, generator=th.Generator().manual_seed(1)).requires_grad_()
-        dist = policy._get_action_dist_from_latent(policy.mlp_extractor.actor_given_hidden(x, hidden))
-        log_prob = dist.log_prob(act_b).reshape(s, n)
-        out = pinned_response(policy, x, hidden, act_b, log_prob, pinned)
-        th.testing.assert_close(out, log_prob)
-        out[:, which].sum().backward()
+        sizes, hidden = pinned_gradients(policy, which)
         size = {}
-        for name, p in policy.named_parameters():
+        for name, value in sizes.items():
             part = "hidden" if ".hidden_net." in name or ".hidden_scale." in name else "body" if ".body." in name else \
                 "head" if name.startswith(("action_net", "log_std")) else None
-            if part and p.grad is not None:
-                size[part] = max(size.get(part, 0.0), float(p.grad.abs().max()))
-        return size, hidden.grad.reshape(s, n, 2)
+            if part:
+                size[part] = max(size.get(part, 0.0), value)
+        return size, hidden
 
     size, hidden = grads(pinned)
     assert size.get("body", 0.0) == 0.0 and size.get("head", 0.0) == 0.0  # the average effect stays the unaimed's

@@ -233,7 +233,7 @@ def pinned_response(policy: ActorCriticPolicy, x: th.Tensor, hidden: th.Tensor, 
     part, ``sg`` of the part's whole output, so ``theta`` is the action part and the head alone).  One more pass of
     the response's network, on the rows' hidden state detached."""
     ext = policy.mlp_extractor
-    latent = ext.actor_given_hidden(x, hidden, held=True) if getattr(ext, "centred_hidden", False) else \
+    latent = ext.actor_given_hidden(x, hidden, held=True) if ext.centred_hidden else \
         ext.actor_given_hidden(x, hidden.detach())
     held = policy._get_action_dist_from_latent(latent)
     log_held = held.log_prob(act_b).reshape(log_prob.shape)
