@@ -180,7 +180,6 @@ class VaryingCoefficients(nn.Module):
         #: ``s``, how the hidden part's features scale with ``o_A`` (``None``: no centred part)
         self.hidden_scale = nn.Sequential(*create_mlp(obs_dim, body_dim, list(features_arch), activation_fn,
                                                       squash_output=True)) if hidden_dim else None
-        self.hidden_dim = hidden_dim
         #: the centre of ``g(a_H)`` outside training: a running mean of the training batches' features
         self.register_buffer("hidden_centre", th.zeros(body_dim) if hidden_dim else None)
         if act_dim < 1:
