@@ -498,7 +498,7 @@ class DiscriminatorConfig(_Config):
 
 
 #: which logged steps a response is fitted on (``response_steps``)
-RESPONSE_STEPS = ("all", "unaimed", "pinned")
+RESPONSE_STEPS = ("all", "unaimed", "pinned", "deviation")
 
 
 @dataclass(frozen=True)
@@ -518,7 +518,13 @@ class _ResponseSteps:
                                         "(``LikelihoodConfig`` only): every step's response is evidence, but at the "
                                         "aimed steps its gradient reaches the hidden state alone, not the response's "
                                         "own parameters, so the unaimed steps pin what the action does and the aimed "
-                                        "steps' responses tell only who the user is (docs/deconfounding.md)",
+                                        "steps' responses tell only who the user is (docs/deconfounding.md); "
+                                        "``\"deviation\"``, likewise, with a kept hidden state "
+                                        "(``WorldConfig.episode_latent``) and a Bernoulli or Gaussian response: at "
+                                        "the aimed steps the gradient also reaches the response's parameters, less "
+                                        "what it would move the mean response of new users at that step "
+                                        "(``centre_draws`` of them), so the aimed steps teach how users differ and "
+                                        "the unaimed steps alone what the action does on average",
                                         choices=RESPONSE_STEPS)
 
     def _check_response_steps(self) -> None:
@@ -545,9 +551,10 @@ class BCConfig(_ResponseSteps, _Config):
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate: expected > 0, found {self.learning_rate}")
         self._check_response_steps()
-        if self.response_steps == "pinned":
-            raise ValueError("response_steps: 'pinned' leaves the aimed steps' responses to a hidden state, which SUP "
-                             "has none of; found response_steps='pinned', expected 'all' or 'unaimed'")
+        if self.response_steps in ("pinned", "deviation"):
+            raise ValueError(f"response_steps: {self.response_steps!r} leaves the aimed steps' responses to a hidden "
+                             f"state, which SUP has none of; found response_steps={self.response_steps!r}, expected "
+                             f"'all' or 'unaimed'")
 
 
 @documented
@@ -578,7 +585,7 @@ class LikelihoodConfig(_ResponseSteps, _Config):
                                           "deconfounding world (``WorldConfig.deconfound``), where it is what makes "
                                           "the hidden state carry what the logged policy read "
                                           "(docs/deconfounding.md), off otherwise")
-    aimed_component: bool = option(False, "with ``response_steps=\"unaimed\"`` (or ``\"pinned\"``) and a "
+    aimed_component: bool = option(False, "with ``response_steps=\"unaimed\"`` (``\"pinned\"``, ``\"deviation\"``) and a "
                                           "mixture of two Gaussians as the deconfounding world's model of the logged "
                                           "policy "
                                           "(``WorldConfig.platform_components=2``): the detector's flags name each "
@@ -590,6 +597,9 @@ class LikelihoodConfig(_ResponseSteps, _Config):
                                           "explain where the aimed actions point; the world still draws the "
                                           "component from the weights when it replays the logged policy "
                                           "(docs/deconfounding.md)")
+    centre_draws: int = option(8, "with ``response_steps=\"deviation\"``: the new users (draws of ``pi_h`` at an "
+                                  "episode's first step) whose mean response at an aimed step the step's gradient "
+                                  "may not move (one more pass of the response's network per draw)", minimum=1)
     type_init_epochs: int = option(10, "with hidden types (``WorldConfig.hidden_types``): epochs fitting the "
                                        "networks to a k-means clustering of the training episodes (by their mean "
                                        "logged actions) before the exact likelihood, without which the types start "
@@ -602,7 +612,7 @@ class LikelihoodConfig(_ResponseSteps, _Config):
             raise ValueError(f"val_fraction: expected a value in (0, 1), found {self.val_fraction!r}")
         if not (isinstance(self.lr_decay, numbers.Real) and 0.0 < self.lr_decay <= 1.0):
             raise ValueError(f"lr_decay: expected a value in (0, 1], found {self.lr_decay!r}")
-        for name in ("patience", "batch_size", "n_samples"):
+        for name in ("patience", "batch_size", "n_samples", "centre_draws"):
             object.__setattr__(self, name, _integer(name, getattr(self, name), 1))
         object.__setattr__(self, "lr_patience", _integer("lr_patience", self.lr_patience, 0))
         object.__setattr__(self, "type_init_epochs", _integer("type_init_epochs", self.type_init_epochs, 0))
@@ -617,7 +627,7 @@ class LikelihoodConfig(_ResponseSteps, _Config):
             raise ValueError(f"aimed_component: expected True or False, found {self.aimed_component!r}")
         if self.aimed_component and self.response_steps == "all":
             raise ValueError(f"aimed_component: the components are named by the aimed steps' detector, which runs "
-                             f"with response_steps='unaimed' or 'pinned', found response_steps={self.response_steps!r}")
+                             f"with response_steps='unaimed', 'pinned' or 'deviation', found response_steps={self.response_steps!r}")
 
 
 

@@ -3,12 +3,19 @@
 import numpy as np
 import pytest
 import torch as th
+from gymnasium import spaces
 
 from sb3_demer import DEMER, SUP
 from sb3_demer.aimed import find_aimed_actions
 from sb3_demer.config import BCConfig, LikelihoodConfig, WorldConfig
 from sb3_demer.data import TrajectoryDataset
-from sb3_demer.training.likelihood import actor_parameters, pinned_response
+from sb3_demer.training.likelihood import (
+    actor_parameters,
+    deviation_correction,
+    new_users,
+    normalised_episodes,
+    pinned_response,
+)
 from sb3_demer.world import ReconstructedWorld, platform_input
 from tests.test_discrete import ClickTransition, click_logs
 
@@ -327,6 +334,75 @@ def test_a_pinned_response_keeps_its_value_and_sends_its_gradient_to_the_hidden_
     assert theta > 0  # the others fit the response as always
 
 
+def test_a_deviation_step_teaches_how_users_differ_but_not_what_moves_every_user_alike():
+    """``response_steps="deviation"``: the correction is zero in value; in the head's bias, which moves every
+    user's response alike, the pinned steps' gradient cancels, while the rest of the response and the hidden state
+    still learn from them; the new users are drawn at the episodes' first step, whatever the step."""
+    data, _ = aim_or_explore_logs(20, 4, 0.3)
+    model = DEMER(data, transition, trainer="likelihood", hidden_dim=2, hidden_memory=True, deconfound=True,
+                  episode_latent=True, net_arch=[16, 16], seed=0, likelihood_kwargs={"response_steps": "deviation",
+                                                                                     "centre_draws": 4})
+    policy = model.world.joint_policy
+    episodes = model.trainer._fit_episodes
+    assert episodes.centre_draws == 4 and bool(episodes.pinned.any())
+    th.testing.assert_close(new_users(policy, episodes, 3, th.Generator().manual_seed(5)),
+                            new_users(policy, episodes, 3, th.Generator().manual_seed(5)))
+    n = episodes.obs.shape[0]
+    s, t = 3, 1
+    rows = th.cat([episodes.obs[:, t], episodes.act_a[:, t]], dim=1).repeat(s, 1)
+    hidden = th.randn(s * n, 2, generator=th.Generator().manual_seed(1)).requires_grad_()
+    act_b = episodes.act_b[:, t].repeat(s, 1)
+
+    def grads(correct: bool):
+        policy.zero_grad()
+        hidden.grad = None
+        dist = policy._get_action_dist_from_latent(policy.mlp_extractor.actor_given_hidden(rows, hidden))
+        log_prob = dist.log_prob(act_b).reshape(s, n)
+        out = log_prob
+        if correct:
+            shift = deviation_correction(policy, episodes, rows, dist, act_b, th.Generator().manual_seed(2))
+            th.testing.assert_close(shift, th.zeros_like(shift))  # zero in value
+            out = log_prob + shift
+        out.sum().backward()
+        return {name: p.grad.clone() for name, p in policy.named_parameters() if p.grad is not None}, hidden.grad
+
+    plain, hidden_plain = grads(False)
+    dev, hidden_dev = grads(True)
+    assert float(plain["action_net.bias"].abs().max()) > 1e-3  # the logged responses do ask for a shift...
+    assert float(dev["action_net.bias"].abs().max()) < 1e-5  # ... which a deviation step does not teach
+    assert float(dev["action_net.weight"].abs().max()) > 1e-3  # how users differ it does
+    th.testing.assert_close(hidden_dev, hidden_plain)  # who the user is, as the log-density says
+
+
+def test_deviation_needs_a_kept_hidden_state_and_a_bernoulli_or_gaussian_response():
+    with pytest.raises(ValueError, match="response_steps: 'deviation' .* expected a world with episode_latent > 0"):
+        DEMER(aim_or_explore_logs(20, 4, 0.3)[0], transition, trainer="likelihood", hidden_dim=2, hidden_memory=True,
+              deconfound=True, likelihood_kwargs={"response_steps": "deviation"})
+    data, _ = aim_or_explore_logs(20, 4, 0.3)
+    choices = (data.act_b[..., :1] > 0).astype(np.int64)  # a Discrete(2) response
+    logs = TrajectoryDataset.from_arrays(data.obs, data.act_a, choices, act_b_space=spaces.Discrete(2))
+    with pytest.raises(ValueError, match="response_steps: 'deviation' needs a Bernoulli .* found act_b_space="
+                                         "Discrete"):
+        DEMER(logs, transition, trainer="likelihood", hidden_dim=2, hidden_memory=True, deconfound=True,
+              episode_latent=True, likelihood_kwargs={"response_steps": "deviation"})
+
+
+def test_a_deviation_fit_of_clicks_trains_and_scores_held_out_episodes():
+    """A MultiBinary response fitted with ``response_steps="deviation"`` for a few epochs: a finite held-out
+    likelihood, and the world simulates."""
+    from sb3_demer.worlds import recommender as R
+
+    world = R.RecommenderWorld(n_users=40, horizon=10, confounding=0.5)
+    run = world.rollout()
+    logs = TrajectoryDataset.from_arrays(run["obs"], run["act_a"], run["act_b"] > 0.5)
+    assert logs.spec().act_b_space is not None
+    model = DEMER(logs, world.transition, trainer="likelihood", hidden_dim=2, hidden_memory=True, deconfound=True,
+                  episode_latent=True, net_arch=[16], seed=0, action_effect="linear",
+                  likelihood_kwargs={"response_steps": "deviation", "centre_draws": 2, "patience": 1})
+    model.learn(3 * logs.n_steps)
+    assert np.isfinite(model.trainer.best_val_nll)
+
+
 def centred_world(**kwargs) -> ReconstructedWorld:
     data, _ = aim_or_explore_logs(20, 4, 0.3)
     return ReconstructedWorld.build(data.spec(), WorldConfig(hidden_dim=2, action_effect="linear",
@@ -445,6 +521,8 @@ def test_named_components_make_the_aiming_one_point_where_the_kept_hidden_state_
     (lambda: LikelihoodConfig(response_steps="unaimed", aimed_component=1), "aimed_component: expected True or "
                                                                              "False, found 1"),
     (lambda: BCConfig(response_steps="pinned"), "response_steps: 'pinned' .* SUP .* found response_steps='pinned'"),
+    (lambda: BCConfig(response_steps="deviation"), "response_steps: 'deviation' .* SUP"),
+    (lambda: LikelihoodConfig(response_steps="deviation", centre_draws=0), "centre_draws"),
     (lambda: DEMER(*aim_or_explore_logs(20, 4, 0.3)[:1], transition, trainer="likelihood", hidden_dim=2,
                    likelihood_kwargs={"response_steps": "pinned"}),
      "response_steps: 'pinned' .* expected a world with hidden_memory=True and hidden_dim > 0, found "

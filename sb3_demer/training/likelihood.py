@@ -33,6 +33,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.distributions import BernoulliDistribution, DiagGaussianDistribution, Distribution
 from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 
@@ -60,7 +61,9 @@ class LoggedEpisodes(NamedTuple):
     component of the logged policy's model that chose each logged action (``LikelihoodConfig.aimed_component``;
     ``None``: unknown everywhere); ``pinned`` ``(n_episodes, T)``, where given, 1 at the steps whose response is
     evidence about the hidden state only (``response_steps="pinned"``: in training, their gradient does not reach the
-    response's parameters; ``None``: nowhere)."""
+    response's parameters; ``None``: nowhere); ``centre_draws``, with ``response_steps="deviation"``: the draws of a
+    new user's state whose mean response at a pinned step its gradient may not move (:func:`deviation_correction`;
+    0: the pinned steps' gradient reaches the hidden state only)."""
 
     obs: th.Tensor
     act_a: th.Tensor
@@ -69,24 +72,28 @@ class LoggedEpisodes(NamedTuple):
     response: th.Tensor
     component: th.Tensor | None = None
     pinned: th.Tensor | None = None
+    centre_draws: int = 0
 
     def subset(self, idx: th.Tensor) -> LoggedEpisodes:
-        return LoggedEpisodes(*(None if x is None else x[idx] for x in self))
+        return LoggedEpisodes(*(x[idx] if isinstance(x, th.Tensor) else x for x in self))
 
 
 def normalised_episodes(spec: DataSpec, data: TrajectoryDataset, device: th.device | str = "cpu",
                         response: np.ndarray | None = None, component: np.ndarray | None = None,
-                        pinned: np.ndarray | None = None) -> LoggedEpisodes:
+                        pinned: np.ndarray | None = None, centre_draws: int = 0) -> LoggedEpisodes:
     """``data``'s episodes in the agents' normalised units (padding normalised too, and masked); ``response``: the
     steps ``(n_episodes, T)`` whose logged response is evidence (``None``: every valid step); ``component``: the
     logged actions' known mixture components ``(n_episodes, T)`` (``None``: unknown); ``pinned``: the steps
-    ``(n_episodes, T)`` whose response informs the hidden state only (``None``: none)."""
+    ``(n_episodes, T)`` whose response informs the hidden state only (``None``: none); ``centre_draws``: with
+    ``pinned``, the draws of a new user's state whose mean response a pinned step may not move (0: it informs the
+    hidden state only; ``response_steps="deviation"``)."""
     counts = data.mask if response is None else data.mask & response
     parts = (spec.obs_norm.normalize(data.obs), spec.act_a_norm.normalize(data.act_a),
              spec.act_b_norm.normalize(data.act_b), data.mask.astype(np.float32), counts.astype(np.float32))
     known = None if component is None else th.as_tensor(np.asarray(component, np.int64), device=device)
     held = None if pinned is None else th.as_tensor(np.asarray(data.mask & pinned, bool), device=device)
-    return LoggedEpisodes(*(th.as_tensor(np.asarray(x, np.float32), device=device) for x in parts), known, held)
+    return LoggedEpisodes(*(th.as_tensor(np.asarray(x, np.float32), device=device) for x in parts), known, held,
+                          int(centre_draws))
 
 
 def memory_dim(policy: nn.Module) -> int:
@@ -189,7 +196,11 @@ def filtered_log_likelihood(policy: ActorCriticPolicy, episodes: LoggedEpisodes,
         act_b = agent_actions(policy.action_space, episodes.act_b[:, t].repeat(s, 1))
         log_w = dist.log_prob(act_b).reshape(s, n_ep)
         if episodes.pinned is not None and th.is_grad_enabled() and bool(episodes.pinned[:, t].any()):
-            log_w = pinned_response(policy, x.reshape(s * n_ep, -1), hidden, act_b, log_w, episodes.pinned[:, t])
+            if episodes.centre_draws:  # the pinned steps teach how users differ, not the users' mean response
+                shift = deviation_correction(policy, episodes, x.reshape(s * n_ep, -1), dist, act_b, generator)
+                log_w = log_w + shift * episodes.pinned[None, :, t]
+            else:  # the pinned steps teach who the user is alone
+                log_w = pinned_response(policy, x.reshape(s * n_ep, -1), hidden, act_b, log_w, episodes.pinned[:, t])
         log_w = log_w * episodes.response[:, t] + correction  # an unobserved response weighs nothing
         if platform is not None:  # the logged platform action is evidence about the hidden state as well
             obs_h = th.cat([episodes.obs[:, t].repeat(s, 1), hidden], dim=1)
@@ -250,12 +261,72 @@ def switched_memory(policy: ActorCriticPolicy, episodes: LoggedEpisodes, memory:
     if not bool(switch.any()):
         return memory
     s, n = switch.shape
-    ext = policy.mlp_extractor
-    first = th.cat([episodes.obs[:, 0], episodes.act_a[:, 0]], dim=1).expand(s, n, -1)
-    eps = th.randn(s, n, policy.hidden_dim, generator=generator).to(memory.device)
-    feats = th.cat([first, th.zeros_like(memory), eps], dim=2).reshape(s * n, -1)
-    new = policy.memory_of(ext.hidden_action(feats).reshape(s, n, -1))
+    new = policy.memory_of(new_users(policy, episodes, s, generator).reshape(s, n, -1))
     return th.where(switch[..., None], new, memory)
+
+
+def new_users(policy: ActorCriticPolicy, episodes: LoggedEpisodes, n_draws: int,
+              generator: th.Generator | None = None) -> th.Tensor:
+    """``n_draws`` new users' hidden states per episode, ``(n_draws * n_episodes, hidden_dim)`` (draw-major):
+    ``pi_h``'s draws at the episode's first step (its first observation, an empty memory), the law of a user's state
+    at the start, which the platform's later actions cannot have selected."""
+    n = episodes.obs.shape[0]
+    first = th.cat([episodes.obs[:, 0], episodes.act_a[:, 0]], dim=1).repeat(n_draws, 1)
+    eps = th.randn(n_draws * n, policy.hidden_dim, generator=generator).to(first.device)
+    feats = th.cat([first, th.zeros(n_draws * n, memory_dim(policy), device=first.device), eps], dim=1)
+    return policy.mlp_extractor.hidden_action(feats)
+
+
+#: a Bernoulli response's click probability is bounded away from 0 and 1 by this in the score of
+#: :func:`deviation_correction`, which divides by ``p (1 - p)``
+_SCORE_PROB_FLOOR = 0.01
+
+
+def mean_parameter(dist: Distribution) -> th.Tensor:
+    """The response's mean ``(n, dim)``: a Bernoulli response's probabilities, a Gaussian one's means (the
+    responses ``response_steps="deviation"`` takes)."""
+    if isinstance(dist, BernoulliDistribution):
+        return dist.distribution.probs
+    if isinstance(dist, DiagGaussianDistribution):
+        return dist.distribution.mean
+    raise ValueError(f"response_steps: 'deviation' needs a Bernoulli (MultiBinary) or Gaussian (Box) response, found "
+                     f"{type(dist).__name__}")
+
+
+def mean_score(dist: Distribution, act_b: th.Tensor) -> th.Tensor:
+    """``d log p(a_B) / d mean`` ``(n, dim)`` per dimension, no gradient: ``(y - p) / (p (1 - p))`` for a Bernoulli
+    response (``p`` within ``[0.01, 0.99]``), ``(y - mu) / sigma^2`` for a Gaussian one."""
+    with th.no_grad():
+        if isinstance(dist, BernoulliDistribution):
+            p = dist.distribution.probs.clamp(_SCORE_PROB_FLOOR, 1.0 - _SCORE_PROB_FLOOR)
+            return (act_b.float() - p) / (p * (1.0 - p))
+        mean = mean_parameter(dist)
+        return (act_b - mean) / dist.distribution.stddev.pow(2)
+
+
+def deviation_correction(policy: ActorCriticPolicy, episodes: LoggedEpisodes, rows: th.Tensor, dist: Distribution,
+                         act_b: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
+    """``(S, n_episodes)``, zero in value, to add to the response's log-density ``log p(a_B | x, h)`` of ``S``
+    particles ``dist`` at ``rows`` ``<o_A, a_A>`` ``(S * n_episodes, ...)`` so that its gradient in the response's
+    parameters no longer moves the mean response of new users at the step (``response_steps="deviation"``).
+
+    ``-sg(g) . (c - sg(c))``, where ``g = d log p / d mu`` at the particle's mean ``mu(x, h)`` and ``c`` the mean of
+    ``mu(x, h')`` over ``episodes.centre_draws`` new users ``h'`` (:func:`new_users`, no gradient to what drew them):
+    the parameters' gradient becomes ``g . (d mu(x, h) - d c)``.  To first order such a step changes how a user's
+    response differs from the new users' mean at that action, the mean itself not at all: at a step whose action
+    was aimed at the user's hidden state the logged response tells who that user is and how users differ, and the
+    unaimed steps alone say what the action does to the users a new policy would meet.  The gradient in the hidden
+    state is the log-density's own.  One more pass of the response's network on ``centre_draws`` rows per episode."""
+    n = episodes.obs.shape[0]
+    s = rows.shape[0] // n
+    k = episodes.centre_draws
+    score = mean_score(dist, act_b)  # first: SB3 policies reuse one distribution object, which the next pass refills
+    with th.no_grad():
+        users = new_users(policy, episodes, k, generator)
+    latent = policy.mlp_extractor.actor_given_hidden(rows[:n].repeat(k, 1), users)  # rows are particle-major
+    centre = mean_parameter(policy._get_action_dist_from_latent(latent)).reshape(k, n, -1).mean(0)
+    shift = (centre - centre.detach()).repeat(s, 1)
+    return -(score * shift).sum(dim=1).reshape(s, n)
 
 
 def sequence_nll(policy: ActorCriticPolicy, episodes: LoggedEpisodes, n_particles: int,

@@ -30,6 +30,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from torch import nn
 
@@ -139,14 +140,15 @@ class LikelihoodTrainer(TrainerBase):
                                     _steps_where(self._val, val, val_counts, self.device))
         memory = world_config.hidden_memory  # pi_hb's likelihood is then that of whole episodes
         fit_labels, val_labels = self._components(config, fit_idx, val_idx)
-        fit_episodes = (normalised_episodes(spec, fit, self.device, fit_counts, fit_labels, fit_pinned)
+        draws = config.centre_draws if getattr(config, "response_steps", "all") == "deviation" else 0
+        fit_episodes = (normalised_episodes(spec, fit, self.device, fit_counts, fit_labels, fit_pinned, draws)
                         if memory else None)
         self._fit_episodes = fit_episodes
         if world_config.hidden_types and fit.n_episodes < world_config.hidden_types:
             raise ValueError(f"hidden_types: the types start from a clustering of the training episodes: expected at "
                              f"least {world_config.hidden_types} of them after the held-out split, found "
                              f"{fit.n_episodes}")
-        self._val_episodes = (normalised_episodes(spec, val, self.device, val_counts, val_labels, val_pinned)
+        self._val_episodes = (normalised_episodes(spec, val, self.device, val_counts, val_labels, val_pinned, draws)
                               if memory else None)
         n_samples = getattr(config, "n_samples", 1)
         self._batches = {name: minibatches(name, role, policy, self._fit if role == "a" else self._fit_b, fit_episodes,
@@ -168,21 +170,35 @@ class LikelihoodTrainer(TrainerBase):
         steps = getattr(config, "response_steps", "all")
         if steps == "all":
             return None, None, None
-        if steps == "pinned" and not self.world_config.hidden_memory:  # WorldConfig: a memory has hidden_dim > 0
-            raise ValueError(f"response_steps: 'pinned' leaves the aimed steps' responses to a persistent hidden "
+        pins = steps in ("pinned", "deviation")
+        if pins and not self.world_config.hidden_memory:  # WorldConfig: a memory has hidden_dim > 0
+            raise ValueError(f"response_steps: {steps!r} leaves the aimed steps' responses to a persistent hidden "
                              f"state, expected a world with hidden_memory=True and hidden_dim > 0, found "
                              f"hidden_memory={self.world_config.hidden_memory}, "
                              f"hidden_dim={self.world_config.hidden_dim}")
+        if steps == "deviation":
+            self._check_deviation(data)
         aimed = find_aimed_actions(data, seed=0 if config.seed is None else config.seed)
         if self.verbose:
             print(f"response_steps={steps!r}: {aimed}")
-        if steps == "pinned":
+        if pins:
             return None, aimed.logged, aimed  # normalised_episodes masks the padding
         counts = data.mask & ~aimed.logged
         if not counts.any():
             raise ValueError(f"response_steps: every logged step's action is aimed ({aimed}): no step is left to fit "
                              f"the response on; use response_steps='all' or 'pinned'")
         return counts, None, aimed
+
+    def _check_deviation(self, data: TrajectoryDataset) -> None:
+        """Refuse ``response_steps="deviation"`` where its centre is not defined: without a kept hidden state (the
+        new users are drawn at an episode's first step) or with a response that is neither Bernoulli nor Gaussian."""
+        if not self.world_config.episode_latent:
+            raise ValueError("response_steps: 'deviation' centres the aimed steps' gradient on new users' kept hidden "
+                             "state, expected a world with episode_latent > 0, found episode_latent=0")
+        space = data.spec().act_b_space
+        if space is not None and not isinstance(space, spaces.MultiBinary):
+            raise ValueError(f"response_steps: 'deviation' needs a Bernoulli (MultiBinary) or Gaussian (Box) response "
+                             f"a_B, found act_b_space={space}")
 
     def _components(self, config: Any, fit_idx: np.ndarray, val_idx: np.ndarray
                     ) -> tuple[np.ndarray | None, np.ndarray | None]:
