@@ -198,7 +198,8 @@ def test_a_world_whose_mean_matches_through_a_few_runaway_episodes_fails_the_che
         monkeypatch.setattr(C, "simulate_logged", lambda *args, **kwargs: sim)
         return logged_process_check(world, data, test, logged, reward, transition, seed=0)
 
-    assert check(data)["passed"] and check(data)["ks"] == 0.0  # the logs themselves account for the logs
+    itself = check(data)
+    assert itself["passed"] and itself["ks"] == 0.0  # the logs themselves account for the logs
     # the same mean: most episodes fall short by 0.8 of the returns' spread, and one in twenty runs away by 15.2
     sd = float(logged_rewards(data, reward).sum(1).std())
     shift = sd * np.where(np.arange(data.n_episodes) % 20 == 0, 15.2, -0.8)[:, None, None] / data.horizon
