@@ -521,10 +521,12 @@ class _ResponseSteps:
                                         "steps' responses tell only who the user is (docs/deconfounding.md); "
                                         "``\"deviation\"``, likewise, with a kept hidden state "
                                         "(``WorldConfig.episode_latent``) and a Bernoulli or Gaussian response: at "
-                                        "the aimed steps the gradient also reaches the response's parameters, less "
-                                        "what it would move the mean response of new users at that step "
-                                        "(``centre_draws`` of them), so the aimed steps teach how users differ and "
-                                        "the unaimed steps alone what the action does on average",
+                                        "the aimed steps the gradient also reaches the response's parameters, as the "
+                                        "gradient of the user's response less the mean response of new users at "
+                                        "that step (``centre_draws`` of them): a change that moves every user alike "
+                                        "gets none of it, so the aimed steps are meant to teach how users differ "
+                                        "and the unaimed steps what the action does on average (the step can "
+                                        "still move that mean; docs/deconfounding.md)",
                                         choices=RESPONSE_STEPS)
 
     def _check_response_steps(self) -> None:
@@ -598,8 +600,8 @@ class LikelihoodConfig(_ResponseSteps, _Config):
                                           "component from the weights when it replays the logged policy "
                                           "(docs/deconfounding.md)")
     centre_draws: int = option(8, "with ``response_steps=\"deviation\"``: the new users (draws of ``pi_h`` at an "
-                                  "episode's first step) whose mean response at an aimed step the step's gradient "
-                                  "may not move (one more pass of the response's network per draw)", minimum=1)
+                                  "episode's first step) whose mean response an aimed step's gradient is taken "
+                                  "relative to (one more pass of the response's network per draw)", minimum=1)
     type_init_epochs: int = option(10, "with hidden types (``WorldConfig.hidden_types``): epochs fitting the "
                                        "networks to a k-means clustering of the training episodes (by their mean "
                                        "logged actions) before the exact likelihood, without which the types start "

@@ -280,9 +280,9 @@ VARIANTS: dict[str, Variant] = {
                              "effect, the aimed steps' clicks say who the user is"),
     "DEMER-map-dev": Variant("DEMER", {**_EXO, **_SHARES, "start_latents": "posterior",
                                        "likelihood_kwargs": {"response_steps": "deviation", "aimed_component": True}},
-                             "DEMER-map-pin whose aimed steps teach the response too, less what would move new users' "
-                             "mean response there (response_steps='deviation'): the unaimed steps fix what a slate "
-                             "does on average, the aimed steps how users differ from it"),
+                             "DEMER-map-pin whose aimed steps teach the response too, relative to new users' mean "
+                             "response there (response_steps='deviation'): a change that moves every user alike "
+                             "learns nothing from them, so they are meant to teach how users differ"),
     "DEMER-map-ctr": Variant("DEMER", {**_EXO, **_SHARES, "start_latents": "posterior", "hidden_effect": "centred",
                                        "likelihood_kwargs": {"response_steps": "pinned", "aimed_component": True}},
                              "DEMER-map-pin whose response reads the hidden state through a centred part "

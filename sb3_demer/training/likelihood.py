@@ -62,7 +62,7 @@ class LoggedEpisodes(NamedTuple):
     ``None``: unknown everywhere); ``pinned`` ``(n_episodes, T)``, where given, 1 at the steps whose response is
     evidence about the hidden state only (``response_steps="pinned"``: in training, their gradient does not reach the
     response's parameters; ``None``: nowhere); ``centre_draws``, with ``response_steps="deviation"``: the draws of a
-    new user's state whose mean response at a pinned step its gradient may not move (:func:`deviation_correction`;
+    new user's state whose mean response a pinned step's gradient is taken relative to (:func:`deviation_correction`;
     0: the pinned steps' gradient reaches the hidden state only)."""
 
     obs: th.Tensor
@@ -85,8 +85,8 @@ def normalised_episodes(spec: DataSpec, data: TrajectoryDataset, device: th.devi
     steps ``(n_episodes, T)`` whose logged response is evidence (``None``: every valid step); ``component``: the
     logged actions' known mixture components ``(n_episodes, T)`` (``None``: unknown); ``pinned``: the steps
     ``(n_episodes, T)`` whose response informs the hidden state only (``None``: none); ``centre_draws``: with
-    ``pinned``, the draws of a new user's state whose mean response a pinned step may not move (0: it informs the
-    hidden state only; ``response_steps="deviation"``)."""
+    ``pinned``, the draws of a new user's state whose mean response a pinned step's gradient is taken relative to (0:
+    it informs the hidden state only; ``response_steps="deviation"``)."""
     counts = data.mask if response is None else data.mask & response
     parts = (spec.obs_norm.normalize(data.obs), spec.act_a_norm.normalize(data.act_a),
              spec.act_b_norm.normalize(data.act_b), data.mask.astype(np.float32), counts.astype(np.float32))
@@ -308,15 +308,17 @@ def deviation_correction(policy: ActorCriticPolicy, episodes: LoggedEpisodes, ro
                          act_b: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
     """``(S, n_episodes)``, zero in value, to add to the response's log-density ``log p(a_B | x, h)`` of ``S``
     particles ``dist`` at ``rows`` ``<o_A, a_A>`` ``(S * n_episodes, ...)`` so that its gradient in the response's
-    parameters no longer moves the mean response of new users at the step (``response_steps="deviation"``).
+    parameters is that of the user's response less new users' mean response at the step
+    (``response_steps="deviation"``).
 
     ``-sg(g) . (c - sg(c))``, where ``g = d log p / d mu`` at the particle's mean ``mu(x, h)`` and ``c`` the mean of
     ``mu(x, h')`` over ``episodes.centre_draws`` new users ``h'`` (:func:`new_users`, no gradient to what drew them):
-    the parameters' gradient becomes ``g . (d mu(x, h) - d c)``.  To first order such a step changes how a user's
-    response differs from the new users' mean at that action, the mean itself not at all: at a step whose action
-    was aimed at the user's hidden state the logged response tells who that user is and how users differ, and the
-    unaimed steps alone say what the action does to the users a new policy would meet.  The gradient in the hidden
-    state is the log-density's own.  One more pass of the response's network on ``centre_draws`` rows per episode."""
+    the parameters' gradient becomes ``g . (d mu(x, h) - d c)``.  A change of the parameters that moves every
+    user's response alike gets none of it: at a step whose action was aimed at the user's hidden state the logged
+    response is meant to teach who that user is and how users differ, and the unaimed steps what the action does to
+    the users a new policy would meet.  This is not a constraint: the step taken can still move ``c``, since what
+    raises this user's response may raise similar new users' too (on the recommender it does,
+    docs/deconfounding.md).  The gradient in the hidden state is the log-density's own.  One more pass of the response's network on ``centre_draws`` rows per episode."""
     n = episodes.obs.shape[0]
     s = rows.shape[0] // n
     k = episodes.centre_draws
