@@ -12,8 +12,6 @@ from sb3_demer.data import TrajectoryDataset
 from sb3_demer.training.likelihood import (
     actor_parameters,
     deviation_correction,
-    new_users,
-    normalised_episodes,
     pinned_response,
 )
 from sb3_demer.world import ReconstructedWorld, platform_input
@@ -337,7 +335,7 @@ def test_a_pinned_response_keeps_its_value_and_sends_its_gradient_to_the_hidden_
 def test_a_deviation_step_teaches_how_users_differ_but_not_what_moves_every_user_alike():
     """``response_steps="deviation"``: the correction is zero in value; in the head's bias, which moves every
     user's response alike, the pinned steps' gradient cancels, while the rest of the response and the hidden state
-    still learn from them; the new users are drawn at the episodes' first step, whatever the step."""
+    still learn from them."""
     data, _ = aim_or_explore_logs(20, 4, 0.3)
     model = DEMER(data, transition, trainer="likelihood", hidden_dim=2, hidden_memory=True, deconfound=True,
                   episode_latent=True, net_arch=[16, 16], seed=0, likelihood_kwargs={"response_steps": "deviation",
@@ -345,8 +343,6 @@ def test_a_deviation_step_teaches_how_users_differ_but_not_what_moves_every_user
     policy = model.world.joint_policy
     episodes = model.trainer._fit_episodes
     assert episodes.centre_draws == 4 and bool(episodes.pinned.any())
-    th.testing.assert_close(new_users(policy, episodes, 3, th.Generator().manual_seed(5)),
-                            new_users(policy, episodes, 3, th.Generator().manual_seed(5)))
     n = episodes.obs.shape[0]
     s, t = 3, 1
     rows = th.cat([episodes.obs[:, t], episodes.act_a[:, t]], dim=1).repeat(s, 1)
