@@ -587,8 +587,8 @@ class LikelihoodConfig(_ResponseSteps, _Config):
                                           "deconfounding world (``WorldConfig.deconfound``), where it is what makes "
                                           "the hidden state carry what the logged policy read "
                                           "(docs/deconfounding.md), off otherwise")
-    aimed_component: bool = option(False, "with ``response_steps=\"unaimed\"`` (``\"pinned\"``, ``\"deviation\"``) and a "
-                                          "mixture of two Gaussians as the deconfounding world's model of the logged "
+    aimed_component: bool = option(False, "with ``response_steps=\"unaimed\"`` (``\"pinned\"``, "
+                                          "``\"deviation\"``) and a mixture of two Gaussians as the deconfounding world's model of the logged "
                                           "policy "
                                           "(``WorldConfig.platform_components=2``): the detector's flags name each "
                                           "logged step's component, the second (the narrower at the start) for the "
@@ -629,7 +629,8 @@ class LikelihoodConfig(_ResponseSteps, _Config):
             raise ValueError(f"aimed_component: expected True or False, found {self.aimed_component!r}")
         if self.aimed_component and self.response_steps == "all":
             raise ValueError(f"aimed_component: the components are named by the aimed steps' detector, which runs "
-                             f"with response_steps='unaimed', 'pinned' or 'deviation', found response_steps={self.response_steps!r}")
+                             f"with response_steps='unaimed', 'pinned' or 'deviation', found "
+                             f"response_steps={self.response_steps!r}")
 
 
 

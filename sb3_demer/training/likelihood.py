@@ -318,7 +318,8 @@ def deviation_correction(policy: ActorCriticPolicy, episodes: LoggedEpisodes, ro
     response is meant to teach who that user is and how users differ, and the unaimed steps what the action does to
     the users a new policy would meet.  This is not a constraint: the step taken can still move ``c``, since what
     raises this user's response may raise similar new users' too (on the recommender it does,
-    docs/deconfounding.md).  The gradient in the hidden state is the log-density's own.  One more pass of the response's network on ``centre_draws`` rows per episode."""
+    docs/deconfounding.md).  The gradient in the hidden state is the log-density's own.  One more pass of the
+    response's network on ``centre_draws`` rows per episode."""
     n = episodes.obs.shape[0]
     s = rows.shape[0] // n
     k = episodes.centre_draws
