@@ -83,6 +83,8 @@ ADDITIVE_KNOTS = (-1.0, 0.0, 1.0)
 LINEAR_EFFECTS = ("linear", "additive", "factored", "mapped")
 #: how a response linear in the action reads the hidden state (``WorldConfig.hidden_effect``)
 HIDDEN_EFFECTS = ("any", "centred")
+#: what the hidden agent's next state depends on (``WorldConfig.hidden_transition``)
+HIDDEN_TRANSITIONS = ("observed", "exogenous")
 #: which observation columns ``pi_h`` and ``pi_b`` read (``WorldConfig.response_obs``)
 RESPONSE_OBS = ("all", "exogenous")
 #: where a simulated episode's kept hidden state comes from (``WorldConfig.start_latents``)
@@ -177,6 +179,16 @@ class WorldConfig(_Config):
                                   "exactly (the forward algorithm of a hidden Markov model): no particles, no "
                                   "learned posterior (docs/deconfounding.md).  ``hidden_dim`` is this number.  Needs "
                                   "the likelihood trainer; 0: a Gaussian ``a_H``", minimum=0)
+    hidden_transition: str = option("observed", "beyond the paper, with ``hidden_memory``: what ``pi_h`` reads: "
+                                                "``\"observed\"``, the observation (the columns ``response_obs`` "
+                                                "leaves) and its memory; ``\"exogenous\"``, its memory alone (its "
+                                                "previous hidden action or type).  The hidden state then evolves by "
+                                                "itself: a user's interest moves whatever the platform shows, and a "
+                                                "policy trained in the world cannot steer it through the observation's "
+                                                "columns it controls (its own past actions' traces).  Measured on the "
+                                                "recommender with a chain of types, a transition that reads the "
+                                                "traces lets the search lead the users to types that pay without "
+                                                "bound (docs/deconfounding.md)", choices=HIDDEN_TRANSITIONS)
     platform_components: int = option(1, "beyond the paper, in a deconfounding world: the model of the logged "
                                          "platform policy ``pi_a(a_A | o_A, a_H)`` is a mixture of this many "
                                          "diagonal Gaussians whose weights, means and spreads read its input "
@@ -310,7 +322,7 @@ class WorldConfig(_Config):
                              f"deconfound=True, found platform_components={self.platform_components}")
         object.__setattr__(self, "net_arch", _arch("net_arch", self.net_arch, allow_none=False))
         object.__setattr__(self, "joint_net_arch", _arch("joint_net_arch", self.joint_net_arch))
-        check_choices(self)  # action_effect, response_obs, start_latents
+        check_choices(self)  # action_effect, response_obs, start_latents, hidden_transition
         object.__setattr__(self, "linear_obs", _integer("linear_obs", self.linear_obs, 0))
         if self.linear_obs and self.action_effect not in LINEAR_EFFECTS:
             raise ValueError(f"linear_obs: observation columns read linearly beside the action need a response linear "
@@ -326,6 +338,9 @@ class WorldConfig(_Config):
                              f"{self.action_effect!r} and action_map={self.action_map!r}")
         if self.action_map:
             load_callable(self.action_map, "action_map")
+        if self.hidden_transition == "exogenous" and not self.hidden_memory:
+            raise ValueError("hidden_transition: a hidden state that evolves by itself reads its own previous state: "
+                             "expected hidden_memory=True, found hidden_memory=False")
         if self.response_obs == "exogenous" and not self.hidden_memory:
             raise ValueError("response_obs: a response that does not read the responses' history needs a hidden state "
                              "that carries what it tells: expected hidden_memory=True, found hidden_memory=False")

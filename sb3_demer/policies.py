@@ -289,6 +289,8 @@ class ConfounderExtractor(nn.Module):
     :param act_a_stats: with ``action_map``, ``a_A``'s normalising mean and spread, ``[mean..., std...]``
     :param centred_hidden: with ``linear_act_dim``, ``pi_b``'s body reads ``o_A`` alone and ``a_H`` enters through
         a centred hidden part (:class:`VaryingCoefficients`'s ``centred``; ``WorldConfig.hidden_effect="centred"``)
+    :param hidden_own: with a memory, ``pi_h`` reads its memory alone: the observation (and ``a_A``) it would read
+        are zero (``WorldConfig.hidden_transition="exogenous"``)
     """
 
     def __init__(self, feature_dim: int, obs_act_dim: int, hidden_dim: int, hidden_net_arch: list[int],
@@ -297,7 +299,7 @@ class ConfounderExtractor(nn.Module):
                  episode_latent: int = 0, hidden_types: int = 0, linear_act_dim: int = 0,
                  masked_obs: bool = False, action_knots: Sequence[float] = (), action_features: int = 0,
                  act_a_dim: int = 0, action_map: str = "", act_a_stats: Sequence[float] = (),
-                 centred_hidden: bool = False) -> None:
+                 centred_hidden: bool = False, hidden_own: bool = False) -> None:
         super().__init__()
         if centred_hidden and not (linear_act_dim and hidden_dim):
             raise ValueError(f"centred_hidden: a centred hidden part of pi_b's coefficients needs pi_b linear in a_A "
@@ -338,6 +340,9 @@ class ConfounderExtractor(nn.Module):
         self.obs_act_dim, self.memory_dim = obs_act_dim, memory_dim
         self.register_buffer("obs_keep", th.ones(obs_act_dim) if masked_obs else None)
         self.hidden_dim, self.hidden_obs_dim = hidden_dim, hidden_obs_dim
+        if hidden_own and not memory_dim:
+            raise ValueError("hidden_own: pi_h reading its memory alone needs a memory, found memory_dim=0")
+        self.hidden_own = bool(hidden_own)
         #: end of ``pi_h``'s context in the features: ``<o_A, a_A>`` or, with a memory, ``<o_A, a_A, m>``
         self.context_dim = obs_act_dim + memory_dim
         #: ``pi_h``'s input width: the context, less ``a_A`` where ``pi_h`` acts before the platform
@@ -386,6 +391,9 @@ class ConfounderExtractor(nn.Module):
             context = th.cat([self._read(context[:, : self.obs_act_dim]), context[:, self.obs_act_dim :]], dim=1)
         if self.hidden_obs_dim is not None:  # pi_h acts before the platform: it never sees a_A
             context = th.cat([context[:, : self.hidden_obs_dim], context[:, self.obs_act_dim :]], dim=1)
+        if self.hidden_own:  # the hidden state evolves by itself: what pi_h would read of <o_A, a_A> is zero
+            width = context.shape[1] - self.memory_dim
+            context = th.cat([th.zeros_like(context[:, :width]), context[:, width:]], dim=1)
         return context
 
     def hidden_action(self, features: th.Tensor) -> th.Tensor:
@@ -483,6 +491,8 @@ class ConfounderPolicy(ActorCriticPolicy):
         ``mlp_extractor.read_only`` (``WorldConfig.response_obs="exogenous"``); False: all of them
     :param centred_hidden: with ``linear_act_dim`` and a hidden action, ``pi_b`` reads ``a_H`` through a centred
         hidden part (:class:`VaryingCoefficients`; ``WorldConfig.hidden_effect="centred"``); False: its body reads it
+    :param hidden_own: with a memory, ``pi_h`` reads its memory alone, not the observation
+        (``WorldConfig.hidden_transition="exogenous"``); False: both
     :param kwargs: passed to ``ActorCriticPolicy``
     """
 
@@ -509,9 +519,10 @@ class ConfounderPolicy(ActorCriticPolicy):
         action_map: str = "",
         act_a_stats: Sequence[float] = (),
         centred_hidden: bool = False,
+        hidden_own: bool = False,
         **kwargs: Any,
     ) -> None:
-        self.centred_hidden = bool(centred_hidden)
+        self.centred_hidden, self.hidden_own = bool(centred_hidden), bool(hidden_own)
         self.episode_latent, self.hidden_types, self.linear_act_dim = episode_latent, hidden_types, linear_act_dim
         self.action_knots = [float(k) for k in action_knots]
         self.action_features, self.act_a_dim = int(action_features), int(act_a_dim)
@@ -533,7 +544,7 @@ class ConfounderPolicy(ActorCriticPolicy):
             self.features_dim, self.obs_act_dim, self.hidden_dim, self.hidden_net_arch, list(pi_arch), list(vf_arch),
             self.activation_fn, self.hidden_log_std_init, self.memory_dim, self.hidden_obs_dim, self.episode_latent,
             self.hidden_types, self.linear_act_dim, self.masked_obs, self.action_knots, self.action_features,
-            self.act_a_dim, self.action_map, self.act_a_stats, self.centred_hidden,
+            self.act_a_dim, self.action_map, self.act_a_stats, self.centred_hidden, self.hidden_own,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -543,7 +554,8 @@ class ConfounderPolicy(ActorCriticPolicy):
                     hidden_obs_dim=self.hidden_obs_dim, episode_latent=self.episode_latent,
                     hidden_types=self.hidden_types, linear_act_dim=self.linear_act_dim, masked_obs=self.masked_obs,
                     action_knots=self.action_knots, action_features=self.action_features, act_a_dim=self.act_a_dim,
-                    action_map=self.action_map, act_a_stats=self.act_a_stats, centred_hidden=self.centred_hidden)
+                    action_map=self.action_map, act_a_stats=self.act_a_stats, centred_hidden=self.centred_hidden,
+                    hidden_own=self.hidden_own)
         return data
 
     @property

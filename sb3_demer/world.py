@@ -72,6 +72,7 @@ def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
         "action_map": config.action_map,
         "act_a_stats": _raw_stats(spec) if config.action_map else [],
         "masked_obs": config.response_obs == "exogenous",
+        "hidden_own": config.hidden_transition == "exogenous",
         "centred_hidden": config.hidden_effect == "centred",
         "hidden_net_arch": list(config.net_arch),
         "net_arch": {"pi": list(config.joint_arch), "vf": list(config.net_arch)},

@@ -122,3 +122,31 @@ def test_bad_settings_of_hidden_types_are_refused_with_the_field_named():
         DEMER(data, transition, hidden_types=12, **TYPES)
     with pytest.raises(ValueError, match="hidden_types: MAIL has no hidden confounder"):
         MAIL(data, transition, hidden_types=3)
+
+
+def test_a_chain_of_types_that_evolves_by_itself_reads_its_previous_type_alone(tmp_path):
+    """``hidden_transition="exogenous"``: pi_h's type probabilities do not move with the observation or the platform's
+    action (which a simulated policy controls), they move with the previous type; the setting survives save and load."""
+    data, _ = typed_logs(20, 3, True, 0.5, seed=0)
+    own = DEMER(data, transition, hidden_types=3, hidden_transition="exogenous", **TYPES)
+    observed = DEMER(data, transition, hidden_types=3, **TYPES)
+    gen = th.Generator().manual_seed(0)
+    obs_act = th.randn(2, own.world.joint_policy.mlp_extractor.obs_act_dim, generator=gen)
+    for model, moves_with_obs in ((own, False), (observed, True)):
+        policy = model.world.joint_policy
+        ext = policy.mlp_extractor
+        memory = policy.memory_of(th.eye(3)[[0, 0]])
+        probs = ext.confounder.log_probs(ext.hidden_context(th.cat([obs_act, memory], 1))).exp()
+        assert th.allclose(probs[0], probs[1]) is not moves_with_obs  # two observations, the same previous type
+        other = policy.memory_of(th.eye(3)[[1, 1]])
+        moved = ext.confounder.log_probs(ext.hidden_context(th.cat([obs_act, other], 1))).exp()
+        assert not th.allclose(moved[0], probs[0], atol=1e-4)  # another previous type, another next type's law
+    own.learn(data.n_steps)
+    own.save(tmp_path / "own.zip")
+    loaded = DEMER.load(tmp_path / "own.zip", transition=transition)
+    assert loaded.world.config.hidden_transition == "exogenous" and loaded.world.joint_policy.mlp_extractor.hidden_own
+    np.testing.assert_allclose(loaded.sequence_log_prob_b(data, seed=0), own.sequence_log_prob_b(data, seed=0))
+    with pytest.raises(ValueError, match="hidden_transition: .* expected hidden_memory=True, found hidden_memory=Fal"):
+        DEMER(data, transition, hidden_transition="exogenous", trainer="likelihood", seed=0)
+    with pytest.raises(ValueError, match="hidden_transition: expected one of"):
+        DEMER(data, transition, hidden_types=3, hidden_transition="steered", **TYPES)

@@ -300,6 +300,20 @@ VARIANTS: dict[str, Variant] = {
                              "DEMER-exo whose hidden state is a chain of 8 types that may change from step to step "
                              "(the users' interest moves within a session), its likelihood exact by the forward "
                              "algorithm"),
+    "DEMER-map-hmm": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8,
+                                       "platform_components": 2, **_SHARES, "response_obs": "exogenous",
+                                       "likelihood_kwargs": {"response_steps": "pinned", "aimed_component": True}},
+                             "DEMER-map-pin whose hidden state is a chain of 8 types that may change from step to "
+                             "step, its likelihood exact by the forward algorithm: a user's interest is one of a few "
+                             "and moves within a session, where DEMER-map-pin keeps one Gaussian state per session"),
+    "DEMER-map-hmm-own": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8,
+                                           "hidden_transition": "exogenous", "platform_components": 2, **_SHARES,
+                                           "response_obs": "exogenous",
+                                           "likelihood_kwargs": {"response_steps": "pinned",
+                                                                 "aimed_component": True}},
+                                 "DEMER-map-hmm whose chain of types evolves by itself (hidden_transition): the next "
+                                 "type reads the previous one alone, not the platform's past actions' traces, so a "
+                                 "policy cannot steer the users' types"),
     "DEMER-types-unaimed": Variant("DEMER", {"hidden_memory": True, "deconfound": True, "hidden_types": 8,
                                              "episode_latent": True, "action_effect": "linear",
                                              "likelihood_kwargs": {"response_steps": "unaimed"}},
