@@ -186,9 +186,9 @@ class WorldConfig(_Config):
                                                 "itself: a user's interest moves whatever the platform shows, and a "
                                                 "policy trained in the world cannot steer it through the observation's "
                                                 "columns it controls (its own past actions' traces).  Measured on the "
-                                                "recommender with a chain of types, a transition that reads the "
-                                                "traces lets the search lead the users to types that pay without "
-                                                "bound (docs/deconfounding.md)", choices=HIDDEN_TRANSITIONS)
+                                                "recommender with a chain of types, it does not keep a free search "
+                                                "from worlds that pay without bound: that comes from states the logs "
+                                                "never held (docs/deconfounding.md)", choices=HIDDEN_TRANSITIONS)
     platform_components: int = option(1, "beyond the paper, in a deconfounding world: the model of the logged "
                                          "platform policy ``pi_a(a_A | o_A, a_H)`` is a mixture of this many "
                                          "diagonal Gaussians whose weights, means and spreads read its input "
