@@ -100,7 +100,7 @@ def frontier_run(run_dir: str, worlds: list[str] | None, switch: str | float | N
         data = TrajectoryDataset.from_arrays(run["obs"], run["act_a"], run["act_b"])
         obs, act_a, _ = (data if trace is None else trace.dataset(data)).flat()
         true[name] = float(run["returns"].mean())
-        outside[name] = float((support.state_outside(obs) | support.action_outside(obs, act_a)).mean())
+        outside[name] = float(support.outside(obs, act_a).mean())
     logged = float(truth.rollout(None, "test", cfg.seed)["returns"].mean())
     oracle = first["metrics"]["evaluation"]["true"][E.ORACLE]["mean"]
     confounding = confounding_test(concat(train, test), seed=cfg.seed)

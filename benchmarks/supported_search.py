@@ -58,8 +58,7 @@ def search_run(run_dir: str, world: str, timesteps: int | None, on_confounded: s
                                   penalty_coef=0.0, halt_threshold=halt_threshold)
     else:  # what the certificate credits: a step outside earns the floor, and the trajectory goes on
         def floored(obs: np.ndarray, act_a: np.ndarray, act_b: np.ndarray) -> np.ndarray:
-            outside = support.action_outside(obs, act_a) | support.state_outside(obs)
-            return np.where(outside, certifier.floor, R.platform_reward(obs, act_a, act_b))
+            return np.where(support.outside(obs, act_a), certifier.floor, R.platform_reward(obs, act_a, act_b))
 
         venv = model.make_vec_env(cfg.policy_n_envs, floored, seed=cfg.seed)
     policies = {"supported": train_platform_policy(venv, cfg.policy_algo, timesteps or cfg.policy_timesteps,

@@ -328,6 +328,10 @@ class LogSupport:
         obs = np.asarray(obs, np.float64)
         return np.zeros(obs.shape[0], bool) if self.states is None else self.states(obs) > 1.0
 
+    def outside(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
+        """Booleans ``(n,)``: the step is one the logs do not vouch for, its action or its observation."""
+        return self.action_outside(obs, act_a) | self.state_outside(obs)
+
     def __call__(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:
         ratio = np.asarray(self.behaviour(obs, act_a), np.float64) / max(self.action_threshold, 1e-12)
         return ratio if self.states is None else np.maximum(ratio, self.states(np.asarray(obs, np.float64)))

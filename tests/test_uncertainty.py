@@ -385,6 +385,8 @@ def test_log_support_is_above_one_where_the_certificate_would_floor_a_step():
     assert not support.action_outside(centre, usual)[0]
     edge = np.array([[1.02, 0.0]])  # a hair past the logged range of x
     assert support(edge, usual)[0] <= 1.0 and support(edge, rare)[0] > 1.0 and support.action_outside(edge, rare)[0]
+    steps = np.concatenate([centre, edge, edge]), np.concatenate([usual, usual, rare])
+    assert support.outside(*steps).tolist() == [True, False, True]  # its observation, neither, its action
     box = LogSupport(data, 0.01, behaviour=score, states="box")
     assert box.state_outside(edge)[0] and not box.state_outside(centre)[0]  # the range sees the edge, not the hole
     assert not LogSupport(data, 0.01, behaviour=score, states=None).state_outside(centre).any()
