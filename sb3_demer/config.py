@@ -603,8 +603,8 @@ class LikelihoodConfig(_ResponseSteps, _Config):
                                           "the hidden state carry what the logged policy read "
                                           "(docs/deconfounding.md), off otherwise")
     aimed_component: bool = option(False, "with ``response_steps=\"unaimed\"`` (``\"pinned\"``, "
-                                          "``\"deviation\"``) and a mixture of two Gaussians as the deconfounding world's model of the logged "
-                                          "policy "
+                                          "``\"deviation\"``) and a mixture of two Gaussians as the "
+                                          "deconfounding world's model of the logged policy "
                                           "(``WorldConfig.platform_components=2``): the detector's flags name each "
                                           "logged step's component, the second (the narrower at the start) for the "
                                           "aimed steps and the first for the others, and ``pi_a`` is fitted to the "
