@@ -1,6 +1,6 @@
 """Policy search that stays where the logs speak, certified: ``python -m benchmarks.supported_search RUN_DIR
 [RUN_DIR ...] [--world DEMER-exo-switch] [--timesteps N] [--on-confounded check] [--halt-threshold U]
-[--support-logs test] [--objective floor]``.
+[--support-logs test] [--objective floor] [--act sample]``.
 
 For each finished recommender run (``python train.py recommender``) a platform policy is trained in the run's saved
 world (PPO, the run's budget and seed) where a trajectory ends, with nothing more to earn, at the first step the
@@ -13,6 +13,9 @@ world whose hidden state is not a Gaussian kept for the episode) are reported be
 The search may keep farther from the support's edge (``--halt-threshold`` below 1), stay in the support the
 certificate credits, built from the held-out logs (``--support-logs test``), or, instead of halting, earn the
 certificate's floor at a step outside and go on (``--objective floor``: the certificate's pessimistic return).
+PPO trains a policy by sampling its Gaussian and a :class:`~sb3_demer.platform.PlatformPolicy` acts by its mean;
+``--act sample`` deploys the supported policy as it was trained, a draw of its distribution at every step, and that
+is what its truth, its promise and its certificate measure.
 Prints a markdown table and writes ``supported_search.json`` beside this file (``--out`` to change).
 """
 
@@ -30,9 +33,19 @@ from benchmarks.certificates import load_recommender_world
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
+class Sampled:
+    """A platform policy that acts by a draw of its distribution, not its mean (a batched ``obs -> act_a``)."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return self.policy(obs, deterministic=False)
+
+
 def search_run(run_dir: str, world: str, timesteps: int | None, on_confounded: str = "counterfactual",
-               halt_threshold: float = 1.0, support_logs: str = "train", objective: str = "halt"
-               ) -> dict[str, Any]:
+               halt_threshold: float = 1.0, support_logs: str = "train", objective: str = "halt",
+               act: str = "mean") -> dict[str, Any]:
     """One run: the supported policy's and the run's own policy's true return, promise and certificate."""
     import torch as th
 
@@ -61,9 +74,11 @@ def search_run(run_dir: str, world: str, timesteps: int | None, on_confounded: s
             return np.where(support.outside(obs, act_a), certifier.floor, R.platform_reward(obs, act_a, act_b))
 
         venv = model.make_vec_env(cfg.policy_n_envs, floored, seed=cfg.seed)
-    policies = {"supported": train_platform_policy(venv, cfg.policy_algo, timesteps or cfg.policy_timesteps,
-                                                   seed=cfg.seed),
-                "unrestricted": PlatformPolicy.load(E._path(run_dir, "policies", world))}
+    supported = train_platform_policy(venv, cfg.policy_algo, timesteps or cfg.policy_timesteps, seed=cfg.seed)
+    if act == "sample":  # deployed as trained: a draw of its distribution at every step
+        supported = Sampled(supported)
+        th.manual_seed(cfg.seed)
+    policies = {"supported": supported, "unrestricted": PlatformPolicy.load(E._path(run_dir, "policies", world))}
     truth = E.eval_world(cfg)
     true = {name: float(truth.rollout(E.in_truth(cfg, p), "test", cfg.seed)["returns"].mean())
             for name, p in policies.items()}
@@ -73,7 +88,7 @@ def search_run(run_dir: str, world: str, timesteps: int | None, on_confounded: s
     certs = against_truth(certifier, policies, true, logged)
     oracle = run["metrics"]["evaluation"]["true"][E.ORACLE]["mean"]
     return {"run": run_dir, "world": world, "halt_threshold": halt_threshold,
-            "support_logs": support_logs, "objective": objective, "logged": logged, "oracle": oracle,
+            "support_logs": support_logs, "objective": objective, "act": act, "logged": logged, "oracle": oracle,
             "checks": certifier.checks, "policies": {
                 name: {"true": true[name], "promised": promised[name],
                        "oracle_share": (true[name] - logged) / (oracle - logged),
@@ -112,10 +127,13 @@ def main(argv: list[str] | None = None) -> None:
                         help="halt: a trajectory ends at its first step outside the support (default); floor: "
                              "such a step earns the certificate's floor and the trajectory goes on, so the search "
                              "maximises the certificate's pessimistic return")
+    parser.add_argument("--act", default="mean", choices=("mean", "sample"),
+                        help="how the supported policy acts once trained: its mean action (default) or a draw of "
+                             "its distribution, as PPO trained it; its truth, promise and certificate measure that")
     parser.add_argument("--out", default=os.path.join(HERE, "supported_search.json"))
     args = parser.parse_args(argv)
     results = [search_run(r, args.world, args.timesteps, args.on_confounded, args.halt_threshold,
-                          args.support_logs, args.objective) for r in args.runs]
+                          args.support_logs, args.objective, args.act) for r in args.runs]
     print(table(results))
     with open(args.out, "w") as f:
         json.dump(results, f, indent=2, default=float)
