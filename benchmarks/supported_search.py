@@ -22,6 +22,7 @@ Prints a markdown table and writes ``supported_search.json`` beside this file (`
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 from typing import Any
@@ -31,16 +32,6 @@ import numpy as np
 from benchmarks.certificates import load_recommender_world
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-
-
-class Sampled:
-    """A platform policy that acts by a draw of its distribution, not its mean (a batched ``obs -> act_a``)."""
-
-    def __init__(self, policy: Any) -> None:
-        self.policy = policy
-
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        return self.policy(obs, deterministic=False)
 
 
 def search_run(run_dir: str, world: str, timesteps: int | None, on_confounded: str = "counterfactual",
@@ -76,7 +67,7 @@ def search_run(run_dir: str, world: str, timesteps: int | None, on_confounded: s
         venv = model.make_vec_env(cfg.policy_n_envs, floored, seed=cfg.seed)
     supported = train_platform_policy(venv, cfg.policy_algo, timesteps or cfg.policy_timesteps, seed=cfg.seed)
     if act == "sample":  # deployed as trained: a draw of its distribution at every step
-        supported = Sampled(supported)
+        supported = functools.partial(supported, deterministic=False)
         th.manual_seed(cfg.seed)
     policies = {"supported": supported, "unrestricted": PlatformPolicy.load(E._path(run_dir, "policies", world))}
     truth = E.eval_world(cfg)
