@@ -1,6 +1,6 @@
 """The certificate's verdicts on finished experiment runs, under other settings: ``python -m benchmarks.certificates
 RUN_DIR [RUN_DIR ...] [--unsupported floor logged_mean] [--support-quantile 0.05] [--on-confounded refuse check
-counterfactual] [--state-support confounded never] [--state-region neighbours box]``.
+counterfactual] [--state-support confounded never] [--state-region neighbours box] [--state-columns all network]``.
 
 Every policy a run trained (and its references) is certified again from the run's held-out logs and all its rebuilt
 worlds, and compared with the true returns the run measured: false accepts (deployed, yet more than 1% below the
@@ -94,7 +94,7 @@ def load_run(run_dir: str) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     import torch as th
 
-    from sb3_demer.certificate import ON_CONFOUNDED, STATE_SUPPORT, UNSUPPORTED, Certifier, against_truth
+    from sb3_demer.certificate import ON_CONFOUNDED, STATE_COLUMNS, STATE_SUPPORT, UNSUPPORTED, Certifier, against_truth
     from sb3_demer.confounding import confounding_test, fit_behaviour
     from sb3_demer.uncertainty import STATE_REGIONS
 
@@ -109,29 +109,35 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         "state_support); each one listed is run")
     p.add_argument("--state-region", nargs="+", default=["neighbours"], choices=STATE_REGIONS, dest="state_region",
                    help="what lies outside the logs (Certifier's state_region); each one listed is run")
+    p.add_argument("--state-columns", nargs="+", default=["all"], choices=STATE_COLUMNS, dest="state_columns",
+                   help="which observation columns the state test reads (Certifier's state_columns); each one "
+                        "listed is run")
     p.add_argument("--out", default=os.path.join(HERE, "certificates.json"))
     args = p.parse_args(argv)
     th.set_num_threads(1)
     results: dict[str, Any] = {}
     print("| run | unsupported steps earn | confounded logs | state support | policies deployed | false accepts | "
           "refused gains | deployed (true) |\n|---|---|---|---|---|---|---|---|")
-    settings = [(m, o, s, r) for m in args.unsupported for o in args.on_confounded for s in args.state_support
-                for r in (args.state_region if s != "never" else args.state_region[:1])]
+    settings = [(m, o, s, r, c) for m in args.unsupported for o in args.on_confounded for s in args.state_support
+                for r in (args.state_region if s != "never" else args.state_region[:1])
+                for c in (args.state_columns if s != "never" else args.state_columns[:1])]
     for run_dir in args.runs:
         run = load_run(run_dir)
         behaviour = fit_behaviour(run["test"], run["seed"])
         test = confounding_test(run["test"], behaviour=behaviour, seed=run["seed"])
-        for mode, on, state, region in settings:
+        for mode, on, state, region, columns in settings:
             certifier = Certifier(run["test"], run["worlds"], run["reward"], run["transition"], unsupported=mode,
                                   support_quantile=args.support_quantile, confounding=test, behaviour=behaviour,
-                                  seed=run["seed"], on_confounded=on, state_support=state, state_region=region)
+                                  seed=run["seed"], on_confounded=on, state_support=state, state_region=region,
+                                  state_columns=columns)
             certs = against_truth(certifier, run["policies"], run["true"], run["logged"])
             name = os.path.basename(os.path.normpath(run_dir))
             results[f"{name}/{mode}" + ("" if on == "refuse" else f"/{on}")
                     + ("" if state == "confounded" else f"/states-{state}")
-                    + ("" if region == "neighbours" or state == "never" else f"/region-{region}")] = certs
+                    + ("" if region == "neighbours" or state == "never" else f"/region-{region}")
+                    + ("" if columns == "all" or state == "never" else f"/columns-{columns}")] = certs
             deployed = [f"{p} {c['true_return']:.4g}" for p, c in certs.items() if c["deploy"]]
-            where = state if state == "never" else f"{state}, {region}"
+            where = state if state == "never" else f"{state}, {region}" + ("" if columns == "all" else f", {columns}")
             print(f"| {name} | {mode} | {on} | {where} | {len(deployed)} of {len(certs)} | "
                   f"{sum(c['false_accept'] for c in certs.values())} | {sum(c['refused_gain'] for c in certs.values())} "
                   f"| {', '.join(deployed) or '— (logged ' + format(run['logged'], '.4g') + ')'} |", flush=True)

@@ -1,5 +1,6 @@
 """What a certificate that holds only where the logs speak could deploy, and what the worlds say of it: ``python -m
-benchmarks.support_frontier RUN_DIR [RUN_DIR ...] [--worlds W ...] [--latent-switch auto|RATE]``.
+benchmarks.support_frontier RUN_DIR [RUN_DIR ...] [--worlds W ...] [--latent-switch auto|RATE] [--on-confounded
+check] [--state-columns network]``.
 
 A certificate that floors every step outside the logs' support (:class:`~sb3_demer.certificate.Certifier`, SPIBB's
 principle) can at best deploy a policy that stays inside it.  On the confounded recommender the logs hold few runs of
@@ -8,7 +9,8 @@ its steps outside.  This benchmark asks whether the target can be reached inside
 observation-only policies that follow the recent clicks (:class:`ClickFollowing`) in the true world, counts the share
 of their steps the certificate would call unsupported (:class:`~sb3_demer.uncertainty.LogSupport` on the run's
 training logs, on their true trajectories), and asks each of the run's worlds what the policy earns (its promise from
-the training logs' start states) and what it certifies (``on_confounded="counterfactual"``, from the held-out logs).
+the training logs' start states) and what it certifies (from the held-out logs; ``on_confounded="counterfactual"``, or
+``--on-confounded check``; ``--state-columns``, the certificate's ``state_columns``).
 
 The family: ``focus`` (at every step, the heuristic; at half the steps, drawn at random, ``focus 0.5``), and ``tilt
 [-1, x]``: the clicked topic's score at ``+1`` and every other score uniform in ``[-1, x]`` (a slate mostly of that
@@ -76,9 +78,11 @@ def with_switch(model: Any, train: Any, switch: str | float, seed: int) -> float
     return rate
 
 
-def frontier_run(run_dir: str, worlds: list[str] | None, switch: str | float | None = None) -> dict[str, Any]:
+def frontier_run(run_dir: str, worlds: list[str] | None, switch: str | float | None = None,
+                 on_confounded: str = "counterfactual", state_columns: str = "all") -> dict[str, Any]:
     """One run: every policy of the family in truth (its return, its share of unsupported steps) and in each world
-    (with ``switch``, its kept state switching: :func:`with_switch`)."""
+    (with ``switch``, its kept state switching: :func:`with_switch`), certified with ``on_confounded`` and
+    ``state_columns`` (:class:`~sb3_demer.certificate.Certifier`'s)."""
     import torch as th
 
     from sb3_demer.certificate import Certifier, against_truth
@@ -104,7 +108,8 @@ def frontier_run(run_dir: str, worlds: list[str] | None, switch: str | float | N
     logged = float(truth.rollout(None, "test", cfg.seed)["returns"].mean())
     oracle = first["metrics"]["evaluation"]["true"][E.ORACLE]["mean"]
     confounding = confounding_test(concat(train, test), seed=cfg.seed)
-    out: dict[str, Any] = {"run": run_dir, "logged": logged, "oracle": oracle, "policies": {
+    out: dict[str, Any] = {"run": run_dir, "logged": logged, "oracle": oracle, "on_confounded": on_confounded,
+                           "state_columns": state_columns, "policies": {
         name: {"true": true[name], "oracle_share": (true[name] - logged) / (oracle - logged),
                "unsupported": outside[name], "worlds": {}} for name in FAMILY}, "checks": {}}
     for world in names:
@@ -112,7 +117,7 @@ def frontier_run(run_dir: str, worlds: list[str] | None, switch: str | float | N
         rate = None if switch is None else with_switch(model, train, switch, cfg.seed)
         policies = {name: ClickFollowing(*args, seed=cfg.seed) for name, args in FAMILY.items()}
         certifier = Certifier(test, [model], R.platform_reward, transition, seed=cfg.seed, confounding=confounding,
-                              on_confounded="counterfactual")
+                              on_confounded=on_confounded, state_columns=state_columns)
         out["checks"][world] = {**{k: certifier.checks[0].get(k) for k in ("passed", "reason", "parts")},
                                 "latent_switch": rate}
         certs = against_truth(certifier, policies, true, logged)
@@ -131,6 +136,10 @@ def _methods(run_dir: str) -> list[str]:
         return list(json.load(f)["config"]["methods"])
 
 
+#: the check a world passes to judge, per ``on_confounded``
+CHECKS = {"counterfactual": "counterfactual check", "check": "check of its account of the logged process"}
+
+
 def table(results: list[dict[str, Any]]) -> str:
     """One row per run and policy; per world its promise and its certified value (``-``: its check fails)."""
     lines = []
@@ -138,7 +147,8 @@ def table(results: list[dict[str, Any]]) -> str:
         worlds = list(r["checks"])
         passed = ", ".join(f"{w} {'passes' if c['passed'] else 'fails'}" for w, c in r["checks"].items())
         lines += [f"**{os.path.basename(r['run'].rstrip('/'))}** (logged {r['logged']:.2f}, oracle {r['oracle']:.2f}; "
-                  f"counterfactual check: {passed})", "",
+                  f"{CHECKS[r.get('on_confounded', 'counterfactual')]}: {passed}; the state test reads "
+                  f"{r.get('state_columns', 'all')} columns)", "",
                   "| policy | true | share of the oracle's gain | unsupported steps | "
                   + " | ".join(f"{w}: promise, certified" for w in worlds) + " |",
                   "|---|---|---|---|" + "---|" * len(worlds)]
@@ -155,16 +165,24 @@ def table(results: list[dict[str, Any]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from sb3_demer.certificate import STATE_COLUMNS
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", help="finished recommender runs")
     parser.add_argument("--worlds", nargs="+", default=None, help="the runs' worlds to ask (default: all)")
     parser.add_argument("--latent-switch", default=None,
                         help="let the worlds' kept hidden state switch at this rate per step ('auto': estimated from "
                              "the training logs)")
+    parser.add_argument("--on-confounded", default="counterfactual", choices=("counterfactual", "check"),
+                        dest="on_confounded", help="how a world may judge on confounded logs (Certifier's "
+                                                   "on_confounded)")
+    parser.add_argument("--state-columns", default="all", choices=STATE_COLUMNS, dest="state_columns",
+                        help="which observation columns the certificate's state test reads (Certifier's "
+                             "state_columns)")
     parser.add_argument("--out", default=os.path.join(HERE, "support_frontier.json"))
     args = parser.parse_args(argv)
     switch = args.latent_switch if args.latent_switch in (None, "auto") else float(args.latent_switch)
-    results = [frontier_run(r, args.worlds, switch) for r in args.runs]
+    results = [frontier_run(r, args.worlds, switch, args.on_confounded, args.state_columns) for r in args.runs]
     print(table(results))
     with open(args.out, "w") as f:
         json.dump(results, f, indent=2, default=float)

@@ -31,7 +31,9 @@ the same logs promises it alike (an ensemble's lower bound then certifies the wo
    logs are confounded and a world judges through the hidden state it inferred, a step whose *observation* lies
    outside the logs is unsupported too (``state_support``): farther from every logged observation than 99% of the
    logged steps lie from another logged episode (:class:`~sb3_demer.uncertainty.StateSupport`; ``state_region``).
-   The logs cannot vouch for what a world does in states they never held.
+   The logs cannot vouch for what a world does in states they never held.  With ``state_columns="network"`` the
+   test reads, per world, only the columns a network of its response reads: past the logs in a column the world
+   reads linearly (``linear_obs``), its fitted slope is trusted to carry the effect, an assumption the docs measure.
 4. **Each world judges the change, not the level**: per logged episode, the candidate's (pessimistic) return in a
    world less that world's return when it replays the episode's logged actions from the same start.  A world that
    overrates (or underrates) the logs does so on both sides, and the pairing removes the spread of the start states
@@ -65,6 +67,7 @@ from sb3_demer.episodes import simulate_logged
 from sb3_demer.interfaces import MemberWorlds, World
 from sb3_demer.start_latents import logged_users
 from sb3_demer.uncertainty import STATE_REGIONS, LogSupport
+from sb3_demer.world import network_columns
 from wrappers.common import Transition, check_reward_output
 
 
@@ -132,6 +135,8 @@ UNSUPPORTED = ("floor", "logged_mean")
 ON_CONFOUNDED = ("refuse", "check", "counterfactual")
 #: where a step's observation must lie within the logs to be supported: on confounded logs, always, never
 STATE_SUPPORT = ("confounded", "always", "never")
+#: which observation columns the state test reads: all, or per world those a network of its response reads
+STATE_COLUMNS = ("all", "network")
 #: one-sided normal quantile of the confounding check (1%) and two-sided one of the value check (5%)
 _Z_CONFOUNDING, _Z_VALUE = 2.326, 1.96
 
@@ -336,6 +341,14 @@ class Certifier:
         steps lie from another logged episode (:class:`~sb3_demer.uncertainty.StateSupport`); ``"box"``, one with a
         column outside its logged range, which also refuses an observation a hair past a bound (measured on the
         recommender: the oracle's action traces at their bound, docs/deconfounding.md)
+    :param state_columns: which observation columns the state test reads: ``"all"`` (the default); ``"network"``,
+        per judging world only those a network of its response reads (:func:`~sb3_demer.world.network_columns`).  A
+        world that reads some columns only linearly beside the action (``WorldConfig.linear_obs``, such as the
+        traces of the platform's own past actions, which a new policy drives past every logged value) states a law
+        there, and its slope, fitted on the logs, carries the effect past them: the certificate then trusts that law
+        where a network's extrapolation would be arbitrary.  An assumption, not a bound: where the truth bends away
+        from the line in the candidate's disfavour past the logs, the certified value overrates it
+        (docs/deconfounding.md measures it)
     """
 
     def __init__(self, data: TrajectoryDataset, worlds: World | Sequence[World], reward_fn: Callable,
@@ -343,7 +356,7 @@ class Certifier:
                  reward_floor: float | None = None, margin: float = 0.0, alpha: float = 0.01,
                  confounding: ConfoundingTest | None = None, behaviour: Any = None, seed: int = 0,
                  on_confounded: str = "refuse", state_support: str = "confounded",
-                 state_region: str = "neighbours") -> None:
+                 state_region: str = "neighbours", state_columns: str = "all") -> None:
         from sb3_demer.evaluation.metrics import simulate_open_loop
 
         if not 0.0 < support_quantile < 1.0:
@@ -356,6 +369,8 @@ class Certifier:
             raise ValueError(f"state_support: expected one of {STATE_SUPPORT}, found {state_support!r}")
         if state_region not in STATE_REGIONS:
             raise ValueError(f"state_region: expected one of {STATE_REGIONS}, found {state_region!r}")
+        if state_columns not in STATE_COLUMNS:
+            raise ValueError(f"state_columns: expected one of {STATE_COLUMNS}, found {state_columns!r}")
         self.worlds = _as_worlds(worlds)
         self.data, self.reward_fn, self.transition, self.seed = data, reward_fn, transition, seed
         self.margin = float(margin)
@@ -372,6 +387,22 @@ class Certifier:
         on_states = state_support == "always" or (state_support == "confounded" and self.confounding.confounded)
         #: which steps the logs vouch for: the action's support and, where ``state_support`` applies, the state's
         self.support = LogSupport(data, support_quantile, self.behaviour, state_region if on_states else None, seed)
+        #: per world, its support: :attr:`support`, or with ``state_columns="network"`` one whose state test reads
+        #: the columns a network of that world reads (built once per set of columns)
+        self.supports = [self.support] * len(self.worlds)
+        if on_states and state_columns == "network":
+            built: dict[bytes, LogSupport] = {}
+            for i, world in enumerate(self.worlds):
+                try:
+                    read = network_columns(world)
+                except ValueError as err:
+                    raise ValueError(f"state_columns='network': world {i} does not say which columns its response "
+                                     f"reads through a network ({err}); use state_columns='all'") from None
+                if not read.all():
+                    key = np.packbits(read).tobytes()
+                    if key not in built:
+                        built[key] = LogSupport(data, support_quantile, self.behaviour, state_region, seed, read)
+                    self.supports[i] = built[key]
         self.replayed = []  # per world: each episode's return with its logged actions replayed
         for world in self.worlds:
             replay = simulate_open_loop(world, data, self._transition(world), seed=seed)
@@ -431,7 +462,7 @@ class Certifier:
         for i in self.judges:
             world, replayed, optimism = self.worlds[i], self.replayed[i], self.optimism[i]
             transition = self._transition(world)
-            pessimism = _Pessimism(self.support, self.floor, init_obs.shape[0])
+            pessimism = _Pessimism(self.supports[i], self.floor, init_obs.shape[0])
             users = self.users.get(i)
             with logged_users(world, users.noise, users.switches, users.states) if users is not None else nullcontext():
                 low = episode_outcomes(world, candidate, self.reward_fn, init_obs, lengths, transition,

@@ -229,12 +229,15 @@ class StateSupport:
     combination no logged step held is not.
 
     :param data: the logs (a :class:`~sb3_demer.data.TrajectoryDataset`)
+    :param columns: the observation columns the distance reads, booleans ``(obs_dim,)`` with at least one set
+        (``None``: all)
     """
 
-    def __init__(self, data: Any) -> None:
+    def __init__(self, data: Any, columns: np.ndarray | None = None) -> None:
         from scipy.spatial import cKDTree
 
-        obs = data.obs[data.mask].astype(np.float64)  # finite: the dataset checks its values
+        self.columns = _columns(columns, data.obs.shape[-1])
+        obs = data.obs[data.mask][:, self.columns].astype(np.float64)  # finite: the dataset checks its values
         scale = obs.std(axis=0)
         self.scale = np.where(scale > 0, scale, 1.0)
         self.tree = cKDTree(obs / self.scale)
@@ -243,7 +246,7 @@ class StateSupport:
         self.horizon = int(data.lengths.max())
 
     def __call__(self, obs: np.ndarray, act_a: np.ndarray | None = None) -> np.ndarray:
-        return self.tree.query(np.asarray(obs, np.float64) / self.scale, k=1)[0]
+        return self.tree.query(np.asarray(obs, np.float64)[:, self.columns] / self.scale, k=1)[0]
 
     def logged_distances(self) -> np.ndarray:
         """Each logged step's distance to the nearest step of another logged episode ``(n_steps,)`` (computed once:
@@ -274,6 +277,17 @@ def fit_behaviour(data: Any, seed: int = 0) -> BehaviourSupport:
     return BehaviourSupport.fit(data, n_epochs=epochs, batch_size=1024, learning_rate=3e-3, seed=seed)
 
 
+def _columns(columns: np.ndarray | None, obs_dim: int) -> np.ndarray:
+    """The observation columns a state test reads, booleans ``(obs_dim,)`` with at least one set (``None``: all)."""
+    if columns is None:
+        return np.ones(obs_dim, bool)
+    columns = np.asarray(columns)
+    if columns.dtype != bool or columns.shape != (obs_dim,) or not columns.any():
+        raise ValueError(f"columns: expected one boolean per observation column, shape ({obs_dim},), at least one "
+                         f"True, found {columns.dtype} of shape {columns.shape} with {int(np.sum(columns))} set")
+    return columns
+
+
 #: what "an observation outside the logs" means (:class:`LogSupport`): far from every logged one
 #: (:class:`StateSupport`), or outside the logged range of some column
 STATE_REGIONS = ("neighbours", "box")
@@ -298,10 +312,13 @@ class LogSupport:
     :param states: what an observation outside the logs is (:data:`STATE_REGIONS`; ``None``: the action's test
         only)
     :param seed: seeds the behaviour model's fit
+    :param columns: the observation columns the state test reads, booleans ``(obs_dim,)`` (``None``: all; none set:
+        no state test, as ``states=None``).  A world that reads some columns only through a stated law, linearly
+        (:func:`~sb3_demer.world.network_columns`), extrapolates there by that law rather than by a network
     """
 
     def __init__(self, data: Any, quantile: float = 0.01, behaviour: Any = None, states: str | None = "neighbours",
-                 seed: int = 0) -> None:
+                 seed: int = 0, columns: np.ndarray | None = None) -> None:
         if not 0.0 < quantile < 1.0:
             raise ValueError(f"quantile: expected a share in (0, 1), found {quantile}")
         if states is not None and states not in STATE_REGIONS:
@@ -311,12 +328,15 @@ class LogSupport:
         #: the action score beyond which a step is outside
         self.action_threshold = float(np.quantile(self.behaviour(obs, act_a), 1.0 - quantile))
         self.states: Callable[[np.ndarray], np.ndarray] | None = None
+        if columns is not None and not np.any(columns):
+            states = None
         if states == "box":
-            low, high = obs.min(axis=0), obs.max(axis=0)
-            self.states = lambda o: 2.0 * ((o < low) | (o > high)).any(axis=1)
+            read = _columns(columns, obs.shape[1])
+            low, high = obs[:, read].min(axis=0), obs[:, read].max(axis=0)
+            self.states = lambda o: 2.0 * ((o[:, read] < low) | (o[:, read] > high)).any(axis=1)
         elif states == "neighbours":
-            near = StateSupport(data)
-            radius = near.threshold(quantile)
+            near = StateSupport(data, columns)
+            radius = max(near.threshold(quantile), 1e-12)  # 0 where the logged steps repeat: any other is outside
             self.states = lambda o: near(o) / radius
 
     def action_outside(self, obs: np.ndarray, act_a: np.ndarray) -> np.ndarray:

@@ -81,6 +81,30 @@ def joint_policy_kwargs(spec: DataSpec, config: WorldConfig) -> dict[str, Any]:
     }
 
 
+def network_columns(world: Any) -> np.ndarray:
+    """The observation columns that a network of ``world``'s response reads, booleans ``(obs_dim,)``: those ``pi_h``
+    reads (none where its hidden state evolves by itself, ``hidden_transition="exogenous"``) and those ``pi_b``'s body
+    reads (all but the ``linear_obs`` columns that enter linearly beside ``a_A``), less the columns neither reads
+    (``response_obs="exogenous"``).  Where an observation lies past the logs only in the other columns, the world
+    extrapolates by its fitted slope there, not by a network (:class:`~sb3_demer.certificate.Certifier`'s
+    ``state_columns="network"``).  A world of another kind: every column."""
+    inner = getattr(world, "world", world)
+    spec, config = getattr(inner, "spec", None), getattr(inner, "config", None)
+    if not isinstance(spec, DataSpec):
+        raise ValueError(f"world: expected a rebuilt world (with the logs' DataSpec), found {type(world).__name__}")
+    obs_dim = spec.obs_dim
+    if not isinstance(config, WorldConfig):
+        return np.ones(obs_dim, bool)
+    linear = config.linear_obs if config.action_effect in LINEAR_EFFECTS else 0
+    body = np.arange(obs_dim) < obs_dim - linear
+    hidden = np.full(obs_dim, config.hidden_dim > 0 and config.hidden_transition != "exogenous")
+    read = body | hidden
+    keep = getattr(inner.joint_policy.mlp_extractor, "obs_keep", None)
+    if keep is not None:
+        read &= keep.detach().cpu().numpy()[:obs_dim] > 0
+    return read
+
+
 def platform_spaces(spec: DataSpec, config: WorldConfig) -> tuple[Any, Any]:
     """``pi_a``'s observation space, ``<o_A>`` (``<o_A, a_H>`` in a deconfounding world), and its training action box
     (the logged range widened by ``act_a_margin``; its predictions stay within the logged range)."""
@@ -568,4 +592,4 @@ class ReconstructedWorld:
 
 
 __all__ = ["ExtrapolationWarning", "RangeMonitor", "ReconstructedWorld", "columns_of", "joint_policy_kwargs",
-           "platform_policy_class", "platform_policy_kwargs", "require_transition"]
+           "network_columns", "platform_policy_class", "platform_policy_kwargs", "require_transition"]

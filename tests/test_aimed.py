@@ -267,6 +267,30 @@ def test_observation_columns_read_linearly_enter_the_response_as_the_action_does
                                 policy.get_distribution(x).distribution.mean)
 
 
+def test_the_columns_a_network_reads_are_all_but_the_linear_ones_unless_pi_h_reads_them():
+    from sb3_demer.world import network_columns
+
+    data, _ = aim_or_explore_logs(20, 5, 0.3)
+
+    def world(**kwargs):
+        return ReconstructedWorld.build(data.spec(), WorldConfig(**kwargs), transition, seed=0)
+
+    linear = {"action_effect": "linear", "linear_obs": 1}
+    assert network_columns(world()).tolist() == [True, True]
+    assert network_columns(world(hidden_dim=2, action_effect="linear")).tolist() == [True, True]
+    assert network_columns(world(**linear)).tolist() == [True, False]
+    assert network_columns(world(hidden_dim=2, **linear)).tolist() == [True, True]  # pi_h's network reads it
+    own = world(hidden_dim=2, hidden_memory=True, hidden_transition="exogenous", **linear)
+    assert network_columns(own).tolist() == [True, False]
+    extractor, rest = own.joint_policy.mlp_extractor, th.randn(4, 2 + 3 + 2)  # <a_A, m, eps>
+    first, z1, z2 = th.randn(4, 1), th.randn(4, 1), th.randn(4, 1)
+    with th.no_grad():  # what pi_h draws does not move with the column pi_b reads linearly
+        th.testing.assert_close(extractor.hidden_action(th.cat([first, z1, rest], 1)),
+                                extractor.hidden_action(th.cat([first, z2, rest], 1)))
+    with pytest.raises(ValueError, match="world: expected a rebuilt world"):
+        network_columns(object())
+
+
 def test_a_world_with_a_hidden_memory_treats_the_aimed_responses_as_unobserved():
     data, truth = aim_or_explore_logs(60, 8, 0.3, seed=3)
     model = DEMER(data, transition, trainer="likelihood", hidden_dim=2, hidden_memory=True, deconfound=True,

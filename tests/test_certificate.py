@@ -309,3 +309,24 @@ def test_the_typed_worlds_exact_likelihood_prefers_the_true_effect():
     ll = {e: exact_log_likelihood(data, e) for e in (0.0, 0.5, 1.0)}
     assert ll[0.5] > ll[0.0] + 0.05 and ll[0.5] > ll[1.0] + 0.05
     assert persistence(data) > 0.25 and abs(persistence(logs(confounded=False, seed=4))) < 0.1
+
+
+def test_the_state_test_can_read_only_the_columns_a_network_of_the_world_reads(clean_certifier, clean, monkeypatch):
+    import sb3_demer.certificate as C
+
+    kwargs = {"confounding": clean_certifier.confounding, "behaviour": clean_certifier.behaviour, "seed": 0,
+              "state_support": "always"}
+    every = Certifier(clean, RunsAway(), reward, transition, **kwargs)(constant(0.8)).worlds[0]
+    with pytest.raises(ValueError, match="state_columns='network': world 0 does not say which columns"):
+        Certifier(clean, RunsAway(), reward, transition, state_columns="network", **kwargs)
+    with pytest.raises(ValueError, match="state_columns: expected one of"):
+        Certifier(clean, RunsAway(), reward, transition, state_columns="linear", **kwargs)
+    # a world that would read the runaway column (the last response) linearly: past the logs there it states a law
+    monkeypatch.setattr(C, "network_columns", lambda world: np.array([True, False]))
+    read = Certifier(clean, RunsAway(), reward, transition, state_columns="network", **kwargs)
+    assert read.supports[0] is not read.support and read.supports[0].states is not None
+    narrow = read(constant(0.8)).worlds[0]
+    assert every["outside_states"] > 0.2 and narrow["outside_states"] < 0.02
+    assert narrow["pessimistic"] > every["pessimistic"] + 1.0
+    monkeypatch.setattr(C, "network_columns", lambda world: np.array([False, False]))  # no network reads any
+    assert Certifier(clean, RunsAway(), reward, transition, state_columns="network", **kwargs).supports[0].states is None
