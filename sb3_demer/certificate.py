@@ -60,7 +60,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import ks_2samp
 
-from sb3_demer.aimed import find_aimed_actions
+from sb3_demer.aimed import AimedActions, find_aimed_actions
 from sb3_demer.confounding import ConfoundingTest, confounding_test, fit_behaviour
 from sb3_demer.data import TrajectoryDataset
 from sb3_demer.episodes import simulate_logged
@@ -142,8 +142,8 @@ _Z_CONFOUNDING, _Z_VALUE = 2.326, 1.96
 
 
 def logged_process_check(world: World, data: TrajectoryDataset, confounding: ConfoundingTest, logged: dict[str, float],
-                         reward_fn: Callable, transition: Transition, alpha: float = 0.01, seed: int = 0
-                         ) -> dict[str, Any]:
+                         reward_fn: Callable, transition: Transition, alpha: float = 0.01, seed: int = 0,
+                         aimed: AimedActions | None = None) -> dict[str, Any]:
     """Does ``world`` account for the confounding of the logs?  Its own model of the logged policy writes logs from
     ``data``'s start states (:func:`~sb3_demer.episodes.simulate_logged`; in a deconfounding world it reads the
     hidden state the response reads), and the logs' own checks are asked of them:
@@ -159,26 +159,52 @@ def logged_process_check(world: World, data: TrajectoryDataset, confounding: Con
       (8.58 against 8.26) did so because 2% of its sessions clicked nearly everything while its median was 5
       against 8, and a candidate it certified was worse than the logged policy (docs/deconfounding.md).
 
+    Where it fails, ``aimed`` says how (not a test: the simulated logs' aimed steps are not the logs'): which share
+    of the steps carry an action that looks aimed (:meth:`~sb3_demer.aimed.AimedActions.aimed`, the detector found on
+    ``data``, on both logs) and what a step earns there and elsewhere.
+
+    :param aimed: the aimed actions found on ``data`` (:func:`~sb3_demer.aimed.find_aimed_actions`; ``None``: no
+        ``parts``)
     :return: ``{"passed", "reason", "z", "z_needed", "value" (the simulated return's interval), "ks" (the
-        statistic), "ks_p" (its p-value), "returns"}``; a world without a deconfounding hidden state (its ``pi_a``
-        reads the observation only) cannot carry the confounding and fails without simulating
+        statistic), "ks_p" (its p-value), "parts", "returns"}`` (``parts``, with ``aimed``: ``{"logs",
+        "simulated"}``, each ``{"aimed_share", "aimed_reward", "other_reward"}``, rewards per step; else ``None``); a
+        world without a deconfounding hidden state (its ``pi_a`` reads the observation only) cannot carry the
+        confounding and fails without simulating
     """
     inner = getattr(world, "world", world)
     if not getattr(getattr(inner, "config", None), "deconfound", False):
         return {"passed": False, "z": None, "z_needed": None, "value": None, "ks": None, "ks_p": None,
-                "returns": None,
+                "parts": None, "returns": None,
                 "reason": "its model of the logged policy reads the observation only, so it cannot carry what the "
                           "logged policy knew (not a deconfounding world)"}
     sim = simulate_logged(inner, data, transition, seed=seed)
     test = confounding_test(sim, alpha, seed=seed)
-    returns = logged_rewards(sim, reward_fn).sum(1)
+    sim_rewards, logged_steps = logged_rewards(sim, reward_fn), logged_rewards(data, reward_fn)
+    returns = sim_rewards.sum(1)
     needed = confounding.z * math.sqrt(test.n_pairs / max(confounding.n_pairs, 1)) - _Z_CONFOUNDING * math.sqrt(2.0)
     shows = bool(test.z >= needed)
-    match = _returns_match(returns, logged_rewards(data, reward_fn).sum(1), logged, alpha, paired=False)
+    match = _returns_match(returns, logged_steps.sum(1), logged, alpha, paired=False)
     reason = (f"its logged-policy model's logs show confounding z = {test.z:.1f} ({'>=' if shows else '<'} "
               f"{needed:.1f} needed), {match.pop('reason')}")
+    parts = None
+    if aimed is not None:
+        parts = {"logs": _aimed_part(aimed.logged, logged_steps, data.mask),
+                 "simulated": _aimed_part(aimed.aimed(sim), sim_rewards, sim.mask)}
+        real, own = parts["logs"], parts["simulated"]
+        reason += (f"; {100 * own['aimed_share']:.1f}% of its steps look aimed (the logs: "
+                   f"{100 * real['aimed_share']:.1f}%), earning {own['aimed_reward']:.3g} a step there (the logs: "
+                   f"{real['aimed_reward']:.3g}) and {own['other_reward']:.3g} elsewhere ({real['other_reward']:.3g})")
     return {**match, "passed": shows and match["passed"], "reason": reason, "z": test.z, "z_needed": needed,
-            "returns": returns}
+            "parts": parts, "returns": returns}
+
+
+def _aimed_part(aimed: np.ndarray, rewards: np.ndarray, mask: np.ndarray) -> dict[str, float]:
+    """The share of the steps ``aimed`` and the mean reward of a step there and elsewhere
+    (:func:`logged_process_check`)."""
+    aimed, other = aimed & mask, mask & ~aimed
+    return {"aimed_share": float(aimed.sum() / max(mask.sum(), 1)),
+            "aimed_reward": float(rewards[aimed].mean()) if aimed.any() else float("nan"),
+            "other_reward": float(rewards[other].mean()) if other.any() else float("nan")}
 
 
 def _returns_match(returns: np.ndarray, logged_returns: np.ndarray, logged: dict[str, float], alpha: float,
@@ -410,15 +436,16 @@ class Certifier:
         self.checks: list[dict[str, Any]] = []  # on confounded logs: every world's check
         self.judges = list(range(len(self.worlds)))  # the worlds that judge a candidate
         self.users: dict[int, Any] = {}  # "counterfactual": a judge's logged users (start_latents.LoggedUsers)
-        self.aimed: np.ndarray | None = None  # "counterfactual": the logged steps whose action was aimed, checked apart
+        self.aimed: np.ndarray | None = None  # the logged steps whose action was aimed, checked apart
         if self.confounding.confounded:
             self.judges = []
-            if on_confounded == "counterfactual":
-                self.aimed = find_aimed_actions(data, seed=seed).logged
+            found = find_aimed_actions(data, seed=seed) if on_confounded != "refuse" else None
+            if found is not None:
+                self.aimed = found.logged
             for i, world in enumerate(self.worlds if on_confounded != "refuse" else []):
                 if on_confounded == "check":
                     check = logged_process_check(world, data, self.confounding, self.logged_value, reward_fn,
-                                                 self._transition(world), alpha, seed)
+                                                 self._transition(world), alpha, seed, found)
                 else:
                     check = logged_users_check(world, data, self.logged_value, reward_fn, self._transition(world),
                                                alpha, seed, self.aimed)

@@ -200,6 +200,8 @@ def test_a_world_whose_mean_matches_through_a_few_runaway_episodes_fails_the_che
 
     itself = check(data)
     assert itself["passed"] and itself["ks"] == 0.0  # the logs themselves account for the logs
+    assert itself["parts"] is None  # how it fails is said with the aimed actions found on the logs
+
     # the same mean: most episodes fall short by 0.8 of the returns' spread, and one in twenty runs away by 15.2
     sd = float(logged_rewards(data, reward).sum(1).std())
     shift = sd * np.where(np.arange(data.n_episodes) % 20 == 0, 15.2, -0.8)[:, None, None] / data.horizon
@@ -208,6 +210,35 @@ def test_a_world_whose_mean_matches_through_a_few_runaway_episodes_fails_the_che
     assert abs(result["value"]["mean"] - logged["mean"]) < 1e-3 and "against the logged" in result["reason"]
     assert " (within " in result["reason"]  # the mean passes: the distribution is what fails
     assert not result["passed"] and result["ks_p"] < 0.01 and "otherwise than the logged episodes" in result["reason"]
+
+
+def test_the_check_says_how_often_the_simulated_logged_policy_aims_and_what_aiming_earns(deconfounded, monkeypatch):
+    import sb3_demer.certificate as C
+    from sb3_demer.aimed import find_aimed_actions
+    from sb3_demer.certificate import interval, logged_process_check
+
+    data, world = deconfounded
+    test, found = confounding_test(data, seed=0), find_aimed_actions(data, seed=0)
+    logged = interval(logged_rewards(data, reward).sum(1))
+
+    def parts(sim):
+        monkeypatch.setattr(C, "simulate_logged", lambda *args, **kwargs: sim)
+        result = logged_process_check(world, data, test, logged, reward, transition, seed=0, aimed=found)
+        return result["parts"], result["reason"]
+
+    fresh = logs(confounded=True, effect=0.5, seed=5)  # more logs of the same process
+    same, reason = parts(fresh)
+    real, own = same["logs"], same["simulated"]
+    assert 0.05 < real["aimed_share"] < 0.95 and abs(own["aimed_share"] - real["aimed_share"]) < 0.03
+    assert f"{100 * own['aimed_share']:.1f}% of its steps look aimed (the logs: {100 * real['aimed_share']:.1f}%)" \
+        in reason
+    # the aimed steps' responses one lower: the same aiming, earning one less there and the same elsewhere
+    aimed = found.aimed(fresh)
+    lower = TrajectoryDataset.from_arrays(fresh.obs, fresh.act_a, (fresh.act_b - aimed[..., None]).astype(np.float32))
+    less = parts(lower)[0]["simulated"]
+    assert less["aimed_share"] == pytest.approx(own["aimed_share"])
+    assert less["aimed_reward"] == pytest.approx(own["aimed_reward"] - 1.0, abs=1e-5)
+    assert less["other_reward"] == pytest.approx(own["other_reward"])
 
 
 def test_a_world_whose_replays_match_only_through_errors_that_cancel_fails_the_check(deconfounded, monkeypatch):
