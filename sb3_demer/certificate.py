@@ -436,7 +436,7 @@ class Certifier:
         self.checks: list[dict[str, Any]] = []  # on confounded logs: every world's check
         self.judges = list(range(len(self.worlds)))  # the worlds that judge a candidate
         self.users: dict[int, Any] = {}  # "counterfactual": a judge's logged users (start_latents.LoggedUsers)
-        self.aimed: np.ndarray | None = None  # the logged steps whose action was aimed, checked apart
+        self.aimed: np.ndarray | None = None  # the logged steps whose action was aimed (each check reads them)
         if self.confounding.confounded:
             self.judges = []
             found = find_aimed_actions(data, seed=seed) if on_confounded != "refuse" else None
