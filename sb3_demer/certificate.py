@@ -99,8 +99,10 @@ class Certificate:
     :param worlds: per world: ``promised`` (its plain value of the candidate), ``pessimistic`` (unsupported steps
         at the floor), ``replayed`` (its value of the logged actions replayed), ``optimism`` (that, less the logged
         return), ``improvement`` (the lower 95% bound of the paired difference), ``unsupported`` (the share of the
-        candidate's steps outside the logs' support) and ``outside_states`` (the share whose observation lies
-        outside the logged observations' range, where ``state_support`` applies; 0 elsewhere)
+        candidate's steps outside the logs' support), ``outside_states`` (the share whose observation lies
+        outside the logged observations' range, where ``state_support`` applies; 0 elsewhere) and ``trusted`` (with
+        ``state_columns="network"``, the share outside the logs in every column yet inside in those a network of the
+        world reads: where the certificate trusted the world's linear law past the logs; 0 elsewhere)
     :param confounding: the logs' confounding test
     :param checks: on confounded logs with ``on_confounded="check"``, every world's :func:`logged_process_check`
         (with ``"counterfactual"``, its :func:`logged_users_check`)
@@ -301,16 +303,20 @@ class _Pessimism:
     """``adjust`` of :func:`~sb3_demer.evaluation.metrics.episode_outcomes`: rewards at unsupported steps to the floor
     (``floor`` a number) or capped by the logs' mean reward at that step (``floor`` a ``(T,)`` array), counting them;
     a step is unsupported where ``support`` (a :class:`~sb3_demer.uncertainty.LogSupport`) finds its action or its
-    observation outside the logs; ``plain`` keeps each episode's unadjusted return, so one rollout gives both."""
+    observation outside the logs; ``plain`` keeps each episode's unadjusted return, so one rollout gives both;
+    ``every``, a support whose state test reads every column, counts the steps outside there yet inside ``support``
+    (``trusted``)."""
 
-    def __init__(self, support: LogSupport, floor: float | np.ndarray, n: int) -> None:
-        self.support, self.floor = support, floor
-        self.steps = self.unsupported = self.outside_states = self.t = 0
+    def __init__(self, support: LogSupport, floor: float | np.ndarray, n: int, every: LogSupport | None = None) -> None:
+        self.support, self.floor, self.every = support, floor, every
+        self.steps = self.unsupported = self.outside_states = self.trusted = self.t = 0
         self.plain = np.zeros(n)
 
     def __call__(self, obs: np.ndarray, act_a: np.ndarray, rewards: np.ndarray, alive: np.ndarray) -> np.ndarray:
         unseen = self.support.state_outside(obs)
         self.outside_states += int((unseen & alive).sum())
+        if self.every is not None:
+            self.trusted += int((self.every.state_outside(obs) & ~unseen & alive).sum())
         outside = self.support.action_outside(obs, act_a) | unseen
         self.plain += np.where(alive, rewards, 0.0)
         self.steps += int(alive.sum())
@@ -489,7 +495,8 @@ class Certifier:
         for i in self.judges:
             world, replayed, optimism = self.worlds[i], self.replayed[i], self.optimism[i]
             transition = self._transition(world)
-            pessimism = _Pessimism(self.supports[i], self.floor, init_obs.shape[0])
+            every = self.support if self.supports[i] is not self.support else None
+            pessimism = _Pessimism(self.supports[i], self.floor, init_obs.shape[0], every)
             users = self.users.get(i)
             with logged_users(world, users.noise, users.switches, users.states) if users is not None else nullcontext():
                 low = episode_outcomes(world, candidate, self.reward_fn, init_obs, lengths, transition,
@@ -499,7 +506,8 @@ class Certifier:
             rows.append({"promised": float(pessimism.plain.mean()), "pessimistic": float(low.mean()),
                          "replayed": float(replayed.mean()), "optimism": optimism, "improvement": improvement,
                          "unsupported": pessimism.unsupported / max(pessimism.steps, 1),
-                         "outside_states": pessimism.outside_states / max(pessimism.steps, 1)})
+                         "outside_states": pessimism.outside_states / max(pessimism.steps, 1),
+                         "trusted": pessimism.trusted / max(pessimism.steps, 1)})
         deploy = lowest > self.margin
         unsupported = max(r["unsupported"] for r in rows)
         value = logged["mean"] + lowest
@@ -509,6 +517,9 @@ class Certifier:
                   f"{100 * unsupported:.1f}% of the candidate's steps outside the logs' support in the worst world")
         if self.states is not None:
             reason += f" ({100 * max(r['outside_states'] for r in rows):.1f}% in states outside the logs)"
+        if any(s is not self.support for s in self.supports):
+            reason += (f"; {100 * max(r['trusted'] for r in rows):.1f}% past the logs only in columns a world reads "
+                       f"linearly, where its slope is trusted (state_columns='network')")
         if test.confounded:
             reason += (f"; the logs are confounded ({test}), and {len(rows)} of {len(self.worlds)} world(s) account "
                        f"for it")

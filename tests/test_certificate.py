@@ -356,8 +356,12 @@ def test_the_state_test_can_read_only_the_columns_a_network_of_the_world_reads(c
     monkeypatch.setattr(C, "network_columns", lambda world: np.array([True, False]))
     read = Certifier(clean, RunsAway(), reward, transition, state_columns="network", **kwargs)
     assert read.supports[0] is not read.support and read.supports[0].states is not None
-    narrow = read(constant(0.8)).worlds[0]
+    cert = read(constant(0.8))
+    narrow = cert.worlds[0]
     assert every["outside_states"] > 0.2 and narrow["outside_states"] < 0.02
+    assert every["trusted"] == 0.0  # where the state test reads every column, nothing is trusted past the logs
+    assert narrow["trusted"] == pytest.approx(every["outside_states"] - narrow["outside_states"], abs=0.02)
+    assert f"{100 * narrow['trusted']:.1f}% past the logs only in columns a world reads linearly" in cert.reason
     assert narrow["pessimistic"] > every["pessimistic"] + 1.0
     monkeypatch.setattr(C, "network_columns", lambda world: np.array([False, False]))  # no network reads any
     assert Certifier(clean, RunsAway(), reward, transition, state_columns="network", **kwargs).supports[0].states is None
