@@ -88,15 +88,20 @@ def search_run(run_dir: str, world: str, timesteps: int | None, on_confounded: s
                 for name in policies}}
 
 
+#: how a row's policy acts, per ``act`` (the supported policy's; the run's own acts by its mean action)
+ACTS = {"mean": "its mean action", "sample": "a draw of its distribution"}
+
+
 def table(results: list[dict[str, Any]]) -> str:
     """One row per run and policy."""
-    lines = ["| run | policy | true (promise) | share of the oracle's gain | verdict (certified) |",
-             "|---|---|---|---|---|"]
+    lines = ["| run | policy | acts by | true (promise) | share of the oracle's gain | verdict (certified) |",
+             "|---|---|---|---|---|---|"]
     for r in results:
         for name, p in r["policies"].items():
             value = "" if p["certified_value"] is None else f" ({p['certified_value']:.2f})"
-            lines.append(f"| {os.path.basename(r['run'].rstrip('/'))} | {name} | {p['true']:.2f} ({p['promised']:.2f}) "
-                         f"| {100 * p['oracle_share']:.0f}% | {'deploy' if p['deploy'] else 'keep logged'}{value} |")
+            lines.append(f"| {os.path.basename(r['run'].rstrip('/'))} | {name} | {ACTS[r.get('act', 'mean') if name == 'supported' else 'mean']} | "
+                         f"{p['true']:.2f} ({p['promised']:.2f}) | {100 * p['oracle_share']:.0f}% | "
+                         f"{'deploy' if p['deploy'] else 'keep logged'}{value} |")
     return "\n".join(lines)
 
 
