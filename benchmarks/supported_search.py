@@ -99,7 +99,8 @@ def table(results: list[dict[str, Any]]) -> str:
     for r in results:
         for name, p in r["policies"].items():
             value = "" if p["certified_value"] is None else f" ({p['certified_value']:.2f})"
-            lines.append(f"| {os.path.basename(r['run'].rstrip('/'))} | {name} | {ACTS[r.get('act', 'mean') if name == 'supported' else 'mean']} | "
+            acts = ACTS[r.get("act", "mean") if name == "supported" else "mean"]
+            lines.append(f"| {os.path.basename(r['run'].rstrip('/'))} | {name} | {acts} | "
                          f"{p['true']:.2f} ({p['promised']:.2f}) | {100 * p['oracle_share']:.0f}% | "
                          f"{'deploy' if p['deploy'] else 'keep logged'}{value} |")
     return "\n".join(lines)
