@@ -431,7 +431,7 @@ class Certifier:
                     raise ValueError(f"state_columns='network': world {i} does not say which columns its response "
                                      f"reads through a network ({err}); use state_columns='all'") from None
                 if not read.all():
-                    key = np.packbits(read).tobytes()
+                    key = read.tobytes()
                     if key not in built:
                         built[key] = LogSupport(data, support_quantile, self.behaviour, state_region, seed, read)
                     self.supports[i] = built[key]
