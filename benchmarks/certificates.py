@@ -3,11 +3,11 @@ RUN_DIR [RUN_DIR ...] [--unsupported floor logged_mean] [--support-quantile 0.05
 counterfactual] [--state-support confounded never] [--state-region neighbours box] [--state-columns all network]``.
 
 Every policy a run trained (and its references) is certified again from the run's held-out logs and all its rebuilt
-worlds, and compared with the true returns the run measured: false accepts (deployed, yet more than 1% below the
-logged policy in truth) and refused gains (kept the logged policy, yet the candidate is more than 1% above it).
-Recommender, driver and session runs (``python train.py recommender|driver|sessions``).  Prints a markdown table and
-writes ``certificates.json`` beside this file (``--out`` to change).
-"""
+worlds (the confounding test on both periods' logs, as the experiments run it), and compared with the true returns the
+run measured: false accepts (deployed, yet more than 1% below the logged policy in truth) and refused gains (kept the
+logged policy, yet the candidate is more than 1% above it). Recommender, driver and session runs (``python train.py
+recommender|driver|sessions``).  Prints a markdown table and writes ``certificates.json`` beside this file (``--out`` to
+change). """
 
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ def load_recommender_world(run_dir: str, world: str) -> dict[str, Any]:
 
 
 def load_run(run_dir: str) -> dict[str, Any]:
-    """A finished run's held-out logs, worlds, policies, true returns, reward and transition."""
+    """A finished run's logs (both periods), worlds, policies, true returns, reward and transition."""
     from sb3_demer.experiments.settings import method_class
     from sb3_demer.platform import PlatformPolicy
 
@@ -66,6 +66,7 @@ def load_run(run_dir: str) -> dict[str, Any]:
         policies.update(R.reference_policies(cfg.seed))
         true = {p: t["mean"] for p, t in ev["true"].items()}
         test, logged = E.read_logs(os.path.join(run_dir, "data", "test.parquet"), cfg), true[E.LOGGED]
+        train = E.read_logs(os.path.join(run_dir, "data", "train.parquet"), cfg)
     else:
         driver = "policy_space" in raw
         if driver:
@@ -87,7 +88,8 @@ def load_run(run_dir: str) -> dict[str, Any]:
                     for p in [*cfg.methods, E.ORACLE]}
         true, logged = ev["true_returns"], ev["true_returns"][E.LOGGED]
         test = E.read_logs(os.path.join(run_dir, "data", "test.parquet"))
-    return {"test": test, "worlds": worlds, "policies": policies, "true": true, "logged": logged,
+        train = E.read_logs(os.path.join(run_dir, "data", "train.parquet"))
+    return {"train": train, "test": test, "worlds": worlds, "policies": policies, "true": true, "logged": logged,
             "reward": reward, "transition": transition, "seed": cfg.seed}
 
 
@@ -96,6 +98,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     from sb3_demer.certificate import ON_CONFOUNDED, STATE_COLUMNS, STATE_SUPPORT, UNSUPPORTED, Certifier, against_truth
     from sb3_demer.confounding import confounding_test, fit_behaviour
+    from sb3_demer.data import concat
     from sb3_demer.uncertainty import STATE_REGIONS
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -124,7 +127,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for run_dir in args.runs:
         run = load_run(run_dir)
         behaviour = fit_behaviour(run["test"], run["seed"])
-        test = confounding_test(run["test"], behaviour=behaviour, seed=run["seed"])
+        # on all the logs, as the experiments run it (its power grows with the logs)
+        test = confounding_test(concat(run["train"], run["test"]), seed=run["seed"])
         for mode, on, state, region, columns in settings:
             certifier = Certifier(run["test"], run["worlds"], run["reward"], run["transition"], unsupported=mode,
                                   support_quantile=args.support_quantile, confounding=test, behaviour=behaviour,
