@@ -179,7 +179,9 @@ def test_a_killed_trial_resumes_from_its_checkpoint_and_ends_where_an_unkilled_o
     rows = {r["trial"]: r for r in result.trials}
     victim, other = rows[killed[0]], next(r for name, r in rows.items() if name != killed[0])
     assert victim["status"] == other["status"] == "TERMINATED"
-    assert victim["start_unit"] >= 4 and other["start_unit"] == 0  # it went on from its checkpoint
+    # it went on from a checkpoint it had reported, not from the start: the second, or the first where the kill came
+    # before Tune had taken in the second (the file reaches the run folder first; under load the race shows)
+    assert victim["start_unit"] in (2, 4) and other["start_unit"] == 0
     assert victim["unit"] == other["unit"] == 20 and victim["num_timesteps"] == 20 * 512
     assert victim["val_nll"] == pytest.approx(other["val_nll"], rel=1e-6)  # resumed exactly
 
