@@ -7,7 +7,8 @@ worlds (the confounding test on both periods' logs, as the experiments run it), 
 run measured: false accepts (deployed, yet more than 1% below the logged policy in truth) and refused gains (kept the
 logged policy, yet the candidate is more than 1% above it). Recommender, driver and session runs (``python train.py
 recommender|driver|sessions``).  Prints a markdown table and writes ``certificates.json`` beside this file (``--out`` to
-change). """
+change).
+"""
 
 from __future__ import annotations
 
