@@ -40,7 +40,9 @@ the same logs promises it alike (an ensemble's lower bound then certifies the wo
    from the comparison.
 5. The **certified improvement** is the smallest, over the worlds, lower 95% bound of the episodes' mean difference;
    the candidate is deployed only if it exceeds ``margin`` (0).  The **certified value** is the logged return plus
-   the certified improvement.
+   the certified improvement.  Where several candidates are compared and the best certified one is deployed
+   (:meth:`Certifier.best`), each bound is at ``1 - 0.05 / m`` for ``m`` candidates (Bonferroni), so that the chance
+   that any of them is certified above its value stays within that of one.
 
 .. code-block:: python
 
@@ -52,13 +54,13 @@ the same logs promises it alike (an ensemble's lower bound then certifies the wo
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.stats import ks_2samp
+from scipy.stats import ks_2samp, norm
 
 from sb3_demer.aimed import AimedActions, find_aimed_actions
 from sb3_demer.confounding import ConfoundingTest, confounding_test, fit_behaviour
@@ -71,10 +73,11 @@ from sb3_demer.world import network_columns
 from wrappers.common import Transition, check_reward_output
 
 
-def interval(x: np.ndarray) -> dict[str, float]:
-    """Mean of ``x`` and its 95% normal interval: ``{"mean", "ci_low", "ci_high"}``."""
+def interval(x: np.ndarray, level: float = 0.95) -> dict[str, float]:
+    """Mean of ``x`` and its two-sided normal interval at ``level`` (95%): ``{"mean", "ci_low", "ci_high"}``."""
     x = np.asarray(x, np.float64)
-    half = 1.96 * float(np.std(x, ddof=1)) / math.sqrt(x.size) if x.size > 1 else 0.0
+    z = 1.96 if level == 0.95 else float(norm.ppf(0.5 + level / 2))
+    half = z * float(np.std(x, ddof=1)) / math.sqrt(x.size) if x.size > 1 else 0.0
     mean = float(np.mean(x))
     return {"mean": mean, "ci_low": mean - half, "ci_high": mean + half}
 
@@ -152,8 +155,9 @@ def logged_process_check(world: World, data: TrajectoryDataset, confounding: Con
 
     * **confounding**: the simulated logs' confounding test must show at least the real logs' (``confounding``, run
       on ``n_pairs`` step pairs): ``z_sim >= z_real sqrt(n_sim / n_real) - 2.326 sqrt(2)``, the real z scaled to
-      the simulated logs' size, each z with unit spread (one-sided, 1%).  A world whose logged-policy model carries
-      less about its hidden state than the logs show takes the rest of the targeting for an effect of the actions;
+      the simulated logs' size, each z with unit spread (one-sided, 1%), the simulated logs tested over as many
+      splits as ``confounding`` was (its ``n_splits``).  A world whose logged-policy model carries less about its
+      hidden state than the logs show takes the rest of the targeting for an effect of the actions;
     * **value**: the simulated logs' mean return must match the logged return (``logged``, from the logs) within
       ``1.96`` standard errors of their difference;
     * **distribution**: the simulated episodes' returns and the logged ones' must be alike (two-sample
@@ -180,7 +184,7 @@ def logged_process_check(world: World, data: TrajectoryDataset, confounding: Con
                 "reason": "its model of the logged policy reads the observation only, so it cannot carry what the "
                           "logged policy knew (not a deconfounding world)"}
     sim = simulate_logged(inner, data, transition, seed=seed)
-    test = confounding_test(sim, alpha, seed=seed)
+    test = confounding_test(sim, alpha, seed=seed, n_splits=confounding.n_splits)  # as the real logs were tested
     sim_rewards, logged_steps = logged_rewards(sim, reward_fn), logged_rewards(data, reward_fn)
     returns = sim_rewards.sum(1)
     needed = confounding.z * math.sqrt(test.n_pairs / max(confounding.n_pairs, 1)) - _Z_CONFOUNDING * math.sqrt(2.0)
@@ -479,10 +483,17 @@ class Certifier:
 
         return require_transition(self.transition, getattr(world, "transition", None), "certifier")
 
-    def __call__(self, candidate: Callable[[np.ndarray], np.ndarray]) -> Certificate:
-        """The verdict on ``candidate`` (a batched ``obs -> act_a``, e.g. a :class:`~sb3_demer.platform.PlatformPolicy`)."""
+    def __call__(self, candidate: Callable[[np.ndarray], np.ndarray], compared: int = 1) -> Certificate:
+        """The verdict on ``candidate`` (a batched ``obs -> act_a``, e.g. a :class:`~sb3_demer.platform.PlatformPolicy`).
+
+        :param compared: how many candidates this one is compared with, itself included, when the best certified of
+            them is to be deployed (:meth:`best`): the bound is then at ``1 - 0.05 / compared`` (Bonferroni)
+        """
         from sb3_demer.evaluation.metrics import episode_outcomes
 
+        if int(compared) != compared or compared < 1:
+            raise ValueError(f"compared: expected a whole number of candidates >= 1, found {compared!r}")
+        level = 1.0 - 0.05 / int(compared)
         logged, test = self.logged_value, self.confounding
         if not self.judges:
             why = "; ".join(f"world {i}: {c['reason']}" for i, c in enumerate(self.checks))
@@ -501,7 +512,7 @@ class Certifier:
             with logged_users(world, users.noise, users.switches, users.states) if users is not None else nullcontext():
                 low = episode_outcomes(world, candidate, self.reward_fn, init_obs, lengths, transition,
                                        seed=self.seed, adjust=pessimism)["returns"]
-            improvement = interval(low - replayed)["ci_low"]  # paired per episode, the same start states
+            improvement = interval(low - replayed, level)["ci_low"]  # paired per episode, the same start states
             lowest = min(lowest, improvement)
             rows.append({"promised": float(pessimism.plain.mean()), "pessimistic": float(low.mean()),
                          "replayed": float(replayed.mean()), "optimism": optimism, "improvement": improvement,
@@ -513,7 +524,9 @@ class Certifier:
         value = logged["mean"] + lowest
         reason = (f"certified improvement over the logged policy {lowest:+.4g} per episode "
                   f"{'>' if deploy else '<='} {self.margin:g} (the smallest over {len(rows)} world(s) of the lower "
-                  f"95% bound; certified return {value:.4g}, logged {logged['mean']:.4g} from the logs); "
+                  f"{100 * level:.4g}% bound"
+                  + (f", Bonferroni over {int(compared)} candidates" if compared > 1 else "")
+                  + f"; certified return {value:.4g}, logged {logged['mean']:.4g} from the logs); "
                   f"{100 * unsupported:.1f}% of the candidate's steps outside the logs' support in the worst world")
         if self.states is not None:
             reason += f" ({100 * max(r['outside_states'] for r in rows):.1f}% in states outside the logs)"
@@ -524,6 +537,24 @@ class Certifier:
             reason += (f"; the logs are confounded ({test}), and {len(rows)} of {len(self.worlds)} world(s) account "
                        f"for it")
         return Certificate(bool(deploy), reason, logged, float(value), rows, test.to_dict(), self.checks)
+
+    def best(self, candidates: Mapping[str, Callable[[np.ndarray], np.ndarray]]
+             ) -> tuple[str | None, dict[str, Certificate]]:
+        """Which of several candidates to deploy: every one is certified with the bound corrected for how many are
+        compared (``compared=len(candidates)``), and the one with the highest certified value among those deployed
+        is chosen.  Picking the best of ``m`` uncorrected bounds would certify, more often than one bound's 2.5%, a
+        candidate above its value: the luckiest of ``m`` draws.
+
+        :param candidates: the candidates by name (policies trained in several worlds, or with several settings)
+        :return: the chosen candidate's name (``None``: none is certified, keep the policy in production) and every
+            candidate's :class:`Certificate`
+        """
+        if not candidates:
+            raise ValueError("candidates: expected at least one candidate policy, found none")
+        certs = {name: self(policy, compared=len(candidates)) for name, policy in candidates.items()}
+        deployed = [name for name, cert in certs.items() if cert.deploy]
+        chosen = max(deployed, key=lambda name: certs[name].certified_value) if deployed else None
+        return chosen, certs
 
 
 def _as_worlds(worlds: World | MemberWorlds | Sequence[World]) -> list[World]:

@@ -57,6 +57,7 @@ class ConfoundingTest:
         likely category (a discrete platform).  Below ``MIN_EXPLORATION`` the actions are a function of the
         observation: they cannot carry information beyond it (``confounded`` is False, nothing is tested), and the
         logs show no other action anywhere
+    :param n_splits: the random splits of the episodes the statistic was averaged over
     """
 
     confounded: bool
@@ -66,6 +67,7 @@ class ConfoundingTest:
     alpha: float
     n_pairs: int
     exploration: float
+    n_splits: int = 1
 
     @property
     def deterministic(self) -> bool:
@@ -83,7 +85,7 @@ class ConfoundingTest:
             "no sign that the logged policy read more than the observation"
         return (f"{verdict} (they predict the past responses beyond the observation with held-out correlation "
                 f"{self.explained:.3f} on held-out episodes; z = {self.z:.1f}, p = {self.p_value:.2g}, {self.n_pairs} "
-                f"step pairs)")
+                f"step pairs{f', {self.n_splits} splits' if self.n_splits > 1 else ''})")
 
 
 def _ridge(x: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
@@ -159,7 +161,7 @@ def _exploration(model: Any, obs_n: np.ndarray) -> float:
 
 
 def confounding_test(data: TrajectoryDataset, alpha: float = 0.01, n_draws: int = 50, behaviour: Any = None,
-                     ridge: float = 1e-3, seed: int = 0) -> ConfoundingTest:
+                     ridge: float = 1e-3, seed: int = 0, n_splits: int = 1) -> ConfoundingTest:
     """Test whether the logged platform actions carry information about the users beyond the logged observation
     (the module docstring says how, and why an action predicting the *past* is the sign).
 
@@ -170,6 +172,12 @@ def confounding_test(data: TrajectoryDataset, alpha: float = 0.01, n_draws: int 
         :func:`fit_behaviour`, seconds)
     :param ridge: the ridge regularisation of the regressions, relative to the mean feature variance
     :param seed: the halves, the pairs' ties, the behaviour model and its draws
+    :param n_splits: random splits of the episodes into halves (each with its own pairs) whose z-scores are
+        averaged, the same null draws scored on each.  One split's z moves with the split: on the recommender's logs
+        by 1.15 from one seed to the next with the behaviour model held fixed (docs/deconfounding.md), so a verdict
+        that compares two z's (the certificate's check) depends on the seeds; the mean of ``n_splits`` moves less.
+        Under no confounding each split's z is standard normal, and their mean's spread is at most 1, so the p-value
+        stays valid (conservative).  The cost grows with it
     """
     import torch as th
 
@@ -179,6 +187,8 @@ def confounding_test(data: TrajectoryDataset, alpha: float = 0.01, n_draws: int 
         raise ValueError(f"alpha: expected a level in (0, 1), found {alpha}")
     if n_draws < 2:
         raise ValueError(f"n_draws: expected >= 2, found {n_draws}")
+    if int(n_splits) != n_splits or n_splits < 1:
+        raise ValueError(f"n_splits: expected a whole number >= 1, found {n_splits!r}")
     spec = data.spec()
     ep, t = np.nonzero(data.mask[:, 1:] & data.mask[:, :-1])  # pairs (t-1, t) within an episode
     t = t + 1
@@ -197,28 +207,33 @@ def confounding_test(data: TrajectoryDataset, alpha: float = 0.01, n_draws: int 
     past = past[:, past.std(0) > 1e-8]
     if a[ep, t].std(0).max() <= 1e-8 or past.shape[1] == 0:
         raise ValueError("data: the logged platform actions or responses never vary, so nothing can be tested")
-    fold = np.isin(ep, np.random.default_rng(seed).permutation(episodes)[: episodes.size // 2])
-    partner = _pairs(obs, ep, fold, np.random.default_rng(seed + 1))
-    d_obs, mid = obs - obs[partner], 0.5 * (obs + obs[partner])
-    i, j = np.triu_indices(obs.shape[1])
-    # the null model: a smooth function of the observation, to second order around the pair's midpoint
-    null = np.concatenate([np.ones((ep.size, 1)), d_obs, (d_obs[:, :, None] * mid[:, None, :]).reshape(ep.size, -1),
-                           d_obs[:, i] * d_obs[:, j]], axis=1)
-    d_past = past - past[partner]
-    y_res = [d_past - null @ _ridge(null[fit], d_past[fit], ridge) for fit in (fold, ~fold)]
     model = fit_behaviour(data, seed) if behaviour is None else behaviour
     explore = _exploration(model, obs_n)
     if explore < MIN_EXPLORATION:
         return ConfoundingTest(False, float("nan"), float("nan"), float("nan"), alpha, int(ep.size), explore)
-    z_obs, r = _statistic(a[ep, t], y_res, null, partner, ep, fold, episodes, ridge)
     # the statistic's null distribution: actions drawn from a model of the logged policy given the observation only
     draw = PolicySampler(model.policy, model.policy.action_space)
     gen = th.Generator().manual_seed(seed)
-    null_z = np.array([_statistic(draw(obs_n, gen), y_res, null, partner, ep, fold, episodes, ridge)[0]
-                       for _ in range(n_draws)])
-    z = float((z_obs - null_z.mean()) / max(null_z.std(ddof=1), 1e-12))
+    draws = [draw(obs_n, gen) for _ in range(n_draws)]  # the same draws scored on every split
+    z, r = 0.0, 0.0
+    for k in range(int(n_splits)):  # the first split is seeded as a single split is
+        split = seed + 7919 * k
+        fold = np.isin(ep, np.random.default_rng(split).permutation(episodes)[: episodes.size // 2])
+        partner = _pairs(obs, ep, fold, np.random.default_rng(split + 1))
+        d_obs, mid = obs - obs[partner], 0.5 * (obs + obs[partner])
+        i, j = np.triu_indices(obs.shape[1])
+        # the null model: a smooth function of the observation, to second order around the pair's midpoint
+        null = np.concatenate([np.ones((ep.size, 1)), d_obs,
+                               (d_obs[:, :, None] * mid[:, None, :]).reshape(ep.size, -1), d_obs[:, i] * d_obs[:, j]],
+                              axis=1)
+        d_past = past - past[partner]
+        y_res = [d_past - null @ _ridge(null[fit], d_past[fit], ridge) for fit in (fold, ~fold)]
+        z_obs, r_k = _statistic(a[ep, t], y_res, null, partner, ep, fold, episodes, ridge)
+        null_z = np.array([_statistic(d, y_res, null, partner, ep, fold, episodes, ridge)[0] for d in draws])
+        z += float((z_obs - null_z.mean()) / max(null_z.std(ddof=1), 1e-12)) / n_splits
+        r += r_k / n_splits
     p = 0.5 * math.erfc(z / math.sqrt(2.0))
-    return ConfoundingTest(bool(p < alpha), z, float(p), r, alpha, int(ep.size), explore)
+    return ConfoundingTest(bool(p < alpha), z, float(p), r, alpha, int(ep.size), explore, int(n_splits))
 
 
 __all__ = ["MIN_EXPLORATION", "ConfoundingTest", "confounding_test", "fit_behaviour"]

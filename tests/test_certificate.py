@@ -10,7 +10,7 @@ import pytest
 
 from sb3_demer import TrajectoryDataset
 from sb3_demer.certificate import Certificate, Certifier, logged_rewards
-from sb3_demer.confounding import confounding_test
+from sb3_demer.confounding import confounding_test, fit_behaviour
 from sb3_demer.worlds import recommender as R
 from sb3_demer.worlds.typed import persistence, reward, transition, typed_logs
 
@@ -75,6 +75,22 @@ def test_the_test_reports_a_deterministic_logged_policy():
     assert "function of the observation" in str(result)
 
 
+def test_averaging_the_test_over_splits_makes_its_z_move_less_with_the_seed_and_keeps_clean_logs_clean():
+    data = logs(confounded=True)
+    behaviour = fit_behaviour(data, 0)  # held fixed: what moves is the split (and the null draws)
+    one = [confounding_test(data, n_draws=20, behaviour=behaviour, seed=s) for s in range(6)]
+    five = [confounding_test(data, n_draws=20, behaviour=behaviour, seed=s, n_splits=5) for s in range(6)]
+    assert all(t.confounded for t in one + five) and all(t.n_splits == 5 for t in five)
+    assert np.std([t.z for t in five]) < 0.6 * np.std([t.z for t in one])
+    assert abs(np.mean([t.z for t in five]) - np.mean([t.z for t in one])) < 2 * np.std([t.z for t in one])
+    assert "5 splits" in str(five[0]) and "splits" not in str(one[0])
+    clean = [confounding_test(logs(confounded=False, seed=s), n_draws=20, behaviour=quick_behaviour(s), seed=s,
+                              n_splits=3) for s in range(5)]
+    assert sum(t.confounded for t in clean) <= 1 and np.median([t.p_value for t in clean]) > 0.1  # still a 1% test
+    with pytest.raises(ValueError, match="n_splits: expected a whole number"):
+        confounding_test(data, n_splits=0)
+
+
 def test_the_recommender_confounding_knob_is_detected_at_full_strength_only_when_on():
     def data(c):
         run = R.RecommenderWorld(300, 30, c, seed=0).rollout(None, "train", 0)
@@ -92,6 +108,39 @@ def test_a_supported_improvement_is_certified_and_a_loss_is_not(clean_certifier)
     worse = clean_certifier(constant(-0.3))
     assert not worse.deploy and worse.certified_value < worse.logged_value["mean"]
     assert worse.choose("candidate", "production") == "production" and good.choose("candidate", "x") == "candidate"
+
+
+def test_the_best_of_several_candidates_is_chosen_on_bounds_corrected_for_how_many_were_compared(clean_certifier,
+                                                                                                 clean):
+    from scipy.stats import norm
+
+    from sb3_demer.certificate import interval
+
+    x = np.random.default_rng(0).normal(1.0, 2.0, 400)
+    wide, usual = interval(x, 1 - 0.05 / 10), interval(x)
+    assert wide["mean"] == usual["mean"] and usual["ci_high"] - usual["mean"] == pytest.approx(1.96 * 2.0 / 20, rel=0.1)
+    assert (wide["mean"] - wide["ci_low"]) / (usual["mean"] - usual["ci_low"]) == pytest.approx(
+        norm.ppf(1 - 0.025 / 10) / 1.96, rel=1e-9)
+    world = ActionFollows()
+    certifier = Certifier(clean, world, reward, transition, confounding=clean_certifier.confounding,
+                          behaviour=clean_certifier.behaviour, seed=0)
+    certs = []
+    for compared in (1, 10):
+        world.rng = np.random.default_rng(7)  # the same draws of the world's noise for both
+        certs.append(certifier(constant(0.3), compared=compared))
+    one, of_ten = certs
+    margin = [c.worlds[0]["pessimistic"] - c.worlds[0]["replayed"] - c.worlds[0]["improvement"] for c in certs]
+    assert margin[1] == pytest.approx(margin[0] * norm.ppf(1 - 0.025 / 10) / 1.96, rel=1e-9)
+    assert "Bonferroni over 10 candidates" in of_ten.reason and "Bonferroni" not in one.reason
+    chosen, certs = clean_certifier.best({"small": constant(0.1), "large": constant(0.3), "loss": constant(-0.3)})
+    assert chosen == "large" and list(certs) == ["small", "large", "loss"]
+    assert certs["large"].deploy and not certs["loss"].deploy
+    assert all("Bonferroni over 3 candidates" in c.reason for c in certs.values())
+    assert clean_certifier.best({"loss": constant(-0.3), "worse": constant(-0.6)})[0] is None
+    with pytest.raises(ValueError, match="compared: expected a whole number"):
+        clean_certifier(constant(0.3), compared=0)
+    with pytest.raises(ValueError, match="candidates: expected at least one"):
+        clean_certifier.best({})
 
 
 def test_an_action_the_logs_never_showed_earns_the_floor(clean_certifier, clean):
