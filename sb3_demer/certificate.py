@@ -385,6 +385,11 @@ class Certifier:
         where a network's extrapolation would be arbitrary.  An assumption, not a bound: where the truth bends away
         from the line in the candidate's disfavour past the logs, the certified value overrates it
         (docs/deconfounding.md measures it)
+    :param confounding_splits: the random splits of the episodes that the confounding test run here (``confounding``
+        ``None``) averages its z over (:func:`~sb3_demer.confounding.confounding_test`'s ``n_splits``); the check
+        tests each world's simulated logs over as many splits as the logs' test, run here or given.  One split's z
+        moves with the seed by more than the check's margin assumes, and the check's verdict with it
+        (docs/deconfounding.md)
     """
 
     def __init__(self, data: TrajectoryDataset, worlds: World | Sequence[World], reward_fn: Callable,
@@ -392,7 +397,7 @@ class Certifier:
                  reward_floor: float | None = None, margin: float = 0.0, alpha: float = 0.01,
                  confounding: ConfoundingTest | None = None, behaviour: Any = None, seed: int = 0,
                  on_confounded: str = "refuse", state_support: str = "confounded",
-                 state_region: str = "neighbours", state_columns: str = "all") -> None:
+                 state_region: str = "neighbours", state_columns: str = "all", confounding_splits: int = 1) -> None:
         from sb3_demer.evaluation.metrics import simulate_open_loop
 
         if not 0.0 < support_quantile < 1.0:
@@ -407,6 +412,8 @@ class Certifier:
             raise ValueError(f"state_region: expected one of {STATE_REGIONS}, found {state_region!r}")
         if state_columns not in STATE_COLUMNS:
             raise ValueError(f"state_columns: expected one of {STATE_COLUMNS}, found {state_columns!r}")
+        if int(confounding_splits) != confounding_splits or confounding_splits < 1:
+            raise ValueError(f"confounding_splits: expected a whole number >= 1, found {confounding_splits!r}")
         self.worlds = _as_worlds(worlds)
         self.data, self.reward_fn, self.transition, self.seed = data, reward_fn, transition, seed
         self.margin = float(margin)
@@ -418,8 +425,8 @@ class Certifier:
         else:  # the logs' mean reward at each step of an episode
             self.floor = rewards.sum(0) / np.maximum(data.mask.sum(0), 1)
         self.behaviour = fit_behaviour(data, seed) if behaviour is None else behaviour
-        self.confounding = confounding_test(data, alpha, behaviour=self.behaviour, seed=seed) \
-            if confounding is None else confounding
+        self.confounding = confounding_test(data, alpha, behaviour=self.behaviour, seed=seed,
+                                            n_splits=confounding_splits) if confounding is None else confounding
         on_states = state_support == "always" or (state_support == "confounded" and self.confounding.confounded)
         #: which steps the logs vouch for: the action's support and, where ``state_support`` applies, the state's
         self.support = LogSupport(data, support_quantile, self.behaviour, state_region if on_states else None, seed)

@@ -360,6 +360,8 @@ def test_bad_settings_are_named(clean):
         Certifier(clean, ActionFollows(), reward, transition, support_quantile=1.5)
     with pytest.raises(ValueError, match="worlds: expected at least one"):
         Certifier(clean, [], reward, transition)
+    with pytest.raises(ValueError, match="confounding_splits: expected a whole number >= 1, found 0"):
+        Certifier(clean, ActionFollows(), reward, transition, confounding_splits=0)
     with pytest.raises(ValueError, match="alpha"):
         confounding_test(clean, alpha=0.0)
 
