@@ -1,6 +1,7 @@
 """The certificate's verdicts on finished experiment runs, under other settings: ``python -m benchmarks.certificates
 RUN_DIR [RUN_DIR ...] [--unsupported floor logged_mean] [--support-quantile 0.05] [--on-confounded refuse check
-counterfactual] [--state-support confounded never] [--state-region neighbours box] [--state-columns all network]``.
+counterfactual] [--state-support confounded never] [--state-region neighbours box] [--state-columns all network]
+[--confounding-splits 5]``.
 
 Every policy a run trained (and its references) is certified again from the run's held-out logs and all its rebuilt
 worlds (the confounding test on both periods' logs, as the experiments run it), and compared with the true returns the
@@ -49,7 +50,8 @@ def load_recommender_world(run_dir: str, world: str) -> dict[str, Any]:
 
 
 def load_run(run_dir: str) -> dict[str, Any]:
-    """A finished run's logs (both periods), worlds, policies, true returns, reward and transition."""
+    """A finished run's logs (both periods), worlds (one per method, in ``methods``' order), policies, true returns,
+    reward, transition and seed."""
     from sb3_demer.experiments.settings import method_class
     from sb3_demer.platform import PlatformPolicy
 
@@ -91,7 +93,7 @@ def load_run(run_dir: str) -> dict[str, Any]:
         test = E.read_logs(os.path.join(run_dir, "data", "test.parquet"))
         train = E.read_logs(os.path.join(run_dir, "data", "train.parquet"))
     return {"train": train, "test": test, "worlds": worlds, "policies": policies, "true": true, "logged": logged,
-            "reward": reward, "transition": transition, "seed": cfg.seed}
+            "reward": reward, "transition": transition, "seed": cfg.seed, "methods": list(cfg.methods)}
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -116,6 +118,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--state-columns", nargs="+", default=["all"], choices=STATE_COLUMNS, dest="state_columns",
                    help="which observation columns the state test reads (Certifier's state_columns); each one "
                         "listed is run")
+    p.add_argument("--confounding-splits", type=int, default=1, dest="splits",
+                   help="splits of the episodes the confounding test averages its z over, in the logs' test and in "
+                        "every world's check (confounding_test's n_splits)")
     p.add_argument("--out", default=os.path.join(HERE, "certificates.json"))
     args = p.parse_args(argv)
     th.set_num_threads(1)
@@ -129,7 +134,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         run = load_run(run_dir)
         behaviour = fit_behaviour(run["test"], run["seed"])
         # on all the logs, as the experiments run it (its power grows with the logs)
-        test = confounding_test(concat(run["train"], run["test"]), seed=run["seed"])
+        test = confounding_test(concat(run["train"], run["test"]), seed=run["seed"], n_splits=args.splits)
         for mode, on, state, region, columns in settings:
             certifier = Certifier(run["test"], run["worlds"], run["reward"], run["transition"], unsupported=mode,
                                   support_quantile=args.support_quantile, confounding=test, behaviour=behaviour,
