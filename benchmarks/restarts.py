@@ -33,6 +33,7 @@ from benchmarks.certificates import load_run
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 CANDIDATES = ("judges", "all")
+JUDGED_BY = ("any", "others")
 
 
 def same_logs(runs: dict[str, dict[str, Any]]) -> None:
@@ -66,15 +67,18 @@ def group_certifier(runs: dict[str, dict[str, Any]], splits: int = 1, **settings
                      behaviour=fit_behaviour(first["test"], seed), confounding=test, seed=seed, **settings)
 
 
-def group_result(runs: dict[str, dict[str, Any]], certifier: Any, candidates: str) -> dict[str, Any]:
+def group_result(runs: dict[str, dict[str, Any]], certifier: Any, candidates: str, judged_by: str = "any"
+                 ) -> dict[str, Any]:
     """One group's procedure: the candidates certified by ``certifier`` (:func:`group_certifier`) with the bound
-    corrected for their number, the best certified deployed; beside the truth the runs measured."""
+    corrected for their number (``judged_by="others"``: each by the fits that pass other than its own), the best
+    certified deployed; beside the truth the runs measured."""
     from sb3_demer.experiments.recommender import ORACLE
 
     names = list(runs)
     judges = [names[i] for i in certifier.judges]
     pool = judges if candidates == "judges" else names
-    chosen, certs = certifier.best({n: runs[n]["policies"][runs[n]["methods"][0]] for n in pool}) if pool \
+    own = {n: names.index(n) for n in pool} if judged_by == "others" else None
+    chosen, certs = certifier.best({n: runs[n]["policies"][runs[n]["methods"][0]] for n in pool}, own) if pool \
         else (None, {})
     rows = {}
     for name, cert in certs.items():
@@ -101,6 +105,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                    help="fits per repetition of the procedure (the runs are split into groups of this size, in order)")
     p.add_argument("--candidates", nargs="+", default=["judges"], choices=CANDIDATES,
                    help="the policies certified: those trained in the fits that pass the check, or in all fits")
+    p.add_argument("--judged-by", nargs="+", default=["any"], choices=JUDGED_BY, dest="judged_by",
+                   help="which fits that pass judge a candidate: any of them, or those other than the one it was "
+                        "trained in (Certifier's trained_in)")
     p.add_argument("--unsupported", default="floor", choices=UNSUPPORTED)
     p.add_argument("--on-confounded", default="check", choices=ON_CONFOUNDED, dest="on_confounded")
     p.add_argument("--state-support", default="confounded", choices=STATE_SUPPORT, dest="state_support")
@@ -123,7 +130,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print("| group | columns | candidates | fits that pass | deployed (true, certified) | gain | oracles' gain |\n"
           "|---|---|---|---|---|---|---|")
     for columns in args.state_columns:
-        out: dict[str, list[dict[str, Any]]] = {pool: [] for pool in args.candidates}
+        out: dict[str, list[dict[str, Any]]] = {f"{pool}/judged-by-{by}": [] for pool in args.candidates
+                                                for by in args.judged_by}
         for group in groups:
             runs = {n: loaded[n] for n in group}
             certifier = group_certifier(runs, args.splits, unsupported=args.unsupported,
@@ -132,14 +140,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             for name, check in zip(group, certifier.checks, strict=False):
                 print(f"<!-- {name}: {'passes' if check['passed'] else 'fails'}: {check['reason']} -->", flush=True)
             for pool in args.candidates:
-                res = group_result(runs, certifier, pool)
-                out[pool].append(res)
-                chosen = res["chosen"]
-                what = "— (logged kept)" if chosen is None else \
-                    f"{chosen} ({res['candidates'][chosen]['true_return']:.4g}, " \
-                    f"{res['candidates'][chosen]['certified_value']:.4g})"
-                print(f"| {', '.join(group)} | {columns} | {pool} | {', '.join(res['judges']) or 'none'} | {what} | "
-                      f"{res['deployed_gain']:+.3f} | {res['oracle_gain']:.3f} |", flush=True)
+                for judged_by in args.judged_by:
+                    res = group_result(runs, certifier, pool, judged_by)
+                    out[f"{pool}/judged-by-{judged_by}"].append(res)
+                    chosen = res["chosen"]
+                    what = "— (logged kept)" if chosen is None else \
+                        f"{chosen} ({res['candidates'][chosen]['true_return']:.4g}, " \
+                        f"{res['candidates'][chosen]['certified_value']:.4g})"
+                    print(f"| {', '.join(group)} | {columns} | {pool}, judged by {judged_by} | "
+                          f"{', '.join(res['judges']) or 'none'} | {what} | {res['deployed_gain']:+.3f} | "
+                          f"{res['oracle_gain']:.3f} |", flush=True)
         for pool, rows in out.items():
             key = f"columns-{columns}/candidates-{pool}"
             mean_gain = float(np.mean([r["deployed_gain"] for r in rows]))

@@ -42,7 +42,9 @@ the same logs promises it alike (an ensemble's lower bound then certifies the wo
    the candidate is deployed only if it exceeds ``margin`` (0).  The **certified value** is the logged return plus
    the certified improvement.  Where several candidates are compared and the best certified one is deployed
    (:meth:`Certifier.best`), each bound is at ``1 - 0.05 / m`` for ``m`` candidates (Bonferroni), so that the chance
-   that any of them is certified above its value stays within that of one.
+   that any of them is certified above its value stays within that of one.  A candidate trained in one of the
+   worlds may be judged by the others only (``trained_in``): a policy search finds where its own world errs in its
+   favour.
 
 .. code-block:: python
 
@@ -98,12 +100,12 @@ class Certificate:
     :param reason: why, in one sentence with the numbers
     :param logged_value: the logged return per episode from the logs, ``{"mean", "ci_low", "ci_high"}``
     :param certified_value: the logged return plus the certified improvement (the smallest over the worlds); ``None``
-        where nothing was certified because the logs are confounded
-    :param worlds: per world: ``promised`` (its plain value of the candidate), ``pessimistic`` (unsupported steps
-        at the floor), ``replayed`` (its value of the logged actions replayed), ``optimism`` (that, less the logged
-        return), ``improvement`` (the lower 95% bound of the paired difference), ``unsupported`` (the share of the
-        candidate's steps outside the logs' support), ``outside_states`` (the share whose observation lies
-        outside the logged observations' range, where ``state_support`` applies; 0 elsewhere) and ``trusted`` (with
+        where nothing was certified because the logs are confounded, or no world but the candidate's own may judge it
+    :param worlds: per judging world: ``world`` (its index among the certifier's worlds), ``promised`` (its plain
+        value of the candidate), ``pessimistic`` (unsupported steps at the floor), ``replayed`` (its value of the
+        logged actions replayed), ``optimism`` (that, less the logged return), ``improvement`` (the lower 95% bound of
+        the paired difference), ``unsupported`` (the share of the candidate's steps outside the logs' support),
+        ``outside_states`` (the share whose observation lies outside the logged observations' range, where ``state_support`` applies; 0 elsewhere) and ``trusted`` (with
         ``state_columns="network"``, the share outside the logs in every column yet inside in those a network of the
         world reads: where the certificate trusted the world's linear law past the logs; 0 elsewhere)
     :param confounding: the logs' confounding test
@@ -490,16 +492,26 @@ class Certifier:
 
         return require_transition(self.transition, getattr(world, "transition", None), "certifier")
 
-    def __call__(self, candidate: Callable[[np.ndarray], np.ndarray], compared: int = 1) -> Certificate:
+    def __call__(self, candidate: Callable[[np.ndarray], np.ndarray], compared: int = 1,
+                 trained_in: int | Sequence[int] = ()) -> Certificate:
         """The verdict on ``candidate`` (a batched ``obs -> act_a``, e.g. a :class:`~sb3_demer.platform.PlatformPolicy`).
 
         :param compared: how many candidates this one is compared with, itself included, when the best certified of
             them is to be deployed (:meth:`best`): the bound is then at ``1 - 0.05 / compared`` (Bonferroni)
+        :param trained_in: the worlds (indices into :attr:`worlds`) the candidate was trained in, which do not judge
+            it.  A policy search finds where its world is wrong in its favour, so that world's value of it is biased
+            upwards, whatever the world's check (measured: a fit that passed the check certified its own policy at
+            8.39, worth 7.57 against the logged 8.06, docs/deconfounding.md); a world it was not trained in has no
+            such bias.  Nothing is certified if no other world judges
         """
         from sb3_demer.evaluation.metrics import episode_outcomes
 
         if int(compared) != compared or compared < 1:
             raise ValueError(f"compared: expected a whole number of candidates >= 1, found {compared!r}")
+        own = {int(trained_in)} if np.ndim(trained_in) == 0 else {int(i) for i in trained_in}
+        if any(not 0 <= i < len(self.worlds) for i in own):
+            raise ValueError(f"trained_in: expected indices of the certifier's {len(self.worlds)} world(s), found "
+                             f"{sorted(own)}")
         level = 1.0 - 0.05 / int(compared)
         logged, test = self.logged_value, self.confounding
         if not self.judges:
@@ -508,9 +520,14 @@ class Certifier:
                                       f"what its actions did, so no change can be certified"
                                       + (f" (no world accounts for it: {why})" if why else ""), logged, None,
                                confounding=test.to_dict(), checks=self.checks)
+        judges = [i for i in self.judges if i not in own]
+        if not judges:
+            return Certificate(False, f"only the world(s) it was trained in ({sorted(own)}) can judge it, and a policy "
+                                      f"search finds where its own world errs in its favour: nothing is certified",
+                               logged, None, confounding=test.to_dict(), checks=self.checks)
         init_obs, lengths = self.data.obs[:, 0], self.data.lengths
         rows, lowest = [], math.inf
-        for i in self.judges:
+        for i in judges:
             world, replayed, optimism = self.worlds[i], self.replayed[i], self.optimism[i]
             transition = self._transition(world)
             every = self.support if self.supports[i] is not self.support else None
@@ -521,7 +538,7 @@ class Certifier:
                                        seed=self.seed, adjust=pessimism)["returns"]
             improvement = interval(low - replayed, level)["ci_low"]  # paired per episode, the same start states
             lowest = min(lowest, improvement)
-            rows.append({"promised": float(pessimism.plain.mean()), "pessimistic": float(low.mean()),
+            rows.append({"world": i, "promised": float(pessimism.plain.mean()), "pessimistic": float(low.mean()),
                          "replayed": float(replayed.mean()), "optimism": optimism, "improvement": improvement,
                          "unsupported": pessimism.unsupported / max(pessimism.steps, 1),
                          "outside_states": pessimism.outside_states / max(pessimism.steps, 1),
@@ -545,20 +562,25 @@ class Certifier:
                        f"for it")
         return Certificate(bool(deploy), reason, logged, float(value), rows, test.to_dict(), self.checks)
 
-    def best(self, candidates: Mapping[str, Callable[[np.ndarray], np.ndarray]]
-             ) -> tuple[str | None, dict[str, Certificate]]:
+    def best(self, candidates: Mapping[str, Callable[[np.ndarray], np.ndarray]],
+             trained_in: Mapping[str, int | Sequence[int]] | None = None) -> tuple[str | None, dict[str, Certificate]]:
         """Which of several candidates to deploy: every one is certified with the bound corrected for how many are
         compared (``compared=len(candidates)``), and the one with the highest certified value among those deployed
         is chosen.  Picking the best of ``m`` uncorrected bounds would certify, more often than one bound's 2.5%, a
         candidate above its value: the luckiest of ``m`` draws.
 
         :param candidates: the candidates by name (policies trained in several worlds, or with several settings)
+        :param trained_in: per candidate's name, the world(s) it was trained in, which do not judge it (``__call__``)
         :return: the chosen candidate's name (``None``: none is certified, keep the policy in production) and every
             candidate's :class:`Certificate`
         """
         if not candidates:
             raise ValueError("candidates: expected at least one candidate policy, found none")
-        certs = {name: self(policy, compared=len(candidates)) for name, policy in candidates.items()}
+        unknown = sorted(set(trained_in or {}) - set(candidates))
+        if unknown:
+            raise ValueError(f"trained_in: expected names of candidates {sorted(candidates)}, found {unknown}")
+        certs = {name: self(policy, compared=len(candidates), trained_in=(trained_in or {}).get(name, ()))
+                 for name, policy in candidates.items()}
         deployed = [name for name, cert in certs.items() if cert.deploy]
         chosen = max(deployed, key=lambda name: certs[name].certified_value) if deployed else None
         return chosen, certs

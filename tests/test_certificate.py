@@ -143,6 +143,38 @@ def test_the_best_of_several_candidates_is_chosen_on_bounds_corrected_for_how_ma
         clean_certifier.best({})
 
 
+class Favours(ActionFollows):
+    """A world wrong where one policy acts: ``a + noise``, plus 1 wherever the action is within 0.05 of ``at`` (the
+    error a policy search in it would find)."""
+
+    def __init__(self, at: float) -> None:
+        super().__init__()
+        self.at = at
+
+    def __call__(self, obs, act_a):
+        return super().__call__(obs, act_a) + (np.abs(act_a - self.at) < 0.05)
+
+
+def test_a_candidate_is_not_judged_by_the_world_it_was_trained_in(clean_certifier, clean):
+    worlds = [Favours(-0.2), ActionFollows()]  # the candidate below was "trained" in world 0, which overrates it
+    certifier = Certifier(clean, worlds, reward, transition, confounding=clean_certifier.confounding,
+                          behaviour=clean_certifier.behaviour, seed=0)
+    loss = constant(-0.2)  # in truth 0.2 a step below the logged policy
+    alone = Certifier(clean, worlds[0], reward, transition, confounding=clean_certifier.confounding,
+                      behaviour=clean_certifier.behaviour, seed=0)(loss)
+    assert alone.deploy  # its own world certifies it
+    judged = certifier(loss, trained_in=0)
+    assert not judged.deploy and [row["world"] for row in judged.worlds] == [1]
+    nobody = certifier(loss, trained_in=[0, 1])
+    assert not nobody.deploy and nobody.certified_value is None and "only the world(s) it was trained in" in nobody.reason
+    chosen, certs = certifier.best({"loss": loss, "gain": constant(0.3)}, trained_in={"loss": 0, "gain": 1})
+    assert chosen == "gain" and [row["world"] for row in certs["gain"].worlds] == [0]
+    with pytest.raises(ValueError, match="trained_in: expected indices of the certifier's 2 world"):
+        certifier(loss, trained_in=2)
+    with pytest.raises(ValueError, match="trained_in: expected names of candidates"):
+        certifier.best({"loss": loss}, trained_in={"other": 0})
+
+
 def test_an_action_the_logs_never_showed_earns_the_floor(clean_certifier, clean):
     far = clean_certifier(constant(5.0))  # ten logged spreads away: the world's 5 per step is not believed
     assert not far.deploy
