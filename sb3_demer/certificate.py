@@ -385,8 +385,9 @@ class Certifier:
         traces of the platform's own past actions, which a new policy drives past every logged value) states a law
         there, and its slope, fitted on the logs, carries the effect past them: the certificate then trusts that law
         where a network's extrapolation would be arbitrary.  An assumption, not a bound: where the truth bends away
-        from the line in the candidate's disfavour past the logs, the certified value overrates it
-        (docs/deconfounding.md measures it)
+        from the line in the candidate's disfavour past the logs, the certified value overrates it (measured on the
+        recommender: a fit that passed the check certified its own policy at 8.39, worth 7.57 against the logged
+        8.06, where every column read refused it; docs/deconfounding.md)
     :param confounding_splits: the random splits of the episodes that the confounding test run here (``confounding``
         ``None``) averages its z over (:func:`~sb3_demer.confounding.confounding_test`'s ``n_splits``); the check
         tests each world's simulated logs over as many splits as the logs' test, run here or given.  One split's z
@@ -501,8 +502,8 @@ class Certifier:
         :param trained_in: the worlds (indices into :attr:`worlds`) the candidate was trained in, which do not judge
             it.  A policy search finds where its world is wrong in its favour, so that world's value of it is biased
             upwards, whatever the world's check (measured: a fit that passed the check certified its own policy at
-            8.39, worth 7.57 against the logged 8.06, docs/deconfounding.md); a world it was not trained in has no
-            such bias.  Nothing is certified if no other world judges
+            8.39, worth 7.57 against the logged 8.06, docs/deconfounding.md); a world it was not trained in was not
+            searched for its errors.  Nothing is certified if no other world judges
         """
         from sb3_demer.evaluation.metrics import episode_outcomes
 

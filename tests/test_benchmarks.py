@@ -99,3 +99,15 @@ def test_the_frontier_lets_a_saved_kept_state_switch_and_names_a_world_that_cann
     plain = DEMER(train, toy.toy_transition, **small_model_kwargs())
     with pytest.raises(ValueError, match="latent_switch"):
         with_switch(plain, train, 0.03, seed=0)
+
+
+def test_the_restarts_benchmark_refuses_fits_of_different_logs_naming_the_run():
+    from benchmarks.restarts import main, same_logs
+    from sb3_demer.worlds.typed import typed_logs
+
+    a, b = typed_logs(20, 4, True, seed=0)[0], typed_logs(20, 4, True, seed=1)[0]
+    same_logs({"run_a": {"train": a, "test": b}, "run_b": {"train": a, "test": b}})  # the same logs: accepted
+    with pytest.raises(ValueError, match="'run_c''s test logs differ from 'run_a''s"):
+        same_logs({"run_a": {"train": a, "test": b}, "run_c": {"train": a, "test": a}})
+    with pytest.raises(SystemExit, match="--group-size: expected a size >= 1 that divides the 2 runs"):
+        main(["run_a", "run_b", "--group-size", "3"])
