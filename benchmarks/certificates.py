@@ -96,6 +96,13 @@ def load_run(run_dir: str) -> dict[str, Any]:
             "reward": reward, "transition": transition, "seed": cfg.seed, "methods": list(cfg.methods)}
 
 
+def add_confounding_splits(parser: argparse.ArgumentParser) -> None:
+    """The ``--confounding-splits`` option (``args.splits``) of the benchmarks that certify finished runs."""
+    parser.add_argument("--confounding-splits", type=int, default=1, dest="splits",
+                        help="splits of the episodes the confounding test averages its z over, in the logs' test and "
+                             "in every world's check (confounding_test's n_splits)")
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     import torch as th
 
@@ -118,9 +125,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--state-columns", nargs="+", default=["all"], choices=STATE_COLUMNS, dest="state_columns",
                    help="which observation columns the state test reads (Certifier's state_columns); each one "
                         "listed is run")
-    p.add_argument("--confounding-splits", type=int, default=1, dest="splits",
-                   help="splits of the episodes the confounding test averages its z over, in the logs' test and in "
-                        "every world's check (confounding_test's n_splits)")
+    add_confounding_splits(p)
     p.add_argument("--out", default=os.path.join(HERE, "certificates.json"))
     args = p.parse_args(argv)
     th.set_num_threads(1)

@@ -1,14 +1,15 @@
 """Several fits of one world on the same logs, and one certificate over them: ``python -m benchmarks.restarts RUN_DIR
-[RUN_DIR ...] [--group-size 3] [--candidates judges all] [--unsupported floor] [--on-confounded check]
-[--state-support confounded never] [--state-columns all network] [--confounding-splits 5]``.
+[RUN_DIR ...] [--group-size 3] [--candidates judges all] [--judged-by any others] [--unsupported floor]
+[--on-confounded check] [--state-support confounded never] [--state-columns all network] [--confounding-splits 5]``.
 
 A deconfounding world's fit is not convex (a chain of hidden types, the aimed steps' evidence): fitted again from
 another seed on the same logs it lands elsewhere, and only some of its fits account for the logged process
-(:func:`~sb3_demer.certificate.logged_process_check`; docs/deconfounding.md measures two of five). The check sees the
-error all fits of these logs share, the logged policy's knowledge taken for its actions' effect; it cannot see the
-errors that differ from fit to fit. A user who fits the world ``K`` times can give the certificate every fit
-(``Certifier(test, worlds=[...], on_confounded="check")``): the fits that pass judge, and a candidate is certified by
-the least of their bounds, so a candidate that earns its value from one fit's own error is judged by the others too.
+(:func:`~sb3_demer.certificate.logged_process_check`; docs/deconfounding.md measures two of nine with one split of the
+confounding test, five with five splits). The check sees the error all fits of these logs share, the logged policy's
+knowledge taken for its actions' effect; it cannot see the errors that differ from fit to fit. A user who fits the
+world ``K`` times can give the certificate every fit (``Certifier(test, worlds=[...], on_confounded="check")``): the
+fits that pass judge, and a candidate is certified by the least of their bounds, so a candidate that earns its value
+from one fit's own error is judged by the others too (``--judged-by others``: by the others only, ``trained_in``).
 A policy is trained in each fit (the runs' own), and the best certified is deployed, its bound corrected for the
 number of candidates (:meth:`~sb3_demer.certificate.Certifier.best`).
 
@@ -29,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.certificates import load_run
+from benchmarks.certificates import add_confounding_splits, load_run
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 CANDIDATES = ("judges", "all")
@@ -114,9 +115,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--state-columns", nargs="+", default=["network"], choices=STATE_COLUMNS, dest="state_columns",
                    help="which observation columns the state test reads (Certifier's state_columns); each one listed "
                         "is run")
-    p.add_argument("--confounding-splits", type=int, default=1, dest="splits",
-                   help="splits of the episodes the confounding test averages its z over, in the logs' test and in "
-                        "every world's check (confounding_test's n_splits)")
+    add_confounding_splits(p)
     p.add_argument("--out", default=os.path.join(HERE, "restarts.json"))
     args = p.parse_args(argv)
     if args.group_size < 1 or len(args.runs) % args.group_size:

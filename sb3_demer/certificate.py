@@ -78,7 +78,7 @@ from wrappers.common import Transition, check_reward_output
 def interval(x: np.ndarray, level: float = 0.95) -> dict[str, float]:
     """Mean of ``x`` and its two-sided normal interval at ``level`` (95%): ``{"mean", "ci_low", "ci_high"}``."""
     x = np.asarray(x, np.float64)
-    z = 1.96 if level == 0.95 else float(norm.ppf(0.5 + level / 2))
+    z = 1.96 if level == 0.95 else float(norm.ppf(0.5 + level / 2))  # 95%: the rounded quantile, as ever
     half = z * float(np.std(x, ddof=1)) / math.sqrt(x.size) if x.size > 1 else 0.0
     mean = float(np.mean(x))
     return {"mean": mean, "ci_low": mean - half, "ci_high": mean + half}
@@ -105,9 +105,10 @@ class Certificate:
         value of the candidate), ``pessimistic`` (unsupported steps at the floor), ``replayed`` (its value of the
         logged actions replayed), ``optimism`` (that, less the logged return), ``improvement`` (the lower 95% bound of
         the paired difference), ``unsupported`` (the share of the candidate's steps outside the logs' support),
-        ``outside_states`` (the share whose observation lies outside the logged observations' range, where ``state_support`` applies; 0 elsewhere) and ``trusted`` (with
-        ``state_columns="network"``, the share outside the logs in every column yet inside in those a network of the
-        world reads: where the certificate trusted the world's linear law past the logs; 0 elsewhere)
+        ``outside_states`` (the share whose observation lies outside the logged observations' range, where
+        ``state_support`` applies; 0 elsewhere) and ``trusted`` (with ``state_columns="network"``, the share outside
+        the logs in every column yet inside in those a network of the world reads: where the certificate trusted the
+        world's linear law past the logs; 0 elsewhere)
     :param confounding: the logs' confounding test
     :param checks: on confounded logs with ``on_confounded="check"``, every world's :func:`logged_process_check`
         (with ``"counterfactual"``, its :func:`logged_users_check`)

@@ -166,7 +166,8 @@ def test_a_candidate_is_not_judged_by_the_world_it_was_trained_in(clean_certifie
     judged = certifier(loss, trained_in=0)
     assert not judged.deploy and [row["world"] for row in judged.worlds] == [1]
     nobody = certifier(loss, trained_in=[0, 1])
-    assert not nobody.deploy and nobody.certified_value is None and "only the world(s) it was trained in" in nobody.reason
+    assert not nobody.deploy and nobody.certified_value is None
+    assert "only the world(s) it was trained in" in nobody.reason
     chosen, certs = certifier.best({"loss": loss, "gain": constant(0.3)}, trained_in={"loss": 0, "gain": 1})
     assert chosen == "gain" and [row["world"] for row in certs["gain"].worlds] == [0]
     with pytest.raises(ValueError, match="trained_in: expected indices of the certifier's 2 world"):
