@@ -153,13 +153,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             key = f"columns-{columns}/candidates-{pool}"
             mean_gain = float(np.mean([r["deployed_gain"] for r in rows]))
             mean_oracle = float(np.mean([r["oracle_gain"] for r in rows]))
+            share = mean_gain / mean_oracle if mean_oracle > 0 else None
+            false_accepts = sum(r["false_accept"] for r in rows)
             results["settings"][key] = {"groups": rows, "mean_deployed_gain": mean_gain,
-                                        "mean_oracle_gain": mean_oracle,
-                                        "share_of_mean_gain": mean_gain / mean_oracle if mean_oracle > 0 else None,
-                                        "false_accepts": sum(r["false_accept"] for r in rows)}
+                                        "mean_oracle_gain": mean_oracle, "share_of_mean_gain": share,
+                                        "false_accepts": false_accepts}
             print(f"\n{key}: mean gain deployed {mean_gain:+.3f} of the oracles' {mean_oracle:.3f} "
-                  f"({100 * mean_gain / mean_oracle:.0f}%), false accepts "
-                  f"{results['settings'][key]['false_accepts']}\n", flush=True)
+                  f"({'—' if share is None else f'{100 * share:.0f}%'}), false accepts {false_accepts}\n", flush=True)
     with open(args.out, "w") as f:
         json.dump(results, f, indent=2, default=float)
     return results

@@ -216,12 +216,12 @@ def confounding_test(data: TrajectoryDataset, alpha: float = 0.01, n_draws: int 
     gen = th.Generator().manual_seed(seed)
     draws = [draw(obs_n, gen) for _ in range(n_draws)]  # the same draws scored on every split
     z, r = 0.0, 0.0
+    i, j = np.triu_indices(obs.shape[1])  # the null model's second-order terms, the same on every split
     for k in range(int(n_splits)):  # the first split is seeded as a single split is
         split = seed + 7919 * k
         fold = np.isin(ep, np.random.default_rng(split).permutation(episodes)[: episodes.size // 2])
         partner = _pairs(obs, ep, fold, np.random.default_rng(split + 1))
         d_obs, mid = obs - obs[partner], 0.5 * (obs + obs[partner])
-        i, j = np.triu_indices(obs.shape[1])
         # the null model: a smooth function of the observation, to second order around the pair's midpoint
         null = np.concatenate([np.ones((ep.size, 1)), d_obs,
                                (d_obs[:, :, None] * mid[:, None, :]).reshape(ep.size, -1), d_obs[:, i] * d_obs[:, j]],
